@@ -1,0 +1,114 @@
+"""``PredictionDataset``: index rows -> branch images + kinematic state + 6 s target.
+
+Images come either from a ``LayerRasterizer`` (rendered on the fly, in DataLoader workers) or from a raster
+cache (``data.cache``, memory-mapped). Neither path holds the devkit's ``NuScenes`` object: the index is a
+file of arrays, the rasterizer carries compact tables, the cache is ``np.memmap`` views opened lazily in
+each worker. Works with ``DataLoader(num_workers > 0)`` and ``DistributedSampler`` (a plain map-style
+dataset with a fixed length); the default collate stacks every field.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from data.cache import CacheError, RasterCache, open_cache
+from data.index import SampleIndex
+from data.raster import LayerRasterizer, compose_branches, parse_layer_name
+
+
+class PredictionDataset(Dataset):
+    """One item per index row.
+
+    :param index: the split's ``SampleIndex``.
+    :param branch_names: branch layer names (``"drivable+lane"``, ``"agents"``, ...), one image each.
+    :param rasterizer: render images on the fly, or
+    :param cache: read them from a raster cache (a ``RasterCache`` or its folder, checked on open).
+
+    Item (a dict):
+      ``images`` uint8 [n_branches, 3, H, W]; ``state`` float32 [3] (speed, acceleration, heading change
+      rate; 0 where unknown); ``state_valid`` bool [3]; ``target`` float32 [12, 2] (agent frame);
+      ``instance_token``, ``sample_token`` str; ``translation`` float64 [2]; ``rotation`` float64 [4]
+      (w, x, y, z), the pose that maps agent-frame predictions back to global coordinates.
+    """
+
+    def __init__(
+        self,
+        index: SampleIndex,
+        branch_names: list[str],
+        rasterizer: LayerRasterizer | None = None,
+        cache: RasterCache | str | Path | None = None,
+    ) -> None:
+        if (rasterizer is None) == (cache is None):
+            raise ValueError(
+                "PredictionDataset needs exactly one image source: rasterizer=LayerRasterizer(...) "
+                "or cache=<folder written by `parallelnet rasterize`>"
+            )
+        if not branch_names:
+            raise ValueError(
+                "branch_names is empty; e.g. ['drivable+lane', 'lane+agents', 'drivable', 'agents']"
+            )
+        self.branch_names = list(branch_names)
+        parts = [parse_layer_name(n) for n in self.branch_names]  # raises on unknown names
+        self._needed = tuple(dict.fromkeys(p for ps in parts for p in ps))
+        self.index = index
+        self.rasterizer = rasterizer
+        self.cache: RasterCache | None = None
+        self._rows: np.ndarray | None = None
+        if cache is not None:
+            if not isinstance(cache, RasterCache):
+                cache = open_cache(cache, version=index.meta.get("version"))
+            elif index.meta.get("version") and cache.manifest.get("version") != index.meta.get("version"):
+                raise CacheError(
+                    f"the cache {cache.path} is for version {cache.manifest.get('version')!r} but "
+                    f"the index is for {index.meta.get('version')!r}; use the matching cache"
+                )
+            self.cache = cache
+            self._rows = cache.rows_for(index.tokens)
+        self._targets = torch.from_numpy(np.ascontiguousarray(index.future, dtype=np.float32))
+        self._state = torch.from_numpy(np.ascontiguousarray(index.state, dtype=np.float32))
+        self._valid = torch.from_numpy(np.ascontiguousarray(index.state_valid, dtype=bool))
+        self._trans = torch.from_numpy(np.ascontiguousarray(index.translation, dtype=np.float64))
+        self._rot = torch.from_numpy(np.ascontiguousarray(index.rotation, dtype=np.float64))
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(H, W) of the images."""
+        src = self.cache if self.cache is not None else self.rasterizer
+        assert src is not None
+        return src.image_size
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def images(self, i: int) -> np.ndarray:
+        """Branch images of row ``i``: [n_branches, 3, H, W] uint8."""
+        if self.cache is not None:
+            assert self._rows is not None
+            layers = self.cache.base_layers(int(self._rows[i]), self._needed)
+        else:
+            assert self.rasterizer is not None
+            full = self.rasterizer.base_layers(
+                str(self.index.instance_tokens[i]), str(self.index.sample_tokens[i])
+            )
+            layers = {n: full[n] for n in self._needed}
+        return compose_branches(layers, self.branch_names)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"index {i} out of range for a dataset of {len(self)} samples")
+        i = int(i) % len(self)
+        return {
+            "images": torch.from_numpy(self.images(i)),
+            "state": self._state[i],
+            "state_valid": self._valid[i],
+            "target": self._targets[i],
+            "instance_token": str(self.index.instance_tokens[i]),
+            "sample_token": str(self.index.sample_tokens[i]),
+            "translation": self._trans[i],
+            "rotation": self._rot[i],
+        }

@@ -1,0 +1,114 @@
+"""Opening the nuScenes devkit on a dataroot (real nuScenes or an embedded world), with clear errors.
+
+nusc, helper = open_nuscenes("worlds/mini", "v1.0-mini")
+tokens = split_tokens("mini_train", "worlds/mini")   # ["<instance>_<sample>", ...]
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import threading
+from pathlib import Path
+
+from nuscenes import NuScenes
+from nuscenes.prediction import PredictHelper
+
+MAP_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+CHALLENGE_SPLITS = ("mini_train", "mini_val", "train", "train_val", "val")
+_TABLES = (
+    "category",
+    "attribute",
+    "visibility",
+    "instance",
+    "sensor",
+    "calibrated_sensor",
+    "ego_pose",
+    "log",
+    "scene",
+    "sample",
+    "sample_data",
+    "sample_annotation",
+    "map",
+)
+
+_cache: dict[tuple[str, str], tuple[NuScenes, PredictHelper]] = {}
+_lock = threading.Lock()
+
+
+class DatarootError(FileNotFoundError):
+    """The dataroot is not a usable nuScenes folder; the message names what is missing and the fix."""
+
+
+def _fix_hint(root: Path) -> str:
+    return (
+        f"build an embedded world with `parallelnet world --out {root} --preset mini` (or small), "
+        "or pass --dataroot pointing at a real nuScenes folder that holds the version folder, "
+        "maps/expansion/*.json and maps/prediction/prediction_scenes.json"
+    )
+
+
+def validate_dataroot(dataroot: str | Path, version: str) -> Path:
+    """Check the files the devkit needs exist; return the resolved dataroot or raise ``DatarootError``."""
+    root = Path(dataroot).expanduser().resolve()
+    if not root.is_dir():
+        raise DatarootError(f"dataroot {root} does not exist; {_fix_hint(root)}")
+    vdir = root / version
+    if not vdir.is_dir():
+        present = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
+        raise DatarootError(
+            f"version folder {vdir} is missing (found: {present or 'none'}); pass the right "
+            f"--version or {_fix_hint(root)}"
+        )
+    missing = [t for t in _TABLES if not (vdir / f"{t}.json").exists()]
+    if missing:
+        raise DatarootError(f"{vdir} lacks the tables {', '.join(missing)}; {_fix_hint(root)}")
+    maps = [loc for loc in MAP_LOCATIONS if not (root / "maps" / "expansion" / f"{loc}.json").exists()]
+    if maps:
+        raise DatarootError(
+            f"map expansion files missing under {root / 'maps' / 'expansion'}: "
+            f"{', '.join(maps)}; install the nuScenes map expansion (v1.3) or {_fix_hint(root)}"
+        )
+    return root
+
+
+def open_nuscenes(dataroot: str | Path, version: str) -> tuple[NuScenes, PredictHelper]:
+    """``NuScenes`` and ``PredictHelper`` for ``(dataroot, version)``, loaded once per process.
+
+    :raises DatarootError: when the version folder, a table or a map-expansion file is missing.
+    """
+    root = validate_dataroot(dataroot, version)
+    key = (str(root), version)
+    with _lock:
+        if key not in _cache:
+            with contextlib.redirect_stdout(io.StringIO()):
+                nusc = NuScenes(version=version, dataroot=str(root), verbose=False)
+            _cache[key] = (nusc, PredictHelper(nusc))
+        return _cache[key]
+
+
+def default_splits(version: str) -> tuple[str, str]:
+    """(train split, val split) of the prediction challenge for a version."""
+    return ("mini_train", "mini_val") if version == "v1.0-mini" else ("train", "val")
+
+
+def split_tokens(split: str, dataroot: str | Path) -> list[str]:
+    """The challenge's ``"<instance>_<sample>"`` tokens of ``split`` (via ``get_prediction_challenge_split``).
+
+    :raises ValueError: for an unknown split or one with no agents in this dataroot.
+    """
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    if split not in CHALLENGE_SPLITS:
+        raise ValueError(f"unknown split {split!r}; choose one of {', '.join(CHALLENGE_SPLITS)}")
+    root = Path(dataroot).expanduser().resolve()
+    path = root / "maps" / "prediction" / "prediction_scenes.json"
+    if not path.exists():
+        raise DatarootError(f"{path} is missing; {_fix_hint(root)}")
+    tokens = get_prediction_challenge_split(split, dataroot=str(root))
+    if not tokens:
+        raise ValueError(
+            f"split {split!r} has no challenge agents in {root} (a mini world has mini_train/"
+            "mini_val, a trainval world train/train_val/val); pick a split this dataroot has"
+        )
+    return tokens

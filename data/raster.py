@@ -1,0 +1,956 @@
+"""Layer rasterizer: the devkit's agent-centred bird's-eye-view layers, pixel for pixel, fast.
+
+The five base layers are those the nuScenes devkit's ``InputRepresentation`` draws
+(``nuscenes/prediction/input_representation``), each as its own ``H x W x 3`` uint8 image:
+
+- ``drivable`` (white), ``ped_crossing`` (slate grey), ``walkway`` (blue): ``StaticLayerRasterizer``'s
+  ``get_map_mask`` crops, flipped and cropped as the devkit does;
+- ``lane``: lanes and lane connectors whose polygon meets the 100 m square around the agent, discretised at
+  1 m, drawn segment by segment with ``cv2.line(thickness=5)`` coloured by heading relative to the agent
+  (hue = angle difference + pi), then rotated heading-up as ``draw_lanes_in_agent_frame`` does;
+- ``agents``: ``AgentBoxesWithFadedHistory`` boxes (target red, vehicles yellow, objects violet, humans and
+  animals orange; older boxes fade when ``seconds_of_history > 0``).
+
+Where the devkit scans every map record per sample, this module prepares each map once (polygon vertices
+and bounding boxes, lanes discretised with their yaws) and per sample only culls by bounding box, transforms
+the few vertices that matter with numpy and fills them with OpenCV, using the same rounding and truncation
+as the devkit so the pixels agree. Annotations are held as compact arrays, so a rasterizer pickles into
+DataLoader workers without the ``NuScenes`` object.
+
+Composites (``"drivable+lane"``) follow the devkit's ``Rasterizer.combine``: later non-black pixels
+overwrite earlier ones.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+BASE_LAYERS: tuple[str, ...] = ("drivable", "lane", "ped_crossing", "walkway", "agents")
+"""The base layer names, in the order the cache stores them."""
+
+# The devkit's colours (StaticLayerRasterizer / agents.default_colors), RGB.
+STATIC_COLORS: dict[str, tuple[int, int, int]] = {
+    "drivable": (255, 255, 255),
+    "ped_crossing": (119, 136, 153),
+    "walkway": (0, 0, 255),
+}
+_MAP_LAYER_OF: dict[str, str] = {
+    "drivable": "drivable_area",
+    "ped_crossing": "ped_crossing",
+    "walkway": "walkway",
+}
+TARGET_COLOR = (255, 0, 0)
+CATEGORY_COLORS: tuple[tuple[int, int, int], ...] = ((255, 255, 0), (204, 0, 204), (255, 153, 51))
+_CAT_VEHICLE, _CAT_OBJECT, _CAT_HUMAN, _CAT_UNKNOWN = 0, 1, 2, -1
+_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+_BUFFER_S = 0.15  # PredictHelper's time buffer
+
+
+class UnknownTokenError(LookupError):
+    """An instance or sample token that is not in the dataset."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class RasterConfig:
+    """Geometry of the agent-centred rasters (the devkit's parameter names and defaults).
+
+    The square the devkit renders before cropping is ``2 * max(meters_*)`` wide; the output is
+    ``(meters_ahead + meters_behind) / resolution`` rows by ``(meters_left + meters_right) / resolution``
+    columns, agent heading up.
+    """
+
+    resolution: float = 0.1  # metres per pixel
+    meters_ahead: float = 40.0
+    meters_behind: float = 10.0
+    meters_left: float = 25.0
+    meters_right: float = 25.0
+    seconds_of_history: float = 0.0  # agents layer: 0 = the current moment only (the paper's setting)
+    lane_radius: float = 50.0  # lanes whose polygon meets this half-side square are drawn (devkit: 50)
+    lane_discretization: float = 1.0  # metres between lane poses (devkit: 1)
+    lane_thickness: int = 5  # cv2.line thickness in pixels (devkit: 5)
+
+    def __post_init__(self) -> None:
+        if not self.resolution > 0:
+            raise ValueError(f"RasterConfig.resolution must be > 0 metres/pixel, got {self.resolution}")
+        for name in ("meters_ahead", "meters_behind", "meters_left", "meters_right", "seconds_of_history"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"RasterConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.image_size[0] <= 0 or self.image_size[1] <= 0:
+            raise ValueError(f"RasterConfig gives an empty image {self.image_size}; increase meters_*")
+
+    # --- derived geometry, computed with the devkit's own expressions -------------------------------
+    @property
+    def side_meters(self) -> float:
+        """Side of the square patch rendered before cropping (devkit: ``2 * max(meters_*)``)."""
+        return 2 * max(self.meters_ahead, self.meters_behind, self.meters_left, self.meters_right)
+
+    @property
+    def side_pixels(self) -> int:
+        """Side in pixels of the square canvas (devkit: ``int(side / resolution)``)."""
+        return int(self.side_meters / self.resolution)
+
+    @property
+    def crop(self) -> tuple[slice, slice]:
+        """Row and column slices of the canvas that form the output (devkit ``get_crops``)."""
+        p = self.side_pixels
+        rows = slice(0, int((self.meters_ahead + self.meters_behind) / self.resolution))
+        cols = slice(
+            int(p / 2 - (self.meters_left / self.resolution)),
+            int(p / 2 + (self.meters_right / self.resolution)),
+        )
+        return rows, cols
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(H, W) of every layer image."""
+        rows, cols = self.crop
+        return rows.stop - rows.start, cols.stop - cols.start
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RasterConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown RasterConfig keys {sorted(unknown)}; valid: {sorted(known)}")
+        return cls(**d)
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> RasterConfig:
+        """``devkit``: 0.1 m/px, 500 x 500. ``paper``: 300 x 300 over the same 50 m x 50 m field of view."""
+        if name not in RASTER_PRESETS:
+            raise ValueError(f"unknown raster preset {name!r}; valid: {sorted(RASTER_PRESETS)}")
+        return cls(**{**asdict(RASTER_PRESETS[name]), **overrides})
+
+
+RASTER_PRESETS: dict[str, RasterConfig] = {
+    "devkit": RasterConfig(),
+    "paper": RasterConfig(resolution=50.0 / 300.0),
+}
+
+
+def parse_layer_name(name: str) -> tuple[str, ...]:
+    """Split a branch layer name (``"drivable"``, ``"lane+agents"``) into base layer names.
+
+    :param name: one base layer name or several joined by ``+`` (drawn in that order, later on top).
+    :return: the base names, e.g. ``("lane", "agents")``.
+    :raises ValueError: an empty or unknown part, listing the valid names.
+    """
+    parts = tuple(p.strip() for p in str(name).split("+"))
+    bad = [p for p in parts if p not in BASE_LAYERS]
+    if not parts or bad:
+        raise ValueError(
+            f"unknown layer name {name!r} (bad part(s): {bad or [name]}); valid base layers: "
+            f"{', '.join(BASE_LAYERS)}; composites join them with '+', e.g. 'drivable+lane', 'lane+agents'"
+        )
+    return parts
+
+
+def combine(images: list[np.ndarray]) -> np.ndarray:
+    """The devkit's ``Rasterizer.combine``: overlay images in order; a later pixel wins where it is not black.
+
+    "Black" is the devkit's test: ``cv2.cvtColor(img, COLOR_BGR2GRAY) == 0``.
+
+    :param images: list of (H, W, 3) uint8.
+    :return: (H, W, 3) uint8.
+    """
+    out = np.zeros_like(images[0])
+    for img in images:
+        mask = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) > 0
+        np.copyto(out, img, where=mask[..., None])
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# devkit-equivalent small helpers (vectorised)
+# ----------------------------------------------------------------------------------------------------
+def quaternion_yaw_wxyz(q: np.ndarray) -> np.ndarray:
+    """Yaw of [..., 4] (w, x, y, z) quaternions as the devkit's ``quaternion_yaw`` (rotate +x, atan2)."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2.0 * (x * y + w * z), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _angle_diff(x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+    """``nuscenes.eval.common.utils.angle_diff(x, y, 2 pi)``, vectorised."""
+    period = 2 * np.pi
+    diff = np.mod(np.asarray(x) - np.asarray(y) + period / 2, period) - period / 2
+    return np.where(diff > np.pi, diff - 2 * np.pi, diff)
+
+
+def lane_colors(agent_yaw: float, lane_yaw: np.ndarray) -> np.ndarray:
+    """``static_layers.color_by_yaw`` for many poses: [N] yaws -> [N, 3] float RGB in [0, 255]."""
+    angle = (_angle_diff(agent_yaw, lane_yaw) + np.pi) * 180 / np.pi
+    h = angle / 360
+    i = (h * 6.0).astype(np.int64)
+    f = h * 6.0 - i
+    i = i % 6
+    one, zero = np.ones_like(f), np.zeros_like(f)
+    r = np.choose(i, [one, 1 - f, zero, zero, f, one])
+    g = np.choose(i, [f, one, one, 1 - f, zero, zero])
+    b = np.choose(i, [zero, zero, f, one, one, 1 - f])
+    return np.stack([r, g, b], axis=-1) * 255
+
+
+def _box_corners(
+    cols: np.ndarray, rows: np.ndarray, lengths: np.ndarray, widths: np.ndarray, yaws: np.ndarray
+) -> np.ndarray:
+    """``cv2.boxPoints(((col, row), (length, width), -yaw deg))`` for many boxes, in float32 as OpenCV.
+
+    :return: [N, 4, 2] float32 corners (x = column, y = row).
+    """
+    angle_deg = (-yaws * 180 / np.pi).astype(np.float32)
+    angle = angle_deg.astype(np.float64) * np.pi / 180.0
+    b = np.cos(angle).astype(np.float32) * np.float32(0.5)
+    a = np.sin(angle).astype(np.float32) * np.float32(0.5)
+    cx, cy = cols.astype(np.float32), rows.astype(np.float32)
+    w, h = lengths.astype(np.float32), widths.astype(np.float32)  # RotatedRect size = (length, width)
+    p0x = cx - a * h - b * w
+    p0y = cy + b * h - a * w
+    p1x = cx + a * h - b * w
+    p1y = cy - b * h - a * w
+    p2x, p2y = np.float32(2) * cx - p0x, np.float32(2) * cy - p0y
+    p3x, p3y = np.float32(2) * cx - p1x, np.float32(2) * cy - p1y
+    return np.stack(
+        [
+            np.stack([p0x, p0y], -1),
+            np.stack([p1x, p1y], -1),
+            np.stack([p2x, p2y], -1),
+            np.stack([p3x, p3y], -1),
+        ],
+        axis=1,
+    )
+
+
+def _fade(color: tuple[float, float, float], step: int, total: int) -> tuple[float, float, float]:
+    """``agents.fade_color``."""
+    import colorsys
+
+    if step == total:
+        return color
+    h, s, v = colorsys.rgb_to_hsv(*color)
+    increment = (float(v) / 255.0 - 0.4) / total
+    return colorsys.hsv_to_rgb(float(h), float(s), (0.4 + step * increment) * 255.0)
+
+
+def _category_code(name: str) -> int:
+    if "vehicle" in name:
+        return _CAT_VEHICLE
+    if "object" in name:
+        return _CAT_OBJECT
+    if "human" in name or "animal" in name:
+        return _CAT_HUMAN
+    return _CAT_UNKNOWN
+
+
+# ----------------------------------------------------------------------------------------------------
+# compact tables (picklable, no devkit objects)
+# ----------------------------------------------------------------------------------------------------
+@dataclass
+class AnnotationTable:
+    """Every sample annotation as flat arrays, grouped by sample in ``sample['anns']`` order.
+
+    ``start[s]:start[s]+count[s]`` are sample ``s``'s annotations; ``prev`` indexes the instance's previous
+    annotation (-1 at a track's start); ``timestamp`` is the annotation's sample timestamp (us).
+    """
+
+    sample_index: dict[str, int]
+    sample_map: list[str]
+    start: np.ndarray  # [S] int64
+    count: np.ndarray  # [S] int64
+    instance_index: dict[str, int]
+    instance: np.ndarray  # [A] int64
+    xy: np.ndarray  # [A, 2] float64
+    yaw: np.ndarray  # [A] float64
+    size_wl: np.ndarray  # [A, 2] float64 (width, length)
+    category: np.ndarray  # [A] int8 (vehicle/object/human, -1 other)
+    category_names: list[str]  # per annotation index: only kept for error messages of unknown categories
+    prev: np.ndarray  # [A] int64
+    timestamp: np.ndarray  # [A] int64
+
+    @classmethod
+    def from_nuscenes(cls, nusc: Any) -> AnnotationTable:
+        """Build from a devkit ``NuScenes`` object (one pass over its tables)."""
+        log_loc = {r["token"]: r["location"] for r in nusc.log}
+        scene_loc = {r["token"]: log_loc[r["log_token"]] for r in nusc.scene}
+        ann_rec = {r["token"]: r for r in nusc.sample_annotation}
+        inst_index = {r["token"]: i for i, r in enumerate(nusc.instance)}
+        order: list[str] = []
+        starts, counts, smap = [], [], []
+        sample_index: dict[str, int] = {}
+        stamps: list[int] = []
+        for s, rec in enumerate(nusc.sample):
+            sample_index[rec["token"]] = s
+            smap.append(scene_loc[rec["scene_token"]])
+            starts.append(len(order))
+            counts.append(len(rec["anns"]))
+            order.extend(rec["anns"])
+            stamps.extend([int(rec["timestamp"])] * len(rec["anns"]))
+        new_index = {tok: i for i, tok in enumerate(order)}
+        recs = [ann_rec[t] for t in order]
+        n = len(recs)
+        cat_names = [r["category_name"] for r in recs]
+        xy = np.array([r["translation"][:2] for r in recs], dtype=np.float64).reshape(n, 2)
+        rot = np.array([r["rotation"] for r in recs], dtype=np.float64).reshape(n, 4)
+        size = np.array([r["size"][:2] for r in recs], dtype=np.float64).reshape(n, 2)
+        return cls(
+            sample_index=sample_index,
+            sample_map=smap,
+            start=np.asarray(starts, np.int64),
+            count=np.asarray(counts, np.int64),
+            instance_index=inst_index,
+            instance=np.array([inst_index[r["instance_token"]] for r in recs], np.int64),
+            xy=xy,
+            yaw=quaternion_yaw_wxyz(rot) if n else np.zeros(0),
+            size_wl=size,
+            category=np.array([_category_code(c) for c in cat_names], np.int8),
+            category_names=cat_names,
+            prev=np.array([new_index.get(r["prev"], -1) if r["prev"] else -1 for r in recs], np.int64),
+            timestamp=np.asarray(stamps, np.int64),
+        )
+
+    def sample_id(self, sample_token: str) -> int:
+        try:
+            return self.sample_index[sample_token]
+        except KeyError:
+            raise UnknownTokenError(
+                f"sample token {sample_token!r} is not in this dataset; check --dataroot/--version and that "
+                f"the token comes from the same dataset (tokens are '<instance>_<sample>' in split files)"
+            ) from None
+
+    def annotation_id(self, instance_token: str, sample_token: str) -> int:
+        """Index of the annotation of ``instance_token`` in ``sample_token``."""
+        s = self.sample_id(sample_token)
+        inst = self.instance_index.get(instance_token)
+        if inst is None:
+            raise UnknownTokenError(f"instance token {instance_token!r} is not in this dataset")
+        lo, n = int(self.start[s]), int(self.count[s])
+        hit = np.flatnonzero(self.instance[lo : lo + n] == inst)
+        if hit.size == 0:
+            raise UnknownTokenError(
+                f"instance {instance_token!r} has no annotation in sample {sample_token!r}"
+            )
+        return lo + int(hit[0])
+
+    def past(self, ann: int, seconds: float) -> list[int]:
+        """``PredictHelper._iterate(ann, seconds, 'prev')``: older annotations, newest first."""
+        if seconds == 0:
+            return []
+        swb = seconds + _BUFFER_S
+        t0 = self.timestamp[ann]
+        out: list[int] = []
+        elapsed, cur, max_n = 0.0, ann, int(2 * seconds)
+        while elapsed <= swb and len(out) < max_n:
+            nxt = int(self.prev[cur])
+            if nxt < 0:
+                break
+            cur = nxt
+            elapsed = abs(int(self.timestamp[cur]) - int(t0)) / 1e6
+            if elapsed < swb:
+                out.append(cur)
+        return out
+
+
+@dataclass
+class _PolygonLayer:
+    """Polygons of one map layer: rings as slices of one vertex array, plus per-polygon bounding boxes."""
+
+    verts: np.ndarray  # [V, 2] float64 global
+    ring_start: np.ndarray  # [R] int64
+    ring_len: np.ndarray  # [R] int64
+    poly_rings: list[tuple[int, int]]  # per polygon: (first ring, number of rings); ring 0 = exterior
+    bbox: np.ndarray  # [P, 4] xmin, ymin, xmax, ymax
+
+
+@dataclass
+class _LaneLayer:
+    """Lanes then lane connectors (devkit order): polygons for selection, discretised poses for drawing."""
+
+    polygons: np.ndarray  # [L] shapely Polygons (object array)
+    bbox: np.ndarray  # [L, 4]
+    poses: np.ndarray  # [N, 3] (x, y, yaw) of every lane, concatenated
+    start: np.ndarray  # [L] int64 first pose of each lane
+    length: np.ndarray  # [L] int64 number of poses of each lane
+
+
+@dataclass
+class MapTables:
+    """One map prepared for fast rasterization."""
+
+    name: str
+    layers: dict[str, _PolygonLayer]
+    lanes: _LaneLayer
+
+    @classmethod
+    def from_map_api(cls, map_api: Any, discretization: float) -> MapTables:
+        """Build from a devkit ``NuScenesMap`` (polygons via its ``extract_polygon``, lanes via
+        ``discretize_lanes``, so the geometry is the devkit's)."""
+        import shapely
+
+        layers = {}
+        for ours, theirs in _MAP_LAYER_OF.items():
+            verts, ring_start, ring_len, poly_rings, bbox = [], [], [], [], []
+            n_verts = 0
+            for rec in getattr(map_api, theirs):
+                tokens = rec["polygon_tokens"] if theirs == "drivable_area" else [rec["polygon_token"]]
+                for tok in tokens:
+                    poly = map_api.extract_polygon(tok)
+                    # the devkit skips invalid polygons except on drivable_area (where GEOS would raise)
+                    if poly.is_empty or (theirs != "drivable_area" and not poly.is_valid):
+                        continue
+                    rings = [np.asarray(poly.exterior.coords, np.float64)]
+                    rings += [np.asarray(r.coords, np.float64) for r in poly.interiors]
+                    poly_rings.append((len(ring_start), len(rings)))
+                    for r in rings:
+                        ring_start.append(n_verts)
+                        ring_len.append(len(r))
+                        n_verts += len(r)
+                        verts.append(r)
+                    bbox.append(poly.bounds)
+            layers[ours] = _PolygonLayer(
+                verts=np.concatenate(verts) if verts else np.zeros((0, 2)),
+                ring_start=np.asarray(ring_start, np.int64),
+                ring_len=np.asarray(ring_len, np.int64),
+                poly_rings=poly_rings,
+                bbox=np.asarray(bbox, np.float64).reshape(-1, 4),
+            )
+        lane_recs = list(map_api.lane) + list(map_api.lane_connector)
+        polys = [map_api.extract_polygon(r["polygon_token"]) for r in lane_recs]
+        tokens = [r["token"] for r in lane_recs]
+        disc = map_api.discretize_lanes(tokens, discretization)
+        poses = [np.asarray(disc[t], np.float64).reshape(-1, 3) for t in tokens]
+        parr = np.empty(len(polys), dtype=object)
+        parr[:] = polys
+        bbox = shapely.bounds(parr).reshape(-1, 4) if len(polys) else np.zeros((0, 4))
+        length = np.array([len(p) for p in poses], np.int64)
+        start = np.concatenate([[0], np.cumsum(length)[:-1]]).astype(np.int64) if len(poses) else length
+        flat = np.concatenate(poses) if poses else np.zeros((0, 3))
+        return cls(name=map_api.map_name, layers=layers, lanes=_LaneLayer(parr, bbox, flat, start, length))
+
+
+def _open_map(dataroot: str, map_name: str) -> Any:
+    """The devkit's ``NuScenesMap`` (through ``data.nuscenes_io`` when it offers a map opener)."""
+    try:
+        from data import nuscenes_io
+
+        opener = getattr(nuscenes_io, "open_map", None)
+    except ImportError:  # pragma: no cover - nuscenes_io is part of the package
+        opener = None
+    if opener is not None:
+        return opener(dataroot, map_name)
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    return NuScenesMap(dataroot=str(dataroot), map_name=map_name)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the rasterizer
+# ----------------------------------------------------------------------------------------------------
+class LayerRasterizer:
+    """Renders the five base layers (and composites) for ``(instance, sample)`` pairs.
+
+    :param dataroot: nuScenes dataroot (real nuScenes or an embedded world).
+    :param version: e.g. ``v1.0-mini``, ``v1.0-trainval``.
+    :param config: raster geometry; ``None`` means the devkit's default (``RasterConfig()``, 500 x 500).
+
+    The devkit is opened once (through ``data.nuscenes_io.open_nuscenes``) to build compact annotation
+    tables; maps are prepared lazily, the first time a sample on them is drawn. The object pickles without
+    any devkit object (prepared maps travel along; unprepared ones are prepared in the worker).
+    """
+
+    def __init__(
+        self,
+        dataroot: str | Path,
+        version: str,
+        config: RasterConfig | None = None,
+        *,
+        annotations: AnnotationTable | None = None,
+    ) -> None:
+        self.dataroot = str(dataroot)
+        self.version = version
+        self.config = config if config is not None else RasterConfig()
+        if annotations is None:
+            from data.nuscenes_io import open_nuscenes
+
+            nusc, _ = open_nuscenes(dataroot, version)
+            annotations = AnnotationTable.from_nuscenes(nusc)
+        self.annotations = annotations
+        self._maps: dict[str, MapTables] = {}
+        self._lock = threading.Lock()
+        self._setup_geometry()
+
+    # --- pickling: no lock, no cached geometry ----------------------------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.pop("_lock", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
+    def _setup_geometry(self) -> None:
+        c = self.config
+        self._P = c.side_pixels
+        rows, cols = c.crop
+        self._H, self._W = c.image_size
+        self._row0, self._col0 = rows.start, cols.start
+        # static layers: the unflipped canvas rows [P - H, P) become output rows H-1 .. 0
+        self._mask_row0 = self._P - rows.stop
+        self._mask_scale = self._P / c.side_meters  # devkit: canvas_size / patch size
+        self._half = c.side_meters / 2.0
+
+    def map_tables(self, map_name: str) -> MapTables:
+        """The prepared tables of ``map_name`` (built on first use)."""
+        tables = self._maps.get(map_name)
+        if tables is None:
+            with self._lock:
+                tables = self._maps.get(map_name)
+                if tables is None:
+                    if map_name not in _LOCATIONS:
+                        raise ValueError(f"unknown map {map_name!r}; nuScenes maps are {_LOCATIONS}")
+                    tables = MapTables.from_map_api(
+                        _open_map(self.dataroot, map_name), self.config.lane_discretization
+                    )
+                    self._maps[map_name] = tables
+        return tables
+
+    # --- public API ---------------------------------------------------------------------------------
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self._H, self._W
+
+    def base_layers(self, instance: str, sample: str) -> dict[str, np.ndarray]:
+        """The five base layers of one agent at one sample.
+
+        :return: ``{name: (H, W, 3) uint8}`` for every name in ``BASE_LAYERS``.
+        """
+        ann = self.annotations.annotation_id(instance, sample)
+        s = self.annotations.sample_id(sample)
+        tables = self.map_tables(self.annotations.sample_map[s])
+        x, y = self.annotations.xy[ann]
+        yaw = float(self.annotations.yaw[ann])
+        out = {
+            name: self._static_layer(tables.layers[name], x, y, yaw, STATIC_COLORS[name])
+            for name in ("drivable", "ped_crossing", "walkway")
+        }
+        rot = self._rotation(yaw)
+        out["lane"] = self._lane_layer(tables.lanes, x, y, yaw, rot)
+        out["agents"] = self._agent_layer(ann, s, rot)
+        return {name: out[name] for name in BASE_LAYERS}
+
+    def base_stack(self, instance: str, sample: str) -> np.ndarray:
+        """The base layers stacked in ``BASE_LAYERS`` order: [5, H, W, 3] uint8 (the cache's layout)."""
+        layers = self.base_layers(instance, sample)
+        return np.stack([layers[n] for n in BASE_LAYERS])
+
+    def branch_images(self, instance: str, sample: str, names: list[str] | tuple[str, ...]) -> np.ndarray:
+        """Images for the branches named ``names`` (base names or ``a+b[+c]`` composites).
+
+        :return: [n_branches, 3, H, W] uint8, channels RGB.
+        """
+        return compose_branches(self.base_layers(instance, sample), names)
+
+    # --- layers -----------------------------------------------------------------------------------
+    def _static_layer(
+        self, layer: _PolygonLayer, x: float, y: float, yaw: float, color: tuple[int, int, int]
+    ) -> np.ndarray:
+        """``StaticLayerRasterizer``: ``get_map_mask`` of one layer, row-flipped, cropped, coloured."""
+        H, W = self._H, self._W
+        canvas = np.zeros((H, W, 3), np.uint8)
+        if len(layer.bbox):
+            reach = self._half * math.sqrt(2.0) + 1.0
+            bb = layer.bbox
+            cand = np.flatnonzero(
+                (bb[:, 0] <= x + reach)
+                & (bb[:, 2] >= x - reach)
+                & (bb[:, 1] <= y + reach)
+                & (bb[:, 3] >= y - reach)
+            )
+            if cand.size:
+                self._fill_polygons(canvas, layer, cand, x, y, yaw, color)
+        return canvas[::-1].copy()  # get_map_mask's rows grow northwards; the devkit flips them
+
+    def _fill_polygons(
+        self,
+        canvas: np.ndarray,
+        layer: _PolygonLayer,
+        cand: np.ndarray,
+        x: float,
+        y: float,
+        yaw: float,
+        color: tuple[int, int, int],
+    ) -> None:
+        # The devkit's patch angle (degrees) for this yaw: angle_of_rotation(correct_yaw(yaw)).
+        yc = -np.pi - yaw if yaw <= 0 else np.pi - yaw
+        patch_angle = ((np.pi / 2) + np.sign(-yc) * np.abs(yc)) * 180 / np.pi
+        ang = -patch_angle * math.pi / 180.0  # shapely.affinity.rotate(geom, -patch_angle)
+        cosp, sinp = math.cos(ang), math.sin(ang)
+        cosp = 0.0 if abs(cosp) < 2.5e-16 else cosp
+        sinp = 0.0 if abs(sinp) < 2.5e-16 else sinp
+        xoff = x - x * cosp + y * sinp
+        yoff = y - x * sinp - y * cosp
+        ring_ids = np.concatenate(
+            [np.arange(layer.poly_rings[p][0], layer.poly_rings[p][0] + layer.poly_rings[p][1]) for p in cand]
+        )
+        starts, lens = layer.ring_start[ring_ids], layer.ring_len[ring_ids]
+        idx = np.concatenate([np.arange(s, s + n) for s, n in zip(starts, lens, strict=True)])
+        v = layer.verts[idx]
+        gx = (cosp * v[:, 0] + (-sinp) * v[:, 1] + xoff) - x
+        gy = (sinp * v[:, 0] + cosp * v[:, 1] + yoff) - y
+        px = (gx + self._half) * self._mask_scale - self._col0
+        py = (gy + self._half) * self._mask_scale - self._mask_row0
+        pts = np.stack([np.round(px), np.round(py)], -1)
+        np.clip(pts, -(1 << 20), 1 << 20, out=pts)
+        pts = pts.astype(np.int32)
+        offs = np.concatenate([[0], np.cumsum(lens)])
+        r = 0
+        for p in cand:
+            first, n_rings = layer.poly_rings[p]
+            rings = [pts[offs[r + k] : offs[r + k + 1]] for k in range(n_rings)]
+            cv2.fillPoly(canvas, rings[:1], color)
+            if n_rings > 1:
+                cv2.fillPoly(canvas, rings[1:], (0, 0, 0))
+            r += n_rings
+
+    def _rotation(self, yaw: float) -> np.ndarray:
+        """The devkit's heading-up rotation of the canvas, shifted so ``warpAffine`` writes only the crop."""
+        deg = ((np.pi / 2) + np.sign(-yaw) * np.abs(yaw)) * 180 / np.pi
+        m = cv2.getRotationMatrix2D((self._P / 2, self._P / 2), deg, 1)
+        m[0, 2] -= self._col0
+        m[1, 2] -= self._row0
+        return m
+
+    def _warp(
+        self,
+        canvas: np.ndarray,
+        rot: np.ndarray,
+        window: tuple[int, int, int, int] | None = None,
+        out: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Rotate a 4-channel canvas into the (H, W, 4) output, or only into ``window`` (r0, r1, c0, c1) of
+        ``out``. Bilinear like the devkit's ``cv2.warpAffine``; 4 channels take OpenCV's fast path."""
+        if window is None:
+            return cv2.warpAffine(
+                canvas,
+                rot,
+                (self._W, self._H),
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )
+        assert out is not None
+        r0, r1, c0, c1 = window
+        m = rot.copy()
+        m[0, 2] -= c0
+        m[1, 2] -= r0
+        cv2.warpAffine(
+            canvas,
+            m,
+            (c1 - c0, r1 - r0),
+            dst=out[r0:r1, c0:c1],
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_TRANSPARENT,
+        )
+        return out
+
+    def _to_pixels(
+        self, xy: np.ndarray, cx: float, cy: float, center: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``utils.convert_to_pixel_coords`` (int() truncation) for [N, 2] global points."""
+        res = self.config.resolution
+        rows = center + (-(xy[:, 1] - cy)) / res
+        cols = center + (xy[:, 0] - cx) / res
+        big = float(1 << 20)
+        return np.clip(rows, -big, big).astype(np.int64), np.clip(cols, -big, big).astype(np.int64)
+
+    def _lane_layer(self, lanes: _LaneLayer, x: float, y: float, yaw: float, rot: np.ndarray) -> np.ndarray:
+        """``draw_lanes_in_agent_frame`` cropped: lanes whose polygon meets the square, coloured by yaw."""
+        import shapely
+
+        r = self.config.lane_radius
+        P = self._P
+        canvas = np.zeros((P, P, 4), np.uint8)
+        bb = lanes.bbox
+        if len(bb):
+            cand = np.flatnonzero(
+                (bb[:, 0] <= x + r) & (bb[:, 2] >= x - r) & (bb[:, 1] <= y + r) & (bb[:, 3] >= y - r)
+            )
+            if cand.size:
+                patch = shapely.box(x - r, y - r, x + r, y + r)
+                cand = cand[shapely.intersects(lanes.polygons[cand], patch)]
+            cand = cand[lanes.length[cand] >= 2]
+            if cand.size:
+                self._draw_lanes(canvas, lanes, cand, x, y, yaw)
+        return cv2.cvtColor(self._warp(canvas, rot), cv2.COLOR_RGBA2RGB)
+
+    def _draw_lanes(
+        self, canvas: np.ndarray, lanes: _LaneLayer, cand: np.ndarray, x: float, y: float, yaw: float
+    ) -> None:
+        """``draw_lanes_on_image`` for the lanes ``cand`` (in devkit order), vectorised preparation.
+
+        Consecutive segments of one lane with one colour form a run, drawn as one polyline (the same pixels
+        as separate ``cv2.line`` calls).
+        """
+        lens = lanes.length[cand]
+        total = int(lens.sum())
+        first = np.concatenate([[0], np.cumsum(lens)[:-1]])
+        idx = np.arange(total) - np.repeat(first, lens) + np.repeat(lanes.start[cand], lens)
+        poses = lanes.poses[idx]
+        rows, cols = self._to_pixels(poses[:, :2], x, y, float(int(self._P / 2)))
+        pts = np.stack([cols, rows], -1).astype(np.int32)
+        colors = np.floor(lane_colors(yaw, poses[:, 2])).astype(np.int32)  # colour of the segment from here
+        last = np.zeros(total, bool)
+        last[first + lens - 1] = True  # a lane's last pose starts no segment
+        brk = np.ones(total, bool)
+        brk[1:] = np.any(colors[1:] != colors[:-1], axis=1) | last[:-1]
+        brk &= ~last
+        run_start = np.flatnonzero(brk)
+        nxt = np.flatnonzero(brk | last)
+        run_end = nxt[np.searchsorted(nxt, run_start, side="right")]  # pose that ends each run
+        thick = self.config.lane_thickness
+        for a, b in zip(run_start.tolist(), run_end.tolist(), strict=True):
+            c = colors[a]
+            cv2.polylines(
+                canvas, [pts[a : b + 1]], False, (int(c[0]), int(c[1]), int(c[2]), 0), thickness=thick
+            )
+
+    def _agent_layer(self, ann: int, s: int, rot: np.ndarray) -> np.ndarray:
+        """``AgentBoxesWithFadedHistory`` cropped: every agent of the sample (and its history), target red."""
+        t = self.annotations
+        P, H, W = self._P, self._H, self._W
+        out = np.zeros((H, W, 4), np.uint8)
+        lo, n = int(t.start[s]), int(t.count[s])
+        cx, cy = t.xy[ann]
+        target_inst = t.instance[ann]
+        seconds = self.config.seconds_of_history
+        res = self.config.resolution
+        # cull agents that cannot reach the canvas (half diagonal + a generous box and history margin)
+        anns = np.arange(lo, lo + n)
+        reach = P * res / 2 * math.sqrt(2.0) + 20.0 + (seconds * 40.0)
+        near = np.max(np.abs(t.xy[anns] - (cx, cy)), axis=1) <= reach
+        tracks = [([*t.past(a, seconds)[::-1], a] if seconds > 0 else [a]) for a in anns[near]]
+        if not tracks:
+            return out[..., :3].copy()
+        flat = np.concatenate([np.asarray(tr, np.int64) for tr in tracks])
+        rows, cols = self._to_pixels(t.xy[flat], cx, cy, P / 2)
+        wl = t.size_wl[flat] / res
+        corners = _box_corners(cols, rows, wl[:, 1], wl[:, 0], t.yaw[flat])
+        corners = corners.astype(np.intp)  # np.intp(box): truncation toward zero
+        canvas = np.zeros((P, P, 4), np.uint8)
+        k = 0
+        for tr in tracks:
+            num = len(tr)
+            for i, a in enumerate(tr):
+                if t.instance[a] == target_inst:
+                    color: tuple[float, float, float] = TARGET_COLOR
+                else:
+                    code = int(t.category[a])
+                    if code < 0:
+                        raise ValueError(
+                            f"cannot colour category {t.category_names[a]!r}: the devkit's agent colours "
+                            f"need 'vehicle', 'object', 'human' or 'animal' in the category name"
+                        )
+                    color = CATEGORY_COLORS[code]
+                if num > 1:
+                    color = _fade(color, i, num - 1)
+                cv2.fillPoly(
+                    canvas, [corners[k].reshape(-1, 1, 2)], (int(color[0]), int(color[1]), int(color[2]), 0)
+                )
+                k += 1
+        # warp only the output windows the boxes land in (most of the agents canvas is empty)
+        dst = np.einsum("ij,nkj->nki", rot[:, :2], corners.astype(np.float64)) + rot[:, 2]
+        lo_xy = np.floor(dst.min(axis=1)).astype(np.int64) - 2
+        hi_xy = np.ceil(dst.max(axis=1)).astype(np.int64) + 3
+        c0 = np.clip(lo_xy[:, 0], 0, W)
+        c1 = np.clip(hi_xy[:, 0], 0, W)
+        r0 = np.clip(lo_xy[:, 1], 0, H)
+        r1 = np.clip(hi_xy[:, 1], 0, H)
+        keep = (c1 > c0) & (r1 > r0)
+        if keep.sum() > 32:  # many boxes: one window around all of them
+            wins = [(int(r0[keep].min()), int(r1[keep].max()), int(c0[keep].min()), int(c1[keep].max()))]
+        else:
+            wins = [
+                (int(a), int(b), int(c), int(d))
+                for a, b, c, d in zip(r0[keep], r1[keep], c0[keep], c1[keep], strict=True)
+            ]
+        for win in wins:
+            self._warp(canvas, rot, win, out)
+        return cv2.cvtColor(out, cv2.COLOR_RGBA2RGB)
+
+
+def compose_branches(layers: dict[str, np.ndarray], names: list[str] | tuple[str, ...]) -> np.ndarray:
+    """Branch images from base layers by the devkit's combine rule.
+
+    :param layers: ``{base name: (H, W, 3) uint8}``.
+    :param names: branch layer names (see ``parse_layer_name``).
+    :return: [n_branches, 3, H, W] uint8.
+    """
+    if not names:
+        raise ValueError("no branch layer names given; e.g. ['drivable+lane', 'lane+agents', 'drivable']")
+    out = []
+    for name in names:
+        parts = parse_layer_name(name)
+        img = layers[parts[0]] if len(parts) == 1 else combine([layers[p] for p in parts])
+        out.append(img.transpose(2, 0, 1))
+    return np.ascontiguousarray(np.stack(out))
+
+
+# ----------------------------------------------------------------------------------------------------
+# parity with the devkit
+# ----------------------------------------------------------------------------------------------------
+def devkit_base_layers(
+    helper: Any, map_api: Any, instance: str, sample: str, config: RasterConfig | None = None
+) -> dict[str, np.ndarray]:
+    """The devkit's own rendering of each base layer (the reference for parity), (H, W, 3) uint8 each.
+
+    ``drivable``/``ped_crossing``/``walkway``: ``StaticLayerRasterizer``'s ``get_map_mask`` crop, one layer
+    at a time; ``lane``: ``draw_lanes_in_agent_frame`` cropped; ``agents``: ``AgentBoxesWithFadedHistory``.
+    """
+    from nuscenes.eval.common.utils import quaternion_yaw
+    from nuscenes.prediction.helper import angle_of_rotation
+    from nuscenes.prediction.input_representation.agents import AgentBoxesWithFadedHistory
+    from nuscenes.prediction.input_representation.static_layers import (
+        change_color_of_binary_mask,
+        correct_yaw,
+        draw_lanes_in_agent_frame,
+        get_patchbox,
+    )
+    from nuscenes.prediction.input_representation.utils import get_crops
+    from pyquaternion import Quaternion
+
+    c = config if config is not None else RasterConfig()
+    ann = helper.get_sample_annotation(instance, sample)
+    x, y = ann["translation"][:2]
+    yaw = quaternion_yaw(Quaternion(ann["rotation"]))
+    side = 2 * max(c.meters_ahead, c.meters_behind, c.meters_left, c.meters_right)
+    side_px = int(side / c.resolution)
+    angle = angle_of_rotation(correct_yaw(yaw)) * 180 / np.pi
+    names = ["drivable_area", "ped_crossing", "walkway"]
+    masks = map_api.get_map_mask(get_patchbox(x, y, side), angle, names, canvas_size=(side_px, side_px))
+    rows, cols = get_crops(
+        c.meters_ahead, c.meters_behind, c.meters_left, c.meters_right, c.resolution, side_px
+    )
+    out: dict[str, np.ndarray] = {}
+    for ours, mask in zip(("drivable", "ped_crossing", "walkway"), masks, strict=True):
+        img = change_color_of_binary_mask(np.repeat(mask[::-1, :, np.newaxis], 3, 2), STATIC_COLORS[ours])
+        out[ours] = np.ascontiguousarray(img[rows, cols])
+    lanes = draw_lanes_in_agent_frame(
+        side_px,
+        x,
+        y,
+        yaw,
+        radius=c.lane_radius,
+        image_resolution=c.resolution,
+        discretization_resolution_meters=c.lane_discretization,
+        map_api=map_api,
+    )
+    out["lane"] = np.ascontiguousarray(lanes[rows, cols])
+    agents = AgentBoxesWithFadedHistory(
+        helper,
+        seconds_of_history=c.seconds_of_history,
+        resolution=c.resolution,
+        meters_ahead=c.meters_ahead,
+        meters_behind=c.meters_behind,
+        meters_left=c.meters_left,
+        meters_right=c.meters_right,
+    )
+    out["agents"] = agents.make_representation(instance, sample)
+    return {n: out[n] for n in BASE_LAYERS}
+
+
+def _hue_deg(rgb: np.ndarray) -> np.ndarray:
+    """Hue in degrees of [N, 3] RGB values (any scale)."""
+    rgb = rgb.astype(np.float64)
+    r, g, b = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    mx, mn = rgb.max(1), rgb.min(1)
+    d = np.where(mx - mn == 0, 1.0, mx - mn)
+    h = np.where(mx == r, (g - b) / d % 6, np.where(mx == g, (b - r) / d + 2, (r - g) / d + 4))
+    return h * 60.0
+
+
+def parity_report(
+    rasterizer: LayerRasterizer, helper: Any, tokens: list[str], *, progress: bool = False
+) -> dict[str, Any]:
+    """Compare our base layers with the devkit's on ``tokens`` (``"<instance>_<sample>"``).
+
+    Per layer: pooled mask IoU (sum of intersections / sum of unions over samples; mask = any channel > 0),
+    the worst per-sample IoU, and the fraction of pixels whose RGB values are identical. For ``lane`` also the
+    mean circular hue difference (degrees) over pixels drawn in both. Samples where the devkit itself
+    crashes (its known ``get_map_mask`` AttributeError) are counted and skipped.
+
+    :return: ``{"samples", "devkit_failures", "config", "layers": {name: {...}}}``.
+    """
+    from rich.progress import track
+
+    maps: dict[str, Any] = {}
+    inter = dict.fromkeys(BASE_LAYERS, 0)
+    union = dict.fromkeys(BASE_LAYERS, 0)
+    same = dict.fromkeys(BASE_LAYERS, 0)
+    worst = dict.fromkeys(BASE_LAYERS, 1.0)
+    hue_sum, hue_n, pixels, done, failures = 0.0, 0, 0, 0, []
+    it = track(tokens, description="parity") if progress else tokens
+    for tok in it:
+        inst, samp = tok.split("_")
+        map_name = helper.get_map_name_from_sample_token(samp)
+        if map_name not in maps:
+            maps[map_name] = _open_map(rasterizer.dataroot, map_name)
+        try:
+            ref = devkit_base_layers(helper, maps[map_name], inst, samp, rasterizer.config)
+        except (AttributeError, ValueError) as exc:  # the devkit's own crashes on edge-touching polygons
+            failures.append(f"{tok}: {type(exc).__name__}: {exc}")
+            continue
+        ours = rasterizer.base_layers(inst, samp)
+        done += 1
+        for name in BASE_LAYERS:
+            a, b = ours[name], ref[name]
+            ma, mb = a.any(-1), b.any(-1)
+            i, u = int((ma & mb).sum()), int((ma | mb).sum())
+            inter[name] += i
+            union[name] += u
+            same[name] += int((a == b).all(-1).sum())
+            if u:
+                worst[name] = min(worst[name], i / u)
+            if name == "lane":
+                both = ma & mb
+                if both.any():
+                    d = np.abs(_hue_deg(a[both]) - _hue_deg(b[both])) % 360
+                    hue_sum += float(np.minimum(d, 360 - d).sum())
+                    hue_n += int(both.sum())
+        pixels += ours["drivable"].shape[0] * ours["drivable"].shape[1]
+    layers = {}
+    for name in BASE_LAYERS:
+        layers[name] = {
+            "iou": inter[name] / union[name] if union[name] else 1.0,
+            "worst_sample_iou": worst[name],
+            "identical_pixels": same[name] / pixels if pixels else 1.0,
+            "drawn_pixels": union[name],
+        }
+    layers["lane"]["mean_hue_diff_deg"] = hue_sum / hue_n if hue_n else 0.0
+    return {
+        "samples": done,
+        "devkit_failures": failures,
+        "config": rasterizer.config.to_dict(),
+        "layers": layers,
+    }
+
+
+PARITY_GOALS: dict[str, float] = {
+    "drivable": 0.98,
+    "ped_crossing": 0.98,
+    "walkway": 0.98,
+    "lane": 0.90,
+    "agents": 0.95,
+}
+"""Minimum pooled IoU per layer against the devkit (lane also: mean hue difference <= 10 degrees)."""
+LANE_HUE_GOAL_DEG = 10.0

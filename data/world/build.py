@@ -1,0 +1,237 @@
+"""Build an embedded world: four SUMO cities written as a nuScenes dataroot the devkit loads unchanged.
+
+    from data.world.build import build_world
+    info = build_world(Path("worlds/mini"), preset="mini", seed=0)
+
+The dataroot is written into a temporary sibling folder and renamed into place at the end, so a
+failure never leaves a half-written world at ``out``. Same arguments -> byte-identical JSON files.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import time
+from collections.abc import Callable
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import shapely
+from shapely.ops import unary_union
+
+from .map_export import export_map, render_prior
+from .presets import CITIES, LOCATIONS, MAP_EXTENTS, MAP_TOKENS, get_preset
+from .scenes import SAMPLES_PER_SCENE, SceneSpec, Tables, add_scene, select_egos
+from .sumo_city import STEP_S, generate_network, run_sumo, sumo_binary, sumo_version, write_demand
+from .tokens import TokenFactory
+
+WORLD_FORMAT = "parallelnet-world/1"
+
+
+class WorldExistsError(FileExistsError):
+    """``out`` exists and is not empty (and ``force`` was not given)."""
+
+
+def scene_names(split: str) -> list[str]:
+    """The devkit's real scene names for a challenge split (``mini_train``, ``train``, ``train_val``, ...)."""
+    from nuscenes.eval.prediction.splits import NUM_IN_TRAIN_VAL
+    from nuscenes.utils.splits import create_splits_scenes
+
+    scenes = create_splits_scenes()
+    if split == "train":
+        return list(scenes["train"][NUM_IN_TRAIN_VAL:])
+    if split == "train_val":
+        return list(scenes["train"][:NUM_IN_TRAIN_VAL])
+    if split not in scenes:
+        raise ValueError(f"unknown split {split!r}")
+    return list(scenes[split])
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w") as fh:
+        json.dump(obj, fh, separators=(",", ":"))
+
+
+def _allocate(preset_scenes: dict[str, int], seed: int) -> list[tuple[str, str, str]]:
+    """(scene name, split, location) for every scene, cities interleaved so each split covers all four."""
+    out = []
+    rng = random.Random(f"{seed}/allocate")
+    for split, n in preset_scenes.items():
+        names = scene_names(split)
+        if n > len(names):
+            raise ValueError(f"split {split} has only {len(names)} scene names, the preset asks for {n}")
+        order = list(LOCATIONS)
+        rng.shuffle(order)
+        out += [(name, split, order[i % len(order)]) for i, name in enumerate(names[:n])]
+    return out
+
+
+def parked_rows(tracks: Any, parking_ids: set[str], bays: list[Any]) -> np.ndarray:
+    """[N rows] bool: a parking vehicle standing (speed < 0.05 m/s) with its box centre in a bay."""
+    out = np.zeros(len(tracks.step), bool)
+    if not bays or not parking_ids:
+        return out
+    is_parker = np.asarray([key.split("#")[0] in parking_ids for key in tracks.agent_ids], bool)
+    cand = np.nonzero(is_parker[tracks.agent] & (tracks.speed < 0.05))[0]
+    if len(cand):
+        out[cand] = shapely.contains_xy(unary_union(bays).buffer(0.3), tracks.x[cand], tracks.y[cand])
+    return out
+
+
+def build_world(
+    out: Path,
+    preset: str = "small",
+    seed: int = 0,
+    force: bool = False,
+    radius: float = 60.0,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Write a complete nuScenes dataroot at ``out`` (atomically) and return the ``world.json`` content.
+
+    :param out: target folder; must be absent or empty unless ``force``.
+    :param preset: ``mini`` (v1.0-mini), ``small`` or ``full`` (v1.0-trainval).
+    :param seed: seeds netgenerate, the demand, SUMO and the token hash.
+    :param force: replace an existing non-empty ``out``.
+    :param radius: annotate agents within this many metres of the ego.
+    :param progress: optional callback receiving one-line status messages.
+    """
+    cfg = get_preset(preset)
+    out = Path(out).absolute()
+    if radius <= 0:
+        raise ValueError(f"radius must be positive, got {radius}")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
+        raise WorldExistsError(
+            f"{out} exists and is not empty; pass --force (force=True) to replace it, or choose another --out"
+        )
+    for binary in ("netgenerate", "netconvert", "sumo"):
+        sumo_binary(binary)
+    say = progress or (lambda _msg: None)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.building-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    timings: dict[str, float] = {}
+    try:
+        info = _build_into(tmp, cfg, seed, radius, say, timings)
+        if out.exists():
+            trash = out.parent / f".{out.name}.old-{os.getpid()}"
+            out.rename(trash)
+            tmp.rename(out)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    info["_timings_s"] = timings  # not written to world.json (which must be byte-identical across runs)
+    return info
+
+
+def _build_into(
+    root: Path, cfg: Any, seed: int, radius: float, say: Callable[[str], None], timings: dict[str, float]
+) -> dict:
+    tokens = TokenFactory(seed)
+    tables = Tables(tokens)
+    version_dir = root / cfg.version
+    (root / "maps" / "expansion").mkdir(parents=True)
+    (root / "maps" / "prediction").mkdir(parents=True)
+    work = root / "_sumo"
+    work.mkdir()
+    allocation = _allocate(cfg.scenes, seed)
+    scene_index = {name: i for i, (name, _, _) in enumerate(allocation)}
+    cities: dict[str, Any] = {}
+    challenge_per_scene: dict[str, int] = {}
+    for location in LOCATIONS:
+        t_city = time.perf_counter()
+        spec = CITIES[location]
+        mine = [(n, s) for n, s, loc in allocation if loc == location]
+        wdir = work / location
+        wdir.mkdir()
+        say(f"{location}: netgenerate --{spec.kind}")
+        city = generate_network(spec, cfg, seed, wdir)
+        sim_end = cfg.warmup_s + max(cfg.min_sim_s, len(mine) * SAMPLES_PER_SCENE * STEP_S / 2.0) + 30.0
+        parking, bays = write_demand(
+            city, cfg, seed, sim_end, wdir / "demand.rou.xml", wdir / "parking.add.xml"
+        )
+        say(f"{location}: sumo {sim_end:.0f} s")
+        t0 = time.perf_counter()
+        tracks = run_sumo(city, wdir / "demand.rou.xml", wdir / "parking.add.xml", seed, sim_end, wdir)
+        timings[f"sumo:{location}"] = time.perf_counter() - t0
+        say(f"{location}: map expansion")
+        t0 = time.perf_counter()
+        map_json, geo = export_map(
+            city.net_file, location, MAP_EXTENTS[location], tokens, parking_bays=[b.polygon for b in bays]
+        )
+        _write_json(root / "maps" / "expansion" / f"{location}.json", map_json)
+        cv2.imwrite(
+            str(root / "maps" / f"{MAP_TOKENS[location]}.png"),
+            render_prior(geo["drivable"], MAP_EXTENTS[location]),
+        )
+        timings[f"map:{location}"] = time.perf_counter() - t0
+        log_token = tables.add_log(location, MAP_TOKENS[location], seed)
+        t0 = time.perf_counter()
+        egos = select_egos(
+            tracks,
+            location,
+            len(mine),
+            int(cfg.warmup_s / STEP_S),
+            radius,
+            random.Random(f"{seed}/{location}/egos"),
+        )
+        parked = parked_rows(tracks, parking, [b.polygon for b in bays])
+        for (name, split), (ego, start) in zip(mine, egos, strict=True):
+            sc = SceneSpec(name, split, location, ego, start)
+            challenge_per_scene[name] = add_scene(
+                tables, sc, tracks, log_token, scene_index[name], radius, parked
+            )
+        timings[f"scenes:{location}"] = time.perf_counter() - t0
+        kinds: dict[str, int] = {}
+        for t in tracks.agent_types:
+            kinds[t] = kinds.get(t, 0) + 1
+        cities[location] = {
+            "kind": spec.kind,
+            "max_lanes": spec.max_lanes,
+            "lefthand": spec.lefthand,
+            "offset": [round(city.offset[0], 3), round(city.offset[1], 3)],
+            "bounds": [round(v, 3) for v in city.bounds],
+            "simulated_s": sim_end,
+            "sumo_agents": dict(sorted(kinds.items())),
+            "scenes": len(mine),
+            "map_records": {k: v for k, v in geo["counts"].items() if v},
+        }
+        shutil.copyfile(city.net_file, root / "maps" / f"sumo-{location}.net.xml")
+        shutil.rmtree(wdir)
+        del tracks
+        timings[f"city:{location}"] = time.perf_counter() - t_city
+    shutil.rmtree(work)
+    # Scenes, samples and their children in scene-name order within a split, like the devkit's tables.
+    for name, obj in tables.as_json().items():
+        _write_json(version_dir / f"{name}.json", obj)
+    ordered = {name: tables.prediction_scenes.get(name, []) for name, _, _ in allocation}
+    _write_json(root / "maps" / "prediction" / "prediction_scenes.json", ordered)
+    splits: dict[str, dict[str, int]] = {}
+    for name, split, _ in allocation:
+        entry = splits.setdefault(split, {"scenes": 0, "challenge_agents": 0})
+        entry["scenes"] += 1
+        entry["challenge_agents"] += challenge_per_scene[name]
+    info = {
+        "format": WORLD_FORMAT,
+        "arguments": {"preset": cfg.name, "seed": seed, "radius": radius},
+        "version": cfg.version,
+        "sumo_version": sumo_version(),
+        "devkit_version": metadata.version("nuscenes-devkit"),
+        "step_s": STEP_S,
+        "samples_per_scene": SAMPLES_PER_SCENE,
+        "splits": splits,
+        "counts": {name: len(getattr(tables, name)) for name in Tables.TABLES},
+        "cities": cities,
+    }
+    _write_json(root / "world.json", info)
+    return info

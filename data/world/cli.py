@@ -1,0 +1,149 @@
+"""Build an embedded SUMO world in the nuScenes format (--out), or check any nuScenes dataroot (--check).
+
+parallelnet world --out worlds/mini --preset mini --seed 0
+parallelnet world --out worlds/small --preset small
+parallelnet world --check worlds/small            # also works on real nuScenes (--version v1.0-trainval)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from .presets import PRESETS
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``parallelnet world``."""
+    mode = parser.add_mutually_exclusive_group(required=True)
+    mode.add_argument(
+        "--out",
+        type=Path,
+        help="folder to write the dataroot into (built in a temporary sibling folder, renamed at the end)",
+    )
+    mode.add_argument(
+        "--check",
+        type=Path,
+        metavar="DATAROOT",
+        help="load DATAROOT with the devkit, check its invariants, print statistics and score "
+        "the devkit's physics baselines on the val split (works on real nuScenes)",
+    )
+    parser.add_argument(
+        "--preset",
+        default="small",
+        help=f"world size: {', '.join(PRESETS)} (mini -> v1.0-mini "
+        "with mini_train/mini_val; small, full -> v1.0-trainval with train/train_val/val)",
+    )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seeds the networks, traffic, SUMO and tokens; the same arguments give byte-identical JSON",
+    )
+    parser.add_argument(
+        "--radius",
+        type=float,
+        default=60.0,
+        help="annotate agents within this many metres of the ego vehicle",
+    )
+    parser.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
+    parser.add_argument(
+        "--no-check", action="store_true", help="skip the check that --out runs after building"
+    )
+    parser.add_argument(
+        "--version",
+        default=None,
+        help="with --check: the dataset version folder (default: the only v1.0-* folder in DATAROOT)",
+    )
+    parser.add_argument(
+        "--max-agents",
+        type=int,
+        default=None,
+        help="with --check: score the baselines on at most this many val agents (evenly spaced; default all)",
+    )
+    parser.add_argument("--json", type=Path, default=None, help="with --check: also write the report as JSON")
+
+
+def _summary(info: dict, out: Path, seconds: float, console: Console) -> None:
+    table = Table(title=f"world {info['arguments']['preset']} (seed {info['arguments']['seed']}) -> {out}")
+    for col in ("split", "scenes", "challenge agents"):
+        table.add_column(col, justify="right" if col != "split" else "left")
+    for split, entry in info["splits"].items():
+        table.add_row(split, str(entry["scenes"]), str(entry["challenge_agents"]))
+    console.print(table)
+    cities = Table(title="cities")
+    for col in ("location", "kind", "lanes", "simulated s", "SUMO agents", "lanes/connectors", "scenes"):
+        cities.add_column(col)
+    for loc, c in info["cities"].items():
+        recs = c["map_records"]
+        cities.add_row(
+            loc,
+            c["kind"],
+            f"1-{c['max_lanes']}" if c["kind"] == "rand" else str(c["max_lanes"]),
+            f"{c['simulated_s']:.0f}",
+            str(sum(c["sumo_agents"].values())),
+            f"{recs.get('lane', 0)}/{recs.get('lane_connector', 0)}",
+            str(c["scenes"]),
+        )
+    console.print(cities)
+    counts = ", ".join(
+        f"{k} {v}"
+        for k, v in info["counts"].items()
+        if k in ("scene", "sample", "instance", "sample_annotation")
+    )
+    console.print(
+        f"{info['version']}: {counts}; SUMO {info['sumo_version']}, devkit {info['devkit_version']}; "
+        f"built in {seconds:.1f} s"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``parallelnet world``; returns the exit code."""
+    console = Console(stderr=False)
+    if args.check is not None:
+        from .check import check_world, print_report
+
+        report = check_world(
+            args.check, version=args.version, max_agents=args.max_agents, progress=lambda m: console.log(m)
+        )
+        print_report(report, console)
+        if args.json is not None:
+            args.json.write_text(json.dumps(report.to_dict(), indent=1))
+        return 0 if report.ok else 1
+
+    from .build import WorldExistsError, build_world
+    from .sumo_city import SumoError
+
+    t0 = time.perf_counter()
+    try:
+        info = build_world(
+            args.out,
+            preset=args.preset,
+            seed=args.seed,
+            force=args.force,
+            radius=args.radius,
+            progress=lambda m: console.log(m),
+        )
+    except (WorldExistsError, SumoError, ValueError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        return 2
+    _summary(info, args.out, time.perf_counter() - t0, console)
+    if args.no_check:
+        return 0
+    from .check import check_world, print_report
+
+    report = check_world(args.out, version=info["version"], progress=lambda m: console.log(m))
+    print_report(report, console)
+    return 0 if report.ok else 1
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="world")
+    add_arguments(parser)
+    sys.exit(run(parser.parse_args()))

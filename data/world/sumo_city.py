@@ -1,0 +1,592 @@
+"""One simulated city: a ``netgenerate`` network, seeded demand, a bounded SUMO run, parsed tracks.
+
+Everything here is deterministic for a given (city, preset, seed): netgenerate and SUMO are seeded,
+demand is drawn from ``random.Random(seed)``, and nothing depends on wall-clock time or hash order.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import random
+import shutil
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .presets import MAP_EXTENTS, CitySpec, WorldPreset
+
+STEP_S = 0.5  # SUMO step = nuScenes key-frame interval
+
+# vType id -> (nuScenes category, vClass, length, width, height, speedFactor distribution, extra attributes)
+VTYPES: dict[str, tuple[str, str, float, float, float, str, str]] = {
+    "car": (
+        "vehicle.car",
+        "passenger",
+        4.6,
+        1.9,
+        1.6,
+        "normc(1.0,0.18,0.55,1.6)",
+        'sigma="0.6" lcSpeedGain="2.0" lcCooperative="0.8"',
+    ),
+    "car2": (
+        "vehicle.car",
+        "passenger",
+        4.2,
+        1.8,
+        1.5,
+        "normc(1.05,0.2,0.55,1.7)",
+        'sigma="0.4" lcSpeedGain="3.0" lcAssertive="1.5" accel="3.0" decel="5.0"',
+    ),
+    "truck": ("vehicle.truck", "truck", 8.5, 2.5, 3.4, "normc(0.9,0.1,0.6,1.2)", 'accel="1.2"'),
+    "bus": ("vehicle.bus.rigid", "bus", 11.5, 2.55, 3.2, "normc(0.85,0.1,0.6,1.1)", 'accel="1.0"'),
+    "bike": ("vehicle.bicycle", "bicycle", 1.8, 0.65, 1.7, "normc(1.0,0.2,0.5,1.5)", ""),
+    "ped": ("human.pedestrian.adult", "pedestrian", 0.5, 0.6, 1.75, "normc(1.0,0.2,0.5,1.5)", ""),
+}
+VEHICLE_MIX: tuple[tuple[str, float], ...] = (
+    ("car", 0.52),
+    ("car2", 0.27),
+    ("truck", 0.07),
+    ("bus", 0.04),
+    ("bike", 0.10),
+)
+PARKING_FRACTION = 0.06  # vehicles that park on their destination edge for a while
+
+
+class SumoError(RuntimeError):
+    """A SUMO tool is missing or failed; the message says which and how to fix it."""
+
+
+def sumo_binary(name: str) -> str:
+    """Path of a SUMO binary (``sumo``, ``netgenerate``, ``netconvert``); clear error when missing."""
+    found = shutil.which(name)
+    if found is None:
+        try:
+            import sumo  # eclipse-sumo wheel
+
+            candidate = Path(sumo.SUMO_HOME) / "bin" / name
+            if candidate.exists():
+                found = str(candidate)
+        except ImportError:
+            pass
+    if found is None:
+        raise SumoError(
+            f"SUMO binary {name!r} not found on PATH or in the eclipse-sumo package; "
+            "install it with `pip install eclipse-sumo sumolib` (or `make setup`) and make sure "
+            "the venv's bin folder is on PATH"
+        )
+    return found
+
+
+def sumo_version() -> str:
+    """The SUMO version string, e.g. ``1.28.0``."""
+    out = subprocess.run([sumo_binary("sumo"), "--version"], capture_output=True, text=True, check=False)
+    first = (out.stdout or "").splitlines()[0] if out.stdout else ""
+    return first.rsplit(" ", 1)[-1] if first else "unknown"
+
+
+def _run(cmd: list[str], cwd: Path, what: str) -> None:
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-8:])
+        raise SumoError(f"{what} failed (exit {proc.returncode}): {' '.join(cmd)}\n{tail}")
+
+
+@dataclass
+class CityNetwork:
+    """A generated network placed inside its map location's extent."""
+
+    spec: CitySpec
+    net_file: Path
+    offset: tuple[float, float]
+    bounds: tuple[float, float, float, float]  # xmin, ymin, xmax, ymax in global (map) metres
+
+
+def _netgenerate_args(spec: CitySpec, size: float, rng: random.Random, shrink: float) -> list[str]:
+    s = size * shrink
+    if spec.kind == "grid":
+        length = rng.uniform(95.0, 125.0)
+        n = max(3, int(s / length) + 1)
+        return [
+            "--grid",
+            "--grid.number",
+            str(n),
+            "--grid.length",
+            f"{length:.2f}",
+            "--grid.attach-length",
+            "0",
+        ]
+    if spec.kind == "spider":
+        radius = rng.uniform(80.0, 100.0)
+        circles = max(2, int(s / (2.0 * radius)))
+        return [
+            "--spider",
+            "--spider.arm-number",
+            str(rng.choice([5, 6, 7])),
+            "--spider.circle-number",
+            str(circles),
+            "--spider.space-radius",
+            f"{radius:.2f}",
+            "--spider.omit-center",
+        ]
+    if spec.kind == "rand":
+        iterations = max(8, int((s / 115.0) ** 2 * 1.1))
+        return [
+            "--rand",
+            "--rand.iterations",
+            str(iterations),
+            "--rand.min-distance",
+            "80",
+            "--rand.max-distance",
+            "190",
+            "--rand.min-angle",
+            "55",
+            "--random-lanenumber",
+        ]
+    raise ValueError(f"unknown city kind {spec.kind!r}")
+
+
+def generate_network(spec: CitySpec, preset: WorldPreset, seed: int, workdir: Path) -> CityNetwork:
+    """Run ``netgenerate`` (sized to the preset); shift the net into the map extent by a non-round offset."""
+    import sumolib
+
+    rng = random.Random(f"{seed}/{spec.location}/net")
+    extent_w, extent_h = MAP_EXTENTS[spec.location]
+    raw = workdir / "raw.net.xml"
+    shrink = 1.0
+    for _attempt in range(8):
+        args = _netgenerate_args(
+            spec, preset.city_size, random.Random(f"{seed}/{spec.location}/shape"), shrink
+        )
+        common = [
+            "--default.lanenumber",
+            str(spec.max_lanes),
+            "--default.speed",
+            f"{spec.speed}",
+            "--sidewalks.guess",
+            "--sidewalks.guess.max-speed",
+            "20",
+            "--crossings.guess",
+            "--tls.guess",
+            "--no-turnarounds",
+            "--junctions.corner-detail",
+            "5",
+            "--seed",
+            str(seed % (2**31)),
+            "-o",
+            str(raw),
+        ]
+        if spec.lefthand:
+            common.append("--lefthand")
+        if spec.kind == "grid":
+            common += ["--tls.default-type", "static"]
+        _run([sumo_binary("netgenerate"), *args, *common], workdir, f"netgenerate for {spec.location}")
+        b = sumolib.net.readNet(str(raw)).getBoundary()
+        w, h = b[2] - b[0], b[3] - b[1]
+        if w <= preset.city_size * 1.25 and h <= preset.city_size * 1.25:
+            break
+        shrink *= 0.85
+    margin = 100.0
+    if w + 2 * margin > extent_w or h + 2 * margin > extent_h:
+        raise SumoError(
+            f"the {spec.location} network ({w:.0f} x {h:.0f} m) does not fit the map extent "
+            f"({extent_w} x {extent_h} m); lower the preset's city_size"
+        )
+    # A non-round offset: axis-aligned roads must never sit on round coordinates (see the devkit notes).
+    dx = margin + rng.uniform(0.0, 20.0) + 0.37 - b[0]
+    dy = margin + rng.uniform(0.0, 20.0) + 0.61 - b[1]
+    net_file = workdir / "city.net.xml"
+    _run(
+        [
+            sumo_binary("netconvert"),
+            "-s",
+            str(raw),
+            "--offset.disable-normalization",
+            "--offset.x",
+            f"{dx:.3f}",
+            "--offset.y",
+            f"{dy:.3f}",
+            "-o",
+            str(net_file),
+        ],
+        workdir,
+        f"netconvert (offset) for {spec.location}",
+    )
+    nb = sumolib.net.readNet(str(net_file)).getBoundary()
+    return CityNetwork(spec, net_file, (dx, dy), (nb[0], nb[1], nb[2], nb[3]))
+
+
+def _largest_scc(nodes: list[str], succ: dict[str, list[str]]) -> set[str]:
+    """Largest strongly connected component (iterative Tarjan), so every trip inside it is routable."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    on_stack: set[str] = set()
+    stack: list[str] = []
+    best: set[str] = set()
+    counter = 0
+    for root in nodes:
+        if root in index:
+            continue
+        work = [(root, iter(succ.get(root, ())))]
+        index[root] = low[root] = counter
+        counter += 1
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            v, it = work[-1]
+            advanced = False
+            for w in it:
+                if w not in index:
+                    index[w] = low[w] = counter
+                    counter += 1
+                    stack.append(w)
+                    on_stack.add(w)
+                    work.append((w, iter(succ.get(w, ()))))
+                    advanced = True
+                    break
+                if w in on_stack:
+                    low[v] = min(low[v], index[w])
+            if advanced:
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = set()
+                while True:
+                    w = stack.pop()
+                    on_stack.discard(w)
+                    comp.add(w)
+                    if w == v:
+                        break
+                if len(comp) > len(best):
+                    best = comp
+    return best
+
+
+@dataclass
+class ParkingBay:
+    """A road-side parking bay cut into the sidewalk next to a curb lane, with parallel parking spaces."""
+
+    area_id: str
+    lane: str
+    edge: str
+    start: float
+    end: float
+    polygon: Any  # shapely Polygon, global metres
+    spaces: list[tuple[float, float, float]]  # (front x, front y, navigational angle) of a parked car
+
+
+def plan_parking(
+    net: Any, trip_edges: list[Any], lefthand: bool, rng: random.Random, fraction: float = 0.35
+) -> list[ParkingBay]:
+    """Bays along ``fraction`` of the long roads: 2.2 m wide, outside the curb lane, spaces every 6.5 m."""
+    from shapely.geometry import LineString
+    from shapely.ops import substring
+
+    bays = []
+    for edge in trip_edges:
+        lanes = [ln for ln in edge.getLanes() if ln.allows("passenger")]
+        if not lanes or rng.random() > fraction:
+            continue
+        curb = lanes[0]  # lane indices count from the curb outwards (sidewalk first), both drive sides
+        length = curb.getLength()
+        if length < 45.0:
+            continue
+        line = LineString(curb.getShape())
+        scale = line.length / length  # SUMO lane positions are in lane length units
+        s0, s1 = 12.0, length - 12.0
+        centre = substring(line, s0 * scale, s1 * scale)
+        side = 1.0 if lefthand else -1.0  # shapely: positive offsets go left
+        half = curb.getWidth() / 2.0
+        bay_line = centre.offset_curve(side * (half + 1.1), join_style="mitre")
+        if bay_line.is_empty or bay_line.geom_type != "LineString" or bay_line.length < 8.0:
+            continue
+        polygon = bay_line.buffer(1.15, cap_style="flat", join_style="mitre")
+        spaces = []
+        d = 1.0
+        while d + 5.6 <= bay_line.length:
+            front = bay_line.interpolate(d + 4.6)
+            back = bay_line.interpolate(d)
+            heading = math.atan2(front.y - back.y, front.x - back.x)
+            spaces.append((front.x, front.y, (90.0 - math.degrees(heading)) % 360.0))
+            d += 6.5
+        if spaces:
+            bays.append(ParkingBay(f"pa{len(bays)}", curb.getID(), edge.getID(), s0, s1, polygon, spaces))
+    return bays
+
+
+def write_parking(bays: list[ParkingBay], out: Path) -> None:
+    """SUMO additional file: one parkingArea per bay, explicit spaces (angle in SUMO's lot convention)."""
+    lines = ["<additional>"]
+    for b in bays:
+        lines.append(
+            f'  <parkingArea id="{b.area_id}" lane="{b.lane}" startPos="{b.start:.2f}" '
+            f'endPos="{b.end:.2f}" roadsideCapacity="0">'
+        )
+        for x, y, nav in b.spaces:
+            # a lot's angle a is reported in FCD as the navigational angle (180 - a)
+            lines.append(
+                f'    <space x="{x:.2f}" y="{y:.2f}" width="2.2" length="6.0" '
+                f'angle="{(180.0 - nav) % 360.0:.2f}"/>'
+            )
+        lines.append("  </parkingArea>")
+    lines.append("</additional>")
+    out.write_text("\n".join(lines) + "\n")
+
+
+def write_demand(
+    city: CityNetwork, preset: WorldPreset, seed: int, sim_end: float, out: Path, parking_out: Path
+) -> tuple[set[str], list[ParkingBay]]:
+    """Seeded trips (cars, trucks, buses, bicycles, some ending in a road-side parking bay) and pedestrian
+    trips, sorted by departure; the parking bays go to ``parking_out`` (a SUMO additional file).
+
+    :return: (SUMO ids of the vehicles that park, the parking bays).
+    """
+    import sumolib
+
+    net = sumolib.net.readNet(str(city.net_file))
+    rng = random.Random(f"{seed}/{city.spec.location}/demand")
+    veh_edges = sorted(
+        (
+            e
+            for e in net.getEdges()
+            if e.getFunction() == "" and any(lane.allows("passenger") for lane in e.getLanes())
+        ),
+        key=lambda e: e.getID(),
+    )
+    ids = [e.getID() for e in veh_edges]
+    succ = {
+        e.getID(): sorted(
+            t.getID()
+            for t in e.getOutgoing()
+            if any(c.getFromLane().allows("passenger") for c in e.getOutgoing()[t])
+        )
+        for e in veh_edges
+    }
+    core = _largest_scc(ids, succ)
+    trip_edges = [e for e in veh_edges if e.getID() in core]
+    ped_edges = sorted(
+        (
+            e
+            for e in net.getEdges()
+            if e.getFunction() == ""
+            and any(lane.allows("pedestrian") and not lane.allows("passenger") for lane in e.getLanes())
+        ),
+        key=lambda e: e.getID(),
+    )
+    if len(trip_edges) < 4:
+        raise SumoError(f"the {city.spec.location} network has too few connected roads ({len(trip_edges)})")
+    bays = plan_parking(
+        net, trip_edges, city.spec.lefthand, random.Random(f"{seed}/{city.spec.location}/bays")
+    )
+    write_parking(bays, parking_out)
+    b = city.bounds
+    area_km2 = max(0.05, (b[2] - b[0]) * (b[3] - b[1]) / 1e6)
+    veh_period = 1.0 / (preset.vehicles_per_s_per_km2 * area_km2)
+    ped_period = 1.0 / (preset.pedestrians_per_s_per_km2 * area_km2)
+
+    lines = ["<routes>"]
+    for vid, (_cat, vclass, length, width, height, speed_factor, extra) in VTYPES.items():
+        lines.append(
+            f'  <vType id="{vid}" vClass="{vclass}" length="{length}" width="{width}" '
+            f'height="{height}" speedFactor="{speed_factor}" {extra}/>'
+        )
+    events: list[tuple[float, int, str]] = []
+    kinds = [k for k, _ in VEHICLE_MIX]
+    weights = [w for _, w in VEHICLE_MIX]
+    parking: set[str] = set()
+    t, i = 0.0, 0
+    # Early burst fills the city before the warm-up ends; then a steady stream.
+    while t < sim_end - 30.0:
+        kind = rng.choices(kinds, weights)[0]
+        a, z = rng.sample(trip_edges, 2)
+        stop, arrival = "", ""
+        if kind in ("car", "car2") and bays and rng.random() < PARKING_FRACTION:
+            bay = rng.choice(bays)
+            z = net.getEdge(bay.edge)
+            if z.getID() == a.getID():
+                a = rng.choice([e for e in trip_edges if e.getID() != z.getID()])
+            stop = f'<stop parkingArea="{bay.area_id}" duration="{rng.uniform(60.0, 600.0):.0f}"/>'
+            arrival = ' arrivalPos="max"'
+            parking.add(f"v{i}")
+        body = (
+            f'<trip id="v{i}" type="{kind}" depart="{t:.1f}" from="{a.getID()}" to="{z.getID()}" '
+            f'departLane="best" departSpeed="random" departPos="random"{arrival}'
+        )
+        events.append((t, 0, body + (f">{stop}</trip>" if stop else "/>")))
+        i += 1
+        t += rng.expovariate(1.0 / veh_period) * (0.5 if t < preset.warmup_s * 0.5 else 1.0)
+    if len(ped_edges) >= 2:
+        t, i = 0.0, 0
+        while t < sim_end - 30.0:
+            a, z = rng.sample(ped_edges, 2)
+            events.append(
+                (
+                    t,
+                    1,
+                    f'<person id="p{i}" type="ped" depart="{t:.1f}" departPos="random">'
+                    f'<personTrip from="{a.getID()}" to="{z.getID()}"/></person>',
+                )
+            )
+            i += 1
+            t += rng.expovariate(1.0 / ped_period)
+    events.sort(key=lambda e: (e[0], e[1]))
+    lines += ["  " + e[2] for e in events]
+    lines.append("</routes>")
+    out.write_text("\n".join(lines) + "\n")
+    return parking, bays
+
+
+@dataclass
+class Tracks:
+    """All agents' states of one city run, one row per (agent, step), sorted by step then agent.
+
+    Arrays: ``step`` [N] int32, ``agent`` [N] int32 (index into ``agent_ids``/``agent_types``),
+    ``x``/``y`` [N] float64 box centre (global metres), ``yaw`` [N] float64 (radians, ccw from east),
+    ``speed`` [N] float32 (m/s), ``lane`` [N] int32 (index into ``lanes``, -1 for none).
+    """
+
+    agent_ids: list[str]
+    agent_types: list[str]
+    lanes: list[str]
+    step: np.ndarray
+    agent: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    speed: np.ndarray
+    lane: np.ndarray
+
+    def step_slices(self) -> np.ndarray:
+        """``bounds[s]:bounds[s+1]`` are the rows of step ``s``; shape [max_step + 2]."""
+        n_steps = int(self.step.max()) + 1 if len(self.step) else 0
+        return np.searchsorted(self.step, np.arange(n_steps + 1), side="left")
+
+
+def run_sumo(
+    city: CityNetwork, routes: Path, parking: Path, seed: int, sim_end: float, workdir: Path
+) -> Tracks:
+    """Simulate ``sim_end`` seconds at 0.5 s steps and return box-centre tracks.
+
+    SUMO reports the front bumper; the centre is shifted back half the vType length along the heading.
+    A track that disappears and reappears (teleport after a jam) is split into separate agents.
+    """
+    fcd = workdir / "fcd.csv"
+    _run(
+        [
+            sumo_binary("sumo"),
+            "-n",
+            str(city.net_file),
+            "-r",
+            str(routes),
+            "-a",
+            str(parking),
+            "--step-length",
+            str(STEP_S),
+            "--begin",
+            "0",
+            "--end",
+            f"{sim_end:.1f}",
+            "--seed",
+            str(seed % (2**31)),
+            "--no-step-log",
+            "--no-warnings",
+            "--ignore-route-errors",
+            "--time-to-teleport",
+            "90",
+            "--max-depart-delay",
+            "20",
+            "--pedestrian.model",
+            "striping",
+            "--threads",
+            "1",
+            "--fcd-output",
+            str(fcd),
+            "--fcd-output.attributes",
+            "x,y,angle,speed,lane,type",
+        ],
+        workdir,
+        f"sumo for {city.spec.location}",
+    )
+    lengths = {k: v[2] for k, v in VTYPES.items()}
+    agent_index: dict[str, int] = {}
+    agent_ids: list[str] = []
+    agent_types: list[str] = []
+    last_step: dict[str, int] = {}
+    segment: dict[str, int] = {}
+    lane_index: dict[str, int] = {}
+    lanes: list[str] = []
+    rows_step: list[int] = []
+    rows_agent: list[int] = []
+    rows_x: list[float] = []
+    rows_y: list[float] = []
+    rows_a: list[float] = []
+    rows_v: list[float] = []
+    rows_l: list[int] = []
+    with fcd.open(newline="") as fh:
+        reader = csv.reader(fh, delimiter=";")
+        header = next(reader)
+        col = {name: i for i, name in enumerate(header)}
+        ci, cx, cy = col["vehicle_id"], col["vehicle_x"], col["vehicle_y"]
+        ca, ct, cv, cl = col["vehicle_angle"], col["vehicle_type"], col["vehicle_speed"], col["vehicle_lane"]
+        ctime = col["timestep_time"]
+        for r in reader:
+            if len(r) <= cl or not r[ci]:
+                continue
+            sid = r[ci]
+            step = int(round(float(r[ctime]) / STEP_S))
+            prev = last_step.get(sid)
+            if prev is not None and step != prev + 1:
+                segment[sid] = segment.get(sid, 0) + 1
+            last_step[sid] = step
+            key = f"{sid}#{segment.get(sid, 0)}"
+            ai = agent_index.get(key)
+            if ai is None:
+                ai = agent_index[key] = len(agent_ids)
+                agent_ids.append(key)
+                agent_types.append(r[ct])
+            lane_name = r[cl]
+            if lane_name:
+                li = lane_index.get(lane_name)
+                if li is None:
+                    li = lane_index[lane_name] = len(lanes)
+                    lanes.append(lane_name)
+            else:
+                li = -1
+            rows_step.append(step)
+            rows_agent.append(ai)
+            rows_x.append(float(r[cx]))
+            rows_y.append(float(r[cy]))
+            rows_a.append(float(r[ca]))
+            rows_v.append(float(r[cv]))
+            rows_l.append(li)
+    step = np.asarray(rows_step, np.int32)
+    agent = np.asarray(rows_agent, np.int32)
+    angle = np.radians(np.asarray(rows_a, np.float64))
+    half = (
+        np.asarray([lengths.get(t, 4.6) / 2.0 for t in agent_types], np.float64)[agent]
+        if len(agent)
+        else np.zeros(0)
+    )
+    x = np.asarray(rows_x, np.float64) - half * np.sin(angle)
+    y = np.asarray(rows_y, np.float64) - half * np.cos(angle)
+    yaw = np.asarray(
+        [(math.pi / 2 - a + math.pi) % (2 * math.pi) - math.pi for a in angle.tolist()], np.float64
+    )
+    order = np.lexsort((agent, step))
+    return Tracks(
+        agent_ids,
+        agent_types,
+        lanes,
+        step[order],
+        agent[order],
+        x[order],
+        y[order],
+        yaw[order],
+        np.asarray(rows_v, np.float32)[order],
+        np.asarray(rows_l, np.int32)[order],
+    )

@@ -1,0 +1,229 @@
+"""Multi-mode trajectory losses, vectorised over the batch.
+
+``mtp_loss`` reproduces the nuScenes devkit's ``MTPLoss`` (``nuscenes.prediction.models.mtp``) without
+its per-sample Python loop:
+
+1. best mode: among the modes whose final point is within ``angle_threshold_deg`` (default 5 degrees) of
+   the ground-truth final point's direction (angle between the two end-point vectors, in [0, 180)), the
+   one with the lowest mean L2 distance to the ground truth; ties go to the lower mode index; a zero
+   end-point vector makes every angle 0, a NaN one makes it 180 - 1e-5, exactly as the devkit.
+2. when no mode qualifies the devkit picks a mode uniformly at random. ``fallback="random"`` does the
+   same (torch RNG, so seeded runs are reproducible); ``fallback="closest"`` - the **default** - picks
+   the mode with the lowest mean L2 distance over all modes, which is deterministic and always gives a
+   useful regression target (random assignment is one reason MTP trains poorly, devkit issue #561).
+3. loss per sample = cross_entropy(logits, best) + regression_weight * regression(best trajectory),
+   averaged over the batch. ``regression="smooth_l1"`` (devkit, default; mean over the 12 x 2 values),
+   ``"l2"`` (the paper's formula: mean over time of the Euclidean displacement) or ``"mse"``.
+
+With the defaults the value equals the devkit's on every batch where the devkit makes no random choice.
+
+Angle-scaled loss (ParallelNet paper, section "loss function"): each sample's MTP loss is multiplied by
+a weight that grows with the ground-truth steering angle.
+
+- ``angle_scaling="described"`` (what the paper's text describes): ``alpha = atan2(x_T, y_T)`` in
+  degrees - the angle of the ground-truth end point from the agent's heading (+y in the devkit agent
+  frame) - and ``w = min(exp(|alpha| / T), max_weight)`` with temperature ``T = 20`` degrees: 1 for
+  straight ahead, about 4.5 at 30 degrees, 90 at 90 degrees (the default cap). Samples whose end point
+  is closer than ``angle_min_displacement`` metres to the start (standing agents, whose "steering
+  angle" is noise) get weight 1.
+- ``angle_scaling="literal"``: the paper's printed formula ``w = exp(tanh(y_T / x_T) / 20)``, which
+  only ranges over [0.951, 1.051] (kept for reproducing the paper literally; 0/0 gives weight 1).
+- ``angle_scaling="none"`` (default of ``mtp_loss``): weight 1, the devkit loss.
+
+``total_loss`` adds optional auxiliary MTP losses on each branch's own hypotheses.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+from torch.nn import functional as F
+
+REGRESSIONS = ("smooth_l1", "l2", "mse")
+FALLBACKS = ("closest", "random")
+ANGLE_SCALINGS = ("none", "described", "literal")
+_EPS_DEVKIT = 1e-5
+
+
+@dataclass
+class LossConfig:
+    """Loss settings (the ``[loss]`` table of a run config)."""
+
+    regression: str = "smooth_l1"  # smooth_l1 (devkit) | l2 (paper formula) | mse
+    regression_weight: float = 1.0
+    angle_threshold_deg: float = 5.0  # best-mode rule, as the devkit
+    fallback: str = "closest"  # closest (deterministic, default) | random (devkit)
+    angle_scaling: str = "none"  # none | described | literal
+    angle_temperature_deg: float = 20.0
+    angle_max_weight: float = 90.0
+    angle_min_displacement: float = 1.0
+    aux_weight: float = 0.0  # weight of the mean per-branch MTP loss; 0 disables it
+
+    def validate(self) -> None:
+        for name, value, allowed in (("regression", self.regression, REGRESSIONS),
+                                     ("fallback", self.fallback, FALLBACKS),
+                                     ("angle_scaling", self.angle_scaling, ANGLE_SCALINGS)):
+            if value not in allowed:
+                raise ValueError(f"loss.{name}={value!r} is not valid; choose one of {list(allowed)}")
+        if self.angle_temperature_deg <= 0:
+            raise ValueError("loss.angle_temperature_deg must be > 0")
+        if self.aux_weight < 0 or self.regression_weight < 0:
+            raise ValueError("loss.aux_weight and loss.regression_weight must be >= 0")
+
+
+class _Hypothesis(Protocol):
+    trajectories: torch.Tensor
+    logits: torch.Tensor
+
+
+def end_point_angles(trajectories: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Angle in degrees between each mode's final point and the ground truth's final point, as the devkit.
+
+    trajectories [B, K, T, 2], target [B, T, 2] -> [B, K] float64 in [0, 180).
+    """
+    last_p = trajectories[:, :, -1, :]
+    last_t = target[:, -1, :].unsqueeze(1)
+    prod = torch.linalg.vector_norm(last_t, dim=-1) * torch.linalg.vector_norm(last_p, dim=-1)
+    dot = (last_t * last_p).sum(-1)
+    cos = (dot.double() / prod.double()).clamp(-1.0, 1.0)
+    angle = torch.rad2deg(torch.acos(cos))
+    angle = torch.where(prod == 0, torch.zeros_like(angle), angle)
+    angle = torch.where(angle >= 180.0, angle - _EPS_DEVKIT, angle)
+    nan = torch.isnan(last_p).any(-1) | torch.isnan(last_t).any(-1)
+    return torch.where(nan, torch.full_like(angle, 180.0 - _EPS_DEVKIT), angle)
+
+
+@torch.no_grad()
+def best_modes(trajectories: torch.Tensor, target: torch.Tensor, angle_threshold_deg: float = 5.0,
+               fallback: str = "closest", generator: torch.Generator | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The devkit's best-mode rule, vectorised.
+
+    trajectories [B, K, T, 2], target [B, T, 2] -> (best [B] int64, qualified [B] bool: some mode was within
+    the angle threshold, i.e. the choice is not a fallback).
+    """
+    if fallback not in FALLBACKS:
+        raise ValueError(f"fallback={fallback!r} is not valid; choose one of {list(FALLBACKS)}")
+    angles = end_point_angles(trajectories, target)
+    ade = torch.linalg.vector_norm(target.unsqueeze(1) - trajectories, dim=-1).mean(-1)
+    ok = angles <= angle_threshold_deg
+    best = torch.where(ok, ade, torch.full_like(ade, math.inf)).argmin(dim=1)
+    qualified = ok.any(dim=1)
+    if fallback == "closest":
+        other = ade.argmin(dim=1)
+    else:
+        other = torch.randint(0, trajectories.shape[1], best.shape, generator=generator, device=best.device)
+    return torch.where(qualified, best, other), qualified
+
+
+def angle_weights(target: torch.Tensor, mode: str = "described", temperature_deg: float = 20.0,
+                  max_weight: float = 90.0, min_displacement: float = 1.0) -> torch.Tensor:
+    """Per-sample angle-scaled-loss weight (see the module docstring). target [B, T, 2] -> [B]."""
+    end = target[:, -1, :]
+    x, y = end[:, 0], end[:, 1]
+    if mode == "none":
+        return torch.ones_like(x)
+    if mode == "described":
+        alpha = torch.rad2deg(torch.atan2(x, y)).abs()
+        w = torch.exp(alpha / temperature_deg).clamp(max=max_weight)
+        moving = torch.linalg.vector_norm(end, dim=-1) >= min_displacement
+        return torch.where(moving, w, torch.ones_like(w))
+    if mode == "literal":
+        w = torch.exp(torch.tanh(y / x) / 20.0)
+        return torch.where(torch.isnan(w), torch.ones_like(w), w)
+    raise ValueError(f"angle_scaling={mode!r} is not valid; choose one of {list(ANGLE_SCALINGS)}")
+
+
+def _regression(best_traj: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    if kind == "smooth_l1":
+        return F.smooth_l1_loss(best_traj, target, reduction="none").mean(dim=(1, 2))
+    if kind == "l2":
+        return torch.linalg.vector_norm(best_traj - target, dim=-1).mean(dim=1)
+    if kind == "mse":
+        return (best_traj - target).pow(2).mean(dim=(1, 2))
+    raise ValueError(f"regression={kind!r} is not valid; choose one of {list(REGRESSIONS)}")
+
+
+def mtp_loss_terms(trajectories: torch.Tensor, logits: torch.Tensor, target: torch.Tensor, *,
+                   regression: str = "smooth_l1", regression_weight: float = 1.0,
+                   angle_threshold_deg: float = 5.0, fallback: str = "closest", angle_scaling: str = "none",
+                   angle_temperature_deg: float = 20.0, angle_max_weight: float = 90.0,
+                   angle_min_displacement: float = 1.0, generator: torch.Generator | None = None
+                   ) -> dict[str, torch.Tensor]:
+    """Per-sample terms of the MTP loss.
+
+    trajectories [B, K, T, 2], logits [B, K], target [B, T, 2] -> dict of [B] tensors ``loss`` (weighted
+    total), ``classification``, ``regression``, ``weight`` and ``best_mode`` (int64).
+    """
+    if trajectories.ndim != 4 or trajectories.shape[-1] != 2:
+        raise ValueError(f"trajectories must be [B, K, T, 2], got {tuple(trajectories.shape)}")
+    if logits.shape != trajectories.shape[:2]:
+        raise ValueError(f"logits must be [B, K] = {tuple(trajectories.shape[:2])}, got {tuple(logits.shape)}")
+    if target.ndim == 4 and target.shape[1] == 1:  # the devkit's [B, 1, T, 2] layout
+        target = target[:, 0]
+    if target.shape != (trajectories.shape[0], *trajectories.shape[2:]):
+        raise ValueError(f"target must be [B, T, 2] = {(trajectories.shape[0], *trajectories.shape[2:])}, "
+                         f"got {tuple(target.shape)}")
+    best, _ = best_modes(trajectories.detach(), target, angle_threshold_deg, fallback, generator)
+    best_traj = trajectories[torch.arange(trajectories.shape[0], device=best.device), best]
+    cls = F.cross_entropy(logits, best, reduction="none")
+    reg = _regression(best_traj, target, regression)
+    weight = angle_weights(target, angle_scaling, angle_temperature_deg, angle_max_weight,
+                           angle_min_displacement).to(cls.dtype)
+    return {"loss": weight * (cls + regression_weight * reg), "classification": cls, "regression": reg,
+            "weight": weight, "best_mode": best}
+
+
+def mtp_loss(trajectories: torch.Tensor, logits: torch.Tensor, target: torch.Tensor, *,
+             regression: str = "smooth_l1", regression_weight: float = 1.0, angle_threshold_deg: float = 5.0,
+             fallback: str = "closest", angle_scaling: str = "none", angle_temperature_deg: float = 20.0,
+             angle_max_weight: float = 90.0, angle_min_displacement: float = 1.0,
+             generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Batch-mean MTP loss. trajectories [B, K, T, 2], logits [B, K], target [B, T, 2] (or [B, 1, T, 2]).
+
+    Returns (scalar loss, best_mode [B] int64). Defaults equal the devkit's ``MTPLoss`` (see module doc).
+    """
+    t = mtp_loss_terms(trajectories, logits, target, regression=regression,
+                       regression_weight=regression_weight, angle_threshold_deg=angle_threshold_deg,
+                       fallback=fallback, angle_scaling=angle_scaling,
+                       angle_temperature_deg=angle_temperature_deg, angle_max_weight=angle_max_weight,
+                       angle_min_displacement=angle_min_displacement, generator=generator)
+    return t["loss"].mean(), t["best_mode"]
+
+
+def _cfg_kwargs(cfg: LossConfig) -> dict:
+    return {"regression": cfg.regression, "regression_weight": cfg.regression_weight,
+            "angle_threshold_deg": cfg.angle_threshold_deg, "fallback": cfg.fallback,
+            "angle_scaling": cfg.angle_scaling, "angle_temperature_deg": cfg.angle_temperature_deg,
+            "angle_max_weight": cfg.angle_max_weight, "angle_min_displacement": cfg.angle_min_displacement}
+
+
+def total_loss(fused: tuple[torch.Tensor, torch.Tensor], hypotheses: Sequence[_Hypothesis] | None,
+               target: torch.Tensor, cfg: LossConfig) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Training loss of a multi-mode model.
+
+    fused: (trajectories [B, K, T, 2], logits [B, K]) - the model's output; hypotheses: each branch's
+    ``BranchOutput`` (trajectories [B, K_b, T, 2], logits [B, K_b]) or None; target [B, T, 2].
+    loss = MTP(fused) + aux_weight * mean_b MTP(branch b). Returns (scalar loss, terms) where terms holds
+    detached scalars ``loss``, ``fused``, ``fused_cls``, ``fused_reg`` and, with auxiliary losses, ``aux``
+    and ``branch_{i}``.
+    """
+    kw = _cfg_kwargs(cfg)
+    t = mtp_loss_terms(fused[0], fused[1], target, **kw)
+    fused_loss = t["loss"].mean()
+    terms = {"fused": fused_loss.detach(), "fused_cls": t["classification"].mean().detach(),
+             "fused_reg": t["regression"].mean().detach()}
+    loss = fused_loss
+    if cfg.aux_weight > 0 and hypotheses:
+        branch_losses = [mtp_loss(h.trajectories, h.logits, target, **kw)[0] for h in hypotheses]
+        for i, bl in enumerate(branch_losses):
+            terms[f"branch_{i}"] = bl.detach()
+        aux = torch.stack(branch_losses).mean()
+        terms["aux"] = aux.detach()
+        loss = loss + cfg.aux_weight * aux
+    terms["loss"] = loss.detach()
+    return loss, terms

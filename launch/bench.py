@@ -1,0 +1,118 @@
+"""Benchmarks: training strong scaling, inference latency, rasterization and the loss.
+
+    parallelnet bench train [--quick]     # or: python launch/bench.py train
+    parallelnet bench infer [--quick]
+    parallelnet bench raster --dataroot worlds/mini
+    parallelnet bench loss
+    parallelnet bench all --quick         # every benchmark for a step or two (what the tests run)
+
+Each benchmark prints a table and writes JSON (and a PNG plot) under ``--out``. Timings on a shared
+machine are noisy: every table shows the spread over repeats, and the JSON records the machine, its
+load average and the date.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):  # `python launch/bench.py ...` from a checkout
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+# name -> (module, runner function, help)
+BENCHMARKS: dict[str, tuple[str, str, str]] = {
+    "train": ("launch.benchmarks.train", "run_train_benchmark",
+              "training samples/s: single process, DDP, branch-parallel (m = 1, 2, 4), hybrid"),
+    "infer": ("launch.benchmarks.infer", "run_infer_benchmark",
+              "per-scene inference latency at batch 100: ParallelNet, branch-parallel, devkit MTP"),
+    "raster": ("launch.benchmarks.raster", "run_raster_benchmark", "our rasterizer vs the devkit's"),
+    "loss": ("launch.benchmarks.loss", "run_loss_benchmark", "the vectorised loss vs the devkit's"),
+}
+
+
+def _add_sub(sub: Any, name: str) -> None:
+    module, _, help_text = BENCHMARKS[name]
+    p = sub.add_parser(name, help=help_text, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    _common(p)
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as e:  # owned elsewhere and not installed yet: the subcommand says so when run
+        p.set_defaults(_unavailable=f"{module} cannot be imported ({e})")
+        p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+        return
+    adder = getattr(mod, "add_arguments", None)
+    if adder is not None:
+        adder(p)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true", help="a step or two of everything (for tests), tiny sizes")
+    p.add_argument("--out", default="report/bench", help="folder for the JSON and PNG results")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bench", metavar="BENCHMARK")
+    for name in BENCHMARKS:
+        _add_sub(sub, name)
+    p = sub.add_parser("all", help="every benchmark in turn (raster needs --dataroot)")
+    _common(p)
+    p.add_argument("--dataroot", default=None, help="nuScenes dataroot for the raster benchmark")
+    p.add_argument("--version", default=None, help="version folder for the raster benchmark")
+
+
+def _run_one(name: str, args: argparse.Namespace) -> Any:
+    if getattr(args, "_unavailable", None):
+        raise RuntimeError(f"bench {name}: {args._unavailable}")
+    module, func, _ = BENCHMARKS[name]
+    mod = importlib.import_module(module)
+    return getattr(mod, func)(args)
+
+
+def _sub_args(name: str, args: argparse.Namespace) -> argparse.Namespace:
+    """The namespace ``bench NAME`` would get from the options that ``bench all`` was given."""
+    parser = argparse.ArgumentParser(prog=f"bench {name}")
+    sub = parser.add_subparsers(dest="bench")
+    _add_sub(sub, name)
+    argv = [name, "--out", args.out] + (["--quick"] if args.quick else [])
+    if name == "raster":
+        argv += ["--dataroot", args.dataroot] + (["--version", args.version] if args.version else [])
+    return parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    if args.bench is None:
+        console.print(f"choose a benchmark: {', '.join(list(BENCHMARKS) + ['all'])} (see --help)")
+        return 2
+    if args.bench != "all":
+        _run_one(args.bench, args)
+        return 0
+    failed = []
+    for name in BENCHMARKS:
+        if name == "raster" and not args.dataroot:
+            console.print("[yellow]bench all: skipping raster (give --dataroot)[/]")
+            continue
+        try:
+            _run_one(name, _sub_args(name, args))
+        except Exception as e:  # report every benchmark, then fail
+            console.print(f"[red]bench {name} failed: {type(e).__name__}: {e}[/]")
+            failed.append(name)
+    if failed:
+        console.print(f"[red]failed: {', '.join(failed)}[/]")
+        return 1
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bench", description=(__doc__ or "").strip().splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

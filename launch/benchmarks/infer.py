@@ -1,0 +1,126 @@
+"""Per-scene inference latency at batch 100 (the paper: 5.4 ms a scene on a V100).
+
+    python launch/bench.py infer               # quick preset model, batch 100
+    python launch/bench.py infer --quick       # a step of each (for tests)
+
+Layouts: ParallelNet in one process (1 thread and all cores, or the GPU), branch-parallel over ``W``
+processes (1 thread a rank), and the devkit's MTP (``nuscenes.prediction.models.mtp.MTP`` with the
+same MobileNetV2 width, through ``parallel_backbones.baselines.MTPAdapter``) on one stacked image.
+Latency a scene = median batch time / batch, after warm-up; median over repeats with the spread.
+Same synthetic batch for all, so rasterization is excluded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from launch.benchmarks.train import (
+    BenchSpec,
+    Layout,
+    _write_json,
+    machine,
+    make_config,
+    run_layouts,
+    summarize,
+)
+from launch.distributed import available_cores
+
+
+def _mtp_config(cfg: Any) -> Any:
+    c = dataclasses.replace(cfg, model=dataclasses.replace(
+        cfg.model, arch="mtp", branch_layers=["drivable+lane+ped_crossing+walkway+agents"]))
+    return c.validate()
+
+
+def _plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 0.5 * len(rows) + 1.5))
+    labels = [r["label"] for r in rows]
+    vals = [r["ms_per_scene"] for r in rows]
+    err = [[r["ms_per_scene"] - r["ms_min"] for r in rows], [r["ms_max"] - r["ms_per_scene"] for r in rows]]
+    ax.barh(labels, vals, xerr=err, capsize=3, color="tab:blue")
+    ax.invert_yaxis()
+    ax.set_xlabel("ms per scene")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def run_infer_benchmark(args: Any) -> dict[str, Any]:
+    """The ``bench infer`` subcommand: table, ``infer.json`` and ``infer.png`` in ``args.out``."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from parallel_backbones.placement import Placement, PlacementError
+
+    console = Console(width=max(120, Console().width))
+    quick = bool(getattr(args, "quick", False))
+    cfg = make_config(args.preset, list(args.set or []), quick)
+    batch = args.batch or (4 if quick else 100)
+    warmup, steps, repeats = (1, 1, 1) if quick else (args.warmup, args.steps, args.repeats)
+    cores = available_cores()
+    gpu = cfg.train.device != "cpu" and torch.cuda.is_available()
+    max_world = args.max_world or (torch.cuda.device_count() if gpu else cores)
+    if quick:
+        max_world = min(max_world, 2)
+    n = len(cfg.model.branch_layers)
+    todo: list[tuple[str, Any, Layout]] = [("ParallelNet", cfg, Layout("single", 1, 1))]
+    if cores > 1 and not gpu:
+        todo.append(("ParallelNet", cfg, Layout("single", 1, cores)))
+    for w in range(2, max_world + 1):
+        try:
+            Placement.from_world(n, w)
+        except PlacementError:
+            continue
+        todo.append(("ParallelNet", cfg, Layout("branch", w, 1)))
+    mtp = _mtp_config(cfg)
+    todo.append(("devkit MTP", mtp, Layout("single", 1, 1 if gpu else cores)))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    console.print(f"[bold]inference benchmark[/]: batch {batch}, {cfg.raster.image_size} px, {n} branches; "
+                  f"{warmup} warm-up + {repeats} x {steps} timed batches")
+    rows = []
+    all_times = run_layouts([BenchSpec(c, lay, batch, warmup, steps, repeats, train=False) for _, c, lay in todo])
+    for (model_name, _, lay), times in zip(todo, all_times, strict=True):
+        s = summarize(times, batch)
+        per = [1000 * b / batch for b in (batch / s["max"], batch / s["min"])]
+        label = f"{model_name}: {lay.label.replace(', m=1', '')}"
+        rows.append({"model": model_name, "label": label, "layout": lay.name, "world": lay.world,
+                     "threads": lay.threads, "ms_per_scene": 1000 / s["samples_per_s"], "ms_min": per[0],
+                     "ms_max": per[1], "scenes_per_s": s["samples_per_s"], "batch_ms": s["step_ms"]})
+    table = Table(title=f"inference latency (batch {batch})")
+    for col in ("model / layout", "cores", "ms / scene", "spread", "scenes/s", "batch ms"):
+        table.add_column(col, justify="left" if col == "model / layout" else "right")
+    for r in rows:
+        table.add_row(r["label"], str(r["world"] * r["threads"]), f"{r['ms_per_scene']:.2f}",
+                      f"{r['ms_min']:.2f}..{r['ms_max']:.2f}", f"{r['scenes_per_s']:.1f}", f"{r['batch_ms']:.0f}")
+    console.print(table)
+    result = {"benchmark": "infer", "machine": machine(), "config": cfg.to_dict(), "batch": batch,
+              "warmup": warmup, "steps": steps, "repeats": repeats, "rows": rows, "quick": quick,
+              "paper_v100_ms_per_scene": 5.4}
+    _write_json(result, out / "infer.json")
+    _plot(rows, out / "infer.png", f"batch {batch}, {cfg.raster.image_size} px, {result['machine']['processor']}")
+    console.print(f"wrote {out / 'infer.json'} and {out / 'infer.png'}")
+    return result
+
+
+def add_arguments(parser: Any) -> None:
+    parser.add_argument("--preset", default="quick", help="config preset or TOML file of the benchmarked model")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override (repeatable)")
+    parser.add_argument("--batch", type=int, default=0, help="scenes a batch (0: 100, the paper's)")
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=5, help="timed batches a repeat")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--max-world", type=int, default=0, help="largest W (0: the cores or GPUs available)")

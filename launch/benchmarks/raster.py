@@ -1,0 +1,261 @@
+"""Raster benchmark: our LayerRasterizer against the devkit's InputRepresentation, and loader throughput.
+
+    parallelnet bench raster --dataroot worlds/mini --version v1.0-mini --split mini_train
+
+1. One process, the same samples: the devkit's ``InputRepresentation(StaticLayerRasterizer,
+   AgentBoxesWithFadedHistory, Rasterizer)`` against our five base layers (``LayerRasterizer.base_layers``),
+   at the devkit's 500 px and at the paper's 300 px; samples/s and the speed-up.
+2. ``DataLoader`` over ``PredictionDataset`` (on-the-fly rasterizer, paper geometry, the paper's four
+   branches) with 0, 1 and 2 workers: samples/s and each worker's peak RSS (and, on Linux, its private
+   memory).
+
+Prints a rich table and writes JSON (``--json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PAPER_BRANCHES = ["drivable+lane", "lane+agents", "drivable", "agents"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataroot", required=True, help="nuScenes dataroot")
+    parser.add_argument("--version", default="v1.0-mini")
+    parser.add_argument(
+        "--split", default=None, help="challenge split (default: the version's training split)"
+    )
+    parser.add_argument("--devkit-samples", type=int, default=30, help="samples timed with the (slow) devkit")
+    parser.add_argument("--samples", type=int, default=300, help="samples timed with ours and the loader")
+    parser.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2], help="DataLoader worker counts")
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--json", type=Path, default=Path("report/bench_raster.json"), help="output JSON")
+
+
+def _private_kb() -> int:
+    """Private (unshared) resident memory of this process in KiB (Linux), 0 where unknown."""
+    try:
+        total = 0
+        with open("/proc/self/smaps_rollup") as fh:
+            for line in fh:
+                if line.startswith(("Private_Clean:", "Private_Dirty:")):
+                    total += int(line.split()[1])
+        return total
+    except OSError:
+        return 0
+
+
+class _MemoryProbe:
+    """Wraps a dataset: each item also reports its process id, peak RSS and private memory (KiB)."""
+
+    def __init__(self, dataset: Any) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        item = self.dataset[i]
+        item["_pid"] = os.getpid()
+        item["_maxrss_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        item["_private_kb"] = _private_kb()
+        return item
+
+
+def _time_calls(fn: Any, tokens: list[str]) -> float:
+    t0 = time.perf_counter()
+    for tok in tokens:
+        inst, samp = tok.split("_")
+        fn(inst, samp)
+    return time.perf_counter() - t0
+
+
+def _spread(tokens: list[str], n: int) -> list[str]:
+    if n >= len(tokens):
+        return list(tokens)
+    step = len(tokens) / n
+    return [tokens[int(i * step)] for i in range(n)]
+
+
+def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
+    """Run both parts (see the module docstring) and return the measurements as a dict."""
+    import cv2
+    import torch
+    from nuscenes.prediction.input_representation.agents import AgentBoxesWithFadedHistory
+    from nuscenes.prediction.input_representation.combinators import Rasterizer
+    from nuscenes.prediction.input_representation.interface import InputRepresentation
+    from nuscenes.prediction.input_representation.static_layers import StaticLayerRasterizer
+    from torch.utils.data import DataLoader
+
+    from data.dataset import PredictionDataset
+    from data.index import build_index
+    from data.nuscenes_io import default_splits, open_nuscenes, split_tokens
+    from data.raster import AnnotationTable, LayerRasterizer, RasterConfig
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+    split = args.split or default_splits(args.version)[0]
+    nusc, helper = open_nuscenes(args.dataroot, args.version)
+    tokens = split_tokens(split, args.dataroot)
+    table = AnnotationTable.from_nuscenes(nusc)
+    result: dict[str, Any] = {
+        "dataroot": str(args.dataroot),
+        "version": args.version,
+        "split": split,
+        "machine": f"{os.cpu_count()} CPU cores visible",
+        "single_process": {},
+        "loader": [],
+    }
+    for preset in ("devkit", "paper"):
+        cfg = RasterConfig.preset(preset)
+        ours = LayerRasterizer(args.dataroot, args.version, cfg, annotations=table)
+        dev_tokens = _spread(tokens, args.devkit_samples)
+        our_tokens = _spread(tokens, args.samples)
+        for tok in our_tokens[:5]:  # prepare the maps, warm caches
+            ours.base_layers(*tok.split("_"))
+        static = StaticLayerRasterizer(
+            helper,
+            resolution=cfg.resolution,
+            meters_ahead=cfg.meters_ahead,
+            meters_behind=cfg.meters_behind,
+            meters_left=cfg.meters_left,
+            meters_right=cfg.meters_right,
+        )
+        agents = AgentBoxesWithFadedHistory(
+            helper,
+            seconds_of_history=cfg.seconds_of_history,
+            resolution=cfg.resolution,
+            meters_ahead=cfg.meters_ahead,
+            meters_behind=cfg.meters_behind,
+            meters_left=cfg.meters_left,
+            meters_right=cfg.meters_right,
+        )
+        devkit = InputRepresentation(static, agents, Rasterizer())
+        devkit.make_input_representation(*dev_tokens[0].split("_"))  # warm-up
+        t_dev = _time_calls(devkit.make_input_representation, dev_tokens)
+        t_ours = _time_calls(ours.base_layers, our_tokens)
+        dev_sps, our_sps = len(dev_tokens) / t_dev, len(our_tokens) / t_ours
+        result["single_process"][preset] = {
+            "image_size": list(cfg.image_size),
+            "devkit_samples": len(dev_tokens),
+            "ours_samples": len(our_tokens),
+            "devkit_samples_per_s": dev_sps,
+            "ours_samples_per_s": our_sps,
+            "speedup": our_sps / dev_sps,
+            "ours_ms_per_sample": 1000 * t_ours / len(our_tokens),
+            "devkit_ms_per_sample": 1000 * t_dev / len(dev_tokens),
+        }
+
+    index = build_index(args.dataroot, args.version, split)
+    index = index.subset(np.arange(min(args.samples, len(index))))
+    ours = LayerRasterizer(args.dataroot, args.version, RasterConfig.preset("paper"), annotations=table)
+    for m in sorted(set(index.map_names.tolist())):
+        ours.map_tables(m)
+    dataset = _MemoryProbe(PredictionDataset(index, PAPER_BRANCHES, rasterizer=ours))
+    for workers in args.workers:
+        loader = DataLoader(
+            dataset,
+            batch_size=args.batch_size,
+            num_workers=workers,
+            shuffle=False,
+            persistent_workers=False,
+            multiprocessing_context="spawn" if workers > 0 else None,
+        )
+        peaks: dict[int, tuple[int, int]] = {}
+        n = 0
+        t0 = time.perf_counter()
+        t_first = None
+        for batch in loader:
+            if t_first is None:
+                t_first = time.perf_counter()
+                n_first = len(batch["_pid"])
+            n += len(batch["_pid"])
+            for pid, rss, priv in zip(
+                batch["_pid"].tolist(),
+                batch["_maxrss_kb"].tolist(),
+                batch["_private_kb"].tolist(),
+                strict=True,
+            ):
+                old = peaks.get(pid, (0, 0))
+                peaks[pid] = (max(old[0], rss), max(old[1], priv))
+        t_end = time.perf_counter()
+        steady = (n - n_first) / (t_end - t_first) if n > n_first and t_first else float("nan")
+        result["loader"].append(
+            {
+                "workers": workers,
+                "samples": n,
+                "samples_per_s": n / (t_end - t0),
+                "steady_samples_per_s": steady,
+                "startup_s": (t_first or t_end) - t0,
+                "worker_peak_rss_mb": [v[0] / 1024 for v in peaks.values()] if workers else [],
+                "worker_private_mb": [v[1] / 1024 for v in peaks.values()] if workers else [],
+                "main_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            }
+        )
+    return result
+
+
+def print_raster_benchmark(result: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    t = Table(title=f"rasterization, one process ({result['machine']}; {result['split']})")
+    for c in ("geometry", "devkit samples/s", "ours samples/s", "ours ms/sample", "speed-up"):
+        t.add_column(c, justify="right")
+    for preset, m in result["single_process"].items():
+        h, w = m["image_size"]
+        t.add_row(
+            f"{preset} {h}x{w}",
+            f"{m['devkit_samples_per_s']:.2f}",
+            f"{m['ours_samples_per_s']:.0f}",
+            f"{m['ours_ms_per_sample']:.2f}",
+            f"{m['speedup']:.0f}x",
+        )
+    console.print(t)
+    t = Table(title="DataLoader over PredictionDataset (rasterizer on the fly, paper 300x300, 4 branches)")
+    for c in (
+        "workers",
+        "samples/s",
+        "steady samples/s",
+        "start-up s",
+        "worker peak RSS MB",
+        "worker private MB",
+    ):
+        t.add_column(c, justify="right")
+    for m in result["loader"]:
+        t.add_row(
+            str(m["workers"]),
+            f"{m['samples_per_s']:.0f}",
+            f"{m['steady_samples_per_s']:.0f}",
+            f"{m['startup_s']:.1f}",
+            ", ".join(f"{v:.0f}" for v in m["worker_peak_rss_mb"]) or "-",
+            ", ".join(f"{v:.0f}" for v in m["worker_private_mb"]) or "-",
+        )
+    console.print(t)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry used by ``parallelnet bench raster``: run, print, write JSON."""
+    result = run_raster_benchmark(args)
+    print_raster_benchmark(result)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(p)
+    sys.exit(run(p.parse_args()))

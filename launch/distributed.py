@@ -1,0 +1,252 @@
+"""Starting ranks: torchrun or our own spawner, the same code path after the environment is set.
+
+* Under ``torchrun`` the environment (``RANK, LOCAL_RANK, WORLD_SIZE, LOCAL_WORLD_SIZE, MASTER_ADDR,
+  MASTER_PORT``) is already there; :func:`init_distributed` reads it.
+* :func:`launch` is the CPU fallback (detectron2-style ``launch()``): it spawns ``nproc`` local
+  processes, gives each the same environment torchrun would (a free localhost port, or a
+  ``FileStore`` file with ``init="file"``), and calls ``fn(*args)`` in each. If any rank raises or
+  dies, the others are terminated and :class:`DistributedRunError` carries the first error.
+
+Ranks that wait on a dead peer leave by the process-group timeout (``timeout_s``), never hang.
+"""
+
+from __future__ import annotations
+
+import datetime
+import logging
+import os
+import socket
+import sys
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+FILE_INIT_ENV = "PARALLELNET_INIT_FILE"
+THREADS_ENV = "PARALLELNET_CORES"
+
+log = logging.getLogger("parallelnet.dist")
+
+
+class DistributedRunError(RuntimeError):
+    """A rank of a spawned job failed; the message holds that rank's error."""
+
+
+@dataclass(frozen=True)
+class DistEnv:
+    """What :func:`init_distributed` found: ranks, the device this rank uses and the backend."""
+
+    rank: int
+    world_size: int
+    local_rank: int
+    local_world_size: int
+    device: torch.device
+    backend: str
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def env_world_size() -> int:
+    """``WORLD_SIZE`` from the environment (1 when unset)."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def available_cores() -> int:
+    """Cores this process may use (affinity mask, else ``os.cpu_count()``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def threads_per_rank(local_world_size: int, cores: int | None = None) -> int:
+    """Intra-op threads for one rank so that the ranks of a node together use ``cores`` cores.
+
+    ``cores`` defaults to ``$PARALLELNET_CORES`` or the affinity mask. torchrun's
+    ``OMP_NUM_THREADS=1`` is overridden on purpose: the budget is shared explicitly here.
+    """
+    if cores is None:
+        cores = int(os.environ.get(THREADS_ENV, "0")) or available_cores()
+    return max(1, cores // max(1, local_world_size))
+
+
+def choose_backend(device: str | None = None) -> tuple[str, torch.device, int]:
+    """``(backend, device, local_rank)``: NCCL with one CUDA device a rank, else gloo on CPU."""
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    want = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if want.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise RuntimeError("device 'cuda' requested but no CUDA device is visible; use --device cpu")
+        if local_rank >= torch.cuda.device_count():
+            raise RuntimeError(
+                f"LOCAL_RANK {local_rank} but only {torch.cuda.device_count()} CUDA device(s): start at most "
+                f"{torch.cuda.device_count()} processes per node"
+            )
+        torch.cuda.set_device(local_rank)
+        return "nccl", torch.device("cuda", local_rank), local_rank
+    return "gloo", torch.device("cpu"), local_rank
+
+
+def init_distributed(
+    timeout_s: float = 120.0, device: str | None = None, cores: int | None = None
+) -> DistEnv:
+    """Initialise the default process group from the environment (torchrun or :func:`launch`).
+
+    Sets the CUDA device from ``LOCAL_RANK`` (NCCL), or ``torch.set_num_threads`` per rank (gloo).
+    """
+    import torch.distributed as dist
+
+    rank = int(os.environ.get("RANK", "0"))
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
+    backend, dev, local_rank = choose_backend(device)
+    if dev.type == "cpu":
+        torch.set_num_threads(threads_per_rank(local_world, cores))
+    timeout = datetime.timedelta(seconds=float(timeout_s))
+    if not dist.is_initialized():
+        file_init = os.environ.get(FILE_INIT_ENV)
+        kwargs: dict[str, Any] = {"backend": backend, "rank": rank, "world_size": world, "timeout": timeout}
+        if file_init:
+            kwargs["init_method"] = f"file://{file_init}"
+        else:
+            if "MASTER_ADDR" not in os.environ or "MASTER_PORT" not in os.environ:
+                if world == 1:
+                    os.environ.setdefault("MASTER_ADDR", "127.0.0.1")
+                    os.environ.setdefault("MASTER_PORT", str(free_port()))
+                else:
+                    raise RuntimeError(
+                        "WORLD_SIZE > 1 but MASTER_ADDR/MASTER_PORT are not set: start with torchrun or "
+                        "`parallelnet train --nproc N`"
+                    )
+            kwargs["init_method"] = "env://"
+        if backend == "nccl":
+            kwargs["device_id"] = dev
+        dist.init_process_group(**kwargs)
+    return DistEnv(rank, world, local_rank, local_world, dev, backend)
+
+
+def shutdown_distributed() -> None:
+    """Destroy the default process group if one exists (call in ``finally``)."""
+    import torch.distributed as dist
+
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def setup_rank_logging(label: str, level: int = logging.INFO) -> logging.Logger:
+    """Route ``parallelnet.*`` logs to stderr with this rank's role as prefix."""
+    root = logging.getLogger("parallelnet")
+    root.setLevel(level)
+    for h in list(root.handlers):
+        if getattr(h, "_parallelnet_rank", False):
+            root.removeHandler(h)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(f"%(asctime)s {label} %(levelname)s %(message)s", "%H:%M:%S"))
+    handler._parallelnet_rank = True  # type: ignore[attr-defined]
+    root.addHandler(handler)
+    root.propagate = False
+    return root
+
+
+def _spawned(
+    local_rank: int,
+    fn: Callable[..., Any],
+    nproc: int,
+    init: str,
+    address: str,
+    cores: int | None,
+    args: tuple[Any, ...],
+) -> None:
+    os.environ.update(
+        {
+            "RANK": str(local_rank),
+            "LOCAL_RANK": str(local_rank),
+            "WORLD_SIZE": str(nproc),
+            "LOCAL_WORLD_SIZE": str(nproc),
+            "GROUP_RANK": "0",
+        }
+    )
+    if init == "file":
+        os.environ[FILE_INIT_ENV] = address
+    else:
+        os.environ["MASTER_ADDR"] = "127.0.0.1"
+        os.environ["MASTER_PORT"] = address
+        os.environ.pop(FILE_INIT_ENV, None)
+    if cores is not None:
+        os.environ[THREADS_ENV] = str(cores)
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads_per_rank(nproc, cores)))
+    fn(*args)
+
+
+def launch(
+    fn: Callable[..., Any],
+    nproc: int,
+    args: tuple[Any, ...] = (),
+    *,
+    init: str = "tcp",
+    cores: int | None = None,
+    join_timeout_s: float | None = None,
+) -> None:
+    """Run ``fn(*args)`` in ``nproc`` spawned local processes set up exactly as torchrun would.
+
+    Args:
+        fn: a module-level (picklable) function; it calls :func:`init_distributed` itself.
+        nproc: number of processes (ranks 0..nproc-1 on this node).
+        args: positional arguments for ``fn``.
+        init: ``"tcp"`` (a free localhost port) or ``"file"`` (a ``FileStore`` in a temp dir).
+        cores: core budget shared by the ranks (default: this process's affinity mask).
+        join_timeout_s: outer guard: terminate everything if the job runs longer than this.
+
+    Raises:
+        DistributedRunError: a rank raised or died; the message names the rank and shows its error.
+    """
+    import torch.multiprocessing as mp
+
+    if nproc < 1:
+        raise ValueError(f"nproc must be >= 1, got {nproc}")
+    if init not in ("tcp", "file"):
+        raise ValueError(f"init must be 'tcp' or 'file', got {init!r}")
+    tmp = None
+    if init == "file":
+        tmp = tempfile.TemporaryDirectory(prefix="parallelnet-store-")
+        address = str(Path(tmp.name) / "store")
+    else:
+        address = str(free_port())
+    try:
+        ctx = mp.start_processes(
+            _spawned,
+            args=(fn, nproc, init, address, cores, tuple(args)),
+            nprocs=nproc,
+            join=False,
+            start_method="spawn",
+        )
+        import time
+
+        deadline = None if join_timeout_s is None else time.monotonic() + join_timeout_s
+        try:
+            while not ctx.join(timeout=1.0):
+                if deadline is not None and time.monotonic() > deadline:
+                    for p in ctx.processes:
+                        if p.is_alive():
+                            p.terminate()
+                    raise DistributedRunError(
+                        f"the {nproc}-rank job exceeded {join_timeout_s:.0f} s; terminated"
+                    )
+        except mp.ProcessRaisedException as e:
+            raise DistributedRunError(f"rank {e.error_index} of {nproc} failed:\n{e}") from None
+        except mp.ProcessExitedException as e:
+            raise DistributedRunError(
+                f"rank {e.error_index} of {nproc} exited with code {e.exit_code}"
+                + (f" (signal {e.signal_name})" if getattr(e, "signal_name", None) else "")
+            ) from None
+    finally:
+        if tmp is not None:
+            tmp.cleanup()

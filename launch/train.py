@@ -1,0 +1,132 @@
+"""Train ParallelNet or a baseline (single process, --nproc N, or under torchrun).
+
+Examples::
+
+    parallelnet train --config quick --dataroot worlds/small --out runs/quick
+    parallelnet train --config paper --version v1.0-trainval --dataroot /data/nuscenes --out runs/paper
+    parallelnet train --config quick --set model.arch=mtp \
+        --set 'model.branch_layers=["drivable+lane+ped_crossing+walkway+agents"]' --out runs/mtp
+    parallelnet train --out runs/quick --resume --epochs 12      # continue a run (exactly)
+    python launch/train.py --config quick ...                    # the same, without the CLI
+    torchrun --nproc-per-node 4 launch/train.py --config paper ...   # branch-parallel (runner)
+
+``--config`` is a preset name (quick, paper) or a TOML file; ``--set section.key=value`` overrides any
+field (repeatable). With ``--version v1.0-mini`` the splits default to mini_train / mini_val, otherwise
+train / val. ``--nproc N`` > 1 (or torchrun's WORLD_SIZE > 1) hands the run to the distributed runner
+``parallel_backbones.runner.train_distributed``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: `python launch/train.py` / `torchrun launch/train.py`
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default="quick",
+                        help="preset name (quick, paper) or path to a TOML config file")
+    parser.add_argument("--dataroot", default=None, help="nuScenes dataroot (real nuScenes or an embedded "
+                        "world); default: the config's data.dataroot")
+    parser.add_argument("--version", default=None, help="dataset version, e.g. v1.0-mini, v1.0-trainval; "
+                        "default: the config's data.version")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run folder to write (default: runs/<config>-<timestamp>)")
+    parser.add_argument("--epochs", type=int, default=None, help="override train.epochs")
+    parser.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps "
+                        "(override train.max_steps; 0 = no limit)")
+    parser.add_argument("--seed", type=int, default=None, help="override train.seed")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config field, e.g. --set model.num_modes=6 (repeatable)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --out from its last.pt (its config.toml, plus overrides)")
+    parser.add_argument("--nproc", type=int, default=1,
+                        help="processes for branch-parallel training (1 = this process)")
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+
+
+def resolve_config(args: argparse.Namespace):  # -> RunConfig
+    """The run config from the flags (``--config`` or, with --resume, the run folder's config.toml)."""
+    from launch.config import load_config
+
+    overrides = list(args.overrides)
+    if args.dataroot is not None:
+        overrides.append(f"data.dataroot={_quote(str(args.dataroot))}")
+    if args.version is not None:
+        overrides.append(f"data.version={_quote(args.version)}")
+    if args.epochs is not None:
+        overrides.append(f"train.epochs={args.epochs}")
+    if args.max_steps is not None:
+        overrides.append(f"train.max_steps={args.max_steps}")
+    if args.seed is not None:
+        overrides.append(f"train.seed={args.seed}")
+    source = args.config
+    if args.resume:
+        if args.out is None:
+            raise SystemExit("--resume needs --out RUN_FOLDER (the run to continue)")
+        source = str(Path(args.out) / "config.toml")
+        if not Path(source).is_file():
+            raise SystemExit(f"cannot resume: {source} does not exist; start the run without --resume")
+    return load_config(source, overrides)
+
+
+def _quote(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from launch.config import ConfigError, to_toml
+    from launch.trainer import TrainError, train
+    from parallel_backbones.checkpoint import CheckpointError
+
+    console = Console(stderr=True)
+    try:
+        cfg = resolve_config(args)
+    except ConfigError as e:
+        console.print(f"[red]config error:[/red] {e}")
+        return 2
+    if args.print_config:
+        print(to_toml(cfg))
+        return 0
+    out = args.out or Path("runs") / f"{Path(args.config).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    try:
+        if args.nproc > 1 or world > 1:
+            # Hook for the distributed runner: it owns everything with more than one process.
+            try:
+                from parallel_backbones.runner import train_distributed
+            except ImportError as e:
+                console.print(f"[red]--nproc {args.nproc} / WORLD_SIZE={world} needs "
+                              f"parallel_backbones.runner.train_distributed ({e})[/red]")
+                return 2
+            result = train_distributed(cfg, out, args.nproc, resume=args.resume)
+        else:
+            result = train(cfg, out, resume=args.resume, console=console)
+    except (TrainError, CheckpointError, ConfigError, FileNotFoundError, ValueError) as e:
+        console.print(f"[red]error:[/red] {e}")
+        return 1
+    if result is not None:
+        v = result.last_val
+        console.print(f"run folder [bold]{result.run_dir}[/bold]: {result.step} steps, {result.epoch} epochs; "
+                      f"val minADE_5 {v.get('minADE_5', float('nan')):.3f} minADE_10 "
+                      f"{v.get('minADE_10', float('nan')):.3f} MissRate_5 {v.get('MissRate_5', float('nan')):.3f}; "
+                      f"best {cfg.train.best_metric} {result.best_value:.4f}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="launch/train.py", description=__doc__.strip().splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,584 @@
+"""PNG pictures: predictions over the map, the layer inputs, training curves, the world map with tracks.
+
+    parallelnet visualize predictions --run runs/quick --split val --out report/predictions.png
+    parallelnet visualize layers --dataroot worlds/small --version v1.0-trainval --out report/layers.png
+    parallelnet visualize curves runs/quick runs/mtp --out report/curves.png
+    parallelnet visualize map --dataroot worlds/small --version v1.0-trainval --out report/map.png
+    parallelnet visualize all --run runs/quick --out report/figures
+
+``predictions`` draws, like the paper's figure 7, a grid of samples: the drivable+lane raster in the
+agent frame (heading up), the agent, its ground-truth future and the predicted modes of the run's
+evaluated submission (``RUN/eval/SPLIT/submission.json``), each mode's opacity by its probability.
+``layers`` shows one sample's five base layers and the branch inputs (figure 3). Every picture is drawn
+with matplotlib's Agg backend (no display needed) and written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from rich.console import Console  # noqa: E402
+
+console = Console()
+err_console = Console(stderr=True, soft_wrap=True)  # errors: one unbroken line, on stderr
+
+PAPER_BRANCHES = ("drivable+lane", "lane+agents", "drivable", "agents")
+MODE_COLOR = "#e6550d"  # predicted modes (alpha by probability)
+GT_COLOR = "#111111"  # ground truth, white-outlined: distinct from every lane hue
+AGENT_COLOR = "#d62728"
+
+
+class VisualizeError(RuntimeError):
+    """A picture cannot be drawn from the given inputs; the message says what to run first."""
+
+
+def save_figure(fig: plt.Figure, path: Path, dpi: int = 110) -> Path:
+    """Save a figure as PNG through a temporary file and an atomic rename; closes the figure."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png")
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+# --------------------------------------------------------------------------------------------------
+# Raster geometry: agent frame (devkit: heading +y, right +x) -> pixels (heading up)
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RasterGeometry:
+    """Where the agent sits in the devkit's agent-centred raster (heading up) and the pixel size."""
+
+    resolution: float  # metres per pixel
+    agent_row: float  # pixel row of the agent's centre
+    agent_col: float  # pixel column of the agent's centre
+    shape: tuple[int, int]  # (H, W)
+
+    def to_pixels(self, xy: np.ndarray) -> np.ndarray:
+        """Agent-frame metres [..., 2] (x right, y ahead) -> (column, row) pixel coordinates [..., 2]."""
+        xy = np.asarray(xy, dtype=np.float64)
+        col = self.agent_col + xy[..., 0] / self.resolution
+        row = self.agent_row - xy[..., 1] / self.resolution
+        return np.stack([col, row], axis=-1)
+
+
+def geometry_of(raster_config: Any) -> RasterGeometry:
+    """Geometry of a ``data.raster.RasterConfig``: the devkit renders a square of side
+    ``2 * max(meters_*)`` centred on the agent and crops ``rows [0, ahead + behind)`` and
+    ``cols [P/2 - left, P/2 + right)`` from it (``get_crops``)."""
+    c = raster_config
+    res = float(c.resolution)
+    side_px = int(2 * max(c.meters_ahead, c.meters_behind, c.meters_left, c.meters_right) / res)
+    row0 = 0
+    col0 = int(side_px / 2 - c.meters_left / res)
+    h = int((c.meters_ahead + c.meters_behind) / res)
+    w = int(side_px / 2 + c.meters_right / res) - col0
+    return RasterGeometry(res, side_px / 2 - row0, side_px / 2 - col0, (h, w))
+
+
+def make_rasterizer(dataroot: str | Path, version: str, cfg: Any | None = None) -> Any:
+    """``data.raster.LayerRasterizer`` at a run config's geometry (the devkit's when ``cfg`` is None)."""
+    from data.raster import LayerRasterizer
+
+    raster_cfg = cfg.raster.to_raster_config() if cfg is not None else None
+    return LayerRasterizer(dataroot, version, raster_cfg)
+
+
+def _hwc(image: np.ndarray) -> np.ndarray:
+    """[3, H, W] or [H, W, 3] uint8 -> [H, W, 3]."""
+    image = np.asarray(image)
+    return np.transpose(image, (1, 2, 0)) if image.shape[0] == 3 and image.shape[-1] != 3 else image
+
+
+# --------------------------------------------------------------------------------------------------
+# Figure 7: predictions over the raster
+# --------------------------------------------------------------------------------------------------
+
+
+def _agent_box(helper: Any, instance: str, sample: str) -> np.ndarray:
+    """The agent's footprint corners in its own frame [4, 2] (x right, y ahead)."""
+    ann = helper.get_sample_annotation(instance, sample)
+    w, length = float(ann["size"][0]), float(ann["size"][1])
+    return np.array([[-w / 2, -length / 2], [w / 2, -length / 2], [w / 2, length / 2], [-w / 2, length / 2]])
+
+
+def select_samples(predictions: Sequence[dict[str, Any]], helper: Any, n: int,
+                   how: str = "spread") -> list[int]:
+    """Indices of ``n`` submission entries to draw: ``spread`` (evenly over the split), ``turning``
+    (largest ground-truth heading change first, half of them, the rest spread), ``worst`` (largest
+    minADE over all modes)."""
+    from nuscenes.prediction.helper import convert_global_coords_to_local
+
+    m = len(predictions)
+    n = min(n, m)
+    spread = [int(i) for i in np.linspace(0, m - 1, n).round()] if n > 0 else []
+    if how == "spread":
+        return spread
+    if how not in ("turning", "worst"):
+        raise VisualizeError(f"unknown selection {how!r}; choose spread, turning or worst")
+    scores = np.empty(m)
+    for i, p in enumerate(predictions):
+        gt = helper.get_future_for_agent(p["instance"], p["sample"], 6, in_agent_frame=False)
+        if how == "worst":
+            pred = np.asarray(p["prediction"])
+            scores[i] = np.min(np.linalg.norm(pred - gt[None], axis=-1).mean(-1))
+        else:
+            ann = helper.get_sample_annotation(p["instance"], p["sample"])
+            local = convert_global_coords_to_local(gt, ann["translation"], ann["rotation"])
+            scores[i] = abs(math.atan2(local[-1, 0], max(local[-1, 1], 1e-3))) if len(local) else 0.0
+    ranked = [int(i) for i in np.argsort(-scores)]
+    if how == "worst":
+        return ranked[:n]
+    chosen = ranked[: n // 2]
+    for i in spread:
+        if len(chosen) >= n:
+            break
+        if i not in chosen:
+            chosen.append(i)
+    return chosen
+
+
+def plot_prediction_grid(predictions: Sequence[dict[str, Any]], helper: Any, rasterizer: Any,
+                         geometry: RasterGeometry, indices: Sequence[int], cols: int = 4,
+                         title: str = "", layer: str = "drivable+lane", top_k: int = 5) -> plt.Figure:
+    """The paper's figure 7: for each chosen entry of a (global-frame) submission, the ``layer`` raster,
+    the agent, the ground truth and the ``top_k`` most probable modes (opacity by probability)."""
+    from matplotlib import patheffects
+    from nuscenes.prediction.helper import convert_global_coords_to_local
+
+    from launch.evaluate import NUM_STEPS
+
+    outline = [patheffects.Stroke(linewidth=3.4, foreground="white"), patheffects.Normal()]
+    rows = max(1, math.ceil(len(indices) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 3.75 * rows), squeeze=False,
+                             layout="constrained")
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, idx in zip(axes.ravel(), indices, strict=False):
+        p = predictions[idx]
+        inst, samp = p["instance"], p["sample"]
+        ann = helper.get_sample_annotation(inst, samp)
+        image = _hwc(rasterizer.branch_images(inst, samp, [layer])[0])
+        ax.imshow(image, interpolation="nearest")
+        ax.imshow(np.ones_like(image, dtype=np.float32), alpha=0.45)  # dim the raster so overlays read
+        pred = np.asarray(p["prediction"], dtype=np.float64)  # [K, 12, 2] global
+        prob = np.asarray(p["probabilities"], dtype=np.float64)
+        order = np.argsort(-prob)[:top_k]
+        p_max = prob[order[0]] if prob[order[0]] > 0 else 1.0
+        gt = helper.get_future_for_agent(inst, samp, 6, in_agent_frame=False)
+        min_ade = float(np.min(np.linalg.norm(pred[order] - gt[None], axis=-1).mean(-1))) \
+            if gt.shape == (NUM_STEPS, 2) else float("nan")
+        for rank, m in enumerate(order[::-1]):  # most probable drawn last, on top
+            local = convert_global_coords_to_local(pred[m], ann["translation"], ann["rotation"])
+            px = geometry.to_pixels(np.vstack([[0.0, 0.0], local]))
+            alpha = 0.25 + 0.75 * float(prob[m] / p_max)
+            ax.plot(px[:, 0], px[:, 1], "-o", color=MODE_COLOR, alpha=alpha, lw=1.8, ms=2.2,
+                    label="predicted modes" if rank == len(order) - 1 else None)
+        if gt.size:
+            local_gt = convert_global_coords_to_local(gt, ann["translation"], ann["rotation"])
+            px = geometry.to_pixels(np.vstack([[0.0, 0.0], local_gt]))
+            ax.plot(px[:, 0], px[:, 1], "-o", color=GT_COLOR, lw=2.0, ms=2.5, label="ground truth",
+                    path_effects=outline)
+        box = geometry.to_pixels(_agent_box(helper, inst, samp))
+        ax.fill(box[:, 0], box[:, 1], fc=AGENT_COLOR, ec="black", lw=0.8, label="agent")
+        h, w = image.shape[:2]
+        ax.set_xlim(0, w)
+        ax.set_ylim(h, 0)
+        ax.set_title(f"#{idx}  minADE{len(order)} {min_ade:.2f} m  p1 {prob[order[0]]:.2f}", fontsize=8)
+    handles, labels = axes.ravel()[0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=9, frameon=False)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return fig
+
+
+# --------------------------------------------------------------------------------------------------
+# Figure 3: the layer inputs of one sample
+# --------------------------------------------------------------------------------------------------
+
+
+def plot_layers(rasterizer: Any, instance: str, sample: str, branch_layers: Sequence[str],
+                title: str = "") -> plt.Figure:
+    """The five base layers and the branch inputs of one sample, one panel each."""
+    base = rasterizer.base_layers(instance, sample)
+    branches = rasterizer.branch_images(instance, sample, list(branch_layers))
+    panels = [(f"base: {k}", v) for k, v in base.items()]
+    panels += [(f"branch {i + 1}: {name}", branches[i]) for i, name in enumerate(branch_layers)]
+    cols = max(len(base), len(branch_layers))
+    fig, axes = plt.subplots(2, cols, figsize=(2.6 * cols, 5.9), squeeze=False, layout="constrained")
+    for ax in axes.ravel():
+        ax.axis("off")
+    for i, (name, img) in enumerate(panels[: len(base)]):
+        axes[0, i].imshow(_hwc(img), interpolation="nearest")
+        axes[0, i].set_title(name, fontsize=9)
+    for i, (name, img) in enumerate(panels[len(base):]):
+        axes[1, i].imshow(_hwc(img), interpolation="nearest")
+        axes[1, i].set_title(name, fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig
+
+
+# --------------------------------------------------------------------------------------------------
+# Training curves
+# --------------------------------------------------------------------------------------------------
+
+
+def read_metrics_jsonl(path: Path) -> list[dict[str, Any]]:
+    """Rows of a run's ``metrics.jsonl`` (a partial last line from a live run is skipped)."""
+    rows = []
+    with open(path) as f:
+        for line in f:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return rows
+
+
+_VAL_KEYS = ("minADE_5", "minADE_10", "MissRate_5", "MissRate_10", "minFDE_1")
+
+
+def _val_value(row: dict[str, Any], key: str) -> float | None:
+    for k in (f"val_{key}", key, f"val/{key}"):
+        if k in row and isinstance(row[k], int | float):
+            return float(row[k])
+    val = row.get("val")
+    if isinstance(val, dict) and isinstance(val.get(key), int | float):
+        return float(val[key])
+    return None
+
+
+def plot_training_curves(runs: dict[str, Path]) -> plt.Figure:
+    """Training loss, validation loss/metrics and throughput against the step, for one or more runs."""
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    ax_loss, ax_val, ax_thr = axes
+    any_val = False
+    for label, run_dir in runs.items():
+        path = Path(run_dir) / "metrics.jsonl"
+        if not path.is_file():
+            raise VisualizeError(f"{path} does not exist; train the run first (`parallelnet train`)")
+        rows = read_metrics_jsonl(path)
+        train = [r for r in rows if "loss" in r and "step" in r and _val_value(r, "minADE_5") is None
+                 and "val_loss" not in r]
+        if train:
+            steps = np.array([r["step"] for r in train])
+            loss = np.array([r["loss"] for r in train], dtype=np.float64)
+            (line,) = ax_loss.plot(steps, loss, alpha=0.35, lw=1)
+            if len(loss) >= 5:
+                w = max(2, len(loss) // 20)
+                smooth = np.convolve(loss, np.ones(w) / w, mode="valid")
+                ax_loss.plot(steps[w - 1:], smooth, color=line.get_color(), lw=2, label=f"{label}")
+            else:
+                line.set_label(label)
+            thr = [(r["step"], r["samples_per_s"]) for r in train if "samples_per_s" in r]
+            if thr:
+                ax_thr.plot(*zip(*thr, strict=True), label=label, color=line.get_color())
+        val = [r for r in rows if _val_value(r, "minADE_5") is not None or "val_loss" in r]
+        for key, style in (("minADE_5", "-o"), ("minADE_10", "--s"), ("minFDE_1", ":^")):
+            pts = [(r.get("step", i), _val_value(r, key)) for i, r in enumerate(val)
+                   if _val_value(r, key) is not None]
+            if pts:
+                any_val = True
+                ax_val.plot(*zip(*pts, strict=True), style, label=f"{label} {key}", ms=4)
+        mr = [(r.get("step", i), _val_value(r, "MissRate_5")) for i, r in enumerate(val)
+              if _val_value(r, "MissRate_5") is not None]
+        if mr:
+            ax_mr = getattr(ax_val, "_mr_twin", None) or ax_val.twinx()
+            ax_val._mr_twin = ax_mr
+            ax_mr.plot(*zip(*mr, strict=True), "-.x", color="gray", label=f"{label} MissRate_5")
+            ax_mr.set_ylabel("MissRate_5")
+            ax_mr.set_ylim(0, 1)
+    ax_loss.set(title="training loss", xlabel="step", ylabel="loss")
+    ax_loss.set_yscale("log")
+    ax_val.set(title="validation (fast vectorised metrics)", xlabel="step", ylabel="metres")
+    ax_thr.set(title="throughput", xlabel="step", ylabel="samples/s")
+    for ax in axes:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    if not any_val:
+        ax_val.text(0.5, 0.5, "no validation rows yet", ha="center", va="center", transform=ax_val.transAxes)
+    fig.tight_layout()
+    return fig
+
+
+# --------------------------------------------------------------------------------------------------
+# World map with agent tracks
+# --------------------------------------------------------------------------------------------------
+
+
+def plot_world_map(nusc: Any, dataroot: str | Path, map_name: str | None = None,
+                   scene_names: set[str] | None = None, max_tracks: int = 400) -> plt.Figure:
+    """One map location: drivable area, lanes, ped crossings, walkways, and the annotated tracks of
+    vehicles (blue) and pedestrians (green) of its scenes (optionally only ``scene_names``)."""
+    from matplotlib.patches import Polygon as MplPolygon
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    scenes_by_map: dict[str, list[dict]] = defaultdict(list)
+    for scene in nusc.scene:
+        if scene_names is not None and scene["name"] not in scene_names:
+            continue
+        location = nusc.get("log", scene["log_token"])["location"]
+        scenes_by_map[location].append(scene)
+    if not scenes_by_map:
+        raise VisualizeError("no scenes to draw (is the split empty for this dataroot?)")
+    if map_name is None:
+        map_name = max(scenes_by_map, key=lambda k: len(scenes_by_map[k]))
+    if map_name not in scenes_by_map:
+        raise VisualizeError(f"map {map_name!r} has no scenes here; maps with scenes: "
+                             f"{sorted(scenes_by_map)}")
+    nmap = NuScenesMap(dataroot=str(dataroot), map_name=map_name)
+    fig, ax = plt.subplots(figsize=(10, 10))
+    styles = (("drivable_area", "#d4d4d4", 1.0), ("ped_crossing", "#f4c542", 0.8),
+              ("walkway", "#b7dfb3", 0.8))
+    for layer, color, alpha in styles:
+        for rec in getattr(nmap, layer):
+            tokens = rec.get("polygon_tokens") or ([rec["polygon_token"]] if "polygon_token" in rec else [])
+            for tok in tokens:
+                poly = nmap.extract_polygon(tok)
+                if poly.is_empty:
+                    continue
+                ax.add_patch(MplPolygon(np.asarray(poly.exterior.coords)[:, :2], closed=True, fc=color,
+                                        ec="none", alpha=alpha))
+                for hole in poly.interiors:
+                    ax.add_patch(MplPolygon(np.asarray(hole.coords)[:, :2], closed=True, fc="white",
+                                            ec="none"))
+    for rec in nmap.lane + nmap.lane_connector:  # lane outlines only: the road stays readable
+        poly = nmap.extract_polygon(rec["polygon_token"])
+        if not poly.is_empty:
+            ax.add_patch(MplPolygon(np.asarray(poly.exterior.coords)[:, :2], closed=True, fc="none",
+                                    ec="#8c9fc4", lw=0.4, alpha=0.8))
+    tracks: dict[str, list[tuple[float, float, int]]] = defaultdict(list)
+    categories: dict[str, str] = {}
+    scenes = scenes_by_map[map_name]
+    for scene in scenes:
+        token = scene["first_sample_token"]
+        while token:
+            sample = nusc.get("sample", token)
+            for ann_token in sample["anns"]:
+                ann = nusc.get("sample_annotation", ann_token)
+                tracks[ann["instance_token"]].append((ann["translation"][0], ann["translation"][1],
+                                                      sample["timestamp"]))
+                categories[ann["instance_token"]] = ann["category_name"]
+            token = sample["next"]
+    rng = np.random.default_rng(0)
+    keys = sorted(tracks)
+    if len(keys) > max_tracks:
+        keys = sorted(rng.choice(keys, max_tracks, replace=False).tolist())
+    n_veh = n_ped = 0
+    cmap = plt.get_cmap("tab10")
+    for k in keys:
+        pts = np.array(sorted(tracks[k], key=lambda t: t[2]))[:, :2]
+        is_ped = categories[k].startswith("human")
+        n_ped += is_ped
+        n_veh += not is_ped
+        color = "#2ca02c" if is_ped else cmap(n_veh % 10 if n_veh % 10 != 2 else 0)
+        ax.plot(pts[:, 0], pts[:, 1], "-", lw=1.0 if is_ped else 1.3, alpha=0.8, color=color)
+        if len(pts) >= 2 and not is_ped:  # direction of travel at the track's end
+            ax.annotate("", xy=pts[-1], xytext=pts[-2],
+                        arrowprops={"arrowstyle": "->", "color": color, "lw": 1.0})
+    ego = np.array([nusc.get("ego_pose", nusc.get("sample_data", nusc.get("sample", s["first_sample_token"])
+                                                  ["data"]["LIDAR_TOP"])["ego_pose_token"])["translation"][:2]
+                    for s in scenes])
+    ax.plot(ego[:, 0], ego[:, 1], "*", color=AGENT_COLOR, ms=8, label="scene start (ego)")
+    ax.plot([], [], "-", color=cmap(0), label=f"vehicle tracks ({n_veh}, one colour each, arrow at end)")
+    ax.plot([], [], "-", color="#2ca02c", label=f"pedestrian tracks ({n_ped})")
+    ax.autoscale_view()
+    ax.set_aspect("equal")
+    ax.set(xlabel="x (m, global)", ylabel="y (m, global)",
+           title=f"{map_name}: {len(scenes)} scenes, {len(tracks)} tracked agents (showing {len(keys)})")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+# --------------------------------------------------------------------------------------------------
+# Commands
+# --------------------------------------------------------------------------------------------------
+
+
+def _load_run_eval(run_dir: Path, split: str | None) -> tuple[list[dict], dict[str, Any], Path]:
+    from launch.compare import find_summary
+
+    summary_path = find_summary(run_dir, split)
+    if summary_path is None:
+        raise VisualizeError(f"{run_dir} has no evaluation for split {split or '(any)'}; run "
+                             f"`parallelnet evaluate --run {run_dir}"
+                             + (f" --split {split}`" if split else "`"))
+    summary = json.loads(summary_path.read_text())
+    with open(summary_path.parent / "submission.json") as f:
+        predictions = json.load(f)
+    return predictions, summary, summary_path.parent
+
+
+def _run_config(summary: dict[str, Any]) -> Any | None:
+    cfg_path = summary.get("config")
+    if not cfg_path or not Path(cfg_path).is_file():
+        return None
+    from launch.config import load_config
+
+    return load_config(str(cfg_path), [])
+
+
+def draw_predictions(run_dir: Path, out: Path, split: str | None = None, n: int = 8, cols: int = 4,
+                     select: str = "spread", top_k: int = 5) -> Path:
+    """Figure 7 for an evaluated run (or physics baseline) folder."""
+    from data.nuscenes_io import open_nuscenes
+
+    predictions, summary, _ = _load_run_eval(run_dir, split)
+    _nusc, helper = open_nuscenes(summary["dataroot"], summary["version"])
+    cfg = _run_config(summary)
+    rasterizer = make_rasterizer(summary["dataroot"], summary["version"], cfg)
+    geometry = geometry_of(rasterizer.config)
+    indices = select_samples(predictions, helper, n, select)
+    metrics = summary.get("metrics", {})
+    ade5 = metrics.get("MinADEK_5")
+    title = (f"{summary.get('arch', '')} ({Path(run_dir).name}) on {summary['split']}: top-{top_k} modes "
+             f"(opacity by probability)" + (f", split minADE5 {ade5:.2f} m" if ade5 is not None else ""))
+    fig = plot_prediction_grid(predictions, helper, rasterizer, geometry, indices, cols=cols, title=title,
+                               top_k=top_k)
+    return save_figure(fig, out)
+
+
+def draw_layers(dataroot: str | Path, version: str, out: Path, split: str | None = None, index: int = 0,
+                branch_layers: Sequence[str] = PAPER_BRANCHES, cfg: Any | None = None) -> Path:
+    """Figure 3: the base layers and branch inputs of the ``index``-th challenge agent of a split."""
+    from data.nuscenes_io import default_splits, split_tokens
+
+    split = split or default_splits(version)[1]
+    tokens = split_tokens(split, dataroot)
+    if not 0 <= index < len(tokens):
+        raise VisualizeError(f"--index {index} is outside the split ({len(tokens)} agents)")
+    instance, sample = tokens[index].split("_")
+    rasterizer = make_rasterizer(dataroot, version, cfg)
+    fig = plot_layers(rasterizer, instance, sample, branch_layers,
+                      title=f"layer inputs of agent {index} of {split} ({instance[:8]}..., {sample[:8]}...)")
+    return save_figure(fig, out)
+
+
+def draw_map(dataroot: str | Path, version: str, out: Path, split: str | None = None,
+             map_name: str | None = None) -> Path:
+    """The world map of the location with the most scenes of ``split`` (all scenes when None)."""
+    from nuscenes.utils.splits import create_splits_scenes
+
+    from data.nuscenes_io import open_nuscenes
+
+    nusc, _ = open_nuscenes(dataroot, version)
+    names = None
+    if split:
+        if split in ("train", "train_val"):  # the challenge's parts of the train scenes
+            names = set(create_splits_scenes()["train"])
+        else:
+            names = set(create_splits_scenes().get(split, []))
+    return save_figure(plot_world_map(nusc, dataroot, map_name, names), out)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``parallelnet visualize {predictions,layers,curves,map,all}`` options."""
+    sub = parser.add_subparsers(dest="picture", metavar="PICTURE", required=True)
+    p = sub.add_parser("predictions", help="figure-7 grid of samples with the run's predicted modes")
+    p.add_argument("--run", type=Path, required=True, help="evaluated run (or runs/BASELINE) folder")
+    p.add_argument("--split", default=None)
+    p.add_argument("--n", type=int, default=8, help="number of samples")
+    p.add_argument("--cols", type=int, default=4)
+    p.add_argument("--select", default="spread", choices=("spread", "turning", "worst"))
+    p.add_argument("--top-k", type=int, default=5, help="modes drawn per sample (most probable)")
+    p.add_argument("--out", type=Path, default=Path("report/predictions.png"))
+    p = sub.add_parser("layers", help="figure-3 panel: one sample's base layers and branch inputs")
+    p.add_argument("--run", type=Path, default=None, help="take dataroot, raster and branches from a run")
+    p.add_argument("--dataroot", default=None)
+    p.add_argument("--version", default=None)
+    p.add_argument("--split", default=None)
+    p.add_argument("--index", type=int, default=0, help="which challenge agent of the split")
+    p.add_argument("--layers", nargs="*", default=None, help="branch layers (default: the paper's four)")
+    p.add_argument("--out", type=Path, default=Path("report/layers.png"))
+    p = sub.add_parser("curves", help="training curves from runs' metrics.jsonl")
+    p.add_argument("runs", nargs="+", type=Path)
+    p.add_argument("--out", type=Path, default=Path("report/curves.png"))
+    p = sub.add_parser("map", help="a world map with agent tracks")
+    p.add_argument("--dataroot", required=True)
+    p.add_argument("--version", required=True)
+    p.add_argument("--split", default=None, help="only this split's scenes")
+    p.add_argument("--map", default=None, help="map location (default: the one with most scenes)")
+    p.add_argument("--out", type=Path, default=Path("report/map.png"))
+    p = sub.add_parser("all", help="every picture for one evaluated run into a folder")
+    p.add_argument("--run", type=Path, required=True)
+    p.add_argument("--split", default=None)
+    p.add_argument("--out", type=Path, default=Path("report/figures"))
+
+
+def draw_all(run_dir: Path, out_dir: Path, split: str | None = None) -> list[Path]:
+    """predictions.png, layers.png, curves.png and map.png for one evaluated run."""
+    _, summary, _ = _load_run_eval(run_dir, split)
+    cfg = _run_config(summary)
+    branches = list(summary.get("branch_layers") or PAPER_BRANCHES)
+    out_dir = Path(out_dir)
+    paths = [draw_predictions(run_dir, out_dir / "predictions.png", summary["split"]),
+             draw_layers(summary["dataroot"], summary["version"], out_dir / "layers.png", summary["split"],
+                         0, branches, cfg)]
+    if (Path(run_dir) / "metrics.jsonl").is_file():
+        paths.append(save_figure(plot_training_curves({Path(run_dir).name: Path(run_dir)}),
+                                 out_dir / "curves.png"))
+    paths.append(draw_map(summary["dataroot"], summary["version"], out_dir / "map.png", summary["split"]))
+    return paths
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry of ``parallelnet visualize``."""
+    try:
+        if args.picture == "predictions":
+            paths = [draw_predictions(args.run, args.out, args.split, args.n, args.cols, args.select,
+                                      args.top_k)]
+        elif args.picture == "layers":
+            cfg = None
+            dataroot, version, layers = args.dataroot, args.version, args.layers
+            if args.run is not None:
+                from launch.config import load_config
+
+                cfg = load_config(str(Path(args.run) / "config.toml"), [])
+                dataroot = dataroot or cfg.data.dataroot
+                version = version or cfg.data.version
+                layers = layers or list(cfg.model.branch_layers)
+            if not (dataroot and version):
+                raise VisualizeError("layers needs --dataroot and --version (or --run)")
+            paths = [draw_layers(dataroot, version, args.out, args.split, args.index,
+                                 layers or PAPER_BRANCHES, cfg)]
+        elif args.picture == "curves":
+            paths = [save_figure(plot_training_curves({p.name: p for p in args.runs}), args.out)]
+        elif args.picture == "map":
+            paths = [draw_map(args.dataroot, args.version, args.out, args.split, args.map)]
+        else:
+            paths = draw_all(args.run, args.out, args.split)
+    except (VisualizeError, ValueError, FileNotFoundError) as err:
+        err_console.print(f"[bold red]visualize:[/] {err}")
+        return 2
+    for p in paths:
+        console.print(f"wrote {p}")
+    return 0

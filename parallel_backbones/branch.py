@@ -1,0 +1,82 @@
+"""One ParallelNet branch: a MobileNetV2 backbone on one rasterized layer plus an MTP-style head.
+
+The head is the devkit MTP head shape: pooled backbone feature (1280) joined to the agent state
+(velocity, acceleration, heading-change rate) -> Linear(1283, hidden) -> ReLU -> Linear(hidden, K_b*24 + K_b).
+Its output is one "independent hypothesis": K_b trajectories of 12 (x, y) points in the agent frame
+(metres, +y = heading) and K_b logits.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+from torchvision.models import mobilenet_v2
+
+STATE_DIM = 3  # velocity, acceleration, heading change rate
+HORIZON = 12  # 6 s at 2 Hz
+
+
+class BranchOutput(NamedTuple):
+    """A branch's hypotheses: trajectories [B, K_b, 12, 2], logits [B, K_b], pooled image feature [B, D]."""
+
+    trajectories: torch.Tensor
+    logits: torch.Tensor
+    feature: torch.Tensor
+
+
+def images_to_float(images: torch.Tensor) -> torch.Tensor:
+    """uint8 images (0..255) -> float32 in [0, 1]; floating images are taken as already in [0, 1]."""
+    if images.dtype == torch.uint8:
+        return images.float().div_(255.0)
+    if not images.is_floating_point():
+        raise TypeError(f"images must be uint8 (0..255) or floating point (0..1), got {images.dtype}")
+    return images
+
+
+class MobileNetFeatures(nn.Module):
+    """torchvision MobileNetV2 (random init) convolutional features, global-average pooled.
+
+    images [B, 3, H, W] float -> [B, out_dim] (out_dim = 1280 for width_mult <= 1).
+    """
+
+    def __init__(self, width_mult: float = 1.0) -> None:
+        super().__init__()
+        net = mobilenet_v2(weights=None, width_mult=width_mult)
+        self.features = net.features
+        self.out_dim = int(net.last_channel)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.features(images).mean(dim=(2, 3))
+
+
+class Branch(nn.Module):
+    """MobileNetV2 backbone + two fully connected layers -> ``BranchOutput``.
+
+    forward(images [B, 3, H, W] uint8 or float in [0, 1], state [B, 3]) -> BranchOutput(
+    trajectories [B, num_modes, 12, 2], logits [B, num_modes], feature [B, 1280]).
+    """
+
+    def __init__(self, num_modes: int, width_mult: float = 1.0, hidden: int = 4096, horizon: int = HORIZON,
+                 layer_name: str = "") -> None:
+        super().__init__()
+        if num_modes < 1:
+            raise ValueError(f"num_modes must be >= 1, got {num_modes}")
+        self.layer_name = layer_name
+        self.num_modes = num_modes
+        self.horizon = horizon
+        self.backbone = MobileNetFeatures(width_mult)
+        self.feature_dim = self.backbone.out_dim
+        self.fc1 = nn.Linear(self.feature_dim + STATE_DIM, hidden)
+        self.fc2 = nn.Linear(hidden, num_modes * horizon * 2 + num_modes)
+
+    def forward(self, images: torch.Tensor, state: torch.Tensor) -> BranchOutput:
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"branch {self.layer_name!r}: images must be [B, 3, H, W], got {tuple(images.shape)}")
+        feature = self.backbone(images_to_float(images))
+        x = torch.relu(self.fc1(torch.cat([feature, state.to(feature.dtype)], dim=1)))
+        out = self.fc2(x)
+        k = self.num_modes
+        traj = out[:, :-k].reshape(out.shape[0], k, self.horizon, 2)
+        return BranchOutput(traj, out[:, -k:], feature)

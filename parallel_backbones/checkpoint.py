@@ -1,0 +1,198 @@
+"""Single-file, layout-independent checkpoints.
+
+A checkpoint is one ``torch.save`` file holding a dict:
+
+- ``format``: ``CHECKPOINT_FORMAT``;
+- ``arch``: the model config as a dict (``dataclasses.asdict(ModelConfig)``), checked on load;
+- ``model``: the model's own state_dict (ParallelNet: ``branches.{i}.*``, ``fusion.*``);
+- ``optimizer``: ``{"state": {param_name: {...}}, "param_groups": [{..., "params": [param_name, ...]}]}``,
+  keyed by parameter **name**, so a process holding any subset of the parameters (one branch, the fusion)
+  can load its part, and a single-process run can load what a distributed run saved and vice versa;
+- ``step``, ``epoch``, ``rng`` (torch / CUDA / numpy / python states), ``sampler`` (data-order state),
+  and ``extra`` (anything else the trainer keeps, e.g. the best validation value).
+
+Files are written to a temporary name in the same folder, flushed, and renamed, so a crash never leaves
+a half-written file under the final name. ``load_checkpoint`` uses ``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+CHECKPOINT_FORMAT = "parallelnet-checkpoint/1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used here (wrong format, other architecture, damaged file)."""
+
+
+# --------------------------------------------------------------------------------------------- optimizer
+def optimizer_state_by_name(optimizer: torch.optim.Optimizer,
+                            named_parameters: Iterable[tuple[str, nn.Parameter]]) -> dict[str, Any]:
+    """The optimizer's state_dict with parameter indices replaced by parameter names."""
+    name_of = {id(p): n for n, p in named_parameters}
+    sd = optimizer.state_dict()
+    index_to_name: dict[int, str] = {}
+    groups = []
+    for group, sd_group in zip(optimizer.param_groups, sd["param_groups"], strict=True):
+        names = []
+        for p, idx in zip(group["params"], sd_group["params"], strict=True):
+            if id(p) not in name_of:
+                raise CheckpointError("the optimizer holds a parameter that is not among the named parameters")
+            index_to_name[idx] = name_of[id(p)]
+            names.append(name_of[id(p)])
+        groups.append({**{k: v for k, v in sd_group.items() if k != "params"}, "params": names})
+    state = {index_to_name[i]: s for i, s in sd["state"].items()}
+    return {"state": state, "param_groups": groups}
+
+
+def load_optimizer_state_by_name(optimizer: torch.optim.Optimizer, saved: Mapping[str, Any],
+                                 named_parameters: Iterable[tuple[str, nn.Parameter]]) -> None:
+    """Load a name-keyed optimizer state into ``optimizer`` (which may hold a subset of the parameters).
+
+    Group hyper-parameters come from the saved group that holds the optimizer group's first parameter.
+    """
+    name_of = {id(p): n for n, p in named_parameters}
+    group_of_name = {n: g for g in saved["param_groups"] for n in g["params"]}
+    sd_groups, state, idx = [], {}, 0
+    for group in optimizer.param_groups:
+        names = [name_of[id(p)] for p in group["params"]]
+        missing = [n for n in names if n not in group_of_name]
+        if missing:
+            raise CheckpointError(f"the checkpoint's optimizer state has no entry for {missing[:3]} "
+                                  f"(and {max(0, len(missing) - 3)} more); it was saved for another model")
+        saved_group = group_of_name[names[0]]
+        params = []
+        for n in names:
+            if n in saved["state"]:
+                state[idx] = saved["state"][n]
+            params.append(idx)
+            idx += 1
+        sd_groups.append({**{k: v for k, v in saved_group.items() if k != "params"}, "params": params})
+    optimizer.load_state_dict({"state": state, "param_groups": sd_groups})
+
+
+# --------------------------------------------------------------------------------------------------- RNG
+def rng_state() -> dict[str, Any]:
+    """torch, CUDA, numpy and python RNG states as weights_only-loadable values."""
+    np_state = np.random.get_state()
+    py_version, py_internal, py_gauss = random.getstate()
+    out: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"key": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                  "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
+        "python": {"version": py_version, "internal": list(py_internal), "gauss": py_gauss},
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        out["cuda"] = torch.cuda.get_rng_state_all()
+    return out
+
+
+def set_rng_state(state: Mapping[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["internal"]), p["gauss"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# ---------------------------------------------------------------------------------------------- save/load
+def atomic_torch_save(obj: Any, path: str | Path) -> Path:
+    """``torch.save`` to a temporary file next to ``path``, fsync, then rename onto ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            torch.save(obj, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def make_checkpoint(model: nn.Module, arch: Mapping[str, Any], optimizer: torch.optim.Optimizer | None = None,
+                    step: int = 0, epoch: int = 0, sampler: Mapping[str, Any] | None = None,
+                    extra: Mapping[str, Any] | None = None, model_state: Mapping[str, Any] | None = None,
+                    optimizer_state: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The checkpoint dict. ``model_state`` / ``optimizer_state`` (name-keyed) may be given ready-made,
+    e.g. by a distributed runner that gathered them from several processes."""
+    if model_state is None:
+        model_state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    if optimizer_state is None and optimizer is not None:
+        optimizer_state = optimizer_state_by_name(optimizer, model.named_parameters())
+    return {"format": CHECKPOINT_FORMAT, "arch": dict(arch), "model": dict(model_state),
+            "optimizer": optimizer_state, "step": int(step), "epoch": int(epoch), "rng": rng_state(),
+            "sampler": dict(sampler or {}), "extra": dict(extra or {})}
+
+
+def save_checkpoint(path: str | Path, model: nn.Module, arch: Mapping[str, Any],
+                    optimizer: torch.optim.Optimizer | None = None, step: int = 0, epoch: int = 0,
+                    sampler: Mapping[str, Any] | None = None, extra: Mapping[str, Any] | None = None) -> Path:
+    """Write a checkpoint atomically (see the module docstring)."""
+    return atomic_torch_save(make_checkpoint(model, arch, optimizer, step, epoch, sampler, extra), path)
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load and format-check a checkpoint file with ``torch.load(weights_only=True)`` onto the CPU."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e}); "
+                              "it may be truncated or from another program") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        fmt = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise CheckpointError(f"{path} has format {fmt!r}, expected {CHECKPOINT_FORMAT!r}")
+    return ckpt
+
+
+def check_arch(saved: Mapping[str, Any], expected: Mapping[str, Any], path: str | Path = "checkpoint") -> None:
+    """Raise ``CheckpointError`` naming every architecture field that differs."""
+    keys = sorted(set(saved) | set(expected))
+    diff = [f"{k}: checkpoint {saved.get(k, '<missing>')!r} vs model {expected.get(k, '<missing>')!r}"
+            for k in keys if saved.get(k) != expected.get(k)]
+    if diff:
+        raise CheckpointError(f"{path} was saved for another architecture ({'; '.join(diff)}). Build the model "
+                              "from the checkpoint's own config (launch.trainer.load_run_model) or pass the "
+                              "matching model settings")
+
+
+def load_checkpoint(path: str | Path, model: nn.Module | None = None, arch: Mapping[str, Any] | None = None,
+                    optimizer: torch.optim.Optimizer | None = None, restore_rng: bool = False) -> dict[str, Any]:
+    """Read ``path``; check ``arch`` against the saved one; load weights into ``model`` and the
+    name-keyed optimizer state into ``optimizer`` (both optional); optionally restore the RNG states.
+    Returns the checkpoint dict."""
+    ckpt = read_checkpoint(path)
+    if arch is not None:
+        check_arch(ckpt["arch"], arch, path)
+    if model is not None:
+        try:
+            model.load_state_dict(ckpt["model"])
+        except RuntimeError as e:
+            raise CheckpointError(f"{path}: weights do not fit the model ({e})") from None
+    if optimizer is not None:
+        if ckpt.get("optimizer") is None:
+            raise CheckpointError(f"{path} holds no optimizer state (it was saved for inference only)")
+        assert model is not None, "loading optimizer state needs the model (for the parameter names)"
+        load_optimizer_state_by_name(optimizer, ckpt["optimizer"], model.named_parameters())
+    if restore_rng:
+        set_rng_state(ckpt["rng"])
+    return ckpt

@@ -1,0 +1,134 @@
+"""ParallelNet: one MobileNetV2 branch per rasterized layer, fused by a Set Transformer.
+
+    model = ParallelNet(ModelConfig(branch_layers=["drivable+lane", "lane+agents", "drivable", "agents"]))
+    traj, logits = model(images, state)   # images [B, N, 3, H, W] uint8|float, state [B, 3]
+
+The fusion treats the union of all branches' hypotheses as a set: each element is one hypothesis
+(its 12 x 2 trajectory, scaled by 1/10 m, and its branch-normalised log-confidence) embedded to
+``fusion_dim``, plus a learned embedding of the branch it came from and, optionally, a projection of that
+branch's pooled image feature. ``fusion_layers`` SAB blocks (ISAB with ``fusion_inducing`` > 0) encode
+the set, PMA with K learned seeds pools it to the K output modes, one more SAB lets the modes see each
+other, and linear heads decode each mode's trajectory and logit. The model imports no torch.distributed:
+the distributed runner places ``model.branches[i]`` on their own devices and calls ``model.fuse``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from fusion.set_transformer import ISAB, PMA, SAB
+from launch.config import ModelConfig
+from parallel_backbones.branch import HORIZON, Branch, BranchOutput
+
+__all__ = ["ModelConfig", "ParallelNet", "HypothesisFusion", "build_model", "TRAJ_SCALE"]
+
+TRAJ_SCALE = 10.0  # metres; trajectories enter and leave the fusion divided / multiplied by this
+
+
+class HypothesisFusion(nn.Module):
+    """Set Transformer over all branches' hypotheses -> K modes.
+
+    forward(hypotheses: N BranchOutputs with trajectories [B, K_b, 12, 2], logits [B, K_b], feature [B, D])
+    -> (trajectories [B, K, 12, 2], logits [B, K]).
+    """
+
+    def __init__(self, num_branches: int, num_modes: int, feature_dim: int, dim: int = 128, heads: int = 4,
+                 layers: int = 2, inducing: int = 0, use_feature: bool = True, layer_norm: bool = False,
+                 horizon: int = HORIZON) -> None:
+        super().__init__()
+        self.num_branches = num_branches
+        self.num_modes = num_modes
+        self.horizon = horizon
+        self.use_feature = use_feature
+        self.embed = nn.Linear(horizon * 2 + 1, dim)
+        self.branch_embedding = nn.Parameter(torch.zeros(num_branches, dim))
+        nn.init.normal_(self.branch_embedding, std=0.02)
+        self.feature_proj = nn.Linear(feature_dim, dim) if use_feature else None
+        blocks: list[nn.Module] = []
+        for _ in range(layers):
+            blocks.append(ISAB(dim, dim, heads, inducing, layer_norm) if inducing > 0
+                          else SAB(dim, dim, heads, layer_norm))
+        self.encoder = nn.Sequential(*blocks)
+        self.pool = PMA(dim, num_modes, heads, layer_norm)
+        self.decoder = SAB(dim, dim, heads, layer_norm)
+        self.traj_head = nn.Linear(dim, horizon * 2)
+        self.logit_head = nn.Linear(dim, 1)
+
+    def forward(self, hypotheses: Sequence[BranchOutput]) -> tuple[torch.Tensor, torch.Tensor]:
+        if len(hypotheses) != self.num_branches:
+            raise ValueError(f"fusion expects {self.num_branches} branch outputs, got {len(hypotheses)}")
+        elements = []
+        for b, h in enumerate(hypotheses):
+            bsz, kb = h.logits.shape
+            x = torch.cat([h.trajectories.reshape(bsz, kb, -1) / TRAJ_SCALE,
+                           torch.log_softmax(h.logits, dim=-1).unsqueeze(-1)], dim=-1)
+            e = self.embed(x) + self.branch_embedding[b]
+            if self.feature_proj is not None:
+                e = e + self.feature_proj(h.feature).unsqueeze(1)
+            elements.append(e)
+        z = self.decoder(self.pool(self.encoder(torch.cat(elements, dim=1))))
+        traj = self.traj_head(z).reshape(z.shape[0], self.num_modes, self.horizon, 2) * TRAJ_SCALE
+        return traj, self.logit_head(z).squeeze(-1)
+
+
+class ParallelNet(nn.Module):
+    """Branches (one per ``cfg.branch_layers`` entry) + ``HypothesisFusion``.
+
+    forward(images [B, N, 3, H, W] uint8 (0..255) or float (0..1), state [B, 3])
+    -> (trajectories [B, K, 12, 2] in the agent frame, logits [B, K]).
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        if not cfg.branch_layers:
+            raise ValueError("ParallelNet needs at least one branch layer (model.branch_layers is empty)")
+        self.config = cfg
+        self.branch_layers = list(cfg.branch_layers)
+        self.branches = nn.ModuleList(
+            Branch(cfg.num_branch_modes, cfg.width_mult, cfg.hidden, layer_name=name) for name in cfg.branch_layers)
+        self.fusion = HypothesisFusion(len(self.branches), cfg.num_modes, self.branches[0].feature_dim,
+                                       cfg.fusion_dim, cfg.fusion_heads, cfg.fusion_layers, cfg.fusion_inducing,
+                                       cfg.fusion_use_feature, cfg.fusion_layer_norm)
+
+    def _check(self, images: torch.Tensor, state: torch.Tensor) -> None:
+        if images.ndim != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be [B, N, 3, H, W], got {tuple(images.shape)}")
+        if images.shape[1] != len(self.branches):
+            raise ValueError(f"images have {images.shape[1]} layers but the model has {len(self.branches)} "
+                             f"branches ({self.branch_layers}); build the dataset with the same branch names")
+        if state.shape != (images.shape[0], 3):
+            raise ValueError(f"state must be [B, 3] = [{images.shape[0]}, 3], got {tuple(state.shape)}")
+
+    def forward_with_hypotheses(self, images: torch.Tensor, state: torch.Tensor
+                                ) -> tuple[torch.Tensor, torch.Tensor, list[BranchOutput]]:
+        """-> (trajectories [B, K, 12, 2], logits [B, K], per-branch ``BranchOutput`` list)."""
+        self._check(images, state)
+        hyps = [branch(images[:, i], state) for i, branch in enumerate(self.branches)]
+        traj, logits = self.fuse(hyps)
+        return traj, logits, hyps
+
+    def fuse(self, hypotheses: Sequence[BranchOutput]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The fusion alone: N ``BranchOutput`` -> (trajectories [B, K, 12, 2], logits [B, K])."""
+        return self.fusion(hypotheses)
+
+    def forward(self, images: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        traj, logits, _ = self.forward_with_hypotheses(images, state)
+        return traj, logits
+
+
+def build_model(cfg: ModelConfig, lattice: torch.Tensor | None = None) -> nn.Module:
+    """The model named by ``cfg.arch``. CoverNet needs its trajectory set ``lattice`` [M, 12, 2]."""
+    cfg.validate()
+    if cfg.arch == "parallelnet":
+        return ParallelNet(cfg)
+    from parallel_backbones.baselines import CoverNetAdapter, MTPAdapter
+
+    if cfg.arch == "mtp":
+        return MTPAdapter(cfg)
+    if lattice is None:
+        raise ValueError("CoverNet needs a trajectory set: build it with "
+                         "parallel_backbones.baselines.greedy_epsilon_cover(training futures, eps)")
+    return CoverNetAdapter(cfg, lattice)

@@ -1,0 +1,74 @@
+"""`bench --quick` runs every benchmark for a step or two so they never rot (no timing is asserted)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from launch.cli import main as cli_main
+from launch.distributed import available_cores
+
+ROOT = Path(__file__).resolve().parent.parent
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _finite_positive(x: float) -> bool:
+    return math.isfinite(x) and x > 0
+
+
+@pytest.mark.timeout(240)
+def test_train_benchmark_quick(tmp_path: Path) -> None:
+    assert cli_main(["bench", "train", "--quick", "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "train.json").read_text())
+    layouts = {r["layout"] for r in result["rows"]}
+    assert "single" in layouts
+    if available_cores() >= 2:
+        assert {"ddp", "branch"} <= layouts
+        assert {r["micro_batches"] for r in result["rows"] if r["layout"] == "branch"} == {1, 2}
+    for r in result["rows"]:
+        assert _finite_positive(r["samples_per_s"]) and r["min"] <= r["samples_per_s"] <= r["max"]
+        if r["layout"] == "branch":
+            assert r["bound"] >= 1.0
+    assert _finite_positive(result["stages"]["T_b"]) and _finite_positive(result["stages"]["T_f"])
+    assert result["machine"]["cores"] == available_cores()
+    assert (tmp_path / "train.png").read_bytes()[:8] == PNG_MAGIC
+
+
+@pytest.mark.timeout(240)
+def test_infer_benchmark_quick_via_the_script(tmp_path: Path) -> None:
+    proc = subprocess.run([sys.executable, str(ROOT / "launch" / "bench.py"), "infer", "--quick", "--out",
+                           str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=220)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads((tmp_path / "infer.json").read_text())
+    models = {r["model"] for r in result["rows"]}
+    assert models == {"ParallelNet", "devkit MTP"}
+    assert all(_finite_positive(r["ms_per_scene"]) for r in result["rows"])
+    assert (tmp_path / "infer.png").read_bytes()[:8] == PNG_MAGIC
+    assert "inference latency" in proc.stdout
+
+
+def test_bench_without_a_benchmark_lists_them(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(["bench"]) == 2
+    err = capsys.readouterr().err
+    for name in ("train", "infer", "raster", "loss", "all"):
+        assert name in err
+
+
+@pytest.mark.timeout(240)
+def test_loss_benchmark_dispatch(tmp_path: Path) -> None:
+    if importlib.util.find_spec("launch.benchmarks.loss") is None:
+        pytest.skip("launch.benchmarks.loss is not in the tree yet")
+    assert cli_main(["bench", "loss", "--quick", "--out", str(tmp_path)]) == 0
+
+
+@pytest.mark.timeout(300)
+def test_raster_benchmark_dispatch(tmp_path: Path, mini_world: Path) -> None:
+    if importlib.util.find_spec("launch.benchmarks.raster") is None:
+        pytest.skip("launch.benchmarks.raster is not in the tree yet")
+    assert cli_main(["bench", "raster", "--quick", "--out", str(tmp_path), "--dataroot", str(mini_world)]) == 0

@@ -1,0 +1,386 @@
+"""Evaluation: the challenge submission (global frame, validated), devkit scoring, physics baselines,
+comparison tables, a trained run end to end, and the bad-input paths."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from nuscenes.prediction.helper import convert_global_coords_to_local
+
+from launch import compare, evaluate
+from launch.evaluate import EvaluationError, SubmissionError
+
+VERSION = "v1.0-mini"
+SPLIT = "mini_val"
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def helper(mini_world):
+    from data.nuscenes_io import open_nuscenes
+
+    return open_nuscenes(mini_world, VERSION)[1]
+
+
+@pytest.fixture(scope="module")
+def tokens(mini_world):
+    from data.nuscenes_io import split_tokens
+
+    return split_tokens(SPLIT, mini_world)
+
+
+@pytest.fixture(scope="module")
+def baseline_runs(mini_world, tmp_path_factory):
+    """Both physics baselines evaluated on the mini world's val split, as `parallelnet evaluate` does."""
+    root = tmp_path_factory.mktemp("runs")
+    results = {}
+    for name in evaluate.BASELINES:
+        results[name] = evaluate.evaluate_baseline(name, mini_world, VERSION, SPLIT,
+                                                   out_dir=root / name / "eval" / SPLIT)
+    return root, results
+
+
+def _local(predictions, helper):
+    """The same predictions moved back into each agent's frame (the classic submission mistake)."""
+    out = []
+    for p in predictions:
+        ann = helper.get_sample_annotation(p["instance"], p["sample"])
+        modes = [convert_global_coords_to_local(np.asarray(m), ann["translation"], ann["rotation"])
+                 for m in p["prediction"]]
+        out.append({**p, "prediction": np.stack(modes).tolist()})
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Submission construction (no world needed)
+# --------------------------------------------------------------------------------------------------
+
+
+def test_to_global_inverts_the_devkits_global_to_local():
+    rng = np.random.default_rng(0)
+    b, k = 6, 3
+    local = rng.normal(scale=8.0, size=(b, k, 12, 2))
+    yaws = rng.uniform(-np.pi, np.pi, size=b)
+    rot = np.stack([np.cos(yaws / 2), np.zeros(b), np.zeros(b), np.sin(yaws / 2)], 1)  # (w, x, y, z)
+    trans = rng.uniform(300, 1500, size=(b, 2))
+    probs = rng.dirichlet(np.ones(k), size=b)
+    preds = evaluate.to_global_predictions(local, probs, [f"i{j}" for j in range(b)],
+                                           [f"s{j}" for j in range(b)], trans, rot)
+    assert len(preds) == b
+    for j, p in enumerate(preds):
+        glob = np.asarray(p["prediction"])
+        assert glob.shape == (k, 12, 2)
+        assert np.linalg.norm(glob - trans[j], axis=-1).max() > 1.0  # moved, not copied
+        for m in range(k):
+            back = convert_global_coords_to_local(glob[m], (*trans[j], 0.0), tuple(rot[j]))
+            np.testing.assert_allclose(back, local[j, m], atol=1e-9)
+        np.testing.assert_allclose(p["probabilities"], probs[j])
+
+
+def test_to_global_refuses_shapes_the_challenge_rejects():
+    args = (["i"], ["s"], np.zeros((1, 2)), np.array([[1.0, 0, 0, 0]]))
+    with pytest.raises(SubmissionError, match="at most 25 modes"):
+        evaluate.to_global_predictions(np.zeros((1, 26, 12, 2)), np.ones((1, 26)) / 26, *args)
+    with pytest.raises(SubmissionError, match="12 future steps"):
+        evaluate.to_global_predictions(np.zeros((1, 3, 6, 2)), np.ones((1, 3)) / 3, *args)
+    with pytest.raises(SubmissionError, match="probabilities"):
+        evaluate.to_global_predictions(np.zeros((1, 3, 12, 2)), np.ones((1, 4)) / 4, *args)
+
+
+def test_atomic_write_leaves_no_partial_file(tmp_path):
+    target = tmp_path / "x.json"
+    evaluate.atomic_write_json(target, {"a": 1})
+    with pytest.raises(TypeError):
+        evaluate.atomic_write_json(target, {"a": object()})  # not serializable: fails mid-write
+    assert json.loads(target.read_text()) == {"a": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["x.json"]
+
+
+# --------------------------------------------------------------------------------------------------
+# Physics baselines and scoring on the mini world
+# --------------------------------------------------------------------------------------------------
+
+
+def test_baseline_evaluation_writes_a_valid_scored_submission(baseline_runs, helper, tokens):
+    _, results = baseline_runs
+    for name, res in results.items():
+        files = sorted(p.name for p in res.out_dir.iterdir())
+        assert files == ["metrics.json", "submission.json", "summary.json"]
+        sub = json.loads((res.out_dir / "submission.json").read_text())
+        assert len(sub) == len(tokens)
+        evaluate.validate_submission(sub, helper, expected_tokens=tokens)
+        metrics = json.loads((res.out_dir / "metrics.json").read_text())
+        for key in ("MinADEK_1", "MinADEK_5", "MinADEK_10", "MinFDEK_1", "MissRateTopK_2_5",
+                    "MissRateTopK_2_10", "OffRoadRate"):
+            assert key in metrics, (name, key)
+        values = evaluate.scalar_metrics(metrics)
+        assert all(np.isfinite(v) for v in values.values())
+        # one mode: every k gives the same number
+        assert values["MinADEK_1"] == values["MinADEK_5"] == values["MinADEK_10"]
+        assert 0.0 <= values["OffRoadRate"] <= 1.0
+    cv = evaluate.scalar_metrics(results["constant_velocity"].metrics)
+    po = evaluate.scalar_metrics(results["physics_oracle"].metrics)
+    # the oracle picks the best of four models including constant velocity, per agent, by L2 (~ADE)
+    assert po["MinADEK_1"] <= cv["MinADEK_1"] + 1e-9
+
+
+def test_scores_equal_the_devkit_metric_classes(baseline_runs, helper):
+    """metrics.json equals the devkit's own metric classes applied to submission.json (OffRoadRate aside,
+    whose lean variant data.devkit_eval tests against the devkit's class)."""
+    from nuscenes.eval.prediction.compute_metrics import compute_metrics
+    from nuscenes.eval.prediction.config import PredictionConfig
+    from nuscenes.eval.prediction.metrics import MinADEK, MinFDEK, MissRateTopK, RowMean, flatten_metrics
+
+    _, results = baseline_runs
+    res = results["constant_velocity"]
+    sub = json.loads((res.out_dir / "submission.json").read_text())
+    ks = [1, 5, 10]
+    metrics = [MinFDEK(ks, [RowMean()]), MinADEK(ks, [RowMean()]), MissRateTopK(ks, [RowMean()], tolerance=2)]
+    devkit = flatten_metrics(compute_metrics(sub, helper, PredictionConfig(metrics, seconds=6)), metrics)
+    ours = json.loads((res.out_dir / "metrics.json").read_text())
+    for key, value in devkit.items():
+        assert ours[key] == pytest.approx(value, rel=1e-12, abs=1e-12), key
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_the_devkit_command_line_scores_the_file_the_same(baseline_runs, mini_world, tmp_path):
+    """The challenge's own CLI (with the devkit's full-size OffRoadRate) reproduces metrics.json."""
+    _, results = baseline_runs
+    res = results["physics_oracle"]
+    sub = tmp_path / "submission.json"
+    sub.write_text((res.out_dir / "submission.json").read_text())
+    subprocess.run([sys.executable, "-m", "nuscenes.eval.prediction.compute_metrics", "--version", VERSION,
+                    "--data_root", str(mini_world), "--submission_path", str(sub)], check=True,
+                   capture_output=True, timeout=230)
+    nested = json.loads((tmp_path / "submission_metrics.json").read_text())
+    ours = evaluate.scalar_metrics(json.loads((res.out_dir / "metrics.json").read_text()))
+    for name, aggs in nested.items():
+        values = aggs["RowMean"]
+        if name == "OffRoadRate":
+            assert ours["OffRoadRate"] == pytest.approx(values[0], abs=1e-12)
+            continue
+        for k, v in zip((1, 5, 10), values, strict=True):
+            assert ours[f"{name}_{k}"] == pytest.approx(v, abs=1e-12), (name, k)
+
+
+# --------------------------------------------------------------------------------------------------
+# Bad input
+# --------------------------------------------------------------------------------------------------
+
+
+def test_local_coordinates_are_refused(baseline_runs, helper, tokens):
+    _, results = baseline_runs
+    sub = json.loads((results["constant_velocity"].out_dir / "submission.json").read_text())
+    evaluate.validate_submission(sub, helper, expected_tokens=tokens)
+    with pytest.raises(SubmissionError, match="convert_local_coords_to_global") as err:
+        evaluate.validate_submission(_local(sub, helper), helper, expected_tokens=tokens)
+    assert "ground-truth extent" in str(err.value)
+
+
+def test_wrong_shapes_and_coverage_are_refused(baseline_runs, helper, tokens):
+    _, results = baseline_runs
+    sub = json.loads((results["constant_velocity"].out_dir / "submission.json").read_text())
+    short = [dict(p) for p in sub]
+    short[0] = {**short[0], "prediction": np.asarray(short[0]["prediction"])[:, :6].tolist()}
+    with pytest.raises(SubmissionError, match=r"\[12, 2\]"):
+        evaluate.validate_submission(short, helper)
+    many = [dict(p) for p in sub]
+    many[1] = {**many[1], "prediction": np.repeat(np.asarray(many[1]["prediction"]), 26, 0).tolist(),
+               "probabilities": (np.ones(26) / 26).tolist()}
+    with pytest.raises(SubmissionError, match="more than 25 modes"):
+        evaluate.validate_submission(many, helper)
+    flat = [dict(p) for p in sub]
+    flat[2] = {**flat[2], "prediction": np.asarray(flat[2]["prediction"])[0].tolist()}
+    with pytest.raises(SubmissionError, match="three dimensions"):
+        evaluate.validate_submission(flat, helper)
+    with pytest.raises(SubmissionError, match="missing"):
+        evaluate.validate_submission(sub[1:], helper, expected_tokens=tokens)
+    with pytest.raises(SubmissionError, match="predicted twice"):
+        evaluate.validate_submission(sub + sub[:1], helper)
+    with pytest.raises(SubmissionError, match="not an annotation"):
+        evaluate.validate_submission([{**sub[0], "instance": "f" * 32}], helper)
+    nan = [dict(p) for p in sub]
+    bad = np.asarray(nan[0]["prediction"])
+    bad[0, 3, 0] = np.nan
+    nan[0] = {**nan[0], "prediction": bad.tolist()}
+    with pytest.raises(SubmissionError, match="non-finite"):
+        evaluate.validate_submission(nan, helper)
+
+
+def test_a_split_the_dataroot_does_not_have(mini_world, tmp_path):
+    with pytest.raises(EvaluationError, match="no_such_split"):
+        evaluate.evaluate_baseline("constant_velocity", mini_world, VERSION, "no_such_split",
+                                   out_dir=tmp_path / "a")
+    # a dataroot whose challenge file lists no mini_val scene (the same tables and maps, linked)
+    root = tmp_path / "root"
+    (root / "maps" / "prediction").mkdir(parents=True)
+    (root / VERSION).symlink_to(mini_world / VERSION)
+    for sub in (mini_world / "maps").iterdir():
+        if sub.name != "prediction":
+            (root / "maps" / sub.name).symlink_to(sub)
+    scenes = json.loads((mini_world / "maps" / "prediction" / "prediction_scenes.json").read_text())
+    from nuscenes.utils.splits import create_splits_scenes
+
+    val_names = set(create_splits_scenes()["mini_val"])
+    kept = {k: v for k, v in scenes.items() if k not in val_names}
+    assert kept and len(kept) < len(scenes)
+    (root / "maps" / "prediction" / "prediction_scenes.json").write_text(json.dumps(kept))
+    with pytest.raises(EvaluationError, match="mini_val"):
+        evaluate.evaluate_baseline("constant_velocity", root, VERSION, SPLIT, out_dir=tmp_path / "b")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    with pytest.raises(EvaluationError, match="version folder"):
+        evaluate.evaluate_baseline("constant_velocity", root, "v1.0-trainval", "val", out_dir=tmp_path / "c")
+
+
+def test_a_run_folder_without_checkpoint(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.toml").write_text("[model]\narch = 'parallelnet'\n")
+    with pytest.raises(EvaluationError, match="no checkpoint best.pt"):
+        evaluate.check_run_dir(run_dir)
+    (run_dir / "last.pt").write_bytes(b"")
+    with pytest.raises(EvaluationError, match="--checkpoint last"):
+        evaluate.check_run_dir(run_dir)
+    with pytest.raises(EvaluationError, match="does not exist"):
+        evaluate.check_run_dir(tmp_path / "nowhere")
+    from launch.cli import main
+
+    assert main(["evaluate", "--run", str(tmp_path / "nowhere")]) == 2
+    assert "does not exist; train one with" in capsys.readouterr().err
+    assert not (tmp_path / "nowhere").exists()
+
+
+# --------------------------------------------------------------------------------------------------
+# Comparison tables
+# --------------------------------------------------------------------------------------------------
+
+
+def test_compare_writes_paper_layout_tables_with_provenance(baseline_runs, tmp_path, capsys):
+    root, results = baseline_runs
+    from launch.cli import main
+
+    rc = main(["compare", str(root / "physics_oracle"), str(root / "constant_velocity"), "--split", SPLIT,
+               "--out", str(tmp_path), "--name", "t"])
+    assert rc == 0
+    md = (tmp_path / "t.md").read_text()
+    header = next(line for line in md.splitlines() if line.startswith("| Method"))
+    assert [c.strip() for c in header.strip("|").split("|")][1:7] == [
+        "minADE5", "minADE10", "MissRateTop5", "MissRateTop10", "minFDE1", "offRoadRate"]
+    table = json.loads((tmp_path / "t.json").read_text())
+    rows = {r["label"]: r for r in table["rows"]}
+    assert set(rows) == {"Physics oracle", "Constant velocity"}
+    po = evaluate.scalar_metrics(results["physics_oracle"].metrics)
+    assert rows["Physics oracle"]["metrics"]["MinADEK_5"] == pytest.approx(po["MinADEK_5"])
+    assert f"{po['MinADEK_5']:.3f}" in md
+    for r in rows.values():
+        assert any("parallelnet evaluate --baseline" in c for c in r["commands"])
+        assert r["run"] and r["split"] == SPLIT
+    # the better of the two on minADE5 is bold
+    cv = evaluate.scalar_metrics(results["constant_velocity"].metrics)
+    best = min(po["MinADEK_5"], cv["MinADEK_5"])
+    assert f"**{best:.3f}**" in md
+
+
+def test_plans_list_what_reproduces_each_row(tmp_path):
+    plan = compare.builtin_plan("layers", "quick")
+    assert [r.label for r in plan.rows] == ["2, 3, 4", "1, 2, 4", "1, 2, 3", "1, 2, 3, 4"]
+    assert plan.rows[0].overrides == ['model.branch_layers=["lane+agents","drivable","agents"]']
+    from launch.config import load_config
+
+    for r in plan.rows + compare.builtin_plan("loss", "quick").rows + compare.builtin_plan("baselines",
+                                                                                           "quick").rows:
+        if r.baseline is None:  # every override is a valid config
+            load_config(r.config, r.overrides)
+    rows, todo = compare.plan_rows(plan, tmp_path, "val", "worlds/small", "v1.0-trainval")
+    assert all(r.metrics is None and r.note == "not run yet" for r in rows)
+    assert len(todo) == 2 * len(plan.rows)  # train + evaluate each
+    assert todo[0][:4] == ["parallelnet", "train", "--config", "quick"]
+    assert "--set" in todo[0] and any("branch_layers" in a for a in todo[0])
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[row]]\nlabel = "x"\nconfig = "quick"\nsets = []\n')
+    with pytest.raises(ValueError, match="unknown keys"):
+        compare.load_plan(str(bad))
+
+
+# --------------------------------------------------------------------------------------------------
+# A trained run, end to end
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def trained_run(mini_world, tmp_path_factory):
+    """A ParallelNet trained for two steps on the mini world at a tiny raster (a real run folder)."""
+    from launch.config import load_config
+    from launch.trainer import train
+
+    run_dir = tmp_path_factory.mktemp("trained") / "run"
+    cfg = load_config("quick", [f"data.dataroot={mini_world}", f"data.version={VERSION}",
+                                "raster.image_size=64",
+                                "train.batch_size=8", "train.max_steps=2", "model.num_modes=3",
+                                "model.num_branch_modes=3", "model.hidden=32", "model.fusion_dim=16",
+                                "data.max_val_samples=8", "train.progress=false"])
+    train(cfg, run_dir)
+    return run_dir
+
+
+@pytest.mark.timeout(300)
+def test_evaluate_a_trained_run(trained_run, mini_world, helper, tokens, capsys):
+    from launch.cli import main
+
+    run_dir = trained_run
+    rc = main(["evaluate", "--run", str(run_dir), "--split", SPLIT, "--batch-size", "16"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "ms/scene at batch 100" in out
+    ev = run_dir / "eval" / SPLIT
+    sub = json.loads((ev / "submission.json").read_text())
+    evaluate.validate_submission(sub, helper, expected_tokens=tokens)
+    assert {len(p["prediction"]) for p in sub} == {3}
+    summary = json.loads((ev / "summary.json").read_text())
+    assert summary["kind"] == "run" and summary["num_predictions"] == len(tokens)
+    assert summary["timing"]["batch_size"] == 100 and summary["timing"]["ms_per_scene"] > 0
+    values = evaluate.scalar_metrics(summary["metrics"])
+    assert all(np.isfinite(v) for v in values.values())
+    # the submission is the model's output mapped to global coordinates
+    from launch.trainer import load_run_model
+
+    model, cfg = load_run_model(run_dir, which="best")
+    ds = evaluate.build_eval_dataset(cfg, mini_world, VERSION, SPLIT)
+    item = ds[len(ds) // 2]
+    with torch.inference_mode():
+        traj, logits = model.eval()(item["images"][None], item["state"][None])
+    entry = next(p for p in sub
+                 if p["instance"] == item["instance_token"] and p["sample"] == item["sample_token"])
+    ann = helper.get_sample_annotation(entry["instance"], entry["sample"])
+    for m in range(3):
+        back = convert_global_coords_to_local(np.asarray(entry["prediction"][m]), ann["translation"],
+                                              ann["rotation"])
+        np.testing.assert_allclose(back, traj[0, m].double().numpy(), atol=1e-3)
+    probs = torch.softmax(logits[0].double(), -1).numpy()
+    np.testing.assert_allclose(entry["probabilities"], probs, atol=1e-5)
+
+
+@pytest.mark.timeout(240)
+def test_branch_parallel_inference_gives_the_same_submission(trained_run, tmp_path):
+    """--nproc 2: two real gloo ranks, two branches each, fusion on rank 0; same predictions."""
+    single = evaluate.evaluate_run(trained_run, SPLIT, batch_size=50, out_dir=tmp_path / "one", timing=False,
+                                   progress=False)
+    double = evaluate.evaluate_run(trained_run, SPLIT, batch_size=50, nproc=2, out_dir=tmp_path / "two",
+                                   timing=False)
+    a = json.loads((single.out_dir / "submission.json").read_text())
+    b = json.loads((double.out_dir / "submission.json").read_text())
+    assert [(p["instance"], p["sample"]) for p in a] == [(p["instance"], p["sample"]) for p in b]
+    np.testing.assert_allclose(np.array([p["prediction"] for p in b]),
+                               np.array([p["prediction"] for p in a]), atol=1e-4)
+    assert double.summary["timing_branch_parallel"]["ms_per_scene"] > 0
+    assert "2 ranks" in double.summary["timing_branch_parallel"]["device"]
+    with pytest.raises(EvaluationError, match="cannot place 4 branches on 6 ranks"):
+        evaluate.evaluate_run(trained_run, SPLIT, nproc=6, out_dir=tmp_path / "six", timing=False)
+    assert not (tmp_path / "six").exists()

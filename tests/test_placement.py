@@ -1,0 +1,125 @@
+"""Placement: which layouts are accepted, who holds what, and roles derived from a real DeviceMesh."""
+
+from __future__ import annotations
+
+import pytest
+import torch.distributed as dist
+
+from parallel_backbones.placement import Placement, PlacementError
+
+
+@pytest.mark.parametrize(
+    ("n", "world", "dedicated", "rows", "dp"),
+    [
+        (4, 1, False, [(0, 1, 2, 3)], 1),
+        (4, 2, False, [(0, 1), (2, 3)], 1),
+        (4, 3, False, [(0,), (1,), (2, 3)], 1),  # the fusion rank gets the lighter share
+        (4, 4, False, [(0,), (1,), (2,), (3,)], 1),
+        (4, 8, False, [(0,), (1,), (2,), (3,)], 2),
+        (4, 12, False, [(0,), (1,), (2,), (3,)], 3),
+        (4, 5, True, [(), (0,), (1,), (2,), (3,)], 1),
+        (4, 3, True, [(), (0, 1), (2, 3)], 1),
+        (4, 10, True, [(), (0,), (1,), (2,), (3,)], 2),
+        (5, 3, False, [(0,), (1, 2), (3, 4)], 1),
+    ],
+)
+def test_layouts_that_fit(n: int, world: int, dedicated: bool, rows: list[tuple[int, ...]], dp: int) -> None:
+    p = Placement.from_world(n, world, dedicated_fusion=dedicated)
+    assert p.world_size == world
+    assert p.dp == dp
+    assert [p.branches_of_row(r) for r in range(p.mesh_rows)] == rows
+    roles = p.roles()
+    # every dp column holds every branch exactly once, and has exactly one fusion rank
+    for d in range(dp):
+        column = [r for r in roles if r.dp_coord == d]
+        held = sorted(b for r in column for b in r.branches)
+        assert held == list(range(n))
+        assert sum(r.is_fusion for r in column) == 1
+        fusion = next(r for r in column if r.is_fusion)
+        assert all(r.fusion_rank == fusion.rank for r in column)
+        assert all(r.column_ranks == tuple(c.rank for c in column) for r in column)
+    assert sum(r.is_writer for r in roles) == 1
+    assert roles[0].is_writer
+    # DDP groups: the ranks of one mesh row hold the same branches
+    for r in roles:
+        assert all(roles[q].branches == r.branches for q in r.dp_ranks)
+        assert len(r.dp_ranks) == dp
+
+
+@pytest.mark.parametrize(
+    ("n", "world", "dp", "dedicated", "expect"),
+    [
+        (4, 6, None, False, "cannot place 4 branches on 6 ranks"),
+        (4, 7, None, False, "1, 2, 3, 4 ranks"),
+        (4, 9, None, True, "dedicated fusion"),
+        (4, 6, 4, False, "with dp=4"),
+        (2, 5, None, False, "4, 6, 8"),
+    ],
+)
+def test_bad_layouts_are_refused_with_the_layouts_that_fit(
+    n: int, world: int, dp: int | None, dedicated: bool, expect: str
+) -> None:
+    with pytest.raises(PlacementError, match=expect) as info:
+        Placement.from_world(n, world, dp=dp, dedicated_fusion=dedicated)
+    assert "Layouts that fit" in str(info.value)
+
+
+def test_refusal_suggests_an_explicit_dp_that_works() -> None:
+    with pytest.raises(PlacementError, match="dp=2") as info:
+        Placement.from_world(4, 6)
+    # and the suggestion really is accepted: 3 branch rows x 2 replicas
+    assert "dist.dp" in str(info.value)
+    p = Placement.from_world(4, 6, dp=2)
+    assert (p.branch_degree, p.dp) == (3, 2)
+
+
+def test_invalid_degrees() -> None:
+    with pytest.raises(PlacementError, match="exceeds the 2 branches"):
+        Placement(num_branches=2, branch_degree=3)
+    with pytest.raises(PlacementError, match="dp must be a positive integer"):
+        Placement(num_branches=2, branch_degree=1, dp=0)
+    with pytest.raises(PlacementError, match="world size must be a positive integer"):
+        Placement.from_world(4, 0)
+
+
+def test_fitting_world_sizes_all_accepted() -> None:
+    for dedicated in (False, True):
+        for world in Placement.fitting_world_sizes(4, dedicated):
+            assert Placement.from_world(4, world, dedicated_fusion=dedicated).world_size == world
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(("n", "world", "dedicated"), [(4, 16, False), (3, 16, True), (4, 3, False)])
+def test_roles_from_a_real_device_mesh(n: int, world: int, dedicated: bool) -> None:
+    """Every rank of a large world builds the mesh (fake backend: one process plays each rank in turn)
+    and derives its role from its mesh coordinate; the mesh's dp groups are the DDP groups."""
+    from torch.testing._internal.distributed.fake_pg import FakeStore
+
+    p = Placement.from_world(n, world, dedicated_fusion=dedicated)
+    for rank in range(world):
+        dist.init_process_group("fake", store=FakeStore(), rank=rank, world_size=world)
+        try:
+            mesh = p.build_mesh("cpu")
+            role = p.role_from_mesh(mesh)
+            assert role == p.role_of_rank(rank)
+            assert tuple(dist.get_process_group_ranks(mesh["dp"].get_group())) == role.dp_ranks
+            assert tuple(dist.get_process_group_ranks(mesh["branch"].get_group())) == role.column_ranks
+        finally:
+            dist.destroy_process_group()
+
+
+def test_mesh_of_the_wrong_size_is_refused() -> None:
+    from torch.testing._internal.distributed.fake_pg import FakeStore
+
+    dist.init_process_group("fake", store=FakeStore(), rank=0, world_size=3)
+    try:
+        with pytest.raises(PlacementError, match="process group has 3 ranks but the layout needs 4"):
+            Placement.from_world(4, 4).build_mesh("cpu")
+    finally:
+        dist.destroy_process_group()
+
+
+def test_labels_name_the_role() -> None:
+    roles = Placement.from_world(4, 3).roles()
+    assert "fusion" in roles[0].label and "branch 0" in roles[0].label
+    assert "branches 2,3" in roles[2].label and "fusion" not in roles[2].label

@@ -1,0 +1,174 @@
+"""LayerRasterizer: geometry, composites, and pixel parity with the devkit's own rendering on the mini world.
+
+Parity here runs on 60 samples at the devkit geometry (the slow part is the devkit itself, about 0.2 s a
+sample on this machine), 20 at the paper geometry and 15 with agent history; `parallelnet rasterize
+--parity 200` measures the full 200.
+"""
+
+from __future__ import annotations
+
+import pickle
+import pickletools
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from data.nuscenes_io import DatarootError, open_nuscenes, split_tokens
+from data.raster import (
+    BASE_LAYERS,
+    LANE_HUE_GOAL_DEG,
+    PARITY_GOALS,
+    LayerRasterizer,
+    RasterConfig,
+    UnknownTokenError,
+    combine,
+    parity_report,
+    parse_layer_name,
+)
+
+cv2.setNumThreads(1)
+
+
+def _spread(tokens: list[str], n: int) -> list[str]:
+    step = len(tokens) / n
+    return [tokens[int(i * step)] for i in range(n)]
+
+
+@pytest.fixture(scope="module")
+def tokens(mini_world: Path) -> list[str]:
+    return split_tokens("mini_train", mini_world) + split_tokens("mini_val", mini_world)
+
+
+@pytest.fixture(scope="module")
+def devkit_rasterizer(mini_world: Path, mini_version: str) -> LayerRasterizer:
+    return LayerRasterizer(mini_world, mini_version)
+
+
+def test_parse_layer_name() -> None:
+    assert parse_layer_name("drivable") == ("drivable",)
+    assert parse_layer_name("drivable+lane") == ("drivable", "lane")
+    assert parse_layer_name("ped_crossing+walkway+agents") == ("ped_crossing", "walkway", "agents")
+    with pytest.raises(ValueError, match="valid base layers: drivable, lane, ped_crossing, walkway, agents"):
+        parse_layer_name("drivable+lanes")
+    with pytest.raises(ValueError, match="unknown layer name"):
+        parse_layer_name("")
+
+
+def test_presets_share_the_field_of_view() -> None:
+    devkit, paper = RasterConfig.preset("devkit"), RasterConfig.preset("paper")
+    assert devkit.image_size == (500, 500) and paper.image_size == (300, 300)
+    for c in (devkit, paper):
+        assert c.image_size[0] * c.resolution == pytest.approx(50.0)
+        assert c.image_size[1] * c.resolution == pytest.approx(50.0)
+    assert RasterConfig.from_dict(paper.to_dict()) == paper
+    with pytest.raises(ValueError, match="unknown raster preset"):
+        RasterConfig.preset("huge")
+    with pytest.raises(ValueError, match="resolution"):
+        RasterConfig(resolution=0)
+
+
+def test_combine_is_the_devkit_rule() -> None:
+    from nuscenes.prediction.input_representation.combinators import Rasterizer
+
+    rng = np.random.default_rng(0)
+    images = []
+    for _ in range(3):
+        img = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+        img[rng.random((40, 50)) < 0.5] = 0
+        img[rng.random((40, 50)) < 0.05] = (1, 0, 0)  # grey 0 under BGR2GRAY: the devkit treats it as black
+        images.append(img)
+    np.testing.assert_array_equal(combine(images), Rasterizer().combine(images))
+
+
+def test_base_layers_shape_and_content(devkit_rasterizer: LayerRasterizer, tokens: list[str]) -> None:
+    inst, samp = tokens[0].split("_")
+    layers = devkit_rasterizer.base_layers(inst, samp)
+    assert tuple(layers) == BASE_LAYERS
+    for img in layers.values():
+        assert img.shape == (500, 500, 3) and img.dtype == np.uint8
+    # the target agent is drawn red around the devkit's agent pixel (row 400, column 250)
+    agents = layers["agents"]
+    assert tuple(agents[400, 250]) == (255, 0, 0)
+    assert layers["drivable"].any() and layers["lane"].any()
+    colours = {tuple(c) for c in np.unique(layers["drivable"].reshape(-1, 3), axis=0).tolist()}
+    assert colours == {(0, 0, 0), (255, 255, 255)}
+
+
+def test_branch_images_compose_in_order(devkit_rasterizer: LayerRasterizer, tokens: list[str]) -> None:
+    inst, samp = tokens[3].split("_")
+    names = ["drivable+lane", "lane+agents", "drivable", "agents", "ped_crossing+walkway"]
+    imgs = devkit_rasterizer.branch_images(inst, samp, names)
+    assert imgs.shape == (5, 3, 500, 500) and imgs.dtype == np.uint8
+    base = devkit_rasterizer.base_layers(inst, samp)
+    np.testing.assert_array_equal(imgs[2], base["drivable"].transpose(2, 0, 1))
+    la = imgs[1].transpose(1, 2, 0)
+    agent_px = cv2.cvtColor(base["agents"], cv2.COLOR_BGR2GRAY) > 0  # the devkit's "not black"
+    np.testing.assert_array_equal(la[agent_px], base["agents"][agent_px])  # agents drawn over lanes
+    lane_only = (cv2.cvtColor(base["lane"], cv2.COLOR_BGR2GRAY) > 0) & ~agent_px
+    np.testing.assert_array_equal(la[lane_only], base["lane"][lane_only])
+    with pytest.raises(ValueError, match="valid base layers"):
+        devkit_rasterizer.branch_images(inst, samp, ["road"])
+
+
+def _check_goals(report: dict) -> None:
+    assert report["samples"] > 0
+    for name, goal in PARITY_GOALS.items():
+        assert report["layers"][name]["iou"] >= goal, (name, report["layers"][name])
+    assert report["layers"]["lane"]["mean_hue_diff_deg"] <= LANE_HUE_GOAL_DEG
+
+
+def test_parity_with_devkit_default_geometry(
+    devkit_rasterizer: LayerRasterizer, mini_world: Path, mini_version: str, tokens: list[str]
+) -> None:
+    _, helper = open_nuscenes(mini_world, mini_version)
+    report = parity_report(devkit_rasterizer, helper, _spread(tokens, 60))
+    _check_goals(report)
+    assert len(report["devkit_failures"]) <= 3
+
+
+def test_parity_with_devkit_paper_geometry(mini_world: Path, mini_version: str, tokens: list[str]) -> None:
+    _, helper = open_nuscenes(mini_world, mini_version)
+    ras = LayerRasterizer(mini_world, mini_version, RasterConfig.preset("paper"))
+    report = parity_report(ras, helper, _spread(tokens[7:], 20))
+    _check_goals(report)
+
+
+def test_parity_agents_with_faded_history(mini_world: Path, mini_version: str, tokens: list[str]) -> None:
+    _, helper = open_nuscenes(mini_world, mini_version)
+    ras = LayerRasterizer(mini_world, mini_version, RasterConfig(seconds_of_history=2.0))
+    report = parity_report(ras, helper, _spread(tokens[3:], 15))
+    assert report["layers"]["agents"]["iou"] >= PARITY_GOALS["agents"]
+    # faded history boxes are darker than the current ones: more than one colour per category
+    inst, samp = tokens[40].split("_")
+    agents = ras.base_layers(inst, samp)["agents"].reshape(-1, 3)
+    assert len(np.unique(agents, axis=0)) > 3
+
+
+def test_pickles_without_the_devkit(devkit_rasterizer: LayerRasterizer, tokens: list[str]) -> None:
+    inst, samp = tokens[5].split("_")
+    before = devkit_rasterizer.base_layers(inst, samp)
+    blob = pickle.dumps(devkit_rasterizer)
+    globals_used = {
+        arg
+        for op, arg, _ in pickletools.genops(blob)
+        if op.name in ("GLOBAL", "STACK_GLOBAL") and isinstance(arg, str)
+    }
+    assert not any("NuScenes" in g or "PredictHelper" in g for g in globals_used)
+    assert b"nuscenes.nuscenes" not in blob and b"PredictHelper" not in blob
+    after = pickle.loads(blob).base_layers(inst, samp)
+    for name in BASE_LAYERS:
+        np.testing.assert_array_equal(before[name], after[name])
+
+
+def test_bad_tokens_and_dataroot(
+    devkit_rasterizer: LayerRasterizer, tokens: list[str], tmp_path: Path
+) -> None:
+    inst, samp = tokens[0].split("_")
+    with pytest.raises(UnknownTokenError, match="sample token 'nope' is not in this dataset"):
+        devkit_rasterizer.base_layers(inst, "nope")
+    with pytest.raises(UnknownTokenError, match="instance token"):
+        devkit_rasterizer.base_layers("nope", samp)
+    with pytest.raises(DatarootError, match="version folder"):
+        LayerRasterizer(tmp_path, "v1.0-mini")
