@@ -101,7 +101,7 @@ class SampleIndex:
         if not path.is_file():
             raise FileNotFoundError(
                 f"sample index {path} does not exist; build it with `parallelnet rasterize --index-only "
-                f"--dataroot D --version V --split S --out CACHE` or data.index.build_index(...).save(path)"
+                f"--dataroot D --version V --split S --out FOLDER` or data.index.build_index(...).save(path)"
             )
         try:
             with np.load(path, allow_pickle=False) as z:

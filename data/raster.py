@@ -165,8 +165,8 @@ def combine(images: list[np.ndarray]) -> np.ndarray:
     """
     out = np.zeros_like(images[0])
     for img in images:
-        mask = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) > 0
-        np.copyto(out, img, where=mask[..., None])
+        img = np.ascontiguousarray(img)
+        cv2.copyTo(img, cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), out)  # copies where grey != 0
     return out
 
 
@@ -230,6 +230,37 @@ def _box_corners(
         ],
         axis=1,
     )
+
+
+def clip_rings_to_square(pts: np.ndarray, lens: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sutherland-Hodgman clip of many closed rings to the square ``[-half, half]^2``, all rings at once.
+
+    :param pts: [N, 2] ring vertices, ring after ring; :param lens: [R] vertices per ring.
+    :return: the clipped vertices and the new ring lengths (0 where a ring lies outside).
+    Pieces a concave ring splits into stay one ring joined along the square's border, which fills the same
+    pixels inside the square as the separate pieces GEOS returns.
+    """
+    for axis, sign in ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0)):
+        n = len(pts)
+        if n == 0:
+            break
+        starts = np.cumsum(lens) - lens
+        rid = np.repeat(np.arange(len(lens)), lens)
+        nxt = np.arange(1, n + 1)
+        ends = starts + lens - 1
+        nxt[ends[lens > 0]] = starts[lens > 0]
+        c = sign * pts[:, axis]
+        inside = c <= half
+        cn, in_n = c[nxt], inside[nxt]
+        cross = inside != in_n
+        t = np.where(cross, (half - c) / np.where(cross, cn - c, 1.0), 0.0)
+        hit = pts + t[:, None] * (pts[nxt] - pts)
+        hit[cross, axis] = sign * half
+        cand = np.stack([hit, pts[nxt]], axis=1).reshape(-1, 2)  # per edge: [crossing, next vertex]
+        keep = np.stack([cross, in_n], axis=1).reshape(-1)
+        pts = cand[keep]
+        lens = np.bincount(np.repeat(rid, 2)[keep], minlength=len(lens))
+    return pts, lens
 
 
 def _fade(color: tuple[float, float, float], step: int, total: int) -> tuple[float, float, float]:
@@ -606,22 +637,37 @@ class LayerRasterizer:
         starts, lens = layer.ring_start[ring_ids], layer.ring_len[ring_ids]
         idx = np.concatenate([np.arange(s, s + n) for s, n in zip(starts, lens, strict=True)])
         v = layer.verts[idx]
-        gx = (cosp * v[:, 0] + (-sinp) * v[:, 1] + xoff) - x
-        gy = (sinp * v[:, 0] + cosp * v[:, 1] + yoff) - y
-        px = (gx + self._half) * self._mask_scale - self._col0
-        py = (gy + self._half) * self._mask_scale - self._mask_row0
-        pts = np.stack([np.round(px), np.round(py)], -1)
-        np.clip(pts, -(1 << 20), 1 << 20, out=pts)
-        pts = pts.astype(np.int32)
+        g = np.empty_like(v)
+        g[:, 0] = (cosp * v[:, 0] + (-sinp) * v[:, 1] + xoff) - x
+        g[:, 1] = (sinp * v[:, 0] + cosp * v[:, 1] + yoff) - y
+        clipped = np.zeros(len(lens), bool)
+        if np.abs(g).max() > self._half:  # the devkit clips to the patch before rounding to pixels
+            rid = np.repeat(np.arange(len(lens)), lens)
+            clipped = np.bincount(rid, weights=(np.abs(g) > self._half).any(1), minlength=len(lens)) > 0
+            g, lens = clip_rings_to_square(g, lens, self._half)
+        px = (g[:, 0] + self._half) * self._mask_scale - self._col0
+        py = (g[:, 1] + self._half) * self._mask_scale - self._mask_row0
+        pts = np.stack([np.round(px), np.round(py)], -1).astype(np.int32)
         offs = np.concatenate([[0], np.cumsum(lens)])
         r = 0
         for p in cand:
-            first, n_rings = layer.poly_rings[p]
+            n_rings = layer.poly_rings[p][1]
             rings = [pts[offs[r + k] : offs[r + k + 1]] for k in range(n_rings)]
-            cv2.fillPoly(canvas, rings[:1], color)
-            if n_rings > 1:
-                cv2.fillPoly(canvas, rings[1:], (0, 0, 0))
             r += n_rings
+            if len(rings[0]) < 3:  # exterior clipped away: nothing of this polygon in the patch
+                continue
+            cv2.fillPoly(canvas, rings[:1], color)
+            holes = [h for h in rings[1:] if len(h) >= 3]
+            if holes:
+                cv2.fillPoly(canvas, holes, (0, 0, 0))
+                # a hole cut by the patch border becomes part of GEOS's exterior ring: its edge is filled
+                cut = [
+                    h
+                    for h, c in zip(rings[1:], clipped[r - n_rings + 1 : r], strict=True)
+                    if c and len(h) >= 3
+                ]
+                if cut:
+                    cv2.polylines(canvas, cut, True, color, thickness=1)
 
     def _rotation(self, yaw: float) -> np.ndarray:
         """The devkit's heading-up rotation of the canvas, shifted so ``warpAffine`` writes only the crop."""
@@ -686,9 +732,20 @@ class LayerRasterizer:
             cand = np.flatnonzero(
                 (bb[:, 0] <= x + r) & (bb[:, 2] >= x - r) & (bb[:, 1] <= y + r) & (bb[:, 3] >= y - r)
             )
-            if cand.size:
+            # bbox inside the square: the polygon meets it; otherwise ask GEOS, as the devkit does
+            inside = (
+                (bb[cand, 0] >= x - r)
+                & (bb[cand, 2] <= x + r)
+                & (bb[cand, 1] >= y - r)
+                & (bb[cand, 3] <= y + r)
+            )
+            check = cand[~inside]
+            if check.size:
                 patch = shapely.box(x - r, y - r, x + r, y + r)
-                cand = cand[shapely.intersects(lanes.polygons[cand], patch)]
+                hit = np.zeros(len(cand), bool)
+                hit[inside] = True
+                hit[~inside] = shapely.intersects(lanes.polygons[check], patch)
+                cand = cand[hit]
             cand = cand[lanes.length[cand] >= 2]
             if cand.size:
                 self._draw_lanes(canvas, lanes, cand, x, y, yaw)
@@ -719,11 +776,9 @@ class LayerRasterizer:
         nxt = np.flatnonzero(brk | last)
         run_end = nxt[np.searchsorted(nxt, run_start, side="right")]  # pose that ends each run
         thick = self.config.lane_thickness
-        for a, b in zip(run_start.tolist(), run_end.tolist(), strict=True):
-            c = colors[a]
-            cv2.polylines(
-                canvas, [pts[a : b + 1]], False, (int(c[0]), int(c[1]), int(c[2]), 0), thickness=thick
-            )
+        run_colors = np.concatenate([colors[run_start], np.zeros((len(run_start), 1), np.int32)], 1).tolist()
+        for a, b, color in zip(run_start.tolist(), (run_end + 1).tolist(), run_colors, strict=True):
+            cv2.polylines(canvas, [pts[a:b]], False, color, thickness=thick)
 
     def _agent_layer(self, ann: int, s: int, rot: np.ndarray) -> np.ndarray:
         """``AgentBoxesWithFadedHistory`` cropped: every agent of the sample (and its history), target red."""
@@ -802,8 +857,8 @@ def compose_branches(layers: dict[str, np.ndarray], names: list[str] | tuple[str
     for name in names:
         parts = parse_layer_name(name)
         img = layers[parts[0]] if len(parts) == 1 else combine([layers[p] for p in parts])
-        out.append(img.transpose(2, 0, 1))
-    return np.ascontiguousarray(np.stack(out))
+        out.extend(cv2.split(np.ascontiguousarray(img)))  # HWC -> 3 planes, much faster than a transpose copy
+    return np.stack(out).reshape(len(names), 3, *out[0].shape)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -162,7 +162,8 @@ def mtp_loss_terms(trajectories: torch.Tensor, logits: torch.Tensor, target: tor
     if trajectories.ndim != 4 or trajectories.shape[-1] != 2:
         raise ValueError(f"trajectories must be [B, K, T, 2], got {tuple(trajectories.shape)}")
     if logits.shape != trajectories.shape[:2]:
-        raise ValueError(f"logits must be [B, K] = {tuple(trajectories.shape[:2])}, got {tuple(logits.shape)}")
+        raise ValueError(f"logits must be [B, K] = {tuple(trajectories.shape[:2])}, "
+                         f"got {tuple(logits.shape)}")
     if target.ndim == 4 and target.shape[1] == 1:  # the devkit's [B, 1, T, 2] layout
         target = target[:, 0]
     if target.shape != (trajectories.shape[0], *trajectories.shape[2:]):

@@ -26,7 +26,8 @@ class MAB(nn.Module):
     Returns ``[B, n, dim]``.
     """
 
-    def __init__(self, dim_q: int, dim_k: int, dim: int, num_heads: int = 4, layer_norm: bool = False) -> None:
+    def __init__(self, dim_q: int, dim_k: int, dim: int, num_heads: int = 4,
+                 layer_norm: bool = False) -> None:
         super().__init__()
         if dim % num_heads != 0:
             raise ValueError(f"MAB width {dim} must be divisible by num_heads={num_heads}; "

@@ -24,10 +24,16 @@ if __package__ in (None, ""):  # `python launch/bench.py ...` from a checkout
 
 # name -> (module, runner function, help)
 BENCHMARKS: dict[str, tuple[str, str, str]] = {
-    "train": ("launch.benchmarks.train", "run_train_benchmark",
-              "training samples/s: single process, DDP, branch-parallel (m = 1, 2, 4), hybrid"),
-    "infer": ("launch.benchmarks.infer", "run_infer_benchmark",
-              "per-scene inference latency at batch 100: ParallelNet, branch-parallel, devkit MTP"),
+    "train": (
+        "launch.benchmarks.train",
+        "run_train_benchmark",
+        "training samples/s: single process, DDP, branch-parallel (m = 1, 2, 4), hybrid",
+    ),
+    "infer": (
+        "launch.benchmarks.infer",
+        "run_infer_benchmark",
+        "per-scene inference latency at batch 100: ParallelNet, branch-parallel, devkit MTP",
+    ),
     "raster": ("launch.benchmarks.raster", "run_raster_benchmark", "our rasterizer vs the devkit's"),
     "loss": ("launch.benchmarks.loss", "run_loss_benchmark", "the vectorised loss vs the devkit's"),
 }

@@ -314,12 +314,10 @@ def plan_rows(plan: Plan, root: Path, split: str, dataroot: str | None, version:
         cmds = [] if pr.baseline else [train_command(run_dir, pr.config, pr.overrides, dataroot, version,
                                                      extra_train)]
         cmds.append(ev)
+        config = None if pr.baseline else " ".join([str(pr.config), *(f"--set {o}" for o in pr.overrides)])
         if find_summary(run_dir, split) is not None:
             row = row_from_folder(run_dir, split, pr.label)
-            row.commands = cmds
-            row.config = pr.config if not pr.baseline else None
-            if pr.overrides:
-                row.config = f"{pr.config} " + " ".join(f"--set {o}" for o in pr.overrides)
+            row.commands, row.config = cmds, config
             rows.append(row)
             continue
         missing = []
@@ -327,7 +325,7 @@ def plan_rows(plan: Plan, root: Path, split: str, dataroot: str | None, version:
             missing.append(shlex.split(cmds[0]))
         missing.append(shlex.split(ev))
         todo.extend(missing)
-        rows.append(Row(pr.label, str(run_dir), pr.config, pr.baseline or "?", None, split, cmds,
+        rows.append(Row(pr.label, str(run_dir), config, pr.baseline or "?", None, split, cmds,
                         note="not run yet"))
     return rows, todo
 
@@ -335,7 +333,7 @@ def plan_rows(plan: Plan, root: Path, split: str, dataroot: str | None, version:
 def _run_cli(argv: list[str]) -> int:
     # Each stage in its own process, like a user at a shell: clean state, clean failure boundary.
     cmd = [sys.executable, "-m", "launch.cli", *argv[1:]] if argv[0] == "parallelnet" else argv
-    console.print(f"[bold]$[/] {' '.join(shlex.quote(a) for a in argv)}")
+    console.print(f"[bold]$[/] {' '.join(shlex.quote(a) for a in argv)}", soft_wrap=True)
     return subprocess.call(cmd)
 
 
@@ -397,7 +395,7 @@ def run(args: argparse.Namespace) -> int:
         elif todo:
             console.print(f"[yellow]{len(todo)} commands still to run[/] (or pass --execute):")
             for argv in todo:
-                console.print("  " + " ".join(shlex.quote(a) for a in argv))
+                console.print("  " + " ".join(shlex.quote(a) for a in argv), soft_wrap=True)
         title, name, caption = args.title or plan.title, args.name or plan.name, plan.caption
     else:
         labels = args.labels or []

@@ -201,7 +201,8 @@ def _check_layer_names(names: list[str]) -> None:
             parts = tuple(name.split("+"))
             bad = [p for p in parts if p not in base]
             if bad or not name:
-                raise ValueError(f"unknown layer {name!r}; a layer is one or more of {list(base)} joined by '+'")
+                raise ValueError(f"unknown layer {name!r}; a layer is one or more of {list(base)} "
+                                 "joined by '+'")
             return parts
     for n in names:
         try:

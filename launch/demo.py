@@ -104,7 +104,7 @@ def build_stages(p: DemoPlan) -> list[Stage]:
               po / "eval" / p.split / "summary.json"),
         Stage("compare", _cli("compare", str(pn), str(mtp), str(po), str(cv), "--split", p.split,
                               "--labels", "ParallelNet (quick)", "MTP (quick)", "Physics oracle",
-                              "Constant velocity", "--title", "Demo: quick models on the small world",
+                              "Constant velocity", "--title", f"Demo: quick models on the {p.preset} world",
                               "--name", "demo", "--out", str(p.report / "tables"))),
         Stage("pictures: predictions", _cli("visualize", "predictions", "--run", str(pn), "--split", p.split,
                                             "--select", "turning", "--out", str(figs / "predictions.png"))),
@@ -127,7 +127,7 @@ def run_stage(stage: Stage, log_dir: Path) -> int:
     log_path = log_dir / (stage.name.replace(":", "").replace(" ", "_") + ".log")
     cmd = [sys.executable, "-m", "launch.cli", *stage.argv[1:]]
     console.rule(f"[bold]{stage.name}[/]")
-    console.print(f"[dim]$ {' '.join(shlex.quote(a) for a in stage.argv)}[/]")
+    console.print(f"[dim]$ {' '.join(shlex.quote(a) for a in stage.argv)}[/]", soft_wrap=True)
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": os.environ.get("COLUMNS", "110")}
     t0 = time.perf_counter()
     with open(log_path, "w") as log:
@@ -171,11 +171,14 @@ def _world_line(world: Path) -> str:
     if not info_path.is_file():
         return f"`{world}`"
     info = json.loads(info_path.read_text())
-    counts = info.get("counts", {})
-    parts = [f"`{world}` (preset `{info.get('preset', '?')}`, seed {info.get('seed', '?')}"]
-    if counts:
-        parts.append(", " + ", ".join(f"{k}: {v}" for k, v in counts.items() if not isinstance(v, dict)))
-    return "".join(parts) + ")"
+    args = info.get("arguments", {})
+    splits = info.get("splits", {})
+    text = f"`{world}` (preset `{args.get('preset', '?')}`, seed {args.get('seed', '?')}, SUMO " \
+           f"{info.get('sumo_version', '?')}"
+    if splits:
+        text += "; " + ", ".join(f"{k}: {v.get('scenes', '?')} scenes / {v.get('challenge_agents', '?')} "
+                                 "challenge agents" for k, v in splits.items())
+    return text + ")"
 
 
 def goal_check(pn: dict[str, float] | None, cv: dict[str, float] | None) -> tuple[bool | None, str]:
@@ -251,11 +254,13 @@ def write_report(p: DemoPlan, stages: list[Stage], total_s: float) -> Path:
               "- The inference timing is the model's forward pass on this CPU at batch 100, rasterization "
               "excluded; the paper's 5.4 ms/scene is on a V100 GPU.",
               "- What they do show: the whole pipeline (world -> rasters -> branch-parallel training -> "
-              "challenge submission -> devkit scores) runs end to end, and a model trained for minutes "
-              "learns map-aware multi-modal futures that beat constant velocity where the goal says.", ""]
+              "challenge submission -> devkit scores) runs end to end on a fresh clone"
+              + (", and a ParallelNet trained for minutes on a CPU predicts multi-modal futures that beat "
+                 "constant velocity on minADE5 and MissRateTop5 on this world." if ok else
+                 "; this run did not reach the demo goal (see above), so it shows no more than that."), ""]
     figs = p.report / "figures"
     pictures = [("predictions.png", "ParallelNet: validation samples (figure 7 style): drivable+lane raster, "
-                 "agent (red), ground truth (green), top-5 modes (orange, opacity by probability); half the "
+                 "agent (red), ground truth (black), top-5 modes (orange, opacity by probability); half the "
                  "panels are the most-turning agents"),
                 ("predictions_mtp.png", "MTP baseline on the same samples"),
                 ("layers.png", "Layer inputs of one sample: the five base layers and the four branch inputs "

@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--version", default="v1.0-mini", help="dataset version folder, e.g. v1.0-trainval")
     parser.add_argument(
-        "--split", default=None, help="prediction challenge split (default: the version's training split)"
+        "--split", default=None, help="prediction challenge split; None = the version's training split"
     )
     parser.add_argument(
         "--out", type=Path, default=None, help="cache folder to write (not needed for --parity)"
@@ -36,13 +36,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=sorted(RASTER_PRESETS),
         default=None,
         help="raster geometry: devkit = 500 px at 0.1 m/px, paper = 300 px over the same view "
-        "(default: paper for a cache, devkit for --parity)",
+        "(None = paper for a cache, devkit for --parity)",
     )
     parser.add_argument(
         "--seconds-of-history",
         type=float,
         default=None,
-        help="agent history drawn faded (default: the preset's, 0 = current moment only)",
+        help="seconds of agent history drawn faded; None = the preset's (0 = current moment only)",
     )
     parser.add_argument("--workers", type=int, default=1, help="local rendering processes")
     parser.add_argument("--shard-size", type=int, default=64, help="samples per shard file")
@@ -54,9 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         const=200,
         default=None,
         metavar="N",
-        help="compare N samples (default 200) with the devkit's own rendering and report IoU",
+        help="compare N samples (200 if no N) with the devkit's own rendering and report IoU",
     )
     parser.add_argument("--parity-json", type=Path, default=None, help="write the parity report here")
+    parser.add_argument("--index-only", action="store_true",
+                        help="write only the split's sample index (<out>/index.npz), no images")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -144,6 +146,16 @@ def run(args: argparse.Namespace) -> int:
     if args.workers < 1 or args.shard_size < 1:
         console.print("[red]--workers and --shard-size must be >= 1")
         return 2
+    if args.index_only:
+        from data.index import build_index
+
+        try:
+            path = build_index(args.dataroot, args.version, split).save(args.out / "index.npz")
+        except (ValueError, FileNotFoundError) as exc:
+            console.print(f"[red]{exc}")
+            return 1
+        console.print(f"wrote {path}")
+        return 0
     try:
         summary = build_cache(
             args.out,

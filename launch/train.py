@@ -114,9 +114,11 @@ def run(args: argparse.Namespace) -> int:
         return 1
     if result is not None:
         v = result.last_val
-        console.print(f"run folder [bold]{result.run_dir}[/bold]: {result.step} steps, {result.epoch} epochs; "
+        console.print(f"run folder [bold]{result.run_dir}[/bold]: {result.step} steps, "
+                      f"{result.epoch} epochs; "
                       f"val minADE_5 {v.get('minADE_5', float('nan')):.3f} minADE_10 "
-                      f"{v.get('minADE_10', float('nan')):.3f} MissRate_5 {v.get('MissRate_5', float('nan')):.3f}; "
+                      f"{v.get('minADE_10', float('nan')):.3f} "
+                      f"MissRate_5 {v.get('MissRate_5', float('nan')):.3f}; "
                       f"best {cfg.train.best_metric} {result.best_value:.4f}")
     return 0
 

@@ -151,12 +151,13 @@ def make_loader(dataset: Dataset, batches: list[list[int]], num_workers: int, se
 
 
 def to_device(batch: Batch, device: torch.device) -> dict[str, Any]:
-    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v)
+            for k, v in batch.items()}
 
 
 # ------------------------------------------------------------------------------------------------ loss
-def loss_from_outputs(fused: tuple[torch.Tensor, torch.Tensor], hypotheses: Sequence[Any] | None, batch: Batch,
-                      loss_cfg: LossConfig) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def loss_from_outputs(fused: tuple[torch.Tensor, torch.Tensor], hypotheses: Sequence[Any] | None,
+                      batch: Batch, loss_cfg: LossConfig) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The training loss of one batch from the model outputs (what the distributed fusion rank calls).
 
     fused: (trajectories [B, K, 12, 2], logits [B, K]); hypotheses: the branches' ``BranchOutput`` list
@@ -166,16 +167,32 @@ def loss_from_outputs(fused: tuple[torch.Tensor, torch.Tensor], hypotheses: Sequ
     return total_loss(fused, hypotheses, target, loss_cfg)
 
 
-def compute_loss(model: nn.Module, batch: Batch, loss_cfg: LossConfig) -> tuple[torch.Tensor, dict[str, Any]]:
-    """Run ``model`` on ``batch`` (images [B, N, 3, H, W], state [B, 3], target [B, 12, 2]) -> (loss, terms)."""
+def forward_loss(model: nn.Module, batch: Batch, loss_cfg: LossConfig
+                 ) -> tuple[torch.Tensor, dict[str, Any], tuple[torch.Tensor, torch.Tensor]]:
+    """One forward pass of any model on ``batch``.
+
+    -> (loss, terms, (trajectories [B, K, 12, 2], logits [B, K]))."""
     images, state = batch["images"], batch["state"]
     if isinstance(model, ParallelNet):
         traj, logits, hyps = model.forward_with_hypotheses(images, state)
-        return loss_from_outputs((traj, logits), hyps, batch, loss_cfg)
+        loss, terms = loss_from_outputs((traj, logits), hyps, batch, loss_cfg)
+        return loss, terms, (traj, logits)
     if isinstance(model, CoverNetAdapter):
-        loss, _ = model.lattice_loss(model.lattice_logits(images, state), batch["target"].float())
-        return loss, {"loss": loss.detach(), "classification": loss.detach()}
-    return loss_from_outputs(model(images, state), None, batch, loss_cfg)
+        all_logits = model.lattice_logits(images, state)
+        loss, _ = model.lattice_loss(all_logits, batch["target"].to(all_logits.device, all_logits.dtype))
+        top, idx = all_logits.topk(model.num_modes, dim=1)
+        return loss, {"loss": loss.detach(), "classification": loss.detach()}, (model.lattice[idx], top)
+    traj, logits = model(images, state)
+    loss, terms = loss_from_outputs((traj, logits), None, batch, loss_cfg)
+    return loss, terms, (traj, logits)
+
+
+def compute_loss(model: nn.Module, batch: Batch, loss_cfg: LossConfig) -> tuple[torch.Tensor, dict[str, Any]]:
+    """Run ``model`` on ``batch`` (images [B, N, 3, H, W], state [B, 3], target [B, 12, 2]).
+
+    -> (loss, terms)."""
+    loss, terms, _ = forward_loss(model, batch, loss_cfg)
+    return loss, terms
 
 
 @contextlib.contextmanager
@@ -205,8 +222,7 @@ def evaluate(model: nn.Module, dataset: Dataset, loss_cfg: LossConfig, batch_siz
     with preserved_rng():
         for batch in loader:
             batch = to_device(batch, device)
-            loss, _ = compute_loss(model, batch, loss_cfg)
-            traj, logits = model(batch["images"], batch["state"])
+            loss, _, (traj, logits) = forward_loss(model, batch, loss_cfg)
             loss_sum += float(loss) * len(traj)
             trajs.append(traj.float().cpu())
             probs.append(torch.softmax(logits.float(), dim=-1).cpu())
@@ -247,7 +263,8 @@ def seed_everything(seed: int) -> None:
 
 
 def model_for_data(cfg: RunConfig, train_set: Dataset | None) -> nn.Module:
-    """The model of ``cfg.model``; CoverNet's trajectory set is the greedy eps-cover of the training futures."""
+    """The model of ``cfg.model``; CoverNet's trajectory set is the greedy eps-cover of the training
+    futures."""
     lattice = None
     if cfg.model.arch == "covernet":
         if train_set is None:
@@ -287,7 +304,8 @@ class _JsonlLog:
 def _check_run_dir(out: Path, resume: bool) -> None:
     if resume:
         if not (out / "last.pt").is_file():
-            raise TrainError(f"cannot resume: {out / 'last.pt'} does not exist; start a new run without --resume")
+            raise TrainError(f"cannot resume: {out / 'last.pt'} does not exist; start a new run "
+                             "without --resume")
     elif (out / "last.pt").exists() or (out / "metrics.jsonl").exists():
         raise TrainError(f"run folder {out} already holds a run; pass --resume to continue it or choose "
                          "another --out")
@@ -358,17 +376,22 @@ def train(cfg: RunConfig, out: str | Path, train_set: Dataset | None = None, val
                                                                                  t.best_metric: value}),
                               out / "best.pt")
 
-    progress = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+    progress = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+                        TextColumn("{task.fields[info]}"),
                         TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=not t.progress,
                         transient=False)
-    stopped = False
+    stopped = bool(t.max_steps) and step >= t.max_steps  # a resumed run that already reached max_steps
+    if stopped or epoch >= t.epochs:
+        console.print(f"{out}: nothing to train (step {step}, epoch {epoch}; train.epochs={t.epochs}, "
+                      f"train.max_steps={t.max_steps}); raise --epochs or --max-steps to continue")
     with progress:
         task = progress.add_task("train", total=total_steps, completed=min(step, total_steps), info="")
         model.train()
         win_t, win_n = time.perf_counter(), 0
         while epoch < t.epochs and not stopped:
             batches = epoch_batches(len(train_set), t.batch_size, t.seed, epoch)
-            loader = make_loader(train_set, batches[start_batch:], cfg.data.num_workers, t.seed * 7919 + epoch)
+            loader = make_loader(train_set, batches[start_batch:], cfg.data.num_workers,
+                                 t.seed * 7919 + epoch)
             for bi, batch in enumerate(loader, start_batch):
                 batch = to_device(batch, device)
                 loss, terms = compute_loss(model, batch, cfg.loss)
@@ -433,4 +456,4 @@ def load_run_model(run_dir: str | Path, which: str = "best", device: str | torch
 
 
 __all__ = ["TrainError", "TrainResult", "build_dataset", "compute_loss", "dataset_futures", "epoch_batches",
-           "evaluate", "load_run_model", "loss_from_outputs", "make_optimizer", "train"]
+           "evaluate", "forward_loss", "load_run_model", "loss_from_outputs", "make_optimizer", "train"]

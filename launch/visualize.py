@@ -127,8 +127,8 @@ def _agent_box(helper: Any, instance: str, sample: str) -> np.ndarray:
 def select_samples(predictions: Sequence[dict[str, Any]], helper: Any, n: int,
                    how: str = "spread") -> list[int]:
     """Indices of ``n`` submission entries to draw: ``spread`` (evenly over the split), ``turning``
-    (largest ground-truth heading change first, half of them, the rest spread), ``worst`` (largest
-    minADE over all modes)."""
+    (half the panels the agents whose ground truth turns most, the rest spread), ``worst`` (largest
+    minADE over all modes); ``turning`` and ``worst`` show each agent once while there are enough."""
     from nuscenes.prediction.helper import convert_global_coords_to_local
 
     m = len(predictions)
@@ -148,11 +148,18 @@ def select_samples(predictions: Sequence[dict[str, Any]], helper: Any, n: int,
             ann = helper.get_sample_annotation(p["instance"], p["sample"])
             local = convert_global_coords_to_local(gt, ann["translation"], ann["rotation"])
             scores[i] = abs(math.atan2(local[-1, 0], max(local[-1, 1], 1e-3))) if len(local) else 0.0
-    ranked = [int(i) for i in np.argsort(-scores)]
-    if how == "worst":
-        return ranked[:n]
-    chosen = ranked[: n // 2]
-    for i in spread:
+    ranked = [int(i) for i in np.argsort(-scores, kind="stable")]
+    chosen: list[int] = []
+    agents: set[str] = set()
+    quota = n if how == "worst" else n // 2
+    for pool, limit in ((ranked, quota), (spread, n), (ranked, n)):  # one panel per agent while possible
+        for i in pool:
+            if len(chosen) >= limit:
+                break
+            if i not in chosen and predictions[i]["instance"] not in agents:
+                chosen.append(i)
+                agents.add(predictions[i]["instance"])
+    for i in ranked:  # fewer agents than panels: allow repeats
         if len(chosen) >= n:
             break
         if i not in chosen:
@@ -276,56 +283,59 @@ def _val_value(row: dict[str, Any], key: str) -> float | None:
 
 
 def plot_training_curves(runs: dict[str, Path]) -> plt.Figure:
-    """Training loss, validation loss/metrics and throughput against the step, for one or more runs."""
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
-    ax_loss, ax_val, ax_thr = axes
+    """Training loss, validation displacement errors, validation miss rates and throughput against the
+    step; one colour a run, one line style a metric (markers when there are few points)."""
+    fig, axes = plt.subplots(1, 4, figsize=(19, 4.2), layout="constrained")
+    ax_loss, ax_ade, ax_mr, ax_thr = axes
+    colors = plt.get_cmap("tab10")
     any_val = False
-    for label, run_dir in runs.items():
+    for r_i, (label, run_dir) in enumerate(runs.items()):
+        color = colors(r_i % 10)
         path = Path(run_dir) / "metrics.jsonl"
         if not path.is_file():
             raise VisualizeError(f"{path} does not exist; train the run first (`parallelnet train`)")
         rows = read_metrics_jsonl(path)
-        train = [r for r in rows if "loss" in r and "step" in r and _val_value(r, "minADE_5") is None
-                 and "val_loss" not in r]
+        is_val = [r.get("kind") == "val" or "val_loss" in r or _val_value(r, "minADE_5") is not None
+                  for r in rows]
+        train = [r for r, v in zip(rows, is_val, strict=True) if not v and "loss" in r and "step" in r]
+        val = [r for r, v in zip(rows, is_val, strict=True) if v]
         if train:
             steps = np.array([r["step"] for r in train])
             loss = np.array([r["loss"] for r in train], dtype=np.float64)
-            (line,) = ax_loss.plot(steps, loss, alpha=0.35, lw=1)
-            if len(loss) >= 5:
+            few = len(loss) < 20
+            ax_loss.plot(steps, loss, "-o" if few else "-", color=color, alpha=1.0 if few else 0.3, lw=1,
+                         ms=4, label=label if few else None)
+            if not few:
                 w = max(2, len(loss) // 20)
                 smooth = np.convolve(loss, np.ones(w) / w, mode="valid")
-                ax_loss.plot(steps[w - 1:], smooth, color=line.get_color(), lw=2, label=f"{label}")
-            else:
-                line.set_label(label)
+                ax_loss.plot(steps[w - 1:], smooth, color=color, lw=2, label=f"{label} (mean of {w})")
             thr = [(r["step"], r["samples_per_s"]) for r in train if "samples_per_s" in r]
             if thr:
-                ax_thr.plot(*zip(*thr, strict=True), label=label, color=line.get_color())
-        val = [r for r in rows if _val_value(r, "minADE_5") is not None or "val_loss" in r]
-        for key, style in (("minADE_5", "-o"), ("minADE_10", "--s"), ("minFDE_1", ":^")):
-            pts = [(r.get("step", i), _val_value(r, key)) for i, r in enumerate(val)
-                   if _val_value(r, key) is not None]
-            if pts:
-                any_val = True
-                ax_val.plot(*zip(*pts, strict=True), style, label=f"{label} {key}", ms=4)
-        mr = [(r.get("step", i), _val_value(r, "MissRate_5")) for i, r in enumerate(val)
-              if _val_value(r, "MissRate_5") is not None]
-        if mr:
-            ax_mr = getattr(ax_val, "_mr_twin", None) or ax_val.twinx()
-            ax_val._mr_twin = ax_mr
-            ax_mr.plot(*zip(*mr, strict=True), "-.x", color="gray", label=f"{label} MissRate_5")
-            ax_mr.set_ylabel("MissRate_5")
-            ax_mr.set_ylim(0, 1)
-    ax_loss.set(title="training loss", xlabel="step", ylabel="loss")
+                ax_thr.plot(*zip(*thr, strict=True), "-o" if len(thr) < 20 else "-", ms=4, color=color,
+                            label=label)
+        if val and any("val_loss" in r for r in val):
+            pts = [(r.get("step", i), r["val_loss"]) for i, r in enumerate(val) if "val_loss" in r]
+            ax_loss.plot(*zip(*pts, strict=True), "--s", color=color, ms=5, label=f"{label} val_loss")
+        for ax, keys in ((ax_ade, (("minADE_5", "-o"), ("minADE_10", "--s"), ("minFDE_1", ":^"))),
+                         (ax_mr, (("MissRate_5", "-o"), ("MissRate_10", "--s")))):
+            for key, style in keys:
+                pts = [(r.get("step", i), _val_value(r, key)) for i, r in enumerate(val)
+                       if _val_value(r, key) is not None]
+                if pts:
+                    any_val = True
+                    ax.plot(*zip(*pts, strict=True), style, color=color, ms=5, label=f"{label} {key}")
+    ax_loss.set(title="loss (train; val dashed)", xlabel="step", ylabel="loss")
     ax_loss.set_yscale("log")
-    ax_val.set(title="validation (fast vectorised metrics)", xlabel="step", ylabel="metres")
-    ax_thr.set(title="throughput", xlabel="step", ylabel="samples/s")
+    ax_ade.set(title="validation displacement (fast metrics)", xlabel="step", ylabel="metres")
+    ax_mr.set(title="validation miss rate (2 m)", xlabel="step", ylabel="fraction", ylim=(0, 1.02))
+    ax_thr.set(title="training throughput", xlabel="step", ylabel="samples/s")
     for ax in axes:
         if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8)
+            ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     if not any_val:
-        ax_val.text(0.5, 0.5, "no validation rows yet", ha="center", va="center", transform=ax_val.transAxes)
-    fig.tight_layout()
+        for ax in (ax_ade, ax_mr):
+            ax.text(0.5, 0.5, "no validation rows yet", ha="center", va="center", transform=ax.transAxes)
     return fig
 
 

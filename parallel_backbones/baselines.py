@@ -51,7 +51,10 @@ def _single_image(images: torch.Tensor, name: str) -> torch.Tensor:
 
 
 class MTPAdapter(nn.Module):
-    """The devkit MTP: forward(images [B, 1, 3, H, W], state [B, 3]) -> (traj [B, K, 12, 2], logits [B, K])."""
+    """The devkit MTP.
+
+    forward(images [B, 1, 3, H, W], state [B, 3]) -> (traj [B, K, 12, 2], logits [B, K]).
+    """
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -95,7 +98,9 @@ class CoverNetAdapter(nn.Module):
         return self.covernet(_single_image(images, "CoverNet"), state.float())
 
     def lattice_loss(self, logits: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The devkit's ConstantLatticeLoss, vectorised. logits [B, M], target [B, 12, 2] -> (loss, label [B])."""
+        """The devkit's ConstantLatticeLoss, vectorised.
+
+        logits [B, M], target [B, 12, 2] -> (loss, label [B])."""
         d = torch.linalg.vector_norm(self.lattice.unsqueeze(0) - target.unsqueeze(1), dim=-1).mean(-1)
         label = d.argmin(dim=1)
         return F.cross_entropy(logits, label), label

@@ -73,7 +73,8 @@ class Branch(nn.Module):
 
     def forward(self, images: torch.Tensor, state: torch.Tensor) -> BranchOutput:
         if images.ndim != 4 or images.shape[1] != 3:
-            raise ValueError(f"branch {self.layer_name!r}: images must be [B, 3, H, W], got {tuple(images.shape)}")
+            raise ValueError(f"branch {self.layer_name!r}: images must be [B, 3, H, W], "
+                             f"got {tuple(images.shape)}")
         feature = self.backbone(images_to_float(images))
         x = torch.relu(self.fc1(torch.cat([feature, state.to(feature.dtype)], dim=1)))
         out = self.fc2(x)

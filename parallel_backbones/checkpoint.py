@@ -47,7 +47,8 @@ def optimizer_state_by_name(optimizer: torch.optim.Optimizer,
         names = []
         for p, idx in zip(group["params"], sd_group["params"], strict=True):
             if id(p) not in name_of:
-                raise CheckpointError("the optimizer holds a parameter that is not among the named parameters")
+                raise CheckpointError("the optimizer holds a parameter that is not among the named "
+                                      "parameters")
             index_to_name[idx] = name_of[id(p)]
             names.append(name_of[id(p)])
         groups.append({**{k: v for k, v in sd_group.items() if k != "params"}, "params": names})
@@ -164,19 +165,22 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     return ckpt
 
 
-def check_arch(saved: Mapping[str, Any], expected: Mapping[str, Any], path: str | Path = "checkpoint") -> None:
+def check_arch(saved: Mapping[str, Any], expected: Mapping[str, Any],
+               path: str | Path = "checkpoint") -> None:
     """Raise ``CheckpointError`` naming every architecture field that differs."""
     keys = sorted(set(saved) | set(expected))
     diff = [f"{k}: checkpoint {saved.get(k, '<missing>')!r} vs model {expected.get(k, '<missing>')!r}"
             for k in keys if saved.get(k) != expected.get(k)]
     if diff:
-        raise CheckpointError(f"{path} was saved for another architecture ({'; '.join(diff)}). Build the model "
+        raise CheckpointError(f"{path} was saved for another architecture ({'; '.join(diff)}). "
+                              "Build the model "
                               "from the checkpoint's own config (launch.trainer.load_run_model) or pass the "
                               "matching model settings")
 
 
 def load_checkpoint(path: str | Path, model: nn.Module | None = None, arch: Mapping[str, Any] | None = None,
-                    optimizer: torch.optim.Optimizer | None = None, restore_rng: bool = False) -> dict[str, Any]:
+                    optimizer: torch.optim.Optimizer | None = None,
+                    restore_rng: bool = False) -> dict[str, Any]:
     """Read ``path``; check ``arch`` against the saved one; load weights into ``model`` and the
     name-keyed optimizer state into ``optimizer`` (both optional); optionally restore the RNG states.
     Returns the checkpoint dict."""

@@ -88,10 +88,11 @@ class ParallelNet(nn.Module):
         self.config = cfg
         self.branch_layers = list(cfg.branch_layers)
         self.branches = nn.ModuleList(
-            Branch(cfg.num_branch_modes, cfg.width_mult, cfg.hidden, layer_name=name) for name in cfg.branch_layers)
+            Branch(cfg.num_branch_modes, cfg.width_mult, cfg.hidden, layer_name=name)
+            for name in cfg.branch_layers)
         self.fusion = HypothesisFusion(len(self.branches), cfg.num_modes, self.branches[0].feature_dim,
-                                       cfg.fusion_dim, cfg.fusion_heads, cfg.fusion_layers, cfg.fusion_inducing,
-                                       cfg.fusion_use_feature, cfg.fusion_layer_norm)
+                                       cfg.fusion_dim, cfg.fusion_heads, cfg.fusion_layers,
+                                       cfg.fusion_inducing, cfg.fusion_use_feature, cfg.fusion_layer_norm)
 
     def _check(self, images: torch.Tensor, state: torch.Tensor) -> None:
         if images.ndim != 5 or images.shape[2] != 3:

@@ -207,7 +207,8 @@ class Placement:
             divisors = [d for d in range(2, world_size + 1) if world_size % d == 0 and world_size // d <= n]
             if divisors and not dedicated:
                 lines.append(
-                    f"  - or set dist.dp explicitly: {world_size} = b x dp with b <= {n}, e.g. dp={divisors[0]}"
+                    f"  - or set dist.dp explicitly: {world_size} = b x dp with b <= {n}, "
+                    f"e.g. dp={divisors[0]}"
                 )
         else:
             lines.append(
@@ -300,7 +301,8 @@ class Placement:
             raise RuntimeError("initialise the default process group before building the device mesh")
         if dist.get_world_size() != self.world_size:
             raise PlacementError(
-                f"the process group has {dist.get_world_size()} ranks but the layout needs {self.world_size}: "
+                f"the process group has {dist.get_world_size()} ranks but the layout needs "
+                f"{self.world_size}: "
                 f"{self.describe()}"
             )
         return init_device_mesh(device_type, self.mesh_shape, mesh_dim_names=MESH_DIM_NAMES)

@@ -169,7 +169,7 @@ class FanInEngine:
 
     # ------------------------------------------------------------------ parameters
     def named_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
-        """This rank's trainable parameters under the full model's names (``branches.{i}.*``, ``fusion.*``)."""
+        """This rank's trainable parameters under the full model names (``branches.{i}.*``, ``fusion.*``)."""
         seen: set[int] = set()
         for mod in (self.stage, self.fusion):
             if mod is None:
@@ -199,7 +199,7 @@ class FanInEngine:
         return torch.tensor_split(x, self.placement.dp)[self.role.dp_coord]
 
     def local_images(self, images: Tensor) -> Tensor:
-        """``[B, N, 3, H, W]`` (all branches) or ``[B, n_local, ...]`` -> this rank's ``[B, n_local, ...]``."""
+        """``[B, N, 3, H, W]`` (all branches) or ``[B, n_local, ...]`` -> this rank's ``[B, n_local, ...]``"""
         n_local = len(self.role.branches)
         if images.shape[1] == n_local:
             return images

@@ -42,12 +42,18 @@ def test_train_benchmark_quick(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(240)
 def test_infer_benchmark_quick_via_the_script(tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, str(ROOT / "launch" / "bench.py"), "infer", "--quick", "--out",
-                           str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=220)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "launch" / "bench.py"), "infer", "--quick", "--out", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=220,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads((tmp_path / "infer.json").read_text())
     models = {r["model"] for r in result["rows"]}
     assert models == {"ParallelNet", "devkit MTP"}
+    assert {r["layout"] for r in result["rows"] if r["model"] == "ParallelNet"} >= {"single"}
     assert all(_finite_positive(r["ms_per_scene"]) for r in result["rows"])
     assert (tmp_path / "infer.png").read_bytes()[:8] == PNG_MAGIC
     assert "inference latency" in proc.stdout
@@ -71,4 +77,6 @@ def test_loss_benchmark_dispatch(tmp_path: Path) -> None:
 def test_raster_benchmark_dispatch(tmp_path: Path, mini_world: Path) -> None:
     if importlib.util.find_spec("launch.benchmarks.raster") is None:
         pytest.skip("launch.benchmarks.raster is not in the tree yet")
-    assert cli_main(["bench", "raster", "--quick", "--out", str(tmp_path), "--dataroot", str(mini_world)]) == 0
+    assert (
+        cli_main(["bench", "raster", "--quick", "--out", str(tmp_path), "--dataroot", str(mini_world)]) == 0
+    )

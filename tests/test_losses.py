@@ -105,7 +105,8 @@ def test_fallbacks_when_no_mode_is_within_the_threshold() -> None:
     rot = torch.tensor([math.radians(a) for a in (40.0, -60.0, 90.0, 170.0)])
     c, s = torch.cos(rot)[None, :, None], torch.sin(rot)[None, :, None]
     x, y = target[:, None, :, 0], target[:, None, :, 1]
-    modes = torch.stack([c * x - s * y, s * x + c * y], -1) * torch.tensor([1.0, 1.5, 0.7, 1.0])[None, :, None, None]
+    scale = torch.tensor([1.0, 1.5, 0.7, 1.0])[None, :, None, None]
+    modes = torch.stack([c * x - s * y, s * x + c * y], -1) * scale
     best, qualified = best_modes(modes, target, fallback="closest")
     assert not qualified.any()
     ade = torch.linalg.vector_norm(modes - target[:, None], dim=-1).mean(-1)

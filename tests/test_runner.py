@@ -261,7 +261,9 @@ def test_inference_matches_single_process(tmp_path: Path) -> None:
 class SyntheticScenes(torch.utils.data.Dataset):
     """In-memory items with the ``PredictionDataset`` layout (images uint8 [N, 3, H, W], state, target)."""
 
-    def __init__(self, n: int, branches: int, size: int = 32, seed: int = 0, kill: tuple[int, int, str] | None = None):
+    def __init__(
+        self, n: int, branches: int, size: int = 32, seed: int = 0, kill: tuple[int, int, str] | None = None
+    ):
         g = torch.Generator().manual_seed(seed)
         self.images = torch.randint(0, 256, (n, branches, 3, size, size), generator=g, dtype=torch.uint8)
         self.state = torch.randn(n, 3, generator=g)
@@ -279,16 +281,35 @@ class SyntheticScenes(torch.utils.data.Dataset):
             if self.loads == 2 and not marker.exists():  # in epoch 2, after the epoch-1 checkpoint
                 marker.write_text("killed")
                 os.kill(os.getpid(), signal.SIGKILL)
-        return {"images": self.images[i], "state": self.state[i], "state_valid": torch.ones(3, dtype=torch.bool),
-                "target": self.target[i], "instance_token": f"i{i}", "sample_token": f"s{i}"}
+        return {
+            "images": self.images[i],
+            "state": self.state[i],
+            "state_valid": torch.ones(3, dtype=torch.bool),
+            "target": self.target[i],
+            "instance_token": f"i{i}",
+            "sample_token": f"s{i}",
+        }
 
 
 def tiny_config(**dist: object) -> RunConfig:
     overrides = [
-        "raster.image_size=32", "model.width_mult=0.25", "model.hidden=16", "model.fusion_dim=16",
-        "model.fusion_heads=2", "model.num_modes=3", "model.num_branch_modes=2", "loss.aux_weight=0.5",
-        "train.batch_size=8", "train.epochs=2", "train.max_steps=0", "train.threads=1", "train.progress=false",
-        "train.log_every=1", "train.device=cpu", "optim.lr=1e-3", f"dist.timeout_s={PG_TIMEOUT_S}",
+        "raster.image_size=32",
+        "model.width_mult=0.25",
+        "model.hidden=16",
+        "model.fusion_dim=16",
+        "model.fusion_heads=2",
+        "model.num_modes=3",
+        "model.num_branch_modes=2",
+        "loss.aux_weight=0.5",
+        "train.batch_size=8",
+        "train.epochs=2",
+        "train.max_steps=0",
+        "train.threads=1",
+        "train.progress=false",
+        "train.log_every=1",
+        "train.device=cpu",
+        "optim.lr=1e-3",
+        f"dist.timeout_s={PG_TIMEOUT_S}",
     ]
     overrides += [f"dist.{k}={v}" for k, v in dist.items()]
     return load_config("quick", overrides)
@@ -309,11 +330,14 @@ def single_process_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.timeout(150)
-@pytest.mark.parametrize("nproc", [2, 4])
-def test_parallelnet_training_equals_the_single_process_trainer(tmp_path: Path, single_process_run: Path,
-                                                                nproc: int) -> None:
+@pytest.mark.parametrize("nproc", [3])  # uneven: {0}+fusion, {1}, {2,3}; 4 ranks: the mini-world test
+def test_parallelnet_training_equals_the_single_process_trainer(
+    tmp_path: Path, single_process_run: Path, nproc: int
+) -> None:
     out = tmp_path / "run"
-    result = train_distributed(tiny_config(), out, nproc, SyntheticScenes(24, 4), SyntheticScenes(8, 4, seed=1))
+    result = train_distributed(
+        tiny_config(), out, nproc, SyntheticScenes(24, 4), SyntheticScenes(8, 4, seed=1)
+    )
     ref, got = _final_params(single_process_run), _final_params(out)
     assert set(got) == set(ref)
     for name in ref:
@@ -335,7 +359,8 @@ def test_parallelnet_training_equals_the_single_process_trainer(tmp_path: Path, 
 
 @pytest.mark.timeout(150)
 def test_killed_rank_fails_the_job_and_a_restart_resumes_to_the_same_parameters(
-        tmp_path: Path, single_process_run: Path) -> None:
+    tmp_path: Path, single_process_run: Path
+) -> None:
     out = tmp_path / "run"
     data = SyntheticScenes(24, 4, kill=(1, 5, str(tmp_path / "killed")))  # rank 1 dies in epoch 2
     val = SyntheticScenes(8, 4, seed=1)
@@ -349,8 +374,11 @@ def test_killed_rank_fails_the_job_and_a_restart_resumes_to_the_same_parameters(
     ref, got = _final_params(single_process_run), _final_params(out)
     for name in ref:
         torch.testing.assert_close(got[name], ref[name], rtol=0, atol=1e-5, msg=name)
-    steps = [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines()
-             if json.loads(x)["kind"] == "train"]
+    steps = [
+        json.loads(x)["step"]
+        for x in (out / "metrics.jsonl").read_text().splitlines()
+        if json.loads(x)["kind"] == "train"
+    ]
     assert steps == [1, 2, 3, 4, 5, 6], "metrics.jsonl must hold each step once after the restart"
 
 
@@ -377,8 +405,10 @@ def test_survivors_of_a_dead_peer_exit_nonzero_within_the_timeout(tmp_path: Path
 
     ctx = mp.get_context("spawn")
     port = str(free_port())
-    procs = [ctx.Process(target=_spawned, args=(r, _survivor_worker, 2, "tcp", port, 2, (str(tmp_path),)))
-             for r in range(2)]
+    procs = [
+        ctx.Process(target=_spawned, args=(r, _survivor_worker, 2, "tcp", port, 2, (str(tmp_path),)))
+        for r in range(2)
+    ]
     for p in procs:
         p.start()
     for p in procs:
@@ -398,3 +428,20 @@ def test_bad_layout_refused_before_any_process_starts(tmp_path: Path) -> None:
     with pytest.raises(PlacementError, match="cannot place 4 branches on 6 ranks"):
         train_distributed(tiny_config(), tmp_path / "run", 6, SyntheticScenes(8, 4), SyntheticScenes(8, 4))
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.timeout(300)
+def test_four_rank_run_on_the_mini_world(tmp_path: Path, mini_world: Path) -> None:
+    """The real data path: each rank rasterizes only its own branch's layer; metrics are finite."""
+    cfg = load_config("quick", [
+        f"data.dataroot={json.dumps(str(mini_world))}", "data.version=v1.0-mini", "data.max_train_samples=16",
+        "data.max_val_samples=8", "raster.image_size=50", "model.width_mult=0.25", "model.hidden=16",
+        "model.fusion_dim=16", "model.fusion_heads=2", "model.num_modes=3", "model.num_branch_modes=2",
+        "train.batch_size=8", "train.epochs=1", "train.progress=false", "train.device=cpu",
+        f"dist.timeout_s={PG_TIMEOUT_S}",
+    ])
+    result = train_distributed(cfg, tmp_path / "run", 4)
+    assert result.step == 2 and result.epoch == 1
+    assert all(math.isfinite(result.last_val[k]) for k in ("val_loss", "minADE_5", "minFDE_1", "MissRate_5"))
+    model, _ = load_run_model(tmp_path / "run", "best")
+    assert isinstance(model, ParallelNet) and len(model.branches) == 4

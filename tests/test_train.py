@@ -39,7 +39,8 @@ class TensorSet(Dataset):
         return len(self.target)
 
     def __getitem__(self, i: int) -> dict:
-        return {"images": self.images[i], "state": self.state[i], "state_valid": torch.ones(3, dtype=torch.bool),
+        return {"images": self.images[i], "state": self.state[i],
+                "state_valid": torch.ones(3, dtype=torch.bool),
                 "target": self.target[i], "instance_token": f"i{i}", "sample_token": f"s{i}"}
 
 
@@ -61,7 +62,8 @@ def test_presets_overrides_and_toml_roundtrip(tmp_path: Path) -> None:
     assert (paper.raster.image_size, len(paper.model.branch_layers), paper.optim.name, paper.optim.lr,
             paper.train.batch_size, paper.train.epochs) == (300, 4, "adam", 1e-4, 100, 20)
     quick = load_config("quick", ["train.epochs=3", 'model.branch_layers=["drivable"]', "loss.aux_weight=0"])
-    assert quick.train.epochs == 3 and quick.model.branch_layers == ["drivable"] and quick.loss.aux_weight == 0.0
+    assert quick.train.epochs == 3 and quick.model.branch_layers == ["drivable"]
+    assert quick.loss.aux_weight == 0.0
     assert quick.model.image_size == quick.raster.image_size < 300
     save_config(quick, tmp_path / "c.toml")
     assert load_config(str(tmp_path / "c.toml")) == quick
@@ -94,7 +96,8 @@ def test_run_folder_and_best_checkpoint(tmp_path: Path) -> None:
     tr, va = _lines(run, "train"), _lines(run, "val")
     assert [r["step"] for r in tr] == list(range(1, 7)) and res.step == 6 and res.epoch == 2
     assert {"loss", "fused", "aux", "branch_0", "branch_1", "samples_per_s", "lr"} <= set(tr[0])
-    assert len(va) == 2 and {"val_loss", "minADE_5", "minADE_10", "MissRate_5", "MissRate_10", "minFDE_1"} <= set(va[0])
+    assert len(va) == 2
+    assert {"val_loss", "minADE_5", "minADE_10", "MissRate_5", "MissRate_10", "minFDE_1"} <= set(va[0])
     model, cfg2 = load_run_model(run, "best")
     assert not model.training and cfg2 == cfg
     again = evaluate(model, val_set, cfg.loss, 8, torch.device("cpu"))
@@ -115,6 +118,8 @@ def test_same_seed_same_losses_and_exact_resume(tmp_path: Path) -> None:
     # stop in the middle of epoch 2 (step 4 of 6), then resume: the same losses, step for step
     train(_tiny("train.max_steps=4"), tmp_path / "r", train_set, val_set)
     assert [r["step"] for r in _lines(tmp_path / "r", "train")] == [1, 2, 3, 4]
+    again = train(_tiny("train.max_steps=4"), tmp_path / "r", train_set, val_set, resume=True)
+    assert again.step == 4, "resuming a run that reached max_steps trains no further"
     train(_tiny(), tmp_path / "r", train_set, val_set, resume=True)
     assert loss(tmp_path / "r") == loss(tmp_path / "a")
     full = [r for r in _lines(tmp_path / "a", "val")]
@@ -147,7 +152,8 @@ def test_baselines_train_and_reload(tmp_path: Path, arch: str) -> None:
 # ------------------------------------------------------------------------------------------ real world
 def test_cli_trains_on_the_mini_world(tmp_path: Path, mini_world: Path) -> None:
     out = tmp_path / "cli"
-    cmd = [sys.executable, str(REPO / "launch" / "train.py"), "--config", "quick", "--dataroot", str(mini_world),
+    cmd = [sys.executable, str(REPO / "launch" / "train.py"), "--config", "quick",
+           "--dataroot", str(mini_world),
            "--version", "v1.0-mini", "--out", str(out), "--max-steps", "2", "--seed", "3",
            "--set", "raster.image_size=48", "--set", "data.max_train_samples=16",
            "--set", "data.max_val_samples=8", "--set", "train.batch_size=8", "--set", "train.threads=1",

@@ -134,6 +134,7 @@ def test_curves_png(tmp_path):
     fig = visualize.plot_training_curves({"run": run})
     val_ax = fig.axes[1]
     assert any(len(line.get_xdata()) == 2 for line in val_ax.get_lines())  # two validation points drawn
+    assert any(list(line.get_ydata()) == [0.6, 0.5] for line in fig.axes[2].get_lines())
     _png(visualize.save_figure(fig, tmp_path / "curves.png"))
     with pytest.raises(visualize.VisualizeError, match="metrics.jsonl"):
         visualize.plot_training_curves({"none": tmp_path / "none"})

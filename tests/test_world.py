@@ -193,7 +193,7 @@ def test_failure_part_way_leaves_nothing(tmp_path: Path, monkeypatch: pytest.Mon
         city_size=520.0,
         warmup_s=5.0,
         min_sim_s=10.0,
-        vehicles_per_s_per_km2=0.01,
+        vehicles_per_s_per_lane_km=0.0002,
     )
     monkeypatch.setitem(presets.PRESETS, "tiny", tiny)
     out = tmp_path / "w"

@@ -25,7 +25,7 @@ import shapely
 from shapely.ops import unary_union
 
 from .map_export import export_map, render_prior
-from .presets import CITIES, LOCATIONS, MAP_EXTENTS, MAP_TOKENS, get_preset
+from .presets import CITIES, LOCATIONS, MAP_EXTENTS, MAP_TOKENS, WorldPreset, get_preset
 from .scenes import SAMPLES_PER_SCENE, SceneSpec, Tables, add_scene, select_egos
 from .sumo_city import STEP_S, generate_network, run_sumo, sumo_binary, sumo_version, write_demand
 from .tokens import TokenFactory
@@ -135,7 +135,12 @@ def build_world(
 
 
 def _build_into(
-    root: Path, cfg: Any, seed: int, radius: float, say: Callable[[str], None], timings: dict[str, float]
+    root: Path,
+    cfg: WorldPreset,
+    seed: int,
+    radius: float,
+    say: Callable[[str], None],
+    timings: dict[str, float],
 ) -> dict:
     tokens = TokenFactory(seed)
     tables = Tables(tokens)

@@ -314,11 +314,24 @@ def _split_stats(
             not bad_past and vehicles == len(tokens) - len(bad_future),
             _first(bad_past) or "",
         )
-    scene_of = {s["token"]: s["name"] for s in nusc.scene}
-    scenes = {scene_of[nusc.get("sample", t.split("_")[1])["scene_token"]] for t in tokens}
+    from .build import scene_names
+
+    names = set(scene_names(split))
+    scenes = [s for s in nusc.scene if s["name"] in names]
+    scene_tokens = {s["token"] for s in scenes}
+    agents = sum(
+        1
+        for inst in nusc.instance
+        if nusc.get("sample", nusc.get("sample_annotation", inst["first_annotation_token"])["sample_token"])[
+            "scene_token"
+        ]
+        in scene_tokens
+    )
     s_arr, t_arr = np.asarray(speeds), np.abs(np.asarray(turns))
     return {
         "scenes": len(scenes),
+        "samples": sum(s["nbr_samples"] for s in scenes),
+        "agents": agents,
         "challenge_agents": len(tokens),
         "speed_mps_p10_p50_p90": _percentiles(s_arr),
         "speed_mps_mean": round(float(s_arr.mean()), 2) if len(s_arr) else 0,
@@ -411,7 +424,6 @@ def check_world(
     _check_maps(root, report)
 
     splits = ("mini_train", "mini_val") if version == "v1.0-mini" else ("train", "train_val", "val")
-    present = {s["name"] for s in nusc.scene}
     tokens_by_split: dict[str, list[str]] = {}
     for split in splits:
         try:
@@ -428,7 +440,6 @@ def check_world(
         tokens_by_split[split] = [t for t in toks if t not in unknown]
         say(f"statistics for {split} ({len(toks)} agents)")
         report.splits[split] = _split_stats(helper, tokens_by_split[split], world, report, split)
-        report.splits[split]["scenes_present"] = len(present)
     eval_split = default_splits(version)[1]
     report.eval_split = eval_split
     tokens = tokens_by_split.get(eval_split, [])
@@ -457,16 +468,20 @@ def print_report(report: CheckReport, console: Any) -> None:
         for col in (
             "split",
             "scenes",
+            "samples",
+            "agents",
             "challenge agents",
             "speed m/s p10/p50/p90",
             "|heading change 6 s| deg p10/p50/p90",
             "turning (>30 deg)",
         ):
-            s.add_column(col)
+            s.add_column(col, overflow="fold")
         for name, st in report.splits.items():
             s.add_row(
                 name,
                 str(st["scenes"]),
+                str(st["samples"]),
+                str(st["agents"]),
                 str(st["challenge_agents"]),
                 "/".join(map(str, st["speed_mps_p10_p50_p90"])),
                 "/".join(map(str, st["heading_change_6s_deg_p10_p50_p90"])),

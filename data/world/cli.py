@@ -59,13 +59,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--version",
         default=None,
-        help="with --check: the dataset version folder (default: the only v1.0-* folder in DATAROOT)",
+        help="with --check: the dataset version folder (unset: the only v1.0-* folder in DATAROOT)",
     )
     parser.add_argument(
         "--max-agents",
         type=int,
         default=None,
-        help="with --check: score the baselines on at most this many val agents (evenly spaced; default all)",
+        help="with --check: score the baselines on at most this many val agents (evenly spaced; unset: all)",
     )
     parser.add_argument("--json", type=Path, default=None, help="with --check: also write the report as JSON")
 
@@ -105,7 +105,9 @@ def _summary(info: dict, out: Path, seconds: float, console: Console) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``parallelnet world``; returns the exit code."""
-    console = Console(stderr=False)
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=132)  # logs and pipes: keep the tables' numbers whole
     if args.check is not None:
         from .check import check_world, print_report
 
@@ -133,6 +135,9 @@ def run(args: argparse.Namespace) -> int:
     except (WorldExistsError, SumoError, ValueError) as err:
         console.print(f"[red]error:[/red] {err}")
         return 2
+    except RuntimeError as err:  # e.g. too little traffic for the preset's scenes; nothing was left at --out
+        console.print(f"[red]build failed, nothing written to {args.out}:[/red] {err}")
+        return 1
     _summary(info, args.out, time.perf_counter() - t0, console)
     if args.no_check:
         return 0

@@ -231,7 +231,6 @@ def export_map(
 
     walk_union = unary_union(walk_polys) if walk_polys else Polygon()
     junction_polys: dict[str, Polygon] = {}
-    vehicle_nodes = {lane_edge[lid].split("_")[0][1:] if lid in internal else None for lid in lane_poly}
     for node in sorted(net.getNodes(), key=lambda n: n.getID()):
         shape = _dedupe([(float(x), float(y)) for x, y in node.getShape()])
         touches_vehicles = any(
@@ -242,7 +241,6 @@ def export_map(
         poly = _largest(Polygon(shape).difference(walk_union))
         if poly is not None:
             junction_polys[node.getID()] = poly
-    del vehicle_nodes
 
     bays = [p for b in (parking_bays or []) for p in _polygons(b)]
     # Drivable area: lanes + connectors + junction interiors + parking bays, closed over sub-decimetre gaps,

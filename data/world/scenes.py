@@ -97,15 +97,26 @@ def select_egos(
         and max_speed[a] > 3.0
     ]
     rng.shuffle(candidates)
-    chosen: list[tuple[int, int, float, float]] = []
-    for a in candidates:
-        if len(chosen) == count:
-            break
+    vehicle = np.asarray([t in CHALLENGE_TYPES for t in tracks.agent_types], bool)
+    # Draw a window per candidate, then prefer the busiest ones (most vehicles around the ego at the
+    # middle of the window): a prediction benchmark wants traffic in view, as nuScenes' scenes have.
+    scored = []
+    for order, a in enumerate(candidates[: max(8 * count, 64)]):
         lo, hi = max(int(first[a]), warmup_step), int(last[a]) - SAMPLES_PER_SCENE + 1
         start = rng.randint(lo, hi)
-        r0, r1 = slices[start], slices[start + 1]
+        mid = start + SAMPLES_PER_SCENE // 2
+        r0, r1 = int(slices[start]), int(slices[start + 1])
         row = r0 + int(np.searchsorted(tracks.agent[r0:r1], a))
-        x, y = float(tracks.x[row]), float(tracks.y[row])
+        m0, m1 = int(slices[mid]), int(slices[mid + 1])
+        mrow = m0 + int(np.searchsorted(tracks.agent[m0:m1], a))
+        d = np.hypot(tracks.x[m0:m1] - tracks.x[mrow], tracks.y[m0:m1] - tracks.y[mrow])
+        busy = int(((d <= radius) & vehicle[tracks.agent[m0:m1]]).sum())
+        scored.append((-busy, order, a, start, float(tracks.x[row]), float(tracks.y[row])))
+    scored.sort()
+    chosen: list[tuple[int, int, float, float]] = []
+    for _busy, _order, a, start, x, y in scored:
+        if len(chosen) == count:
+            break
         if any(
             abs(start - s) < SAMPLES_PER_SCENE and math.hypot(x - cx, y - cy) < 2 * radius
             for _, s, cx, cy in chosen

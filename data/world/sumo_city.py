@@ -156,11 +156,12 @@ def generate_network(spec: CitySpec, preset: WorldPreset, seed: int, workdir: Pa
     rng = random.Random(f"{seed}/{spec.location}/net")
     extent_w, extent_h = MAP_EXTENTS[spec.location]
     raw = workdir / "raw.net.xml"
+    margin = 100.0
+    max_w, max_h = extent_w - 2 * margin - 25.0, extent_h - 2 * margin - 25.0  # room for the jitter below
+    size = min(preset.city_size, max_w, max_h)
     shrink = 1.0
-    for _attempt in range(8):
-        args = _netgenerate_args(
-            spec, preset.city_size, random.Random(f"{seed}/{spec.location}/shape"), shrink
-        )
+    for _attempt in range(10):
+        args = _netgenerate_args(spec, size, random.Random(f"{seed}/{spec.location}/shape"), shrink)
         common = [
             "--default.lanenumber",
             str(spec.max_lanes),
@@ -171,6 +172,8 @@ def generate_network(spec: CitySpec, preset: WorldPreset, seed: int, workdir: Pa
             "20",
             "--crossings.guess",
             "--tls.guess",
+            "--tls.cycle.time",
+            "60",
             "--no-turnarounds",
             "--junctions.corner-detail",
             "5",
@@ -186,10 +189,9 @@ def generate_network(spec: CitySpec, preset: WorldPreset, seed: int, workdir: Pa
         _run([sumo_binary("netgenerate"), *args, *common], workdir, f"netgenerate for {spec.location}")
         b = sumolib.net.readNet(str(raw)).getBoundary()
         w, h = b[2] - b[0], b[3] - b[1]
-        if w <= preset.city_size * 1.25 and h <= preset.city_size * 1.25:
+        if w <= min(size * 1.25, max_w) and h <= min(size * 1.25, max_h):
             break
-        shrink *= 0.85
-    margin = 100.0
+        shrink *= 0.9
     if w + 2 * margin > extent_w or h + 2 * margin > extent_h:
         raise SumoError(
             f"the {spec.location} network ({w:.0f} x {h:.0f} m) does not fit the map extent "
@@ -338,6 +340,27 @@ def write_parking(bays: list[ParkingBay], out: Path) -> None:
     out.write_text("\n".join(lines) + "\n")
 
 
+MIN_TRIP_M, MAX_TRIP_M = 150.0, 650.0  # straight-line trip length: bounded, so density scales with area
+
+
+def _midpoint(edge: Any) -> tuple[float, float]:
+    shape = edge.getLanes()[0].getShape()
+    return shape[len(shape) // 2]
+
+
+def _destination(
+    origin: Any, edges: list[Any], centres: dict[str, tuple[float, float]], rng: random.Random
+) -> Any:
+    """A destination 150-650 m (straight line) from ``origin`` when one is found in 30 draws."""
+    ox, oy = centres[origin.getID()]
+    z = origin
+    for _ in range(30):
+        z = rng.choice(edges)
+        if z is not origin and MIN_TRIP_M <= math.dist((ox, oy), centres[z.getID()]) <= MAX_TRIP_M:
+            return z
+    return z if z is not origin else edges[(edges.index(origin) + 1) % len(edges)]
+
+
 def write_demand(
     city: CityNetwork, preset: WorldPreset, seed: int, sim_end: float, out: Path, parking_out: Path
 ) -> tuple[set[str], list[ParkingBay]]:
@@ -384,10 +407,13 @@ def write_demand(
         net, trip_edges, city.spec.lefthand, random.Random(f"{seed}/{city.spec.location}/bays")
     )
     write_parking(bays, parking_out)
-    b = city.bounds
-    area_km2 = max(0.05, (b[2] - b[0]) * (b[3] - b[1]) / 1e6)
-    veh_period = 1.0 / (preset.vehicles_per_s_per_km2 * area_km2)
-    ped_period = 1.0 / (preset.pedestrians_per_s_per_km2 * area_km2)
+    # Demand scales with the road length (not the area), so every city kind gets similar densities.
+    lane_km = sum(ln.getLength() for e in trip_edges for ln in e.getLanes() if ln.allows("passenger")) / 1e3
+    walk_km = sum(e.getLength() for e in ped_edges) / 1e3
+    veh_period = 1.0 / (preset.vehicles_per_s_per_lane_km * max(lane_km, 0.5))
+    ped_period = 1.0 / (preset.pedestrians_per_s_per_km * max(walk_km, 0.5))
+    centres = {e.getID(): _midpoint(e) for e in trip_edges}
+    ped_centres = {e.getID(): _midpoint(e) for e in ped_edges}
 
     lines = ["<routes>"]
     for vid, (_cat, vclass, length, width, height, speed_factor, extra) in VTYPES.items():
@@ -403,7 +429,8 @@ def write_demand(
     # Early burst fills the city before the warm-up ends; then a steady stream.
     while t < sim_end - 30.0:
         kind = rng.choices(kinds, weights)[0]
-        a, z = rng.sample(trip_edges, 2)
+        a = rng.choice(trip_edges)
+        z = _destination(a, trip_edges, centres, rng)
         stop, arrival = "", ""
         if kind in ("car", "car2") and bays and rng.random() < PARKING_FRACTION:
             bay = rng.choice(bays)
@@ -423,7 +450,8 @@ def write_demand(
     if len(ped_edges) >= 2:
         t, i = 0.0, 0
         while t < sim_end - 30.0:
-            a, z = rng.sample(ped_edges, 2)
+            a = rng.choice(ped_edges)
+            z = _destination(a, ped_edges, ped_centres, rng)
             events.append(
                 (
                     t,
@@ -473,7 +501,8 @@ def run_sumo(
     """Simulate ``sim_end`` seconds at 0.5 s steps and return box-centre tracks.
 
     SUMO reports the front bumper; the centre is shifted back half the vType length along the heading.
-    A track that disappears and reappears (teleport after a jam) is split into separate agents.
+    A track that disappears and reappears, or jumps further than its speed explains (a teleport after
+    a jam), is split into separate agents.
     """
     fcd = workdir / "fcd.csv"
     _run(
@@ -517,6 +546,7 @@ def run_sumo(
     agent_ids: list[str] = []
     agent_types: list[str] = []
     last_step: dict[str, int] = {}
+    last_state: dict[str, tuple[float, float, float]] = {}
     segment: dict[str, int] = {}
     lane_index: dict[str, int] = {}
     lanes: list[str] = []
@@ -539,10 +569,16 @@ def run_sumo(
                 continue
             sid = r[ci]
             step = int(round(float(r[ctime]) / STEP_S))
+            fx, fy, speed = float(r[cx]), float(r[cy]), float(r[cv])
             prev = last_step.get(sid)
-            if prev is not None and step != prev + 1:
-                segment[sid] = segment.get(sid, 0) + 1
+            if prev is not None:
+                px, py, pv = last_state[sid]
+                # A gap (teleport off the network) or a jump no speed explains (a teleport to the next
+                # free lane after a jam) ends the track: what follows is a new agent.
+                if step != prev + 1 or math.hypot(fx - px, fy - py) > STEP_S * max(pv, speed) + 4.0:
+                    segment[sid] = segment.get(sid, 0) + 1
             last_step[sid] = step
+            last_state[sid] = (fx, fy, speed)
             key = f"{sid}#{segment.get(sid, 0)}"
             ai = agent_index.get(key)
             if ai is None:
@@ -559,10 +595,10 @@ def run_sumo(
                 li = -1
             rows_step.append(step)
             rows_agent.append(ai)
-            rows_x.append(float(r[cx]))
-            rows_y.append(float(r[cy]))
+            rows_x.append(fx)
+            rows_y.append(fy)
             rows_a.append(float(r[ca]))
-            rows_v.append(float(r[cv]))
+            rows_v.append(speed)
             rows_l.append(li)
     step = np.asarray(rows_step, np.int32)
     agent = np.asarray(rows_agent, np.int32)

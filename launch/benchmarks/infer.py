@@ -31,8 +31,12 @@ from launch.distributed import available_cores
 
 
 def _mtp_config(cfg: Any) -> Any:
-    c = dataclasses.replace(cfg, model=dataclasses.replace(
-        cfg.model, arch="mtp", branch_layers=["drivable+lane+ped_crossing+walkway+agents"]))
+    c = dataclasses.replace(
+        cfg,
+        model=dataclasses.replace(
+            cfg.model, arch="mtp", branch_layers=["drivable+lane+ped_crossing+walkway+agents"]
+        ),
+    )
     return c.validate()
 
 
@@ -86,38 +90,76 @@ def run_infer_benchmark(args: Any) -> dict[str, Any]:
             continue
         todo.append(("ParallelNet", cfg, Layout("branch", w, 1)))
     mtp = _mtp_config(cfg)
-    todo.append(("devkit MTP", mtp, Layout("single", 1, 1 if gpu else cores)))
+    todo.append(("devkit MTP", mtp, Layout("single", 1, 1)))
+    if cores > 1 and not gpu:
+        todo.append(("devkit MTP", mtp, Layout("single", 1, cores)))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    console.print(f"[bold]inference benchmark[/]: batch {batch}, {cfg.raster.image_size} px, {n} branches; "
-                  f"{warmup} warm-up + {repeats} x {steps} timed batches")
+    console.print(
+        f"[bold]inference benchmark[/]: batch {batch}, {cfg.raster.image_size} px, {n} branches; "
+        f"{warmup} warm-up + {repeats} x {steps} timed batches"
+    )
     rows = []
-    all_times = run_layouts([BenchSpec(c, lay, batch, warmup, steps, repeats, train=False) for _, c, lay in todo])
+    all_times = run_layouts(
+        [BenchSpec(c, lay, batch, warmup, steps, repeats, train=False) for _, c, lay in todo]
+    )
     for (model_name, _, lay), times in zip(todo, all_times, strict=True):
         s = summarize(times, batch)
         per = [1000 * b / batch for b in (batch / s["max"], batch / s["min"])]
         label = f"{model_name}: {lay.label.replace(', m=1', '')}"
-        rows.append({"model": model_name, "label": label, "layout": lay.name, "world": lay.world,
-                     "threads": lay.threads, "ms_per_scene": 1000 / s["samples_per_s"], "ms_min": per[0],
-                     "ms_max": per[1], "scenes_per_s": s["samples_per_s"], "batch_ms": s["step_ms"]})
+        rows.append(
+            {
+                "model": model_name,
+                "label": label,
+                "layout": lay.name,
+                "world": lay.world,
+                "threads": lay.threads,
+                "ms_per_scene": 1000 / s["samples_per_s"],
+                "ms_min": per[0],
+                "ms_max": per[1],
+                "scenes_per_s": s["samples_per_s"],
+                "batch_ms": s["step_ms"],
+            }
+        )
     table = Table(title=f"inference latency (batch {batch})")
     for col in ("model / layout", "cores", "ms / scene", "spread", "scenes/s", "batch ms"):
         table.add_column(col, justify="left" if col == "model / layout" else "right")
     for r in rows:
-        table.add_row(r["label"], str(r["world"] * r["threads"]), f"{r['ms_per_scene']:.2f}",
-                      f"{r['ms_min']:.2f}..{r['ms_max']:.2f}", f"{r['scenes_per_s']:.1f}", f"{r['batch_ms']:.0f}")
+        table.add_row(
+            r["label"],
+            str(r["world"] * r["threads"]),
+            f"{r['ms_per_scene']:.2f}",
+            f"{r['ms_min']:.2f}..{r['ms_max']:.2f}",
+            f"{r['scenes_per_s']:.1f}",
+            f"{r['batch_ms']:.0f}",
+        )
     console.print(table)
-    result = {"benchmark": "infer", "machine": machine(), "config": cfg.to_dict(), "batch": batch,
-              "warmup": warmup, "steps": steps, "repeats": repeats, "rows": rows, "quick": quick,
-              "paper_v100_ms_per_scene": 5.4}
+    result = {
+        "benchmark": "infer",
+        "machine": machine(),
+        "config": cfg.to_dict(),
+        "batch": batch,
+        "warmup": warmup,
+        "steps": steps,
+        "repeats": repeats,
+        "rows": rows,
+        "quick": quick,
+        "paper_v100_ms_per_scene": 5.4,
+    }
     _write_json(result, out / "infer.json")
-    _plot(rows, out / "infer.png", f"batch {batch}, {cfg.raster.image_size} px, {result['machine']['processor']}")
+    _plot(
+        rows,
+        out / "infer.png",
+        f"batch {batch}, {cfg.raster.image_size} px, {result['machine']['processor']}",
+    )
     console.print(f"wrote {out / 'infer.json'} and {out / 'infer.png'}")
     return result
 
 
 def add_arguments(parser: Any) -> None:
-    parser.add_argument("--preset", default="quick", help="config preset or TOML file of the benchmarked model")
+    parser.add_argument(
+        "--preset", default="quick", help="config preset or TOML file of the benchmarked model"
+    )
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override (repeatable)")
     parser.add_argument("--batch", type=int, default=0, help="scenes a batch (0: 100, the paper's)")
     parser.add_argument("--warmup", type=int, default=1)

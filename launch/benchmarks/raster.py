@@ -40,6 +40,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, default=Path("report/bench_raster.json"), help="output JSON")
 
 
+def _peak_rss_kb() -> int:
+    """Peak resident memory of this process in KiB: ``VmHWM`` (reset at exec, unlike ``ru_maxrss``, which a
+    spawned worker inherits from its parent)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
 def _private_kb() -> int:
     """Private (unshared) resident memory of this process in KiB (Linux), 0 where unknown."""
     try:
@@ -54,28 +67,36 @@ def _private_kb() -> int:
 
 
 class _MemoryProbe:
-    """Wraps a dataset: each item also reports its process id, peak RSS and private memory (KiB)."""
+    """Wraps a dataset: each item also reports its process id, peak RSS and private memory (KiB).
 
-    def __init__(self, dataset: Any) -> None:
+    /proc is read at most every ``every`` items per process (reading smaps costs milliseconds)."""
+
+    def __init__(self, dataset: Any, every: int = 16) -> None:
         self.dataset = dataset
+        self.every = every
+        self._count = 0
+        self._last = (0, 0)
 
     def __len__(self) -> int:
         return len(self.dataset)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         item = self.dataset[i]
+        if self._count % self.every == 0 or self._count + 1 == len(self.dataset):
+            self._last = (_peak_rss_kb(), _private_kb())
+        self._count += 1
         item["_pid"] = os.getpid()
-        item["_maxrss_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        item["_private_kb"] = _private_kb()
+        item["_maxrss_kb"], item["_private_kb"] = self._last
         return item
 
 
-def _time_calls(fn: Any, tokens: list[str]) -> float:
-    t0 = time.perf_counter()
+def _time_calls(fn: Any, tokens: list[str]) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process) to call ``fn(instance, sample)`` on every token."""
+    t0, c0 = time.perf_counter(), time.process_time()
     for tok in tokens:
         inst, samp = tok.split("_")
         fn(inst, samp)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def _spread(tokens: list[str], n: int) -> list[str]:
@@ -140,8 +161,8 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         )
         devkit = InputRepresentation(static, agents, Rasterizer())
         devkit.make_input_representation(*dev_tokens[0].split("_"))  # warm-up
-        t_dev = _time_calls(devkit.make_input_representation, dev_tokens)
-        t_ours = _time_calls(ours.base_layers, our_tokens)
+        t_dev, c_dev = _time_calls(devkit.make_input_representation, dev_tokens)
+        t_ours, c_ours = _time_calls(ours.base_layers, our_tokens)
         dev_sps, our_sps = len(dev_tokens) / t_dev, len(our_tokens) / t_ours
         result["single_process"][preset] = {
             "image_size": list(cfg.image_size),
@@ -150,6 +171,10 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
             "devkit_samples_per_s": dev_sps,
             "ours_samples_per_s": our_sps,
             "speedup": our_sps / dev_sps,
+            # per core: samples per CPU-second of the process (robust to other load on a shared machine)
+            "devkit_samples_per_cpu_s": len(dev_tokens) / c_dev,
+            "ours_samples_per_cpu_s": len(our_tokens) / c_ours,
+            "speedup_cpu": (len(our_tokens) / c_ours) / (len(dev_tokens) / c_dev),
             "ours_ms_per_sample": 1000 * t_ours / len(our_tokens),
             "devkit_ms_per_sample": 1000 * t_dev / len(dev_tokens),
         }
@@ -209,7 +234,16 @@ def print_raster_benchmark(result: dict[str, Any]) -> None:
 
     console = Console()
     t = Table(title=f"rasterization, one process ({result['machine']}; {result['split']})")
-    for c in ("geometry", "devkit samples/s", "ours samples/s", "ours ms/sample", "speed-up"):
+    for c in (
+        "geometry",
+        "devkit samples/s",
+        "ours samples/s",
+        "ours ms/sample",
+        "speed-up",
+        "devkit /CPU-s",
+        "ours /CPU-s",
+        "speed-up (CPU)",
+    ):
         t.add_column(c, justify="right")
     for preset, m in result["single_process"].items():
         h, w = m["image_size"]
@@ -219,6 +253,9 @@ def print_raster_benchmark(result: dict[str, Any]) -> None:
             f"{m['ours_samples_per_s']:.0f}",
             f"{m['ours_ms_per_sample']:.2f}",
             f"{m['speedup']:.0f}x",
+            f"{m['devkit_samples_per_cpu_s']:.2f}",
+            f"{m['ours_samples_per_cpu_s']:.0f}",
+            f"{m['speedup_cpu']:.0f}x",
         )
     console.print(t)
     t = Table(title="DataLoader over PredictionDataset (rasterizer on the fly, paper 300x300, 4 branches)")

@@ -17,7 +17,6 @@ and ``T_f``, the fusion + loss forward+backward, giving the ideal bound of the f
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -75,20 +74,35 @@ class BenchSpec:
 def make_config(preset: str, overrides: list[str], quick: bool) -> Any:
     from launch.config import load_config
 
-    tiny = ["raster.image_size=64", "model.width_mult=0.25", "model.hidden=16", "model.fusion_dim=16",
-            "model.fusion_heads=2", "model.num_modes=3", "model.num_branch_modes=2"] if quick else []
+    tiny = (
+        [
+            "raster.image_size=64",
+            "model.width_mult=0.25",
+            "model.hidden=16",
+            "model.fusion_dim=16",
+            "model.fusion_heads=2",
+            "model.num_modes=3",
+            "model.num_branch_modes=2",
+        ]
+        if quick
+        else []
+    )
     cfg = load_config(preset, tiny + list(overrides))
-    cfg.train.device = "cpu" if cfg.train.device == "auto" and not torch.cuda.is_available() else cfg.train.device
+    cfg.train.device = (
+        "cpu" if cfg.train.device == "auto" and not torch.cuda.is_available() else cfg.train.device
+    )
     return cfg.validate()
 
 
 def synthetic_batch(cfg: Any, batch: int, seed: int = 0) -> dict[str, torch.Tensor]:
-    """A fixed batch in the dataset's layout: images uint8 [B, N, 3, H, W], state [B, 3], target [B, 12, 2]."""
+    """A fixed batch in the dataset layout: images uint8 [B, N, 3, H, W], state [B, 3], target [B, 12, 2]."""
     g = torch.Generator().manual_seed(seed)
     n, s = len(cfg.model.branch_layers), cfg.raster.image_size
-    return {"images": torch.randint(0, 256, (batch, n, 3, s, s), generator=g, dtype=torch.uint8),
-            "state": torch.randn(batch, 3, generator=g),
-            "target": torch.cumsum(torch.randn(batch, 12, 2, generator=g), dim=1)}
+    return {
+        "images": torch.randint(0, 256, (batch, n, 3, s, s), generator=g, dtype=torch.uint8),
+        "state": torch.randn(batch, 3, generator=g),
+        "target": torch.cumsum(torch.randn(batch, 12, 2, generator=g), dim=1),
+    }
 
 
 def _device(cfg: Any) -> torch.device:
@@ -102,8 +116,14 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def time_steps(step: Callable[[], None], warmup: int, steps: int, repeats: int, device: torch.device,
-               barrier: Callable[[], None] | None = None) -> list[list[float]]:
+def time_steps(
+    step: Callable[[], None],
+    warmup: int,
+    steps: int,
+    repeats: int,
+    device: torch.device,
+    barrier: Callable[[], None] | None = None,
+) -> list[list[float]]:
     """Wall time of every step: ``repeats`` lists of ``steps`` seconds, after ``warmup`` untimed steps."""
     for _ in range(warmup):
         step()
@@ -157,7 +177,9 @@ def _run_spec(spec: BenchSpec, device: torch.device, distributed: bool) -> list[
                 from torch.nn.parallel import DistributedDataParallel as DDP
 
                 batch = {k: torch.tensor_split(v, lay.world)[dist.get_rank()] for k, v in batch.items()}
-                module = DDP(_WithHypotheses(model), device_ids=[device.index] if device.type == "cuda" else None)
+                module = DDP(
+                    _WithHypotheses(model), device_ids=[device.index] if device.type == "cuda" else None
+                )
             opt = T.make_optimizer(model, cfg)
 
             def train_step() -> None:
@@ -188,8 +210,15 @@ def _run_spec(spec: BenchSpec, device: torch.device, distributed: bool) -> list[
             def loss_fn(fused: Any, hyps: Any, target: torch.Tensor) -> Any:
                 return T.loss_from_outputs(fused, hyps, {"target": target}, cfg.loss)
 
-            engine = FanInEngine(model, placement, role, loss_fn, device, lay.micro_batches,
-                                 dp_group=mesh["dp"].get_group() if placement.dp > 1 else None)
+            engine = FanInEngine(
+                model,
+                placement,
+                role,
+                loss_fn,
+                device,
+                lay.micro_batches,
+                dp_group=mesh["dp"].get_group() if placement.dp > 1 else None,
+            )
             holder = nn.Module()
             holder.parameters = engine.parameters  # type: ignore[method-assign]
             opt = T.make_optimizer(holder, cfg)
@@ -219,8 +248,11 @@ def _bench_group(specs: list[BenchSpec], result: str) -> None:
 
     cfg = specs[0].cfg
     lay = specs[0].layout
-    env = init_distributed(cfg.dist.timeout_s, device=None if cfg.train.device == "auto" else cfg.train.device,
-                           cores=lay.world * lay.threads)
+    env = init_distributed(
+        cfg.dist.timeout_s,
+        device=None if cfg.train.device == "auto" else cfg.train.device,
+        cores=lay.world * lay.threads,
+    )
     try:
         times = [_run_spec(spec, env.device, True) for spec in specs]
         if dist.get_rank() == 0:
@@ -229,7 +261,9 @@ def _bench_group(specs: list[BenchSpec], result: str) -> None:
         shutdown_distributed()
 
 
-def run_layouts(specs: list[BenchSpec]) -> list[list[list[float]]]:
+def run_layouts(
+    specs: list[BenchSpec], report: Callable[[str], None] | None = None
+) -> list[list[list[float]]]:
     """Time each layout; single-process ones here, those of one world size in one group of processes."""
     from launch.trainer import resolve_device
 
@@ -238,6 +272,8 @@ def run_layouts(specs: list[BenchSpec]) -> list[list[list[float]]]:
     for i, spec in enumerate(specs):
         if spec.layout.name == "single":
             results[i] = _run_spec(spec, resolve_device(spec.cfg.train.device), False)
+            if report is not None:
+                report(f"{spec.layout.label}: median step {1000 * _median_step(results[i]):.0f} ms")
         else:
             by_world.setdefault(spec.layout.world, []).append(i)
     for world, idx in by_world.items():
@@ -247,14 +283,24 @@ def run_layouts(specs: list[BenchSpec]) -> list[list[list[float]]]:
             launch(_bench_group, world, (group, path), cores=world * group[0].layout.threads)
             for i, t in zip(idx, json.loads(Path(path).read_text())["times"], strict=True):
                 results[i] = t
+                if report is not None:
+                    report(f"{specs[i].layout.label}: median step {1000 * _median_step(t):.0f} ms")
     return [results[i] for i in range(len(specs))]
+
+
+def _median_step(times: list[list[float]]) -> float:
+    return statistics.median(statistics.median(t) for t in times)
 
 
 def summarize(times: list[list[float]], batch: int) -> dict[str, float]:
     """samples/s from the median step of each repeat: median, min and max over repeats."""
     per_repeat = [batch / statistics.median(t) for t in times]
-    return {"samples_per_s": statistics.median(per_repeat), "min": min(per_repeat), "max": max(per_repeat),
-            "step_ms": 1000 * statistics.median(statistics.median(t) for t in times)}
+    return {
+        "samples_per_s": statistics.median(per_repeat),
+        "min": min(per_repeat),
+        "max": max(per_repeat),
+        "step_ms": 1000 * statistics.median(statistics.median(t) for t in times),
+    }
 
 
 def stage_times(cfg: Any, batch: int, warmup: int, steps: int) -> dict[str, float]:
@@ -289,9 +335,14 @@ def stage_times(cfg: Any, batch: int, warmup: int, steps: int) -> dict[str, floa
 
 
 def machine() -> dict[str, Any]:
-    info = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cores": available_cores(), "torch": torch.__version__,
-            "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "load_avg": os.getloadavg()[0]}
+    info = {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cores": available_cores(),
+        "torch": torch.__version__,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "load_avg": os.getloadavg()[0],
+    }
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(0)
         info["gpus"] = torch.cuda.device_count()
@@ -336,7 +387,9 @@ def _plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
         xs = [r["world"] * r["threads"] for r in rs]
         ys = [r["samples_per_s"] for r in rs]
         err = [[r["samples_per_s"] - r["min"] for r in rs], [r["max"] - r["samples_per_s"] for r in rs]]
-        ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=key, linestyle="-" if len(rs) > 1 else "none")
+        ax.errorbar(
+            xs, ys, yerr=err, marker="o", capsize=3, label=key, linestyle="-" if len(rs) > 1 else "none"
+        )
     ax.set_xlabel("cores used (ranks x threads)")
     ax.set_ylabel("training samples / s")
     ax.set_title(title, fontsize=9)
@@ -356,7 +409,7 @@ def _write_json(obj: Any, path: Path) -> None:
 
 
 def run_train_benchmark(args: Any) -> dict[str, Any]:
-    """The ``bench train`` subcommand: runs the sweep, prints the table, writes JSON and PNG to ``args.out``."""
+    """``bench train``: runs the sweep, prints the table, writes JSON and PNG to ``args.out``."""
     from rich.console import Console
     from rich.table import Table
 
@@ -375,14 +428,23 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
     n = len(cfg.model.branch_layers)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    console.print(f"[bold]train benchmark[/]: {n} branches, {cfg.raster.image_size} px, width "
-                  f"{cfg.model.width_mult}, global batch {batch}; {warmup} warm-up + {repeats} x {steps} timed "
-                  f"steps; {cores} core(s){f', {gpus} GPU(s)' if gpus else ''}")
+    console.print(
+        f"[bold]train benchmark[/]: {n} branches, {cfg.raster.image_size} px, width "
+        f"{cfg.model.width_mult}, global batch {batch}; {warmup} warm-up + {repeats} x {steps} timed "
+        f"steps; {cores} core(s){f', {gpus} GPU(s)' if gpus else ''}"
+    )
     stages = stage_times(cfg, batch, warmup, max(2, steps // 2))
     rows: list[dict[str, Any]] = []
     base = None
+    loads: list[float] = []
     todo = [lay for lay in layouts(n, max_world, cores, micro, gpus) if batch >= lay.world]
-    all_times = run_layouts([BenchSpec(cfg, lay, batch, warmup, steps, repeats) for lay in todo])
+    all_times = run_layouts(
+        [BenchSpec(cfg, lay, batch, warmup, steps, repeats) for lay in todo],
+        lambda msg: (
+            loads.append(os.getloadavg()[0]),
+            console.print(f"  {msg}  (load average {loads[-1]:.1f})"),
+        ),
+    )
     for lay, times in zip(todo, all_times, strict=True):
         s = summarize(times, batch)
         if base is None:
@@ -390,36 +452,72 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
         w_rows = lay.world // lay.dp
         held = math.ceil(n / w_rows) if lay.name in ("branch", "hybrid") else n
         bound = (n * stages["T_b"] + stages["T_f"]) / (held * stages["T_b"] + stages["T_f"])
-        row = {"layout": lay.name, "label": lay.label, "world": lay.world, "threads": lay.threads,
-               "micro_batches": lay.micro_batches, "dp": lay.dp, **s, "speedup": s["samples_per_s"] / base,
-               "efficiency": s["samples_per_s"] / (lay.world * lay.threads * base),
-               "bound": bound if lay.name in ("branch", "hybrid") else float("nan")}
+        row = {
+            "load_avg_after": loads[len(rows)],
+            "layout": lay.name,
+            "label": lay.label,
+            "world": lay.world,
+            "threads": lay.threads,
+            "micro_batches": lay.micro_batches,
+            "dp": lay.dp,
+            **s,
+            "speedup": s["samples_per_s"] / base,
+            "efficiency": s["samples_per_s"] / (lay.world * lay.threads * base),
+            "bound": bound if lay.name in ("branch", "hybrid") else float("nan"),
+        }
         rows.append(row)
     table = Table(title=f"training strong scaling (global batch {batch})")
     for col in ("layout", "cores", "samples/s", "spread", "step ms", "speedup", "efficiency", "fan-in bound"):
         table.add_column(col, justify="right" if col != "layout" else "left")
     for r in rows:
-        table.add_row(r["label"], str(r["world"] * r["threads"]), f"{r['samples_per_s']:.1f}",
-                      f"{r['min']:.1f}..{r['max']:.1f}", f"{r['step_ms']:.0f}", f"{r['speedup']:.2f}x",
-                      f"{r['efficiency']:.2f}", "" if math.isnan(r["bound"]) else f"{r['bound']:.2f}x")
+        table.add_row(
+            r["label"],
+            str(r["world"] * r["threads"]),
+            f"{r['samples_per_s']:.1f}",
+            f"{r['min']:.1f}..{r['max']:.1f}",
+            f"{r['step_ms']:.0f}",
+            f"{r['speedup']:.2f}x",
+            f"{r['efficiency']:.2f}",
+            "" if math.isnan(r["bound"]) else f"{r['bound']:.2f}x",
+        )
     console.print(table)
     bound_n = (n * stages["T_b"] + stages["T_f"]) / (stages["T_b"] + stages["T_f"])
-    console.print(f"T_b = {1000 * stages['T_b']:.1f} ms (one branch fwd+bwd, batch {batch}, 1 thread), "
-                  f"T_f = {1000 * stages['T_f']:.1f} ms (fusion + loss); bound at W = N = {n}: {bound_n:.2f}x")
-    result = {"benchmark": "train", "machine": machine(), "config": cfg.to_dict(), "batch": batch,
-              "warmup": warmup, "steps": steps, "repeats": repeats, "stages": stages, "bound_at_N": bound_n,
-              "rows": rows, "quick": quick}
+    console.print(
+        f"T_b = {1000 * stages['T_b']:.1f} ms (one branch fwd+bwd, batch {batch}, 1 thread), "
+        f"T_f = {1000 * stages['T_f']:.1f} ms (fusion + loss); bound at W = N = {n}: {bound_n:.2f}x"
+    )
+    result = {
+        "benchmark": "train",
+        "machine": machine(),
+        "config": cfg.to_dict(),
+        "batch": batch,
+        "warmup": warmup,
+        "steps": steps,
+        "repeats": repeats,
+        "stages": stages,
+        "bound_at_N": bound_n,
+        "rows": rows,
+        "quick": quick,
+    }
     _write_json(result, out / "train.json")
-    _plot(rows, out / "train.png", f"{n} branches, {cfg.raster.image_size} px, batch {batch}, "
-                                   f"{result['machine']['processor']} ({cores} cores)")
+    _plot(
+        rows,
+        out / "train.png",
+        f"{n} branches, {cfg.raster.image_size} px, batch {batch}, "
+        f"{result['machine']['processor']} ({cores} cores)",
+    )
     console.print(f"wrote {out / 'train.json'} and {out / 'train.png'}")
     return result
 
 
 def add_arguments(parser: Any) -> None:
-    parser.add_argument("--preset", default="quick", help="config preset or TOML file of the benchmarked model")
+    parser.add_argument(
+        "--preset", default="quick", help="config preset or TOML file of the benchmarked model"
+    )
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override (repeatable)")
-    parser.add_argument("--batch", type=int, default=0, help="global batch (0: the config's train.batch_size)")
+    parser.add_argument(
+        "--batch", type=int, default=0, help="global batch (0: the config's train.batch_size)"
+    )
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--steps", type=int, default=10, help="timed steps a repeat")
     parser.add_argument("--repeats", type=int, default=3)

@@ -1,0 +1,152 @@
+"""Loss benchmark: the vectorised MTP loss (fusion.losses.mtp_loss) vs the devkit's MTPLoss.
+
+    parallelnet bench loss                      # batch 100, 12 modes, 1 thread (the issue's setting)
+    python -m launch.benchmarks.loss --batch 100 --modes 12 --threads 1
+
+Times forward + backward of both on the same random batch (modes near the ground truth so the devkit
+takes its deterministic path), reports the median and spread over repeats, the speed-up, and checks that
+both give the same value. Writes ``<out>/loss.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent.parent))
+
+GOAL_SPEEDUP = 50.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--batch", type=int, default=100, help="batch size")
+    parser.add_argument("--modes", type=int, default=12, help="modes K")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--repeats", type=int, default=7, help="timed repeats (median reported)")
+
+
+def _batch(b: int, k: int):
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    target = (torch.randn(b, 12, 2, generator=g) * 0.3 + torch.tensor([0.0, 1.0])).cumsum(1)
+    modes = target[:, None] + 0.5 * torch.randn(b, k, 12, 2, generator=g)
+    logits = torch.randn(b, k, generator=g)
+    return modes, logits, target
+
+
+def _time(fn, n: int, repeats: int) -> list[float]:
+    fn()  # warm-up
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        out.append((time.perf_counter() - t0) / n)
+    return out
+
+
+def run_loss_benchmark(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the benchmark; returns (and writes) the result dict (times in milliseconds)."""
+    import torch
+    from nuscenes.prediction.models.mtp import MTPLoss
+    from rich.console import Console
+    from rich.table import Table
+
+    from fusion.losses import mtp_loss
+
+    quick = bool(getattr(args, "quick", False))
+    batch, k = args.batch, args.modes
+    repeats = 2 if quick else args.repeats
+    torch.set_num_threads(args.threads)
+    modes, logits, target = _batch(batch, k)
+    m_ours, l_ours = modes.clone().requires_grad_(), logits.clone().requires_grad_()
+    m_dev, l_dev = modes.clone().requires_grad_(), logits.clone().requires_grad_()
+    devkit = MTPLoss(k)
+
+    def ours() -> float:
+        m_ours.grad = l_ours.grad = None
+        loss, _ = mtp_loss(m_ours, l_ours, target)
+        loss.backward()
+        return float(loss)
+
+    def dev() -> float:
+        m_dev.grad = l_dev.grad = None
+        loss = devkit(torch.cat([m_dev.reshape(batch, -1), l_dev], 1), target.unsqueeze(1))
+        loss.backward()
+        return float(loss)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the devkit converts grad tensors to floats
+        same = abs(ours() - dev()) < 1e-5
+        t_dev = _time(dev, 1 if quick else 3, repeats)
+    t_ours = _time(ours, 5 if quick else 50, repeats)
+    med_o, med_d = statistics.median(t_ours) * 1e3, statistics.median(t_dev) * 1e3
+    result = {
+        "benchmark": "loss",
+        "batch": batch,
+        "modes": k,
+        "threads": args.threads,
+        "repeats": repeats,
+        "ours_ms": med_o,
+        "ours_ms_min": min(t_ours) * 1e3,
+        "ours_ms_max": max(t_ours) * 1e3,
+        "devkit_ms": med_d,
+        "devkit_ms_min": min(t_dev) * 1e3,
+        "devkit_ms_max": max(t_dev) * 1e3,
+        "speedup": med_d / med_o,
+        "goal_speedup": GOAL_SPEEDUP,
+        "same_value": same,
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "cpus": os.cpu_count(),
+            "loadavg": os.getloadavg(),
+            "torch": torch.__version__,
+        },
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    table = Table(title=f"MTP loss forward+backward, batch {batch}, {k} modes, {args.threads} thread(s)")
+    for col in ("implementation", "median ms", "min-max ms", "speed-up"):
+        table.add_column(col)
+    table.add_row(
+        "devkit MTPLoss", f"{med_d:.2f}", f"{result['devkit_ms_min']:.2f}-{result['devkit_ms_max']:.2f}", "1x"
+    )
+    table.add_row(
+        "fusion.losses.mtp_loss",
+        f"{med_o:.3f}",
+        f"{result['ours_ms_min']:.3f}-{result['ours_ms_max']:.3f}",
+        f"{result['speedup']:.0f}x",
+    )
+    console = Console(stderr=True)
+    console.print(table)
+    verdict = "[green]meets[/]" if result["speedup"] >= GOAL_SPEEDUP else "[red]misses[/]"
+    console.print(f"{verdict} the goal of {GOAL_SPEEDUP:.0f}x; same value as the devkit: {same}")
+    out = Path(getattr(args, "out", None) or "report/bench")
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "loss.json.tmp"
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(out / "loss.json")
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="two short repeats")
+    parser.add_argument("--out", default="report/bench", help="folder for loss.json")
+    add_arguments(parser)
+    run_loss_benchmark(parser.parse_args(argv))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
