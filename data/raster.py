@@ -402,6 +402,17 @@ class _PolygonLayer:
     poly_rings: list[tuple[int, int]]  # per polygon: (first ring, number of rings); ring 0 = exterior
     bbox: np.ndarray  # [P, 4] xmin, ymin, xmax, ymax
 
+    def __post_init__(self) -> None:
+        pr = np.asarray(self.poly_rings, np.int64).reshape(-1, 2)
+        self.poly_first, self.poly_count = pr[:, 0].copy(), pr[:, 1].copy()
+
+
+def _ranges(first: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """Concatenation of ``arange(f, f + c)`` for each pair, without a Python loop."""
+    total = int(count.sum())
+    offs = np.cumsum(count) - count
+    return np.arange(total) - np.repeat(offs, count) + np.repeat(first, count)
+
 
 @dataclass
 class _LaneLayer:
@@ -631,11 +642,9 @@ class LayerRasterizer:
         sinp = 0.0 if abs(sinp) < 2.5e-16 else sinp
         xoff = x - x * cosp + y * sinp
         yoff = y - x * sinp - y * cosp
-        ring_ids = np.concatenate(
-            [np.arange(layer.poly_rings[p][0], layer.poly_rings[p][0] + layer.poly_rings[p][1]) for p in cand]
-        )
-        starts, lens = layer.ring_start[ring_ids], layer.ring_len[ring_ids]
-        idx = np.concatenate([np.arange(s, s + n) for s, n in zip(starts, lens, strict=True)])
+        ring_ids = _ranges(layer.poly_first[cand], layer.poly_count[cand])
+        lens = layer.ring_len[ring_ids]
+        idx = _ranges(layer.ring_start[ring_ids], lens)
         v = layer.verts[idx]
         g = np.empty_like(v)
         g[:, 0] = (cosp * v[:, 0] + (-sinp) * v[:, 1] + xoff) - x

@@ -85,6 +85,7 @@ class ModelConfig:
     image_size: int = 0  # 0 -> raster.image_size
     width_mult: float = 1.0  # MobileNetV2 width multiplier
     hidden: int = 4096  # width of the first fully connected layer of each head
+    traj_scale: float = 10.0  # metres per unit of the heads' trajectory outputs (1 = the devkit head)
     fusion_dim: int = 128
     fusion_heads: int = 4
     fusion_layers: int = 2  # SAB (or ISAB) blocks before PMA
@@ -119,6 +120,8 @@ class ModelConfig:
                               f"model.fusion_heads={self.fusion_heads}")
         if self.image_size < 32:
             raise ConfigError(f"model.image_size={self.image_size} is too small for MobileNetV2 (>= 32 px)")
+        if self.traj_scale <= 0:
+            raise ConfigError(f"model.traj_scale={self.traj_scale} must be > 0 (metres per output unit)")
         if self.covernet_eps <= 0:
             raise ConfigError("model.covernet_eps must be > 0 (metres)")
 

@@ -57,8 +57,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="compare N samples (200 if no N) with the devkit's own rendering and report IoU",
     )
     parser.add_argument("--parity-json", type=Path, default=None, help="write the parity report here")
-    parser.add_argument("--index-only", action="store_true",
-                        help="write only the split's sample index (<out>/index.npz), no images")
+    parser.add_argument(
+        "--index-only",
+        action="store_true",
+        help="write only the split's sample index (<out>/index.npz), no images",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 

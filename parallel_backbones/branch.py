@@ -56,16 +56,21 @@ class Branch(nn.Module):
 
     forward(images [B, 3, H, W] uint8 or float in [0, 1], state [B, 3]) -> BranchOutput(
     trajectories [B, num_modes, 12, 2], logits [B, num_modes], feature [B, 1280]).
+
+    The trajectory outputs are multiplied by ``traj_scale`` metres (1 = the devkit head exactly): with
+    targets tens of metres long, predicting in units of 10 m lets the head reach them in a few steps
+    instead of hundreds (a fixed re-parametrisation; the head's shape is the devkit's).
     """
 
     def __init__(self, num_modes: int, width_mult: float = 1.0, hidden: int = 4096, horizon: int = HORIZON,
-                 layer_name: str = "") -> None:
+                 layer_name: str = "", traj_scale: float = 1.0) -> None:
         super().__init__()
         if num_modes < 1:
             raise ValueError(f"num_modes must be >= 1, got {num_modes}")
         self.layer_name = layer_name
         self.num_modes = num_modes
         self.horizon = horizon
+        self.traj_scale = float(traj_scale)
         self.backbone = MobileNetFeatures(width_mult)
         self.feature_dim = self.backbone.out_dim
         self.fc1 = nn.Linear(self.feature_dim + STATE_DIM, hidden)
@@ -79,5 +84,5 @@ class Branch(nn.Module):
         x = torch.relu(self.fc1(torch.cat([feature, state.to(feature.dtype)], dim=1)))
         out = self.fc2(x)
         k = self.num_modes
-        traj = out[:, :-k].reshape(out.shape[0], k, self.horizon, 2)
+        traj = out[:, :-k].reshape(out.shape[0], k, self.horizon, 2) * self.traj_scale
         return BranchOutput(traj, out[:, -k:], feature)

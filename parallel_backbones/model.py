@@ -4,12 +4,13 @@
     traj, logits = model(images, state)   # images [B, N, 3, H, W] uint8|float, state [B, 3]
 
 The fusion treats the union of all branches' hypotheses as a set: each element is one hypothesis
-(its 12 x 2 trajectory, scaled by 1/10 m, and its branch-normalised log-confidence) embedded to
-``fusion_dim``, plus a learned embedding of the branch it came from and, optionally, a projection of that
-branch's pooled image feature. ``fusion_layers`` SAB blocks (ISAB with ``fusion_inducing`` > 0) encode
-the set, PMA with K learned seeds pools it to the K output modes, one more SAB lets the modes see each
-other, and linear heads decode each mode's trajectory and logit. The model imports no torch.distributed:
-the distributed runner places ``model.branches[i]`` on their own devices and calls ``model.fuse``.
+(its 12 x 2 trajectory divided by ``traj_scale`` (10 m), and its branch-normalised log-confidence)
+embedded to ``fusion_dim``, plus a learned embedding of the branch it came from and, optionally, a
+projection of that branch's pooled image feature. ``fusion_layers`` SAB blocks (ISAB with
+``fusion_inducing`` > 0) encode the set, PMA with K learned seeds pools it to the K output modes, one
+more SAB lets the modes see each other, and linear heads decode each mode's trajectory and logit. The
+model imports no torch.distributed: the distributed runner places ``model.branches[i]`` on their own
+devices and calls ``model.fuse``.
 """
 
 from __future__ import annotations
@@ -23,9 +24,7 @@ from fusion.set_transformer import ISAB, PMA, SAB
 from launch.config import ModelConfig
 from parallel_backbones.branch import HORIZON, Branch, BranchOutput
 
-__all__ = ["ModelConfig", "ParallelNet", "HypothesisFusion", "build_model", "TRAJ_SCALE"]
-
-TRAJ_SCALE = 10.0  # metres; trajectories enter and leave the fusion divided / multiplied by this
+__all__ = ["ModelConfig", "ParallelNet", "HypothesisFusion", "build_model"]
 
 
 class HypothesisFusion(nn.Module):
@@ -37,12 +36,13 @@ class HypothesisFusion(nn.Module):
 
     def __init__(self, num_branches: int, num_modes: int, feature_dim: int, dim: int = 128, heads: int = 4,
                  layers: int = 2, inducing: int = 0, use_feature: bool = True, layer_norm: bool = False,
-                 horizon: int = HORIZON) -> None:
+                 horizon: int = HORIZON, traj_scale: float = 10.0) -> None:
         super().__init__()
         self.num_branches = num_branches
         self.num_modes = num_modes
         self.horizon = horizon
         self.use_feature = use_feature
+        self.traj_scale = float(traj_scale)
         self.embed = nn.Linear(horizon * 2 + 1, dim)
         self.branch_embedding = nn.Parameter(torch.zeros(num_branches, dim))
         nn.init.normal_(self.branch_embedding, std=0.02)
@@ -63,14 +63,14 @@ class HypothesisFusion(nn.Module):
         elements = []
         for b, h in enumerate(hypotheses):
             bsz, kb = h.logits.shape
-            x = torch.cat([h.trajectories.reshape(bsz, kb, -1) / TRAJ_SCALE,
+            x = torch.cat([h.trajectories.reshape(bsz, kb, -1) / self.traj_scale,
                            torch.log_softmax(h.logits, dim=-1).unsqueeze(-1)], dim=-1)
             e = self.embed(x) + self.branch_embedding[b]
             if self.feature_proj is not None:
                 e = e + self.feature_proj(h.feature).unsqueeze(1)
             elements.append(e)
         z = self.decoder(self.pool(self.encoder(torch.cat(elements, dim=1))))
-        traj = self.traj_head(z).reshape(z.shape[0], self.num_modes, self.horizon, 2) * TRAJ_SCALE
+        traj = self.traj_head(z).reshape(z.shape[0], self.num_modes, self.horizon, 2) * self.traj_scale
         return traj, self.logit_head(z).squeeze(-1)
 
 
@@ -88,11 +88,12 @@ class ParallelNet(nn.Module):
         self.config = cfg
         self.branch_layers = list(cfg.branch_layers)
         self.branches = nn.ModuleList(
-            Branch(cfg.num_branch_modes, cfg.width_mult, cfg.hidden, layer_name=name)
-            for name in cfg.branch_layers)
+            Branch(cfg.num_branch_modes, cfg.width_mult, cfg.hidden, layer_name=name,
+                   traj_scale=cfg.traj_scale) for name in cfg.branch_layers)
         self.fusion = HypothesisFusion(len(self.branches), cfg.num_modes, self.branches[0].feature_dim,
                                        cfg.fusion_dim, cfg.fusion_heads, cfg.fusion_layers,
-                                       cfg.fusion_inducing, cfg.fusion_use_feature, cfg.fusion_layer_norm)
+                                       cfg.fusion_inducing, cfg.fusion_use_feature, cfg.fusion_layer_norm,
+                                       traj_scale=cfg.traj_scale)
 
     def _check(self, images: torch.Tensor, state: torch.Tensor) -> None:
         if images.ndim != 5 or images.shape[2] != 3:

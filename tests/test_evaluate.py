@@ -288,7 +288,7 @@ def test_compare_writes_paper_layout_tables_with_provenance(baseline_runs, tmp_p
     assert f"**{best:.3f}**" in md
 
 
-def test_plans_list_what_reproduces_each_row(tmp_path):
+def test_plans_list_what_reproduces_each_row(tmp_path, baseline_runs):
     plan = compare.builtin_plan("layers", "quick")
     assert [r.label for r in plan.rows] == ["2, 3, 4", "1, 2, 4", "1, 2, 3", "1, 2, 3, 4"]
     assert plan.rows[0].overrides == ['model.branch_layers=["lane+agents","drivable","agents"]']
@@ -303,6 +303,16 @@ def test_plans_list_what_reproduces_each_row(tmp_path):
     assert len(todo) == 2 * len(plan.rows)  # train + evaluate each
     assert todo[0][:4] == ["parallelnet", "train", "--config", "quick"]
     assert "--set" in todo[0] and any("branch_layers" in a for a in todo[0])
+    plan_file = tmp_path / "mine.toml"
+    plan_file.write_text('title = "mine"\n[[row]]\nlabel = "CV"\nname = "constant_velocity"\n'
+                         'baseline = "constant_velocity"\n[[row]]\nlabel = "six modes"\nconfig = "quick"\n'
+                         'set = ["model.num_modes=6"]\n')
+    mine = compare.load_plan(str(plan_file))
+    rows, todo = compare.plan_rows(mine, baseline_runs[0], SPLIT, "D", VERSION)
+    assert rows[0].metrics is not None and rows[0].metrics["MinADEK_5"] == pytest.approx(
+        evaluate.scalar_metrics(baseline_runs[1]["constant_velocity"].metrics)["MinADEK_5"])
+    assert rows[1].metrics is None and rows[1].config == "quick --set model.num_modes=6"
+    assert [a[:2] for a in todo] == [["parallelnet", "train"], ["parallelnet", "evaluate"]]
     bad = tmp_path / "bad.toml"
     bad.write_text('[[row]]\nlabel = "x"\nconfig = "quick"\nsets = []\n')
     with pytest.raises(ValueError, match="unknown keys"):

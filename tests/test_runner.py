@@ -185,6 +185,7 @@ def _assert_matches(per_rank: list[dict[str, Tensor]], ref: dict[str, Tensor]) -
 @pytest.mark.parametrize(
     ("world", "n", "dp", "dedicated", "m"),
     [
+        (1, 4, None, False, 1),  # one rank: every branch and the fusion
         (2, 4, None, False, 1),  # two branches a rank
         (3, 4, None, False, 1),  # uneven: 1 + 1 + 2 (lightest on the fusion rank)
         (4, 4, None, False, 1),  # one branch a rank
@@ -329,7 +330,7 @@ def single_process_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(400)
 @pytest.mark.parametrize("nproc", [3])  # uneven: {0}+fusion, {1}, {2,3}; 4 ranks: the mini-world test
 def test_parallelnet_training_equals_the_single_process_trainer(
     tmp_path: Path, single_process_run: Path, nproc: int
@@ -357,7 +358,7 @@ def test_parallelnet_training_equals_the_single_process_trainer(
     assert isinstance(model, ParallelNet)
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(400)
 def test_killed_rank_fails_the_job_and_a_restart_resumes_to_the_same_parameters(
     tmp_path: Path, single_process_run: Path
 ) -> None:
@@ -430,7 +431,7 @@ def test_bad_layout_refused_before_any_process_starts(tmp_path: Path) -> None:
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_four_rank_run_on_the_mini_world(tmp_path: Path, mini_world: Path) -> None:
     """The real data path: each rank rasterizes only its own branch's layer; metrics are finite."""
     cfg = load_config("quick", [

@@ -145,9 +145,9 @@ def test_check_detects_broken_invariants(mini_world: Path, tmp_path: Path) -> No
     (tables / "instance.json").write_text(json.dumps(inst))
     pred = json.loads((broken / "maps/prediction/prediction_scenes.json").read_text())
     name = next(n for n, v in pred.items() if v)
-    inst_tok, samp_tok = pred[name][0].split("_")
-    last = next(s for s in json.loads((tables / "sample.json").read_text()) if s["next"] == "")
-    pred[name].append(f"{inst_tok}_{last['token']}")  # an agent at a scene's last sample: no future
+    last_ann = next(a for a in anns if a["next"] == "" and a["prev"] != "")
+    pred[name].append(f"{last_ann['instance_token']}_{last_ann['sample_token']}")  # its last annotation
+    pred[name].append(f"{'0' * 32}_{last_ann['sample_token']}")  # an instance that does not exist
     (broken / "maps/prediction/prediction_scenes.json").write_text(json.dumps(pred))
     report = check_world(broken, max_agents=20)
     assert not report.ok
@@ -156,6 +156,7 @@ def test_check_detects_broken_invariants(mini_world: Path, tmp_path: Path) -> No
     assert "annotations: inside the map extent" in failed
     assert "instances: annotation chains" in failed
     assert "12 future annotations" in failed
+    assert "annotated at their samples" in failed
 
 
 def test_refuses_non_empty_out_and_unknown_preset(tmp_path: Path) -> None:

@@ -431,9 +431,9 @@ def check_world(
         except FileNotFoundError as err:
             report.add("prediction_scenes.json exists", False, str(err))
             return report
-        unknown = [t for t in toks if t.split("_")[1] not in nusc._token2ind["sample"]]
+        unknown = [t for t in toks if tuple(t.split("_")[::-1]) not in helper.inst_sample_to_ann]
         report.add(
-            f"split {split}: agents refer to samples of this version",
+            f"split {split}: agents are annotated at their samples in this version",
             not unknown,
             _first(unknown) or f"{len(toks)} agents",
         )

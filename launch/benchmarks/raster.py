@@ -90,12 +90,21 @@ class _MemoryProbe:
         return item
 
 
-def _time_calls(fn: Any, tokens: list[str]) -> tuple[float, float]:
-    """(wall seconds, CPU seconds of this process) to call ``fn(instance, sample)`` on every token."""
+def _time_calls(fn: Any, tokens: list[str], failures: list[str] | None = None) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process) to call ``fn(instance, sample)`` on every token.
+
+    With ``failures`` given, the devkit's own known crash (``get_map_mask`` AttributeError on a polygon that
+    only touches the patch edge) is recorded there instead of aborting; the sample still counts as done."""
     t0, c0 = time.perf_counter(), time.process_time()
     for tok in tokens:
         inst, samp = tok.split("_")
-        fn(inst, samp)
+        if failures is None:
+            fn(inst, samp)
+            continue
+        try:
+            fn(inst, samp)
+        except AttributeError as exc:
+            failures.append(f"{tok}: {exc}")
     return time.perf_counter() - t0, time.process_time() - c0
 
 
@@ -160,8 +169,10 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
             meters_right=cfg.meters_right,
         )
         devkit = InputRepresentation(static, agents, Rasterizer())
-        devkit.make_input_representation(*dev_tokens[0].split("_"))  # warm-up
-        t_dev, c_dev = _time_calls(devkit.make_input_representation, dev_tokens)
+        failures: list[str] = []
+        _time_calls(devkit.make_input_representation, dev_tokens[:1], failures)  # warm-up
+        failures.clear()
+        t_dev, c_dev = _time_calls(devkit.make_input_representation, dev_tokens, failures)
         t_ours, c_ours = _time_calls(ours.base_layers, our_tokens)
         dev_sps, our_sps = len(dev_tokens) / t_dev, len(our_tokens) / t_ours
         result["single_process"][preset] = {
@@ -177,6 +188,7 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
             "speedup_cpu": (len(our_tokens) / c_ours) / (len(dev_tokens) / c_dev),
             "ours_ms_per_sample": 1000 * t_ours / len(our_tokens),
             "devkit_ms_per_sample": 1000 * t_dev / len(dev_tokens),
+            "devkit_failures": failures,
         }
 
     index = build_index(args.dataroot, args.version, split)
