@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ import numpy as np
 
 BASE_LAYERS: tuple[str, ...] = ("drivable", "lane", "ped_crossing", "walkway", "agents")
 """The base layer names, in the order the cache stores them."""
+RASTER_ENGINES: tuple[str, ...] = ("canvas", "direct")
 
 # The devkit's colours (StaticLayerRasterizer / agents.default_colors), RGB.
 STATIC_COLORS: dict[str, tuple[int, int, int]] = {
@@ -75,6 +77,10 @@ class RasterConfig:
     lane_radius: float = 50.0  # lanes whose polygon meets this half-side square are drawn (devkit: 50)
     lane_discretization: float = 1.0  # metres between lane poses (devkit: 1)
     lane_thickness: int = 5  # cv2.line thickness in pixels (devkit: 5)
+    # "direct" (default): every map layer drawn per sample with the devkit's order and rounding (meets the
+    # parity goals); "canvas": map layers cropped from per-map pre-rendered tiles (about 1.8x faster at
+    # 300 px, but below the parity goals on ped_crossing/walkway; see docs/data.md)
+    engine: str = "direct"
 
     def __post_init__(self) -> None:
         if not self.resolution > 0:
@@ -82,6 +88,8 @@ class RasterConfig:
         for name in ("meters_ahead", "meters_behind", "meters_left", "meters_right", "seconds_of_history"):
             if getattr(self, name) < 0:
                 raise ValueError(f"RasterConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.engine not in RASTER_ENGINES:
+            raise ValueError(f"RasterConfig.engine must be one of {RASTER_ENGINES}, got {self.engine!r}")
         if self.image_size[0] <= 0 or self.image_size[1] <= 0:
             raise ValueError(f"RasterConfig gives an empty image {self.image_size}; increase meters_*")
 
@@ -480,6 +488,196 @@ class MapTables:
         return cls(name=map_api.map_name, layers=layers, lanes=_LaneLayer(parr, bbox, flat, start, length))
 
 
+# ----------------------------------------------------------------------------------------------------
+# the "canvas" engine: map layers pre-rendered per map in lazily drawn tiles
+# ----------------------------------------------------------------------------------------------------
+_STATIC_BITS: dict[str, int] = {"drivable": 1, "ped_crossing": 2, "walkway": 4}
+_LANE_LEVELS = 255  # lane heading quantised to 255 levels (1.41 deg); code 0 = no lane
+_SUBPIXEL_BITS = 4  # OpenCV drawing with 1/16 pixel vertex precision
+
+
+def _lane_codes(yaw: np.ndarray) -> np.ndarray:
+    """Quantised lane headings: [N] radians -> [N] uint8 codes in 1..255."""
+    frac = np.mod(yaw, 2 * np.pi) / (2 * np.pi)
+    return (1 + np.mod(np.round(frac * _LANE_LEVELS), _LANE_LEVELS)).astype(np.uint8)
+
+
+def lane_color_table(agent_yaw: float) -> np.ndarray:
+    """[256, 1, 3] uint8 lookup table from lane codes to the devkit's ``color_by_yaw`` RGB for this agent."""
+    yaws = np.arange(_LANE_LEVELS) * (2 * np.pi / _LANE_LEVELS)
+    table = np.zeros((256, 1, 3), np.uint8)
+    table[1 : _LANE_LEVELS + 1, 0] = np.floor(lane_colors(agent_yaw, yaws)).astype(np.uint8)
+    return table
+
+
+@dataclass
+class _Tile:
+    static: np.ndarray  # [T, T] uint8, bit 1 drivable, 2 ped_crossing, 4 walkway
+    lane: np.ndarray  # [T, T] uint8 lane code (0 none), already grown by the devkit's bilinear fringe
+
+
+class MapCanvas:
+    """One map's drivable / ped_crossing / walkway masks and lane headings on a global pixel grid.
+
+    The grid has the raster resolution and its origin at global (0, 0): pixel (row, col) is the point
+    ``(col * res, -row * res)``. It is cut into ``tile`` x ``tile`` pixel tiles drawn on first use (a tile
+    with nothing on it costs nothing); ``window`` assembles any pixel rectangle from them. Drawing uses the
+    same primitives as the devkit (``cv2.fillPoly`` of each polygon with its holes cleared, in record order;
+    ``cv2.line(thickness)`` of every 1 m lane segment in the devkit's lane-then-connector order), at sub-pixel
+    vertex precision; the lane channel holds the segment's quantised heading, not a colour, so one canvas
+    serves every agent heading. The lane channel is grown by one pixel down/right where empty: sampled at
+    ``floor`` of the source position, that reproduces the pixels the devkit's bilinear rotation touches.
+    """
+
+    def __init__(self, tables: MapTables, resolution: float, thickness: int, tile: int = 1024) -> None:
+        self.name = tables.name
+        self.res = float(resolution)
+        self.thickness = int(thickness)
+        self.tile = int(tile)
+        self.layers = tables.layers
+        lanes = tables.lanes
+        keep = np.flatnonzero(lanes.length >= 2)
+        self._lane_pts: list[np.ndarray] = []  # per lane: [n, 2] float global pixel (col, row)
+        self._lane_runs: list[list[tuple[int, int, int]]] = []  # per lane: (first pose, end pose, code)
+        boxes = []
+        for k in keep.tolist():
+            poses = lanes.poses[lanes.start[k] : lanes.start[k] + lanes.length[k]]
+            pts = np.stack([poses[:, 0] / self.res, -poses[:, 1] / self.res], -1)
+            codes = _lane_codes(poses[:, 2])
+            n = len(poses)
+            brk = np.ones(n - 1, bool)
+            brk[1:] = codes[1:-1] != codes[:-2]
+            starts = np.flatnonzero(brk)
+            ends = np.append(starts[1:], n - 1)
+            self._lane_pts.append(pts)
+            self._lane_runs.append(
+                [(int(a), int(b), int(codes[a])) for a, b in zip(starts, ends, strict=True)]
+            )
+            boxes.append([pts[:, 0].min(), pts[:, 1].min(), pts[:, 0].max(), pts[:, 1].max()])
+        self._lane_bbox = np.asarray(boxes, np.float64).reshape(-1, 4)  # pixel cmin, rmin, cmax, rmax
+        self._poly_bbox = {}
+        for name, layer in self.layers.items():
+            bb = layer.bbox / self.res
+            self._poly_bbox[name] = np.stack([bb[:, 0], -bb[:, 3], bb[:, 2], -bb[:, 1]], -1).reshape(-1, 4)
+
+    @property
+    def tile_bytes(self) -> int:
+        return 2 * self.tile * self.tile
+
+    def render_tile(self, ti: int, tj: int) -> _Tile | None:
+        """Draw tile (row ``ti``, column ``tj``); ``None`` when nothing of the map falls on it."""
+        T, res = self.tile, self.res
+        r0, c0 = ti * T, tj * T
+        m = self.thickness + 3.0
+        scale = float(1 << _SUBPIXEL_BITS)
+
+        def hits(bb: np.ndarray, margin: float) -> np.ndarray:
+            return np.flatnonzero(
+                (bb[:, 0] <= c0 + T + margin)
+                & (bb[:, 2] >= c0 - margin)
+                & (bb[:, 1] <= r0 + T + margin)
+                & (bb[:, 3] >= r0 - margin)
+            )
+
+        lane_cand = hits(self._lane_bbox, m) if len(self._lane_bbox) else np.zeros(0, np.int64)
+        poly_cand = {n: hits(bb, 2.0) for n, bb in self._poly_bbox.items()}
+        if not lane_cand.size and not any(c.size for c in poly_cand.values()):
+            return None
+        static = np.zeros((T, T), np.uint8)
+        for name, cand in poly_cand.items():
+            if not cand.size:
+                continue
+            layer = self.layers[name]
+            canvas = np.zeros((T, T), np.uint8)
+            for p in cand.tolist():
+                first, count = layer.poly_rings[p]
+                rings = []
+                for r in range(first, first + count):
+                    v = layer.verts[layer.ring_start[r] : layer.ring_start[r] + layer.ring_len[r]]
+                    px = np.stack([v[:, 0] / res - c0, -v[:, 1] / res - r0], -1)
+                    rings.append(np.round(px * scale).astype(np.int32))
+                if len(rings[0]) < 3:
+                    continue
+                # cv2.fillPoly on integer vertices (the devkit) also sets the pixels its edges pass through:
+                # the outline reproduces that at sub-pixel precision, for the exterior and for the holes
+                cv2.fillPoly(canvas, rings[:1], 255, shift=_SUBPIXEL_BITS)
+                cv2.polylines(canvas, rings[:1], True, 255, 1, shift=_SUBPIXEL_BITS)
+                holes = [h for h in rings[1:] if len(h) >= 3]
+                if holes:
+                    cv2.fillPoly(canvas, holes, 0, shift=_SUBPIXEL_BITS)
+            static |= canvas & _STATIC_BITS[name]
+        lane = np.zeros((T + 1, T + 1), np.uint8)  # one more row and column for the fringe
+        off = np.array([c0, r0], np.float64)
+        for k in lane_cand.tolist():
+            pts = np.round((self._lane_pts[k] - off) * scale).astype(np.int32)
+            for a, b, code in self._lane_runs[k]:
+                cv2.polylines(
+                    lane, [pts[a : b + 1]], False, code, thickness=self.thickness, shift=_SUBPIXEL_BITS
+                )
+        grown = cv2.dilate(lane, np.ones((2, 2), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)
+        lane = np.where(lane > 0, lane, grown)[:T, :T].copy()
+        if not static.any() and not lane.any():
+            return None
+        return _Tile(static=static, lane=lane)
+
+
+class CanvasCache:
+    """Tiles of every map's canvas, least recently used evicted beyond ``max_bytes`` (per process)."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = int(max_bytes)
+        self._tiles: OrderedDict[tuple[str, int, int], _Tile | None] = OrderedDict()
+        self._bytes = 0
+        self.rendered = 0
+
+    @property
+    def bytes(self) -> int:
+        return self._bytes
+
+    def get(self, canvas: MapCanvas, ti: int, tj: int) -> _Tile | None:
+        key = (canvas.name, ti, tj)
+        if key in self._tiles:
+            self._tiles.move_to_end(key)
+            return self._tiles[key]
+        tile = canvas.render_tile(ti, tj)
+        self.rendered += 1
+        self._tiles[key] = tile
+        if tile is not None:
+            self._bytes += canvas.tile_bytes
+            while self._bytes > self.max_bytes and len(self._tiles) > 1:
+                _, old = self._tiles.popitem(last=False)
+                if old is not None:
+                    self._bytes -= old.static.nbytes + old.lane.nbytes
+        return tile
+
+    def window(self, canvas: MapCanvas, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, np.ndarray]:
+        """Static bits and lane codes of global pixel rows ``[r0, r1)``, columns ``[c0, c1)`` (views when the
+        window lies in one tile)."""
+        T = canvas.tile
+        ti0, ti1, tj0, tj1 = r0 // T, (r1 - 1) // T, c0 // T, (c1 - 1) // T
+        if ti0 == ti1 and tj0 == tj1:
+            tile = self.get(canvas, ti0, tj0)
+            if tile is None:
+                z = np.zeros((r1 - r0, c1 - c0), np.uint8)
+                return z, z
+            a, b, c, d = r0 - ti0 * T, r1 - ti0 * T, c0 - tj0 * T, c1 - tj0 * T
+            return tile.static[a:b, c:d], tile.lane[a:b, c:d]
+        static = np.zeros((r1 - r0, c1 - c0), np.uint8)
+        lane = np.zeros((r1 - r0, c1 - c0), np.uint8)
+        for ti in range(ti0, ti1 + 1):
+            for tj in range(tj0, tj1 + 1):
+                tile = self.get(canvas, ti, tj)
+                if tile is None:
+                    continue
+                ra, rb = max(r0, ti * T), min(r1, (ti + 1) * T)
+                ca, cb = max(c0, tj * T), min(c1, (tj + 1) * T)
+                src = (slice(ra - ti * T, rb - ti * T), slice(ca - tj * T, cb - tj * T))
+                dst = (slice(ra - r0, rb - r0), slice(ca - c0, cb - c0))
+                static[dst] = tile.static[src]
+                lane[dst] = tile.lane[src]
+        return static, lane
+
+
 def _open_map(dataroot: str, map_name: str) -> Any:
     """The devkit's ``NuScenesMap`` (through ``data.nuscenes_io`` when it offers a map opener)."""
     try:
@@ -517,6 +715,7 @@ class LayerRasterizer:
         config: RasterConfig | None = None,
         *,
         annotations: AnnotationTable | None = None,
+        canvas_memory_mb: float = 256.0,
     ) -> None:
         self.dataroot = str(dataroot)
         self.version = version
@@ -528,18 +727,24 @@ class LayerRasterizer:
             annotations = AnnotationTable.from_nuscenes(nusc)
         self.annotations = annotations
         self._maps: dict[str, MapTables] = {}
+        self.canvas_memory_mb = float(canvas_memory_mb)
+        self._canvases: dict[str, MapCanvas] = {}
+        self._canvas_cache = CanvasCache(int(self.canvas_memory_mb * 2**20))
         self._lock = threading.Lock()
         self._setup_geometry()
 
     # --- pickling: no lock, no cached geometry ----------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state.pop("_lock", None)
+        for key in ("_lock", "_canvases", "_canvas_cache"):  # tiles are redrawn lazily where unpickled
+            state.pop(key, None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._lock = threading.Lock()
+        self._canvases = {}
+        self._canvas_cache = CanvasCache(int(self.canvas_memory_mb * 2**20))
 
     def _setup_geometry(self) -> None:
         c = self.config
@@ -551,6 +756,17 @@ class LayerRasterizer:
         self._mask_row0 = self._P - rows.stop
         self._mask_scale = self._P / c.side_meters  # devkit: canvas_size / patch size
         self._half = c.side_meters / 2.0
+        self._static_luts = {}
+        for name, bit in _STATIC_BITS.items():
+            lut = np.zeros((256, 1, 3), np.uint8)
+            lut[(np.arange(256) & bit) > 0, 0] = STATIC_COLORS[name]
+            self._static_luts[name] = lut
+        # output pixel (col, row) -> static-layer patch frame metres (before rotation), homogeneous 3 x 3
+        s = self._mask_scale
+        row_off = (self._H - 1 + self._mask_row0) / s - self._half
+        self._out_to_patch = np.array(
+            [[1 / s, 0, self._col0 / s - self._half], [0, -1 / s, row_off], [0, 0, 1]]
+        )
 
     def map_tables(self, map_name: str) -> MapTables:
         """The prepared tables of ``map_name`` (built on first use)."""
@@ -567,6 +783,23 @@ class LayerRasterizer:
                     self._maps[map_name] = tables
         return tables
 
+    def map_canvas(self, map_name: str) -> MapCanvas:
+        """The tiled canvas of ``map_name`` at this rasterizer's resolution (tiles drawn on first use)."""
+        canvas = self._canvases.get(map_name)
+        if canvas is None:
+            tables = self.map_tables(map_name)
+            with self._lock:
+                canvas = self._canvases.get(map_name)
+                if canvas is None:
+                    canvas = MapCanvas(tables, self.config.resolution, self.config.lane_thickness)
+                    self._canvases[map_name] = canvas
+        return canvas
+
+    @property
+    def canvas_bytes(self) -> int:
+        """Bytes of canvas tiles held by this process (at most ``canvas_memory_mb``)."""
+        return self._canvas_cache.bytes
+
     # --- public API ---------------------------------------------------------------------------------
     @property
     def image_size(self) -> tuple[int, int]:
@@ -582,12 +815,15 @@ class LayerRasterizer:
         tables = self.map_tables(self.annotations.sample_map[s])
         x, y = self.annotations.xy[ann]
         yaw = float(self.annotations.yaw[ann])
-        out = {
-            name: self._static_layer(tables.layers[name], x, y, yaw, STATIC_COLORS[name])
-            for name in ("drivable", "ped_crossing", "walkway")
-        }
         rot = self._rotation(yaw)
-        out["lane"] = self._lane_layer(tables.lanes, x, y, yaw, rot)
+        if self.config.engine == "canvas":
+            out = self._canvas_layers(self.map_canvas(tables.name), x, y, yaw, rot)
+        else:
+            out = {
+                name: self._static_layer(tables.layers[name], x, y, yaw, STATIC_COLORS[name])
+                for name in ("drivable", "ped_crossing", "walkway")
+            }
+            out["lane"] = self._lane_layer(tables.lanes, x, y, yaw, rot)
         out["agents"] = self._agent_layer(ann, s, rot)
         return {name: out[name] for name in BASE_LAYERS}
 
@@ -677,6 +913,53 @@ class LayerRasterizer:
                 ]
                 if cut:
                     cv2.polylines(canvas, cut, True, color, thickness=1)
+
+    def _canvas_window(
+        self, canvas: MapCanvas, out_to_grid: np.ndarray, which: int
+    ) -> np.ndarray:
+        """Sample the canvas channel ``which`` (0 static bits, 1 lane codes) at the nearest grid pixel of
+        ``out_to_grid`` (3 x 3, output (col, row) -> global grid (col, row)) for every output pixel."""
+        H, W = self._H, self._W
+        corners = out_to_grid[:2] @ np.array([[-1, W, -1, W], [-1, -1, H, H], [1, 1, 1, 1]], np.float64)
+        c0, r0 = np.floor(corners.min(axis=1)).astype(np.int64) - 2
+        c1, r1 = np.ceil(corners.max(axis=1)).astype(np.int64) + 3
+        with self._lock:
+            src = self._canvas_cache.window(canvas, int(r0), int(r1), int(c0), int(c1))[which]
+        m = out_to_grid[:2].copy()
+        m[0, 2] -= c0
+        m[1, 2] -= r0
+        return cv2.warpAffine(
+            src, m, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT
+        )
+
+    def _canvas_layers(
+        self, canvas: MapCanvas, x: float, y: float, yaw: float, rot: np.ndarray
+    ) -> dict[str, np.ndarray]:
+        """drivable / ped_crossing / walkway / lane cropped from the map's canvas (``engine="canvas"``).
+
+        Static layers: each output pixel takes the grid pixel nearest to the point the devkit's
+        ``get_map_mask`` would sample there. Lanes: the devkit draws at ``int()``-truncated pixels of its
+        agent-centred canvas and rotates that bilinearly; we sample the fringe-grown lane codes at the
+        ``floor`` of the same source point (half a pixel compensates the truncation), then colour the codes
+        for this agent's heading with a 256-entry table.
+        """
+        res = self.config.resolution
+        # static: output -> patch metres -> global metres -> grid pixels
+        yc = -np.pi - yaw if yaw <= 0 else np.pi - yaw
+        theta = (np.pi / 2) + np.sign(-yc) * np.abs(yc)
+        cs, sn = math.cos(theta), math.sin(theta)
+        to_global = np.array([[cs, -sn, x], [sn, cs, y], [0, 0, 1]])
+        to_grid = np.array([[1 / res, 0, 0], [0, -1 / res, 0], [0, 0, 1]])
+        static = self._canvas_window(canvas, to_grid @ to_global @ self._out_to_patch, 0)
+        # lanes: output -> devkit canvas pixels (inverse rotation) -> grid pixels, minus half a pixel
+        inv = np.vstack([cv2.invertAffineTransform(rot), [0, 0, 1]])
+        c = float(int(self._P / 2))
+        shift = np.array([[1, 0, x / res - c], [0, 1, -y / res - c], [0, 0, 1]])
+        codes = self._canvas_window(canvas, shift @ inv, 1)
+        s3 = cv2.merge([static, static, static])
+        out = {name: cv2.LUT(s3, lut) for name, lut in self._static_luts.items()}
+        out["lane"] = cv2.LUT(cv2.merge([codes, codes, codes]), lane_color_table(yaw))
+        return out
 
     def _rotation(self, yaw: float) -> np.ndarray:
         """The devkit's heading-up rotation of the canvas, shifted so ``warpAffine`` writes only the crop."""

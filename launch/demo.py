@@ -35,6 +35,11 @@ from launch.evaluate import PAPER_COLUMNS, scalar_metrics
 console = Console()
 
 FULL_RASTER = "drivable+lane+ped_crossing+walkway+agents"
+# The demo's training budget and model selection (on top of the `quick` preset): a step cap that fits the
+# 30-minute budget on 2 CPU cores, and the best checkpoint chosen on the challenge's held-out train_val
+# scenes (600 of its agents), not on the val split the report scores.
+DEMO_MAX_STEPS = 550
+DEMO_TRAIN_SETTINGS = ("data.val_split=train_val", "data.max_val_samples=600", "train.best_metric=minADE_5")
 
 # The paper's nuScenes val numbers (its Table 3), shown next to ours for scale only.
 PAPER_TABLE = {
@@ -295,8 +300,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--report", type=Path, default=Path("report"), help="report folder")
     parser.add_argument("--nproc", type=int, default=2, help="branch-parallel processes for ParallelNet")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--max-steps", type=int, default=None,
-                        help="cap the training steps of both models (default: the quick preset's epochs)")
+    parser.add_argument("--max-steps", type=int, default=DEMO_MAX_STEPS,
+                        help="cap the training steps of both models (0: the quick preset's epochs)")
     parser.add_argument("--epochs", type=int, default=None, help="epochs of both models (default: quick's)")
     parser.add_argument("--set", action="append", default=[], dest="overrides",
                         help="extra config override for both trainings (repeat)")
@@ -308,9 +313,10 @@ def run(args: argparse.Namespace) -> int:
     version = "v1.0-mini" if args.preset == "mini" else "v1.0-trainval"
     split = "mini_val" if args.preset == "mini" else "val"
     world = args.world or Path("worlds") / args.preset
-    train_args: list[str] = []
-    if args.max_steps is not None:
-        train_args += ["--max-steps", str(args.max_steps)]
+    train_args: list[str] = ["--max-steps", str(args.max_steps)] if args.max_steps else []
+    if args.preset != "mini":  # the mini world has no train_val scenes of its own to select on
+        for o in DEMO_TRAIN_SETTINGS:
+            train_args += ["--set", o]
     if args.epochs is not None:
         train_args += ["--epochs", str(args.epochs)]
     for o in args.overrides:

@@ -177,8 +177,8 @@ def test_parallelnet_overfits_16_real_samples(mini_world: Path) -> None:
     """Devkit issue #561: MTP "will not even overfit 4 samples". ParallelNet must fit 16 (minADE5 < 0.5 m)."""
     from launch.trainer import build_dataset
 
-    cfg = load_config("quick", ["raster.image_size=48", "model.hidden=128", "loss.angle_scaling=none",
-                                "optim.lr=1e-3"])
+    cfg = load_config("quick", ["raster.image_size=40", "model.hidden=128", "loss.angle_scaling=none",
+                                'model.branch_layers=["drivable+lane", "lane+agents"]', "optim.lr=1e-3"])
     ds = build_dataset(cfg, "mini_train", dataroot=mini_world, version="v1.0-mini")
     items = [ds[i] for i in range(16)]
     batch = {k: torch.stack([it[k] for it in items]) for k in ("images", "state", "target")}

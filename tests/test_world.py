@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -120,8 +125,14 @@ def test_boxes_face_their_motion_and_futures_point_ahead(mini_world: Path) -> No
 
 
 def test_same_seed_gives_identical_json(mini_world: Path, tmp_path: Path) -> None:
+    # Built again by the CLI in another process with another hash seed: nothing may depend on either.
     again = tmp_path / "again"
-    build_world(again, preset="mini", seed=0)
+    repo = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, "-m", "launch.cli", "world", "--out", str(again), "--preset", "mini", "--no-check"]
+    env = {**os.environ, "PYTHONHASHSEED": "12345"}
+    proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "mini_train" in proc.stdout  # the rich summary
     a, b = _json_files(mini_world), _json_files(again)
     assert a.keys() == b.keys() and len(a) == 13 + 4 + 2  # tables, map expansion, prediction, world.json
     different = [k for k in a if a[k] != b[k]]
@@ -221,3 +232,17 @@ def test_nuscenes_io_errors(mini_world: Path, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="no challenge agents"):
         split_tokens("val", empty)
     assert len(split_tokens("mini_val", mini_world)) > 0
+
+
+def test_terminated_build_leaves_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "w"
+    repo = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, "-m", "launch.cli", "world", "--out", str(out), "--preset", "mini", "--no-check"]
+    proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".w.building-*")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the build ended before it could be interrupted"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=120) != 0
+    assert list(tmp_path.iterdir()) == []  # neither --out nor the temporary folder

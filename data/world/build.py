@@ -9,12 +9,15 @@ failure never leaves a half-written world at ``out``. Same arguments -> byte-ide
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
 import shutil
+import signal
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -31,6 +34,8 @@ from .sumo_city import STEP_S, generate_network, run_sumo, sumo_binary, sumo_ver
 from .tokens import TokenFactory
 
 WORLD_FORMAT = "parallelnet-world/1"
+# Scenes that may run at the same time in one city (they must start 2 * radius apart): sets the sim length.
+CONCURRENT_SCENES = 6.0
 
 
 class WorldExistsError(FileExistsError):
@@ -84,6 +89,36 @@ def parked_rows(tracks: Any, parking_ids: set[str], bays: list[Any]) -> np.ndarr
     return out
 
 
+def _remove_stale_builds(out: Path) -> None:
+    """Delete temporary build folders of ``out`` left by builds that were killed (their process is gone)."""
+    for stale in out.parent.glob(f".{out.name}.building-*"):
+        pid = stale.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and int(pid) != os.getpid():
+            try:
+                os.kill(int(pid), 0)
+            except ProcessLookupError:
+                shutil.rmtree(stale, ignore_errors=True)
+            except PermissionError:
+                pass
+
+
+@contextlib.contextmanager
+def _terminate_as_exception() -> Iterator[None]:
+    """Turn SIGTERM into an exception while building, so the temporary folder is cleaned up."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, _frame: Any) -> None:
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def build_world(
     out: Path,
     preset: str = "small",
@@ -113,23 +148,25 @@ def build_world(
         sumo_binary(binary)
     say = progress or (lambda _msg: None)
     out.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_builds(out)
     tmp = out.parent / f".{out.name}.building-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
     timings: dict[str, float] = {}
-    try:
-        info = _build_into(tmp, cfg, seed, radius, say, timings)
-        if out.exists():
-            trash = out.parent / f".{out.name}.old-{os.getpid()}"
-            out.rename(trash)
-            tmp.rename(out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with _terminate_as_exception():
+        try:
+            info = _build_into(tmp, cfg, seed, radius, say, timings)
+            if out.exists():
+                trash = out.parent / f".{out.name}.old-{os.getpid()}"
+                out.rename(trash)
+                tmp.rename(out)
+                shutil.rmtree(trash, ignore_errors=True)
+            else:
+                tmp.rename(out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
     info["_timings_s"] = timings  # not written to world.json (which must be byte-identical across runs)
     return info
 
@@ -161,7 +198,11 @@ def _build_into(
         wdir.mkdir()
         say(f"{location}: netgenerate --{spec.kind}")
         city = generate_network(spec, cfg, seed, wdir)
-        sim_end = cfg.warmup_s + max(cfg.min_sim_s, len(mine) * SAMPLES_PER_SCENE * STEP_S / 2.0) + 30.0
+        sim_end = (
+            cfg.warmup_s
+            + max(cfg.min_sim_s, len(mine) * SAMPLES_PER_SCENE * STEP_S / CONCURRENT_SCENES)
+            + 30.0
+        )
         parking, bays = write_demand(
             city, cfg, seed, sim_end, wdir / "demand.rou.xml", wdir / "parking.add.xml"
         )

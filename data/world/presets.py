@@ -83,7 +83,7 @@ PRESETS: dict[str, WorldPreset] = {
         {"train": 500, "train_val": 200, "val": 150},
         city_size=1400.0,
         warmup_s=120.0,
-        min_sim_s=1500.0,
+        min_sim_s=600.0,
     ),
 }
 

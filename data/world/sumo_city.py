@@ -11,6 +11,7 @@ import math
 import random
 import shutil
 import subprocess
+from array import array
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -550,13 +551,9 @@ def run_sumo(
     segment: dict[str, int] = {}
     lane_index: dict[str, int] = {}
     lanes: list[str] = []
-    rows_step: list[int] = []
-    rows_agent: list[int] = []
-    rows_x: list[float] = []
-    rows_y: list[float] = []
-    rows_a: list[float] = []
-    rows_v: list[float] = []
-    rows_l: list[int] = []
+    # Typed arrays, not lists: 8 bytes a value instead of ~32 (a full-preset city has ~10 M rows).
+    rows_step, rows_agent, rows_l = array("i"), array("i"), array("i")
+    rows_x, rows_y, rows_a, rows_v = array("d"), array("d"), array("d"), array("f")
     with fcd.open(newline="") as fh:
         reader = csv.reader(fh, delimiter=";")
         header = next(reader)
@@ -600,19 +597,17 @@ def run_sumo(
             rows_a.append(float(r[ca]))
             rows_v.append(speed)
             rows_l.append(li)
-    step = np.asarray(rows_step, np.int32)
-    agent = np.asarray(rows_agent, np.int32)
-    angle = np.radians(np.asarray(rows_a, np.float64))
+    step = np.frombuffer(rows_step, np.int32)
+    agent = np.frombuffer(rows_agent, np.int32)
+    angle = np.radians(np.frombuffer(rows_a, np.float64))
     half = (
         np.asarray([lengths.get(t, 4.6) / 2.0 for t in agent_types], np.float64)[agent]
         if len(agent)
         else np.zeros(0)
     )
-    x = np.asarray(rows_x, np.float64) - half * np.sin(angle)
-    y = np.asarray(rows_y, np.float64) - half * np.cos(angle)
-    yaw = np.asarray(
-        [(math.pi / 2 - a + math.pi) % (2 * math.pi) - math.pi for a in angle.tolist()], np.float64
-    )
+    x = np.frombuffer(rows_x, np.float64) - half * np.sin(angle)
+    y = np.frombuffer(rows_y, np.float64) - half * np.cos(angle)
+    yaw = np.mod(math.pi / 2 - angle + math.pi, 2 * math.pi) - math.pi  # radians(90 - angle) in [-pi, pi)
     order = np.lexsort((agent, step))
     return Tracks(
         agent_ids,
@@ -623,6 +618,6 @@ def run_sumo(
         x[order],
         y[order],
         yaw[order],
-        np.asarray(rows_v, np.float32)[order],
-        np.asarray(rows_l, np.int32)[order],
+        np.frombuffer(rows_v, np.float32)[order],
+        np.frombuffer(rows_l, np.int32)[order],
     )
