@@ -35,7 +35,13 @@ import numpy as np
 
 BASE_LAYERS: tuple[str, ...] = ("drivable", "lane", "ped_crossing", "walkway", "agents")
 """The base layer names, in the order the cache stores them."""
-RASTER_ENGINES: tuple[str, ...] = ("canvas", "direct")
+RASTER_ENGINES: tuple[str, ...] = ("direct", "canvas", "canvas_all")
+_CANVAS_STATIC: dict[str, tuple[str, ...]] = {
+    "direct": (),
+    "canvas": ("drivable",),
+    "canvas_all": ("drivable", "ped_crossing", "walkway"),
+}
+"""Static layers each engine crops from the map canvas (the others are drawn per sample)."""
 
 # The devkit's colours (StaticLayerRasterizer / agents.default_colors), RGB.
 STATIC_COLORS: dict[str, tuple[int, int, int]] = {
@@ -515,6 +521,10 @@ class _Tile:
     static: np.ndarray  # [T, T] uint8, bit 1 drivable, 2 ped_crossing, 4 walkway
     lane: np.ndarray  # [T, T] uint8 lane code (0 none), already grown by the devkit's bilinear fringe
 
+    @property
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.static, self.lane
+
 
 class MapCanvas:
     """One map's drivable / ped_crossing / walkway masks and lane headings on a global pixel grid.
@@ -529,10 +539,14 @@ class MapCanvas:
     ``floor`` of the source position, that reproduces the pixels the devkit's bilinear rotation touches.
     """
 
-    def __init__(self, tables: MapTables, resolution: float, thickness: int, tile: int = 1024) -> None:
+    def __init__(
+        self, tables: MapTables, resolution: float, thickness: int, supersample: int = 2, tile: int = 2048
+    ) -> None:
         self.name = tables.name
-        self.res = float(resolution)
-        self.thickness = int(thickness)
+        self.supersample = int(supersample)
+        self.res = float(resolution) / self.supersample  # metres per grid pixel
+        # OpenCV draws thickness t as t + 2 rows; the devkit's t at 1x covers (t + 2) * supersample grid rows
+        self.thickness = max(1, (int(thickness) + 2) * self.supersample - 3)
         self.tile = int(tile)
         self.layers = tables.layers
         lanes = tables.lanes
@@ -606,16 +620,22 @@ class MapCanvas:
                 if holes:
                     cv2.fillPoly(canvas, holes, 0, shift=_SUBPIXEL_BITS)
             static |= canvas & _STATIC_BITS[name]
-        lane = np.zeros((T + 1, T + 1), np.uint8)  # one more row and column for the fringe
-        off = np.array([c0, r0], np.float64)
+        lane = np.zeros((T + 2, T + 2), np.uint8)  # a margin for the fringe
+        off = np.array([c0 - 1, r0 - 1], np.float64)
         for k in lane_cand.tolist():
             pts = np.round((self._lane_pts[k] - off) * scale).astype(np.int32)
             for a, b, code in self._lane_runs[k]:
                 cv2.polylines(
                     lane, [pts[a : b + 1]], False, code, thickness=self.thickness, shift=_SUBPIXEL_BITS
                 )
-        grown = cv2.dilate(lane, np.ones((2, 2), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)
-        lane = np.where(lane > 0, lane, grown)[:T, :T].copy()
+        k = 2 * (self.supersample // 2) + 1 if self.supersample > 1 else 2
+        grown = cv2.dilate(
+            lane,
+            np.ones((k, k), np.uint8),
+            anchor=(-1, -1) if self.supersample > 1 else (0, 0),
+            borderType=cv2.BORDER_CONSTANT,
+        )
+        lane = np.where(lane > 0, lane, grown)[1 : T + 1, 1 : T + 1].copy()
         if not static.any() and not lane.any():
             return None
         return _Tile(static=static, lane=lane)
@@ -791,7 +811,9 @@ class LayerRasterizer:
             with self._lock:
                 canvas = self._canvases.get(map_name)
                 if canvas is None:
-                    canvas = MapCanvas(tables, self.config.resolution, self.config.lane_thickness)
+                    canvas = MapCanvas(
+                        tables, self.config.resolution, self.config.lane_thickness, supersample=2
+                    )
                     self._canvases[map_name] = canvas
         return canvas
 
@@ -816,14 +838,14 @@ class LayerRasterizer:
         x, y = self.annotations.xy[ann]
         yaw = float(self.annotations.yaw[ann])
         rot = self._rotation(yaw)
-        if self.config.engine == "canvas":
-            out = self._canvas_layers(self.map_canvas(tables.name), x, y, yaw, rot)
+        from_canvas = _CANVAS_STATIC[self.config.engine]
+        if self.config.engine != "direct":
+            out = self._canvas_layers(self.map_canvas(tables.name), x, y, yaw, rot, from_canvas)
         else:
-            out = {
-                name: self._static_layer(tables.layers[name], x, y, yaw, STATIC_COLORS[name])
-                for name in ("drivable", "ped_crossing", "walkway")
-            }
-            out["lane"] = self._lane_layer(tables.lanes, x, y, yaw, rot)
+            out = {"lane": self._lane_layer(tables.lanes, x, y, yaw, rot)}
+        for name in ("drivable", "ped_crossing", "walkway"):
+            if name not in from_canvas:
+                out[name] = self._static_layer(tables.layers[name], x, y, yaw, STATIC_COLORS[name])
         out["agents"] = self._agent_layer(ann, s, rot)
         return {name: out[name] for name in BASE_LAYERS}
 
@@ -914,26 +936,65 @@ class LayerRasterizer:
                 if cut:
                     cv2.polylines(canvas, cut, True, color, thickness=1)
 
-    def _canvas_window(
-        self, canvas: MapCanvas, out_to_grid: np.ndarray, which: int
-    ) -> np.ndarray:
+    def _canvas_window(self, canvas: MapCanvas, out_to_grid: np.ndarray, which: int) -> np.ndarray:
         """Sample the canvas channel ``which`` (0 static bits, 1 lane codes) at the nearest grid pixel of
-        ``out_to_grid`` (3 x 3, output (col, row) -> global grid (col, row)) for every output pixel."""
+        ``out_to_grid`` (3 x 3, output (col, row) -> global grid (col, row)) for every output pixel.
+
+        Each tile the output reaches is sampled straight from its own array (no copy), into the part of the
+        output that maps onto it; pixels mapping outside every drawn tile stay 0."""
         H, W = self._H, self._W
+        T = canvas.tile
         corners = out_to_grid[:2] @ np.array([[-1, W, -1, W], [-1, -1, H, H], [1, 1, 1, 1]], np.float64)
-        c0, r0 = np.floor(corners.min(axis=1)).astype(np.int64) - 2
-        c1, r1 = np.ceil(corners.max(axis=1)).astype(np.int64) + 3
+        c0, r0 = np.floor(corners.min(axis=1)).astype(np.int64) - 1
+        c1, r1 = np.ceil(corners.max(axis=1)).astype(np.int64) + 2
+        ti0, ti1, tj0, tj1 = int(r0 // T), int((r1 - 1) // T), int(c0 // T), int((c1 - 1) // T)
         with self._lock:
-            src = self._canvas_cache.window(canvas, int(r0), int(r1), int(c0), int(c1))[which]
-        m = out_to_grid[:2].copy()
-        m[0, 2] -= c0
-        m[1, 2] -= r0
-        return cv2.warpAffine(
-            src, m, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT
-        )
+            tiles = [
+                (ti, tj, self._canvas_cache.get(canvas, ti, tj))
+                for ti in range(ti0, ti1 + 1)
+                for tj in range(tj0, tj1 + 1)
+            ]
+        tiles = [t for t in tiles if t[2] is not None]
+        flags = cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
+        if len(tiles) == 1 and (ti0, tj0) == (ti1, tj1):
+            ti, tj, tile = tiles[0]
+            m = out_to_grid[:2].copy()
+            m[0, 2] -= tj * T
+            m[1, 2] -= ti * T
+            return cv2.warpAffine(tile.arrays[which], m, (W, H), flags=flags, borderMode=cv2.BORDER_CONSTANT)
+        out = np.zeros((H, W), np.uint8)
+        grid_to_out = cv2.invertAffineTransform(out_to_grid[:2]) if tiles else None
+        for ti, tj, tile in tiles:
+            gx = np.array([tj * T - 1, (tj + 1) * T, tj * T - 1, (tj + 1) * T], np.float64)
+            gy = np.array([ti * T - 1, ti * T - 1, (ti + 1) * T, (ti + 1) * T], np.float64)
+            o = grid_to_out @ np.stack([gx, gy, np.ones(4)])
+            x0 = max(0, int(np.floor(o[0].min())) - 1)
+            x1 = min(W, int(np.ceil(o[0].max())) + 2)
+            y0 = max(0, int(np.floor(o[1].min())) - 1)
+            y1 = min(H, int(np.ceil(o[1].max())) + 2)
+            if x1 <= x0 or y1 <= y0:
+                continue
+            m = out_to_grid[:2] @ np.array([[1, 0, x0], [0, 1, y0], [0, 0, 1]], np.float64)
+            m[0, 2] -= tj * T
+            m[1, 2] -= ti * T
+            cv2.warpAffine(
+                tile.arrays[which],
+                m,
+                (x1 - x0, y1 - y0),
+                dst=out[y0:y1, x0:x1],
+                flags=flags,
+                borderMode=cv2.BORDER_TRANSPARENT,
+            )
+        return out
 
     def _canvas_layers(
-        self, canvas: MapCanvas, x: float, y: float, yaw: float, rot: np.ndarray
+        self,
+        canvas: MapCanvas,
+        x: float,
+        y: float,
+        yaw: float,
+        rot: np.ndarray,
+        static_names: tuple[str, ...],
     ) -> dict[str, np.ndarray]:
         """drivable / ped_crossing / walkway / lane cropped from the map's canvas (``engine="canvas"``).
 
@@ -949,15 +1010,29 @@ class LayerRasterizer:
         theta = (np.pi / 2) + np.sign(-yc) * np.abs(yc)
         cs, sn = math.cos(theta), math.sin(theta)
         to_global = np.array([[cs, -sn, x], [sn, cs, y], [0, 0, 1]])
-        to_grid = np.array([[1 / res, 0, 0], [0, -1 / res, 0], [0, 0, 1]])
-        static = self._canvas_window(canvas, to_grid @ to_global @ self._out_to_patch, 0)
+        ss = canvas.supersample
+        to_grid = np.array([[ss / res, 0, 0], [0, -ss / res, 0], [0, 0, 1]])
+        out: dict[str, np.ndarray] = {}
+        if static_names:
+            static = self._canvas_window(canvas, to_grid @ to_global @ self._out_to_patch, 0)
+            if len(static_names) == 1:
+                out[static_names[0]] = cv2.LUT(
+                    cv2.merge([static, static, static]), self._static_luts[static_names[0]]
+                )
+            else:
+                s3 = cv2.merge([static, static, static])
+                for name in static_names:
+                    out[name] = cv2.LUT(s3, self._static_luts[name])
         # lanes: output -> devkit canvas pixels (inverse rotation) -> grid pixels, minus half a pixel
         inv = np.vstack([cv2.invertAffineTransform(rot), [0, 0, 1]])
         c = float(int(self._P / 2))
-        shift = np.array([[1, 0, x / res - c], [0, 1, -y / res - c], [0, 0, 1]])
+        if ss > 1:  # nearest grid pixel of the point; the grown fringe is centred
+            shift = np.array(
+                [[ss, 0, ss * (x / res - c + 0.5)], [0, ss, ss * (-y / res - c + 0.5)], [0, 0, 1]]
+            )
+        else:  # floor of the point: the fringe grows down/right
+            shift = np.array([[1, 0, x / res - c], [0, 1, -y / res - c], [0, 0, 1]])
         codes = self._canvas_window(canvas, shift @ inv, 1)
-        s3 = cv2.merge([static, static, static])
-        out = {name: cv2.LUT(s3, lut) for name, lut in self._static_luts.items()}
         out["lane"] = cv2.LUT(cv2.merge([codes, codes, codes]), lane_color_table(yaw))
         return out
 

@@ -17,7 +17,7 @@ import argparse
 import json
 from pathlib import Path
 
-from data.raster import LANE_HUE_GOAL_DEG, PARITY_GOALS, RASTER_PRESETS, RasterConfig
+from data.raster import LANE_HUE_GOAL_DEG, PARITY_GOALS, RASTER_ENGINES, RASTER_PRESETS, RasterConfig
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,6 +43,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="seconds of agent history drawn faded; None = the preset's (0 = current moment only)",
+    )
+    parser.add_argument(
+        "--engine",
+        choices=list(RASTER_ENGINES),
+        default=None,
+        help="map-layer engine: direct (default; per-sample drawing, meets the parity goals) or canvas "
+        "(per-map pre-rendered tiles, faster, approximate; see docs/data.md)",
     )
     parser.add_argument("--workers", type=int, default=1, help="local rendering processes")
     parser.add_argument("--shard-size", type=int, default=64, help="samples per shard file")
@@ -70,6 +77,8 @@ def _config(args: argparse.Namespace, for_parity: bool) -> RasterConfig:
     overrides = {}
     if args.seconds_of_history is not None:
         overrides["seconds_of_history"] = args.seconds_of_history
+    if getattr(args, "engine", None) is not None:
+        overrides["engine"] = args.engine
     return RasterConfig.preset(preset, **overrides)
 
 

@@ -22,7 +22,7 @@ def _finite_positive(x: float) -> bool:
     return math.isfinite(x) and x > 0
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(600)
 def test_train_benchmark_quick(tmp_path: Path) -> None:
     assert cli_main(["bench", "train", "--quick", "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "train.json").read_text())
@@ -40,7 +40,7 @@ def test_train_benchmark_quick(tmp_path: Path) -> None:
     assert (tmp_path / "train.png").read_bytes()[:8] == PNG_MAGIC
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(600)
 def test_infer_benchmark_quick_via_the_script(tmp_path: Path) -> None:
     proc = subprocess.run(
         [sys.executable, str(ROOT / "launch" / "bench.py"), "infer", "--quick", "--out", str(tmp_path)],

@@ -172,3 +172,70 @@ def test_bad_tokens_and_dataroot(
         devkit_rasterizer.base_layers("nope", samp)
     with pytest.raises(DatarootError, match="version folder"):
         LayerRasterizer(tmp_path, "v1.0-mini")
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    ma, mb = a.any(-1), b.any(-1)
+    return float((ma & mb).sum()) / max(1, int((ma | mb).sum()))
+
+
+def test_canvas_engines_agree_with_direct(mini_world: Path, mini_version: str, tokens: list[str]) -> None:
+    """The tile-canvas engines against the per-sample (devkit-exact, tested above) engine, paper geometry."""
+    with pytest.raises(ValueError, match="engine must be one of"):
+        RasterConfig(engine="gpu")
+    direct = LayerRasterizer(mini_world, mini_version, RasterConfig.preset("paper"))
+    table = direct.annotations
+    hybrid = LayerRasterizer(
+        mini_world, mini_version, RasterConfig.preset("paper", engine="canvas"), annotations=table
+    )
+    full = LayerRasterizer(
+        mini_world, mini_version, RasterConfig.preset("paper", engine="canvas_all"), annotations=table
+    )
+    inter = dict.fromkeys(BASE_LAYERS, 0)
+    union = dict.fromkeys(BASE_LAYERS, 0)
+    for tok in _spread(tokens[11:], 12):
+        inst, samp = tok.split("_")
+        ref, hyb, ful = (
+            direct.base_layers(inst, samp),
+            hybrid.base_layers(inst, samp),
+            full.base_layers(inst, samp),
+        )
+        for name in ("ped_crossing", "walkway", "agents"):  # drawn per sample by the hybrid: identical
+            np.testing.assert_array_equal(hyb[name], ref[name])
+        np.testing.assert_array_equal(ful["lane"], hyb["lane"])
+        for name in BASE_LAYERS:
+            assert ful[name].shape == (300, 300, 3) and ful[name].dtype == np.uint8
+            ma, mb = ful[name].any(-1), ref[name].any(-1)
+            inter[name] += int((ma & mb).sum())
+            union[name] += int((ma | mb).sum())
+        both = ful["lane"].any(-1) & ref["lane"].any(-1)
+        from data.raster import _hue_deg
+
+        d = np.abs(_hue_deg(ful["lane"][both]) - _hue_deg(ref["lane"][both])) % 360
+        assert np.minimum(d, 360 - d).mean() <= 5.0
+    iou = {n: inter[n] / union[n] for n in BASE_LAYERS}
+    assert iou["drivable"] >= 0.97 and iou["lane"] >= 0.88, iou
+    assert iou["ped_crossing"] >= 0.92 and iou["walkway"] >= 0.92, iou
+    assert hybrid.canvas_bytes > 0 and direct.canvas_bytes == 0
+
+
+def test_canvas_tiles_capped_and_not_pickled(mini_world: Path, mini_version: str, tokens: list[str]) -> None:
+    cfg = RasterConfig.preset("paper", engine="canvas_all")
+    roomy = LayerRasterizer(mini_world, mini_version, cfg)
+    tight = LayerRasterizer(mini_world, mini_version, cfg, annotations=roomy.annotations, canvas_memory_mb=9)
+    tile_bytes = 2 * 2048 * 2048
+    for tok in _spread(tokens, 10):
+        inst, samp = tok.split("_")
+        a, b = roomy.base_layers(inst, samp), tight.base_layers(inst, samp)
+        for name in BASE_LAYERS:  # evicted tiles are redrawn identically
+            np.testing.assert_array_equal(a[name], b[name])
+        assert tight.canvas_bytes <= tile_bytes
+    assert roomy.canvas_bytes > tile_bytes  # the samples span several tiles
+    blob = pickle.dumps(roomy)
+    assert len(blob) < roomy.canvas_bytes / 4  # tiles stay behind; a worker redraws what it needs
+    inst, samp = tokens[2].split("_")
+    again = pickle.loads(blob)
+    assert again.canvas_bytes == 0
+    np.testing.assert_array_equal(
+        again.base_layers(inst, samp)["lane"], roomy.base_layers(inst, samp)["lane"]
+    )

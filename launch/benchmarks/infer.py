@@ -81,7 +81,7 @@ def run_infer_benchmark(args: Any) -> dict[str, Any]:
         max_world = min(max_world, 2)
     n = len(cfg.model.branch_layers)
     todo: list[tuple[str, Any, Layout]] = [("ParallelNet", cfg, Layout("single", 1, 1))]
-    if cores > 1 and not gpu:
+    if cores > 1 and not gpu and not quick:  # quick: the same code path as 1 thread
         todo.append(("ParallelNet", cfg, Layout("single", 1, cores)))
     for w in range(2, max_world + 1):
         try:
@@ -91,7 +91,7 @@ def run_infer_benchmark(args: Any) -> dict[str, Any]:
         todo.append(("ParallelNet", cfg, Layout("branch", w, 1)))
     mtp = _mtp_config(cfg)
     todo.append(("devkit MTP", mtp, Layout("single", 1, 1)))
-    if cores > 1 and not gpu:
+    if cores > 1 and not gpu and not quick:  # quick: the same code path as 1 thread
         todo.append(("devkit MTP", mtp, Layout("single", 1, cores)))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

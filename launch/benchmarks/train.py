@@ -288,6 +288,13 @@ def run_layouts(
     return [results[i] for i in range(len(specs))]
 
 
+def _family(lay: Layout) -> str:
+    """``single1`` (1 thread), ``singleN`` (all cores), ``ddp``, ``branch`` or ``hybrid``."""
+    if lay.name == "single":
+        return "single1" if lay.threads == 1 else "singleN"
+    return lay.name
+
+
 def _median_step(times: list[list[float]]) -> float:
     return statistics.median(statistics.median(t) for t in times)
 
@@ -437,7 +444,14 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
     rows: list[dict[str, Any]] = []
     base = None
     loads: list[float] = []
-    todo = [lay for lay in layouts(n, max_world, cores, micro, gpus) if batch >= lay.world]
+    only = {x.strip() for x in (getattr(args, "only", "") or "").split(",") if x.strip()}
+    if quick and not only:  # the all-cores single process is the same code path as 1 thread
+        only = {"single1", "ddp", "branch", "hybrid"}
+    todo = [
+        lay
+        for lay in layouts(n, max_world, cores, micro, gpus)
+        if batch >= lay.world and (not only or _family(lay) in only)
+    ]
     all_times = run_layouts(
         [BenchSpec(cfg, lay, batch, warmup, steps, repeats) for lay in todo],
         lambda msg: (
@@ -523,3 +537,8 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--max-world", type=int, default=0, help="largest W (0: the cores or GPUs available)")
     parser.add_argument("--micro-batches", default="1,2,4", help="m values of the branch-parallel layouts")
+    parser.add_argument(
+        "--only",
+        default="",
+        help="comma list of layout families to run: single1, singleN, ddp, branch, hybrid (default: all)",
+    )
