@@ -69,9 +69,24 @@ def _sha256(path: Path, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
+def _normal_config(config: Any) -> Any:
+    """A stored raster config with the fields added since it was written at their defaults (caches from
+    before ``RasterConfig.engine`` existed were drawn by the ``direct`` engine)."""
+    if isinstance(config, dict):
+        try:
+            return RasterConfig.from_dict(config).to_dict()
+        except (TypeError, ValueError):
+            return config
+    return config
+
+
 def _plan_key(plan: dict[str, Any]) -> dict[str, Any]:
     """The fields that decide whether two builds produce the same cache."""
-    return {k: plan[k] for k in ("format", "config", "dataroot", "version", "split", "shard_size", "tokens")}
+    key = {
+        k: plan.get(k) for k in ("format", "config", "dataroot", "version", "split", "shard_size", "tokens")
+    }
+    key["config"] = _normal_config(key["config"])
+    return key
 
 
 def _shard_name(i: int) -> str:
@@ -202,10 +217,9 @@ def open_cache(
         wanted["version"] = version
     if split is not None:
         wanted["split"] = split
+    have = {**manifest, "config": _normal_config(manifest.get("config"))}
     diffs = [
-        f"{k}: cache has {manifest.get(k)!r}, requested {v!r}"
-        for k, v in wanted.items()
-        if manifest.get(k) != v
+        f"{k}: cache has {have.get(k)!r}, requested {v!r}" for k, v in wanted.items() if have.get(k) != v
     ]
     if diffs:
         raise CacheError(
@@ -362,7 +376,7 @@ def build_cache(
     elif plan_path.is_file():
         old = json.loads(plan_path.read_text())
         if _plan_key(old) != _plan_key(plan):
-            diffs = [k for k in _plan_key(plan) if old.get(k) != plan.get(k)]
+            diffs = [k for k, v in _plan_key(plan).items() if _plan_key(old).get(k) != v]
             raise CacheError(
                 f"{out} already holds a cache made with other settings (differs in: "
                 f"{', '.join(diffs)}); pass --force to rebuild it, or choose another --out"

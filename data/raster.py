@@ -11,6 +11,10 @@ The five base layers are those the nuScenes devkit's ``InputRepresentation`` dra
 - ``agents``: ``AgentBoxesWithFadedHistory`` boxes (target red, vehicles yellow, objects violet, humans and
   animals orange; older boxes fade when ``seconds_of_history > 0``).
 
+``RasterConfig.engine`` chooses how the map layers are made: ``direct`` (default) as described next;
+``canvas`` / ``canvas_all`` crop drivable and lanes (``canvas_all``: all four map layers) from per-map tiles
+drawn once (``MapCanvas``), faster but approximate (see docs/data.md for the measured parity).
+
 Where the devkit scans every map record per sample, this module prepares each map once (polygon vertices
 and bounding boxes, lanes discretised with their yaws) and per sample only culls by bounding box, transforms
 the few vertices that matter with numpy and fills them with OpenCV, using the same rounding and truncation
@@ -529,14 +533,14 @@ class _Tile:
 class MapCanvas:
     """One map's drivable / ped_crossing / walkway masks and lane headings on a global pixel grid.
 
-    The grid has the raster resolution and its origin at global (0, 0): pixel (row, col) is the point
-    ``(col * res, -row * res)``. It is cut into ``tile`` x ``tile`` pixel tiles drawn on first use (a tile
-    with nothing on it costs nothing); ``window`` assembles any pixel rectangle from them. Drawing uses the
-    same primitives as the devkit (``cv2.fillPoly`` of each polygon with its holes cleared, in record order;
-    ``cv2.line(thickness)`` of every 1 m lane segment in the devkit's lane-then-connector order), at sub-pixel
-    vertex precision; the lane channel holds the segment's quantised heading, not a colour, so one canvas
-    serves every agent heading. The lane channel is grown by one pixel down/right where empty: sampled at
-    ``floor`` of the source position, that reproduces the pixels the devkit's bilinear rotation touches.
+    The grid has ``resolution / supersample`` metres per pixel and its origin at global (0, 0): grid pixel
+    (row, col) is the point ``(col * res, -row * res)``. It is cut into ``tile`` x ``tile`` pixel tiles
+    drawn on first use (a tile with nothing on it costs nothing). Drawing uses the devkit's primitives
+    (``cv2.fillPoly`` of each polygon with its holes cleared, in record order; thick lines along every 1 m
+    lane segment in the devkit's lane-then-connector order) at sub-pixel vertex precision; the lane channel
+    holds the segment's quantised heading, not a colour, so one canvas serves every agent heading. The lane
+    strokes are grown by half an output pixel where empty, the fringe the devkit's bilinear rotation adds
+    (with ``supersample=1``: one pixel down/right, to be sampled at the ``floor`` of the source point).
     """
 
     def __init__(
@@ -669,33 +673,6 @@ class CanvasCache:
                 if old is not None:
                     self._bytes -= old.static.nbytes + old.lane.nbytes
         return tile
-
-    def window(self, canvas: MapCanvas, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, np.ndarray]:
-        """Static bits and lane codes of global pixel rows ``[r0, r1)``, columns ``[c0, c1)`` (views when the
-        window lies in one tile)."""
-        T = canvas.tile
-        ti0, ti1, tj0, tj1 = r0 // T, (r1 - 1) // T, c0 // T, (c1 - 1) // T
-        if ti0 == ti1 and tj0 == tj1:
-            tile = self.get(canvas, ti0, tj0)
-            if tile is None:
-                z = np.zeros((r1 - r0, c1 - c0), np.uint8)
-                return z, z
-            a, b, c, d = r0 - ti0 * T, r1 - ti0 * T, c0 - tj0 * T, c1 - tj0 * T
-            return tile.static[a:b, c:d], tile.lane[a:b, c:d]
-        static = np.zeros((r1 - r0, c1 - c0), np.uint8)
-        lane = np.zeros((r1 - r0, c1 - c0), np.uint8)
-        for ti in range(ti0, ti1 + 1):
-            for tj in range(tj0, tj1 + 1):
-                tile = self.get(canvas, ti, tj)
-                if tile is None:
-                    continue
-                ra, rb = max(r0, ti * T), min(r1, (ti + 1) * T)
-                ca, cb = max(c0, tj * T), min(c1, (tj + 1) * T)
-                src = (slice(ra - ti * T, rb - ti * T), slice(ca - tj * T, cb - tj * T))
-                dst = (slice(ra - r0, rb - r0), slice(ca - c0, cb - c0))
-                static[dst] = tile.static[src]
-                lane[dst] = tile.lane[src]
-        return static, lane
 
 
 def _open_map(dataroot: str, map_name: str) -> Any:
@@ -998,11 +975,11 @@ class LayerRasterizer:
     ) -> dict[str, np.ndarray]:
         """drivable / ped_crossing / walkway / lane cropped from the map's canvas (``engine="canvas"``).
 
-        Static layers: each output pixel takes the grid pixel nearest to the point the devkit's
-        ``get_map_mask`` would sample there. Lanes: the devkit draws at ``int()``-truncated pixels of its
-        agent-centred canvas and rotates that bilinearly; we sample the fringe-grown lane codes at the
-        ``floor`` of the same source point (half a pixel compensates the truncation), then colour the codes
-        for this agent's heading with a 256-entry table.
+        Static layers (``static_names``): each output pixel takes the grid pixel nearest to the point the
+        devkit's ``get_map_mask`` samples there. Lanes: the devkit draws at ``int()``-truncated pixels of
+        its agent-centred canvas and rotates that bilinearly; we take the fringe-grown lane code nearest to
+        the same source point (half a pixel compensates the truncation), then colour the codes for this
+        agent's heading with a 256-entry table. Returns ``{name: (H, W, 3) uint8}`` for those layers.
         """
         res = self.config.resolution
         # static: output -> patch metres -> global metres -> grid pixels

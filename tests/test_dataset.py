@@ -166,6 +166,14 @@ def test_cache_build_resume_and_damage(
         build_cache(out, mini_world, mini_version, "mini_val", RasterConfig(resolution=0.25), progress=False)
     with pytest.raises(CacheError, match="not in the cache"):
         PredictionDataset(build_index(mini_world, mini_version, "mini_train"), PAPER_BRANCHES, cache=cache)
+    # another map-layer engine is another config; a manifest from before RasterConfig.engine means "direct"
+    with pytest.raises(CacheError, match="engine"):
+        open_cache(out, config=RasterConfig.from_dict({**SMALL.to_dict(), "engine": "canvas"}))
+    manifest_path = out / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    del manifest["config"]["engine"]
+    manifest_path.write_text(json.dumps(manifest))
+    assert len(open_cache(out, config=SMALL, verify="size")) == len(cache)
 
 
 @pytest.mark.timeout(240)

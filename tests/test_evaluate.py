@@ -394,3 +394,24 @@ def test_branch_parallel_inference_gives_the_same_submission(trained_run, tmp_pa
     with pytest.raises(EvaluationError, match="cannot place 4 branches on 6 ranks"):
         evaluate.evaluate_run(trained_run, SPLIT, nproc=6, out_dir=tmp_path / "six", timing=False)
     assert not (tmp_path / "six").exists()
+
+
+def test_demo_stages_are_valid_commands(tmp_path):
+    """Every stage of `parallelnet demo` parses with the real CLI (a renamed flag fails here first)."""
+    from launch import demo
+    from launch.cli import build_parser
+
+    plan = demo.DemoPlan(world=tmp_path / "w", version="v1.0-trainval", preset="small", runs=tmp_path / "r",
+                         report=tmp_path / "rep", split="val", nproc=2,
+                         train_args=["--max-steps", "5", "--set", "data.val_split=train_val"])
+    parser = build_parser()
+    stages = demo.build_stages(plan)
+    assert [s.name for s in stages][:3] == ["world", "train ParallelNet", "train MTP"]
+    for stage in stages:
+        assert stage.argv[0] == "parallelnet"
+        parser.parse_args(stage.argv[1:])
+    train_pn = stages[1].argv
+    assert train_pn[train_pn.index("--nproc") + 1] == "2" and "--max-steps" in train_pn
+    report = demo.write_report(plan, stages, 1.0)
+    text = report.read_text()
+    assert "not nuScenes results" in text and "Demo goal" in text

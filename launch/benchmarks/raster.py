@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--engines",
         nargs="+",
         default=["direct", "canvas"],
-        choices=["direct", "canvas"],
+        choices=["direct", "canvas", "canvas_all"],
         help="RasterConfig.engine values timed in the single-process part (the loader uses the first)",
     )
 
