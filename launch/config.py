@@ -24,6 +24,7 @@ from fusion.losses import LossConfig
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 MAX_SUBMISSION_MODES = 25  # the nuScenes prediction challenge accepts at most 25 modes per agent
 ARCHS = ("parallelnet", "mtp", "covernet")
+BRANCH_EXECUTORS = ("auto", "sequential", "streams", "batched")  # parallel_backbones.executors.EXECUTORS
 PAPER_BRANCHES = ["drivable+lane", "lane+agents", "drivable", "agents"]
 
 
@@ -94,6 +95,8 @@ class ModelConfig:
     fusion_layer_norm: bool = False
     covernet_eps: float = 4.0  # metres; greedy epsilon cover of the training futures
     covernet_max_candidates: int = 6000  # training futures considered for the cover (random subset)
+    # how the branches run on one device (not architecture: checkpoints ignore it; docs/gpu.md)
+    branch_executor: str = "auto"  # auto | sequential | streams | batched
 
     def validate(self) -> None:
         if self.arch not in ARCHS:
@@ -124,6 +127,9 @@ class ModelConfig:
             raise ConfigError(f"model.traj_scale={self.traj_scale} must be > 0 (metres per output unit)")
         if self.covernet_eps <= 0:
             raise ConfigError("model.covernet_eps must be > 0 (metres)")
+        if self.branch_executor not in BRANCH_EXECUTORS:
+            raise ConfigError(f"model.branch_executor={self.branch_executor!r} is not valid; choose one of "
+                              f"{list(BRANCH_EXECUTORS)}")
 
 
 @dataclass
@@ -164,6 +170,27 @@ class DistConfig:
 
 
 @dataclass
+class GpuConfig:
+    """CUDA settings of single-process training and the benchmarks (docs/gpu.md); CPU runs ignore
+    ``channels_last`` = auto and ``compile`` stays off unless asked for."""
+
+    channels_last: str = "auto"  # auto (on for CUDA, off on CPU) | on | off
+    autocast: str = "off"  # off | bf16 (torch.autocast with bfloat16 around forward + loss)
+    compile: bool = False  # torch.compile the model's forward
+    compile_mode: str = "default"  # default | reduce-overhead | max-autotune
+
+    def validate(self) -> None:
+        if self.channels_last not in ("auto", "on", "off"):
+            raise ConfigError(f"gpu.channels_last={self.channels_last!r}; choose auto, on or off")
+        if self.autocast not in ("off", "bf16"):
+            raise ConfigError(f"gpu.autocast={self.autocast!r}; choose off or bf16 (fp16 would need a "
+                              "gradient scaler)")
+        if self.compile_mode not in ("default", "reduce-overhead", "max-autotune"):
+            raise ConfigError(f"gpu.compile_mode={self.compile_mode!r}; choose default, reduce-overhead or "
+                              "max-autotune")
+
+
+@dataclass
 class RunConfig:
     data: DataConfig = field(default_factory=DataConfig)
     raster: RasterSettings = field(default_factory=RasterSettings)
@@ -172,6 +199,7 @@ class RunConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     dist: DistConfig = field(default_factory=DistConfig)
+    gpu: GpuConfig = field(default_factory=GpuConfig)
 
     def validate(self) -> RunConfig:
         if self.model.image_size == 0:
@@ -180,6 +208,7 @@ class RunConfig:
             raise ConfigError(f"model.image_size={self.model.image_size} differs from raster.image_size="
                               f"{self.raster.image_size}; set only raster.image_size")
         self.model.validate()
+        self.gpu.validate()
         try:
             self.loss.validate()
         except ValueError as e:

@@ -164,6 +164,7 @@ def _spawned(
     address: str,
     cores: int | None,
     args: tuple[Any, ...],
+    error_dir: str,
 ) -> None:
     os.environ.update(
         {
@@ -183,7 +184,36 @@ def _spawned(
     if cores is not None:
         os.environ[THREADS_ENV] = str(cores)
     os.environ.setdefault("OMP_NUM_THREADS", str(threads_per_rank(nproc, cores)))
-    fn(*args)
+    try:
+        fn(*args)
+    except BaseException:
+        # Record when this rank failed: peers of a failed rank fail too (connection closed, timeouts),
+        # and the launcher reports the earliest failure, the cause, not whichever exit it saw first.
+        import json
+        import time
+        import traceback
+
+        record = {"time": time.time(), "rank": local_rank, "traceback": traceback.format_exc()}
+        tmp_path = Path(error_dir) / f".rank{local_rank}.json.tmp"
+        tmp_path.write_text(json.dumps(record))
+        tmp_path.rename(Path(error_dir) / f"rank{local_rank}.json")
+        raise
+
+
+def _first_failure(error_dir: str) -> tuple[int, str] | None:
+    """The (rank, traceback) of the earliest failure recorded by :func:`_spawned`, if any."""
+    import json
+
+    records = []
+    for f in Path(error_dir).glob("rank*.json"):
+        try:
+            records.append(json.loads(f.read_text()))
+        except (OSError, ValueError):
+            continue
+    if not records:
+        return None
+    first = min(records, key=lambda r: r["time"])
+    return int(first["rank"]), str(first["traceback"])
 
 
 def launch(
@@ -214,16 +244,14 @@ def launch(
         raise ValueError(f"nproc must be >= 1, got {nproc}")
     if init not in ("tcp", "file"):
         raise ValueError(f"init must be 'tcp' or 'file', got {init!r}")
-    tmp = None
-    if init == "file":
-        tmp = tempfile.TemporaryDirectory(prefix="parallelnet-store-")
-        address = str(Path(tmp.name) / "store")
-    else:
-        address = str(free_port())
+    tmp = tempfile.TemporaryDirectory(prefix="parallelnet-launch-")
+    error_dir = str(Path(tmp.name) / "errors")
+    os.makedirs(error_dir)
+    address = str(Path(tmp.name) / "store") if init == "file" else str(free_port())
     try:
         ctx = mp.start_processes(
             _spawned,
-            args=(fn, nproc, init, address, cores, tuple(args)),
+            args=(fn, nproc, init, address, cores, tuple(args), error_dir),
             nprocs=nproc,
             join=False,
             start_method="spawn",
@@ -241,12 +269,20 @@ def launch(
                         f"the {nproc}-rank job exceeded {join_timeout_s:.0f} s; terminated"
                     )
         except mp.ProcessRaisedException as e:
+            first = _first_failure(error_dir)
+            if first is not None:
+                raise DistributedRunError(f"rank {first[0]} of {nproc} failed first:\n{first[1]}") from None
             raise DistributedRunError(f"rank {e.error_index} of {nproc} failed:\n{e}") from None
         except mp.ProcessExitedException as e:
+            first = _first_failure(error_dir)
+            if first is not None and first[0] != e.error_index:
+                raise DistributedRunError(
+                    f"rank {e.error_index} of {nproc} exited with code {e.exit_code}; the first error was "
+                    f"on rank {first[0]}:\n{first[1]}"
+                ) from None
             raise DistributedRunError(
                 f"rank {e.error_index} of {nproc} exited with code {e.exit_code}"
                 + (f" (signal {e.signal_name})" if getattr(e, "signal_name", None) else "")
             ) from None
     finally:
-        if tmp is not None:
-            tmp.cleanup()
+        tmp.cleanup()

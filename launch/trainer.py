@@ -50,6 +50,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from data.metrics import prediction_metrics
 from fusion.losses import LossConfig, total_loss
 from launch.config import RunConfig, load_config, save_config
+from launch.gpu import autocast_context, prepare_model
 from parallel_backbones.baselines import CoverNetAdapter, greedy_epsilon_cover
 from parallel_backbones.checkpoint import (
     CheckpointError,
@@ -331,7 +332,7 @@ def train(cfg: RunConfig, out: str | Path, train_set: Dataset | None = None, val
         raise TrainError("the training set is empty; check data.dataroot / data.train_split")
 
     seed_everything(t.seed)
-    model = model_for_data(cfg, train_set).to(device)
+    model = prepare_model(model_for_data(cfg, train_set).to(device), cfg.gpu, device)  # docs/gpu.md
     arch = dataclasses.asdict(cfg.model)
     optimizer = make_optimizer(model, cfg)
     step, epoch, start_batch, best = 0, 0, 0, math.inf
@@ -394,7 +395,8 @@ def train(cfg: RunConfig, out: str | Path, train_set: Dataset | None = None, val
                                  t.seed * 7919 + epoch)
             for bi, batch in enumerate(loader, start_batch):
                 batch = to_device(batch, device)
-                loss, terms = compute_loss(model, batch, cfg.loss)
+                with autocast_context(cfg.gpu, device):
+                    loss, terms = compute_loss(model, batch, cfg.loss)
                 if not torch.isfinite(loss):
                     save_last(epoch, bi)
                     raise TrainError(f"loss is {float(loss)} at step {step + 1}; lower optim.lr or set "

@@ -165,10 +165,15 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     return ckpt
 
 
+# model-config fields that change how the model runs, not its weights: never compared on load
+RUNTIME_MODEL_FIELDS = ("branch_executor",)
+
+
 def check_arch(saved: Mapping[str, Any], expected: Mapping[str, Any],
                path: str | Path = "checkpoint") -> None:
-    """Raise ``CheckpointError`` naming every architecture field that differs."""
-    keys = sorted(set(saved) | set(expected))
+    """Raise ``CheckpointError`` naming every architecture field that differs (fields in
+    ``RUNTIME_MODEL_FIELDS``, such as how the branches are executed, are not architecture)."""
+    keys = sorted((set(saved) | set(expected)) - set(RUNTIME_MODEL_FIELDS))
     diff = [f"{k}: checkpoint {saved.get(k, '<missing>')!r} vs model {expected.get(k, '<missing>')!r}"
             for k in keys if saved.get(k) != expected.get(k)]
     if diff:

@@ -23,6 +23,7 @@ from torch import nn
 from fusion.set_transformer import ISAB, PMA, SAB
 from launch.config import ModelConfig
 from parallel_backbones.branch import HORIZON, Branch, BranchOutput
+from parallel_backbones.executors import run_branches
 
 __all__ = ["ModelConfig", "ParallelNet", "HypothesisFusion", "build_model"]
 
@@ -108,7 +109,7 @@ class ParallelNet(nn.Module):
                                 ) -> tuple[torch.Tensor, torch.Tensor, list[BranchOutput]]:
         """-> (trajectories [B, K, 12, 2], logits [B, K], per-branch ``BranchOutput`` list)."""
         self._check(images, state)
-        hyps = [branch(images[:, i], state) for i, branch in enumerate(self.branches)]
+        hyps = run_branches(self.branches, images, state, getattr(self.config, "branch_executor", "auto"))
         traj, logits = self.fuse(hyps)
         return traj, logits, hyps
 

@@ -57,6 +57,10 @@ def test_infer_benchmark_quick_via_the_script(tmp_path: Path) -> None:
     assert all(_finite_positive(r["ms_per_scene"]) for r in result["rows"])
     assert (tmp_path / "infer.png").read_bytes()[:8] == PNG_MAGIC
     assert "inference latency" in proc.stdout
+    ex = result["executors"]  # the branch-executor comparison on this device (docs/gpu.md)
+    assert [r["executor"] for r in ex["rows"]] == ["sequential", "streams", "batched"]
+    assert all(_finite_positive(r["ms_per_scene"]) for r in ex["rows"])
+    assert ex["auto"] in {r["runs_as"] for r in ex["rows"]} and "branch executors" in proc.stdout
 
 
 def test_bench_without_a_benchmark_lists_them(capsys: pytest.CaptureFixture[str]) -> None:

@@ -22,8 +22,11 @@ from launch.benchmarks.train import (
     BenchSpec,
     Layout,
     _write_json,
+    add_device_arguments,
+    executor_comparison,
     machine,
     make_config,
+    print_executor_table,
     run_layouts,
     summarize,
 )
@@ -71,7 +74,7 @@ def run_infer_benchmark(args: Any) -> dict[str, Any]:
 
     console = Console(width=max(120, Console().width))
     quick = bool(getattr(args, "quick", False))
-    cfg = make_config(args.preset, list(args.set or []), quick)
+    cfg = make_config(args.preset, list(args.set or []), quick, getattr(args, "device", ""))
     batch = args.batch or (4 if quick else 100)
     warmup, steps, repeats = (1, 1, 1) if quick else (args.warmup, args.steps, args.repeats)
     cores = available_cores()
@@ -134,6 +137,10 @@ def run_infer_benchmark(args: Any) -> dict[str, Any]:
             f"{r['batch_ms']:.0f}",
         )
     console.print(table)
+    executors = None
+    if cfg.model.arch == "parallelnet" and not getattr(args, "skip_executors", False):
+        executors = executor_comparison(cfg, batch, warmup, steps, repeats, train=False)
+        print_executor_table(console, executors, batch)
     result = {
         "benchmark": "infer",
         "machine": machine(),
@@ -143,6 +150,8 @@ def run_infer_benchmark(args: Any) -> dict[str, Any]:
         "steps": steps,
         "repeats": repeats,
         "rows": rows,
+        "executors": executors,
+        "gpu_settings": dataclasses.asdict(cfg.gpu),
         "quick": quick,
         "paper_v100_ms_per_scene": 5.4,
     }
@@ -166,3 +175,4 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--steps", type=int, default=5, help="timed batches a repeat")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--max-world", type=int, default=0, help="largest W (0: the cores or GPUs available)")
+    add_device_arguments(parser)

@@ -17,6 +17,7 @@ and ``T_f``, the fusion + loss forward+backward, giving the ideal bound of the f
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -71,7 +72,9 @@ class BenchSpec:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def make_config(preset: str, overrides: list[str], quick: bool) -> Any:
+def make_config(preset: str, overrides: list[str], quick: bool, device: str = "") -> Any:
+    """The benchmarked ``RunConfig``: ``preset`` + ``overrides`` (tiny sizes with ``quick``); ``device``
+    (cpu | cuda | cuda:N | auto; "" = the config's ``train.device``) sets ``train.device``."""
     from launch.config import load_config
 
     tiny = (
@@ -87,7 +90,9 @@ def make_config(preset: str, overrides: list[str], quick: bool) -> Any:
         if quick
         else []
     )
-    cfg = load_config(preset, tiny + list(overrides))
+    cfg = load_config(preset, tiny + list(overrides) + ([f"train.device={device}"] if device else []))
+    if cfg.train.device.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"--device {cfg.train.device}: no CUDA device is available here; use --device cpu")
     cfg.train.device = (
         "cpu" if cfg.train.device == "auto" and not torch.cuda.is_available() else cfg.train.device
     )
@@ -124,7 +129,11 @@ def time_steps(
     device: torch.device,
     barrier: Callable[[], None] | None = None,
 ) -> list[list[float]]:
-    """Wall time of every step: ``repeats`` lists of ``steps`` seconds, after ``warmup`` untimed steps."""
+    """Time of every step: ``repeats`` lists of ``steps`` seconds, after ``warmup`` untimed steps (CUDA
+    events on a CUDA device, wall time of a synchronised step elsewhere: ``launch.gpu.StepTimer``)."""
+    from launch.gpu import StepTimer
+
+    timer = StepTimer(device)
     for _ in range(warmup):
         step()
     out = []
@@ -133,11 +142,7 @@ def time_steps(
             barrier()
         times = []
         for _ in range(steps):
-            _sync(device)
-            t0 = time.perf_counter()
-            step()
-            _sync(device)
-            times.append(time.perf_counter() - t0)
+            times.append(timer.time(step))
         out.append(times)
     return out
 
@@ -171,7 +176,9 @@ def _run_spec(spec: BenchSpec, device: torch.device, distributed: bool) -> list[
         step_fn: Callable[[], None]
         barrier = dist.barrier if distributed else None
         if lay.name in ("single", "ddp"):
-            model = model.to(device)
+            from launch.gpu import autocast_context, prepare_model
+
+            model = prepare_model(model.to(device), cfg.gpu, device)
             module: nn.Module = model
             if lay.name == "ddp":
                 from torch.nn.parallel import DistributedDataParallel as DDP
@@ -184,16 +191,17 @@ def _run_spec(spec: BenchSpec, device: torch.device, distributed: bool) -> list[
 
             def train_step() -> None:
                 opt.zero_grad(set_to_none=True)
-                if lay.name == "ddp":
-                    traj, logits, hyps = module(batch["images"], batch["state"])
-                    loss, _ = T.loss_from_outputs((traj, logits), hyps, batch, cfg.loss)
-                else:
-                    loss, _ = T.compute_loss(model, batch, cfg.loss)
+                with autocast_context(cfg.gpu, device):
+                    if lay.name == "ddp":
+                        traj, logits, hyps = module(batch["images"], batch["state"])
+                        loss, _ = T.loss_from_outputs((traj, logits), hyps, batch, cfg.loss)
+                    else:
+                        loss, _ = T.compute_loss(model, batch, cfg.loss)
                 loss.backward()
                 opt.step()
 
             def infer_step() -> None:
-                with torch.no_grad():
+                with torch.no_grad(), autocast_context(cfg.gpu, device):
                     model(batch["images"], batch["state"])
 
             if not spec.train:
@@ -318,8 +326,9 @@ def stage_times(cfg: Any, batch: int, warmup: int, steps: int) -> dict[str, floa
     torch.set_num_threads(1)
     try:
         T.seed_everything(cfg.train.seed)
-        model = T.model_for_data(cfg, None)
-        data = synthetic_batch(cfg, batch)
+        dev = _device(cfg)  # the CPU at 1 thread, or the GPU
+        model = T.model_for_data(cfg, None).to(dev)
+        data = T.to_device(synthetic_batch(cfg, batch), dev)
         branch = model.branches[0]
         with torch.no_grad():
             hyps = [b(data["images"][:, i], data["state"]) for i, b in enumerate(model.branches)]
@@ -333,12 +342,59 @@ def stage_times(cfg: Any, batch: int, warmup: int, steps: int) -> dict[str, floa
             loss, _ = T.loss_from_outputs(model.fuse(leaves), leaves, data, cfg.loss)
             loss.backward()
 
-        dev = torch.device("cpu")
         tb = statistics.median(statistics.median(r) for r in time_steps(branch_step, warmup, steps, 1, dev))
         tf = statistics.median(statistics.median(r) for r in time_steps(fusion_step, warmup, steps, 1, dev))
     finally:
         torch.set_num_threads(threads)
     return {"T_b": tb, "T_f": tf}
+
+
+EXECUTOR_CHOICES = ("sequential", "streams", "batched")
+
+
+def executor_comparison(cfg: Any, batch: int, warmup: int, steps: int, repeats: int, train: bool
+                        ) -> dict[str, Any]:
+    """ParallelNet in this process on ``cfg.train.device`` (1 thread on CPU) with each branch executor
+    (``parallel_backbones.executors``), same batch and weights. -> {"device", "auto", "fastest", "rows"}:
+    rows of executor, runs_as (``streams`` runs as ``sequential`` off CUDA), samples/s (min..max), step ms,
+    ms a scene."""
+    import copy
+
+    from parallel_backbones.executors import resolve_executor
+
+    device = _device(cfg)
+    specs = []
+    for name in EXECUTOR_CHOICES:
+        c = copy.deepcopy(cfg)
+        c.model.branch_executor = name
+        specs.append(BenchSpec(c, Layout("single", 1, 1), batch, warmup, steps, repeats, train=train))
+    rows = []
+    for name, times in zip(EXECUTOR_CHOICES, run_layouts(specs), strict=True):
+        s = summarize(times, batch)
+        rows.append({"executor": name, "runs_as": resolve_executor(name, device), **s,
+                     "ms_per_scene": 1000 / s["samples_per_s"]})
+    fastest = max(rows, key=lambda r: r["samples_per_s"])["executor"]
+    return {"device": str(device), "auto": resolve_executor("auto", device), "fastest": fastest,
+            "train": train, "rows": rows}
+
+
+def print_executor_table(console: Any, comp: dict[str, Any], batch: int) -> None:
+    """The ``executor_comparison`` table, with which executor ``auto`` picks and which was fastest."""
+    from rich.table import Table
+
+    what = "training" if comp["train"] else "inference"
+    table = Table(title=f"branch executors, {what}, one process on {comp['device']} (batch {batch})")
+    for col in ("executor", "runs as", "samples/s", "spread", "step ms", "ms / scene"):
+        table.add_column(col, justify="left" if col in ("executor", "runs as") else "right")
+    for r in comp["rows"]:
+        table.add_row(r["executor"], r["runs_as"], f"{r['samples_per_s']:.1f}",
+                      f"{r['min']:.1f}..{r['max']:.1f}", f"{r['step_ms']:.1f}", f"{r['ms_per_scene']:.3f}")
+    console.print(table)
+    if not comp["device"].startswith("cuda"):
+        console.print("  (no CUDA here: 'streams' runs as 'sequential', the same code path)")
+    note = "" if comp["auto"] == comp["fastest"] else " [yellow](auto is not the fastest measured here)[/]"
+    console.print(f"  model.branch_executor=auto picks '{comp['auto']}' on {comp['device']}; "
+                  f"fastest measured: '{comp['fastest']}'{note}")
 
 
 def machine() -> dict[str, Any]:
@@ -422,7 +478,7 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
 
     console = Console(width=max(120, Console().width))
     quick = bool(getattr(args, "quick", False))
-    cfg = make_config(args.preset, list(args.set or []), quick)
+    cfg = make_config(args.preset, list(args.set or []), quick, getattr(args, "device", ""))
     batch = args.batch or (4 if quick else cfg.train.batch_size)
     warmup, steps, repeats = (1, 2, 1) if quick else (args.warmup, args.steps, args.repeats)
     cores = available_cores()
@@ -500,6 +556,10 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
         f"T_b = {1000 * stages['T_b']:.1f} ms (one branch fwd+bwd, batch {batch}, 1 thread), "
         f"T_f = {1000 * stages['T_f']:.1f} ms (fusion + loss); bound at W = N = {n}: {bound_n:.2f}x"
     )
+    executors = None
+    if cfg.model.arch == "parallelnet" and not getattr(args, "skip_executors", False):
+        executors = executor_comparison(cfg, batch, warmup, steps, repeats, train=True)
+        print_executor_table(console, executors, batch)
     result = {
         "benchmark": "train",
         "machine": machine(),
@@ -511,6 +571,8 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
         "stages": stages,
         "bound_at_N": bound_n,
         "rows": rows,
+        "executors": executors,
+        "gpu_settings": dataclasses.asdict(cfg.gpu),
         "quick": quick,
     }
     _write_json(result, out / "train.json")
@@ -522,6 +584,14 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
     )
     console.print(f"wrote {out / 'train.json'} and {out / 'train.png'}")
     return result
+
+
+def add_device_arguments(parser: Any) -> None:
+    """``--device`` and ``--skip-executors`` (shared by ``bench train`` and ``bench infer``)."""
+    parser.add_argument("--device", default="", help="cpu | cuda | cuda:N | auto (default: the config's "
+                        "train.device, auto = CUDA when available)")
+    parser.add_argument("--skip-executors", action="store_true",
+                        help="do not compare the branch executors (sequential / streams / batched)")
 
 
 def add_arguments(parser: Any) -> None:
@@ -537,6 +607,7 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--max-world", type=int, default=0, help="largest W (0: the cores or GPUs available)")
     parser.add_argument("--micro-batches", default="1,2,4", help="m values of the branch-parallel layouts")
+    add_device_arguments(parser)
     parser.add_argument(
         "--only",
         default="",

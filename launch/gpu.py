@@ -1,0 +1,80 @@
+"""CUDA settings (``[gpu]`` config section): channels_last, bf16 autocast, ``torch.compile``, event timing.
+
+    model = prepare_model(model, cfg.gpu, device)       # memory format + compile, in place
+    with autocast_context(cfg.gpu, device):
+        loss, terms = compute_loss(model, batch, cfg.loss)
+
+All of it is optional and a no-op by default on CPU (``channels_last = "auto"`` means on for CUDA only,
+``autocast = "off"``, ``compile = false``). See docs/gpu.md.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import torch
+from torch import nn
+
+__all__ = ["use_channels_last", "prepare_model", "autocast_context", "StepTimer"]
+
+
+def use_channels_last(gpu: Any, device: torch.device) -> bool:
+    """Whether ``gpu.channels_last`` (auto | on | off) applies on ``device`` (auto: CUDA only)."""
+    return gpu.channels_last == "on" or (gpu.channels_last == "auto" and device.type == "cuda")
+
+
+def prepare_model(model: nn.Module, gpu: Any, device: torch.device) -> nn.Module:
+    """Apply the memory format and ``torch.compile`` of ``gpu`` (a ``launch.config.GpuConfig``) to
+    ``model`` (already on ``device``) and return it. The module keeps its type and state_dict keys:
+    ParallelNet's ``forward_with_hypotheses`` is compiled on the instance (what training and ``forward``
+    call), any other model with ``nn.Module.compile``."""
+    if use_channels_last(gpu, device):
+        model = model.to(memory_format=torch.channels_last)
+    if gpu.compile:
+        mode = None if gpu.compile_mode == "default" else gpu.compile_mode
+        if hasattr(model, "forward_with_hypotheses"):
+            model.forward_with_hypotheses = torch.compile(  # type: ignore[method-assign]
+                model.forward_with_hypotheses, mode=mode)
+        else:
+            model.compile(mode=mode)
+    return model
+
+
+def autocast_context(gpu: Any, device: torch.device) -> contextlib.AbstractContextManager[Any]:
+    """``torch.autocast(device.type, bfloat16)`` when ``gpu.autocast == "bf16"``, else a null context."""
+    if gpu.autocast == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+class StepTimer:
+    """Seconds of one call: CUDA events on a CUDA device (GPU time of the work queued on the current
+    stream, synchronised after), ``perf_counter`` around a synchronised call elsewhere."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.cuda = device.type == "cuda"
+
+    @contextlib.contextmanager
+    def _span(self) -> Iterator[list[float]]:
+        box: list[float] = []
+        if self.cuda:
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            torch.cuda.synchronize(self.device)
+            start.record()
+            yield box
+            end.record()
+            end.synchronize()
+            box.append(start.elapsed_time(end) / 1000.0)
+        else:
+            t0 = time.perf_counter()
+            yield box
+            box.append(time.perf_counter() - t0)
+
+    def time(self, fn: Callable[[], Any]) -> float:
+        with self._span() as box:
+            fn()
+        return box[0]

@@ -1,0 +1,149 @@
+"""Tests that need CUDA (run by ``launch/gpu_check.sh``); every one skips cleanly without a GPU.
+
+- the three branch executors agree on CUDA (eval and training mode, gradients);
+- bf16 autocast and channels_last give finite outputs close to fp32;
+- ``torch.compile`` (``gpu.compile``) matches eager;
+- the NCCL fan-in runner (2 ranks) gives the single-process outputs (needs >= 2 GPUs).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+
+from launch.config import GpuConfig
+from launch.gpu import StepTimer, autocast_context, prepare_model
+from parallel_backbones.executors import run_branches
+from parallel_backbones.model import ModelConfig, ParallelNet
+
+CUDA = torch.cuda.is_available()
+pytestmark = pytest.mark.skipif(not CUDA, reason="needs a CUDA device (run launch/gpu_check.sh on a GPU)")
+B, S = 8, 128
+LAYERS = ["drivable+lane", "lane+agents", "drivable", "agents"]
+
+
+def _cfg(**kw: object) -> ModelConfig:
+    base = dict(branch_layers=LAYERS, num_modes=6, num_branch_modes=4, image_size=S, width_mult=0.5,
+                hidden=64, fusion_dim=32, fusion_heads=2)
+    base.update(kw)
+    return ModelConfig(**base)  # type: ignore[arg-type]
+
+
+def _net(**kw: object) -> ParallelNet:
+    torch.manual_seed(0)
+    return ParallelNet(_cfg(**kw)).cuda()
+
+
+def _data(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    images = torch.randint(0, 256, (B, len(LAYERS), 3, S, S), generator=g, dtype=torch.uint8)
+    return images.cuda(), torch.randn(B, 3, generator=g).cuda()
+
+
+@pytest.fixture(autouse=True)
+def _exact_fp32() -> object:
+    old = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+    yield
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = old
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("training", [False, True])
+def test_executors_agree_on_cuda(training: bool) -> None:
+    ref = _net().train(training)
+    images, state = _data()
+    results = {}
+    for name in ("sequential", "streams", "batched"):
+        net = copy.deepcopy(ref)
+        outs = run_branches(net.branches, images, state, name)
+        torch.cuda.synchronize()
+        torch.autograd.backward([o.trajectories.sum() + o.logits.sum() for o in outs])
+        results[name] = (outs, {k: p.grad for k, p in net.branches.named_parameters()},
+                         {k: b.clone() for k, b in net.branches.named_buffers()})
+    outs0, grads0, bufs0 = results["sequential"]
+    tol = dict(rtol=1e-4, atol=1e-4)
+    for name in ("streams", "batched"):
+        outs, grads, bufs = results[name]
+        for a, b in zip(outs0, outs, strict=True):
+            for ta, tb in zip(a, b, strict=True):
+                torch.testing.assert_close(tb, ta, **tol, msg=name)
+        for k in grads0:
+            scale = grads0[k].abs().max().clamp_min(1.0)
+            torch.testing.assert_close(grads[k] / scale, grads0[k] / scale, **tol, msg=f"{name} {k}")
+        for k in bufs0:
+            torch.testing.assert_close(bufs[k].float(), bufs0[k].float(), **tol, msg=f"{name} {k}")
+
+
+@pytest.mark.timeout(120)
+def test_bf16_autocast_and_channels_last_are_finite_and_close_to_fp32() -> None:
+    device = torch.device("cuda")
+    images, state = _data()
+    ref_net = _net().eval()
+    with torch.no_grad():
+        ref, _ = ref_net(images, state)
+    for gpu in (GpuConfig(channels_last="on"), GpuConfig(channels_last="on", autocast="bf16"),
+                GpuConfig(autocast="bf16")):
+        net = prepare_model(copy.deepcopy(ref_net), gpu, device)
+        if gpu.channels_last == "on":
+            w = net.branches[0].backbone.features[0][0].weight
+            assert w.is_contiguous(memory_format=torch.channels_last)
+        with torch.no_grad(), autocast_context(gpu, device):
+            out, logits = net(images, state)
+        assert torch.isfinite(out).all() and torch.isfinite(logits).all()
+        rel = float((out.float() - ref).norm() / ref.norm())
+        assert rel < (5e-2 if gpu.autocast == "bf16" else 1e-4), (dataclasses.asdict(gpu), rel)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("executor", ["sequential", "batched"])
+def test_compile_matches_eager(executor: str) -> None:
+    device = torch.device("cuda")
+    images, state = _data()
+    eager = _net(branch_executor=executor).eval()
+    compiled = prepare_model(copy.deepcopy(eager), GpuConfig(compile=True), device)
+    assert isinstance(compiled, ParallelNet)
+    with torch.no_grad():
+        a, la = eager(images, state)
+        b, lb = compiled(images, state)
+    torch.testing.assert_close(b, a, rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(lb, la, rtol=1e-3, atol=1e-3)
+    assert StepTimer(device).time(lambda: compiled(images, state)) > 0
+
+
+def _nccl_worker(out_dir: str) -> None:
+    from launch.distributed import init_distributed, shutdown_distributed
+    from parallel_backbones.placement import Placement
+    from parallel_backbones.runner import FanInEngine
+
+    env = init_distributed(timeout_s=60.0, device="cuda")
+    try:
+        placement = Placement.from_world(len(LAYERS), env.world_size)
+        role = placement.role_from_mesh(placement.build_mesh("cuda"))
+        torch.manual_seed(0)
+        engine = FanInEngine(ParallelNet(_cfg()), placement, role, None, env.device).eval()
+        images, state = (t.cpu() for t in _data())
+        out = engine.infer(images, state)
+        if out is not None:
+            torch.save({"traj": out[0].cpu(), "logits": out[1].cpu()}, Path(out_dir) / "infer.pt")
+        torch.distributed.barrier()
+    finally:
+        shutdown_distributed()
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.skipif(torch.cuda.device_count() < 2, reason="the NCCL runner test needs >= 2 GPUs")
+def test_nccl_two_rank_inference_matches_single_process(tmp_path: Path) -> None:
+    from launch.distributed import launch
+
+    launch(_nccl_worker, 2, (str(tmp_path),), join_timeout_s=150)
+    got = torch.load(tmp_path / "infer.pt", weights_only=True)
+    net = _net().eval()
+    with torch.no_grad():
+        traj, logits = net(*_data())
+    torch.testing.assert_close(got["traj"], traj.cpu(), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(got["logits"], logits.cpu(), rtol=1e-4, atol=1e-4)
