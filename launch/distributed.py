@@ -164,7 +164,7 @@ def _spawned(
     address: str,
     cores: int | None,
     args: tuple[Any, ...],
-    error_dir: str,
+    error_dir: str | None = None,
 ) -> None:
     os.environ.update(
         {
@@ -187,6 +187,8 @@ def _spawned(
     try:
         fn(*args)
     except BaseException:
+        if error_dir is None:
+            raise
         # Record when this rank failed: peers of a failed rank fail too (connection closed, timeouts),
         # and the launcher reports the earliest failure, the cause, not whichever exit it saw first.
         import json

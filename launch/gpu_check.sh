@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The GPU check of issue 7: CUDA tests, then the `infer` and `train` benchmarks at the `paper` config on
-# the GPU, then one summary table. Installs nothing; about 5-8 minutes on one H100.
+# the GPU, then one summary table. Installs nothing; each step has a time limit (490 s in all), so it
+# stays under 8 minutes on one H100.
 #
 #     bash launch/gpu_check.sh                 # results under report/gpu/<date>/
 #     OUT=/tmp/gpu bash launch/gpu_check.sh    # elsewhere
@@ -53,13 +54,13 @@ step() {  # step NAME TIMEOUT_S COMMAND...
 : > "$OUT/steps.txt"
 NGPU=$("$PY" -c "import torch; print(torch.cuda.device_count())")
 MAXW=$(( NGPU < 2 ? 1 : 2 ))  # multi-GPU layouts (DDP, branch-parallel over NCCL) with 2 GPUs at most
-step tests 240 "$PY" -m pytest tests/test_gpu.py -q -rs -p no:cacheprovider
+step tests 180 "$PY" -m pytest tests/test_gpu.py -q -rs -p no:cacheprovider
 COMMON=(--preset paper --device cuda --warmup 3 --steps 10 --repeats 3)
-step infer_bf16 120 "$PY" launch/bench.py infer "${COMMON[@]}" --batch 100 --max-world "$MAXW" \
+step infer_bf16 100 "$PY" launch/bench.py infer "${COMMON[@]}" --batch 100 --max-world "$MAXW" \
   --set gpu.autocast=bf16 --out "$OUT/infer_bf16"
-step infer_fp32 90 "$PY" launch/bench.py infer "${COMMON[@]}" --batch 100 --max-world 1 --skip-executors \
+step infer_fp32 60 "$PY" launch/bench.py infer "${COMMON[@]}" --batch 100 --max-world 1 --skip-executors \
   --out "$OUT/infer_fp32"
-step train_bf16 180 "$PY" launch/bench.py train "${COMMON[@]}" --max-world "$MAXW" --micro-batches 1,2 \
+step train_bf16 150 "$PY" launch/bench.py train "${COMMON[@]}" --max-world "$MAXW" --micro-batches 1,2 \
   --set gpu.autocast=bf16 --out "$OUT/train_bf16"
 
 "$PY" - "$OUT" "${GPU_CHECK_STRICT:-0}" <<'EOF' || status=1

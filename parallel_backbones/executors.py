@@ -42,7 +42,7 @@ from torch import nn
 from parallel_backbones.branch import BranchOutput
 
 EXECUTORS = ("auto", "sequential", "streams", "batched")
-DEFAULT_EXECUTOR = {"cpu": "sequential", "cuda": "batched"}
+DEFAULT_EXECUTOR = {"cpu": "sequential", "cuda": "sequential"}
 
 __all__ = ["EXECUTORS", "DEFAULT_EXECUTOR", "ExecutorError", "resolve_executor", "run_branches",
            "run_sequential", "run_streams", "run_batched", "check_same_architecture"]

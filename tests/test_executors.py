@@ -135,7 +135,7 @@ def test_auto_and_streams_resolve_to_sequential_on_cpu() -> None:
     assert resolve_executor("auto", "cpu") == "sequential"
     assert resolve_executor("streams", torch.device("cpu")) == "sequential"
     assert resolve_executor("batched", "cpu") == "batched"
-    assert resolve_executor("auto", "cuda") == "batched"  # the known choice on CUDA (docs/gpu.md)
+    assert resolve_executor("auto", "cuda") == "sequential"  # until a GPU run measures batched (docs/gpu.md)
     with pytest.raises(ExecutorError, match="choose one of"):
         resolve_executor("threads", "cpu")
 

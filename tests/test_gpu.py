@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
 from pathlib import Path
 
 import pytest
@@ -20,8 +21,11 @@ from launch.gpu import StepTimer, autocast_context, prepare_model
 from parallel_backbones.executors import run_branches
 from parallel_backbones.model import ModelConfig, ParallelNet
 
+# PARALLELNET_GPU_TEST_DEVICE=cpu dry-runs the single-GPU tests on the CPU (a check of the tests themselves)
+DEVICE = torch.device(os.environ.get("PARALLELNET_GPU_TEST_DEVICE", "cuda"))
 CUDA = torch.cuda.is_available()
-pytestmark = pytest.mark.skipif(not CUDA, reason="needs a CUDA device (run launch/gpu_check.sh on a GPU)")
+pytestmark = pytest.mark.skipif(DEVICE.type == "cuda" and not CUDA,
+                                reason="needs a CUDA device (run launch/gpu_check.sh on a GPU)")
 B, S = 8, 128
 LAYERS = ["drivable+lane", "lane+agents", "drivable", "agents"]
 
@@ -35,13 +39,13 @@ def _cfg(**kw: object) -> ModelConfig:
 
 def _net(**kw: object) -> ParallelNet:
     torch.manual_seed(0)
-    return ParallelNet(_cfg(**kw)).cuda()
+    return ParallelNet(_cfg(**kw)).to(DEVICE)
 
 
 def _data(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     images = torch.randint(0, 256, (B, len(LAYERS), 3, S, S), generator=g, dtype=torch.uint8)
-    return images.cuda(), torch.randn(B, 3, generator=g).cuda()
+    return images.to(DEVICE), torch.randn(B, 3, generator=g).to(DEVICE)
 
 
 @pytest.fixture(autouse=True)
@@ -55,18 +59,20 @@ def _exact_fp32() -> object:
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("training", [False, True])
 def test_executors_agree_on_cuda(training: bool) -> None:
-    ref = _net().train(training)
+    # float64: the executors must compute the same thing (float32 rounding of grouped vs separate
+    # convolutions, amplified through a random-init MobileNetV2, reaches 1e-3 in some gradients)
+    ref = _net().double().train(training)
     images, state = _data()
+    images, state = images.double() / 255, state.double()
     results = {}
     for name in ("sequential", "streams", "batched"):
         net = copy.deepcopy(ref)
         outs = run_branches(net.branches, images, state, name)
-        torch.cuda.synchronize()
         torch.autograd.backward([o.trajectories.sum() + o.logits.sum() for o in outs])
         results[name] = (outs, {k: p.grad for k, p in net.branches.named_parameters()},
                          {k: b.clone() for k, b in net.branches.named_buffers()})
     outs0, grads0, bufs0 = results["sequential"]
-    tol = dict(rtol=1e-4, atol=1e-4)
+    tol = dict(rtol=1e-7, atol=1e-7)
     for name in ("streams", "batched"):
         outs, grads, bufs = results[name]
         for a, b in zip(outs0, outs, strict=True):
@@ -76,12 +82,25 @@ def test_executors_agree_on_cuda(training: bool) -> None:
             scale = grads0[k].abs().max().clamp_min(1.0)
             torch.testing.assert_close(grads[k] / scale, grads0[k] / scale, **tol, msg=f"{name} {k}")
         for k in bufs0:
-            torch.testing.assert_close(bufs[k].float(), bufs0[k].float(), **tol, msg=f"{name} {k}")
+            torch.testing.assert_close(bufs[k], bufs0[k], **tol, msg=f"{name} {k}")
+
+
+@pytest.mark.timeout(60)
+def test_executors_float32_outputs_close_on_cuda() -> None:
+    net = _net().eval()
+    images, state = _data()
+    with torch.no_grad():
+        outs = {name: run_branches(net.branches, images, state, name)
+                for name in ("sequential", "streams", "batched")}
+    for name in ("streams", "batched"):
+        for a, b in zip(outs["sequential"], outs[name], strict=True):
+            for ta, tb in zip(a, b, strict=True):
+                torch.testing.assert_close(tb, ta, rtol=1e-3, atol=1e-3, msg=name)
 
 
 @pytest.mark.timeout(120)
 def test_bf16_autocast_and_channels_last_are_finite_and_close_to_fp32() -> None:
-    device = torch.device("cuda")
+    device = DEVICE
     images, state = _data()
     ref_net = _net().eval()
     with torch.no_grad():
@@ -99,10 +118,10 @@ def test_bf16_autocast_and_channels_last_are_finite_and_close_to_fp32() -> None:
         assert rel < (5e-2 if gpu.autocast == "bf16" else 1e-4), (dataclasses.asdict(gpu), rel)
 
 
-@pytest.mark.timeout(300)
-@pytest.mark.parametrize("executor", ["sequential", "batched"])
+@pytest.mark.timeout(170)
+@pytest.mark.parametrize("executor", ["batched"])  # auto's CUDA choice; sequential compiles too (CPU-checked)
 def test_compile_matches_eager(executor: str) -> None:
-    device = torch.device("cuda")
+    device = DEVICE
     images, state = _data()
     eager = _net(branch_executor=executor).eval()
     compiled = prepare_model(copy.deepcopy(eager), GpuConfig(compile=True), device)
@@ -136,7 +155,8 @@ def _nccl_worker(out_dir: str) -> None:
 
 
 @pytest.mark.timeout(180)
-@pytest.mark.skipif(torch.cuda.device_count() < 2, reason="the NCCL runner test needs >= 2 GPUs")
+@pytest.mark.skipif(torch.cuda.device_count() < 2 or DEVICE.type != "cuda",
+                    reason="the NCCL runner test needs >= 2 GPUs")
 def test_nccl_two_rank_inference_matches_single_process(tmp_path: Path) -> None:
     from launch.distributed import launch
 

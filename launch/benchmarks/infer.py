@@ -8,6 +8,8 @@ processes (1 thread a rank), and the devkit's MTP (``nuscenes.prediction.models.
 same MobileNetV2 width, through ``parallel_backbones.baselines.MTPAdapter``) on one stacked image.
 Latency a scene = median batch time / batch, after warm-up; median over repeats with the spread.
 Same synthetic batch for all, so rasterization is excluded.
+Then ParallelNet in one process with each branch executor (sequential / streams / batched, docs/gpu.md)
+on ``--device`` (cpu | cuda); the ``[gpu]`` settings (bf16 autocast, channels_last, compile) apply.
 """
 
 from __future__ import annotations

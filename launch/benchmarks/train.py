@@ -13,6 +13,10 @@ time of a repeat, reported as the median over repeats with the min..max spread.
 Also measured in this process (1 thread): ``T_b``, one branch's forward+backward on the global batch,
 and ``T_f``, the fusion + loss forward+backward, giving the ideal bound of the fan-in for ``W`` ranks,
 ``(N T_b + T_f) / (ceil(N / W) T_b + T_f)`` (for ``W = N`` the issue's ``(N T_b + T_f) / (T_b + T_f)``).
+
+Last, the branch-executor comparison (``executor_comparison``: sequential / streams / batched in one
+process on ``--device``). On CUDA every step is timed with CUDA events and the ``[gpu]`` settings apply
+to the single-process and DDP layouts (docs/gpu.md).
 """
 
 from __future__ import annotations
