@@ -99,14 +99,15 @@ def run(args: argparse.Namespace) -> int:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     try:
         if args.nproc > 1 or world > 1:
-            # Hook for the distributed runner: it owns everything with more than one process.
+            # More than one process: the distributed runner owns it (same loop, split by branch).
+            from launch.distributed import DistributedRunError
+            from parallel_backbones.runner import train_distributed
+
             try:
-                from parallel_backbones.runner import train_distributed
-            except ImportError as e:
-                console.print(f"[red]--nproc {args.nproc} / WORLD_SIZE={world} needs "
-                              f"parallel_backbones.runner.train_distributed ({e})[/red]")
-                return 2
-            result = train_distributed(cfg, out, args.nproc, resume=args.resume)
+                result = train_distributed(cfg, out, args.nproc, resume=args.resume)
+            except DistributedRunError as e:
+                console.print(f"[red]error:[/red] {e}")
+                return 1
         else:
             result = train(cfg, out, resume=args.resume, console=console)
     except (TrainError, CheckpointError, ConfigError, FileNotFoundError, ValueError) as e:
