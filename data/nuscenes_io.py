@@ -16,7 +16,8 @@ from nuscenes.prediction import PredictHelper
 
 MAP_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 CHALLENGE_SPLITS = ("mini_train", "mini_val", "train", "train_val", "val")
-_TABLES = (
+# The 13 tables every nuScenes version folder holds (the devkit reads each at load).
+NUSCENES_TABLES = (
     "category",
     "attribute",
     "visibility",
@@ -60,7 +61,7 @@ def validate_dataroot(dataroot: str | Path, version: str) -> Path:
             f"version folder {vdir} is missing (found: {present or 'none'}); pass the right "
             f"--version or {_fix_hint(root)}"
         )
-    missing = [t for t in _TABLES if not (vdir / f"{t}.json").exists()]
+    missing = [t for t in NUSCENES_TABLES if not (vdir / f"{t}.json").exists()]
     if missing:
         raise DatarootError(f"{vdir} lacks the tables {', '.join(missing)}; {_fix_hint(root)}")
     maps = [loc for loc in MAP_LOCATIONS if not (root / "maps" / "expansion" / f"{loc}.json").exists()]

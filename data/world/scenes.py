@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from data.nuscenes_io import NUSCENES_TABLES
+
 from .sumo_city import VTYPES, Tracks
 from .tokens import TokenFactory
 
@@ -151,21 +153,7 @@ class Tables:
     map: list[dict[str, Any]] = field(default_factory=list)
     prediction_scenes: dict[str, list[str]] = field(default_factory=dict)
 
-    TABLES = (
-        "category",
-        "attribute",
-        "visibility",
-        "instance",
-        "sensor",
-        "calibrated_sensor",
-        "ego_pose",
-        "log",
-        "scene",
-        "sample",
-        "sample_data",
-        "sample_annotation",
-        "map",
-    )
+    TABLES = NUSCENES_TABLES
 
     def __post_init__(self) -> None:
         t = self.tokens
