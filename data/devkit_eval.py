@@ -31,13 +31,9 @@ from nuscenes.eval.prediction.metrics import (
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.prediction import PredictHelper
 
+from data.nuscenes_io import MAP_EXTENTS
+
 # The devkit's hard-coded map sizes (metres, [width, height]); get_map_mask renders these for patch_box=None.
-MAP_DIMS: dict[str, tuple[float, float]] = {
-    "singapore-onenorth": (1585.6, 2025.0),
-    "singapore-hollandvillage": (2808.3, 2922.9),
-    "singapore-queenstown": (3228.6, 3687.1),
-    "boston-seaport": (2979.5, 2118.1),
-}
 PIXELS_PER_METRE = 10
 
 _mask_cache: dict[str, dict[str, np.ndarray]] = {}
@@ -57,7 +53,7 @@ def lean_drivable_mask(map_api: NuScenesMap) -> np.ndarray:
     from shapely import affinity
     from shapely.geometry import MultiPolygon
 
-    full_w, full_h = MAP_DIMS[map_api.map_name]
+    full_w, full_h = MAP_EXTENTS[map_api.map_name]
     patch_box = (full_w / 2, full_h / 2, full_h, full_w)
     canvas = tuple(np.round(np.array((patch_box[2], patch_box[3])) * PIXELS_PER_METRE).astype(np.int32))
     if not map_api.node:
@@ -96,7 +92,7 @@ class LeanOffRoadRate(OffRoadRate):
         with _lock:
             if root not in _mask_cache:
                 _mask_cache[root] = {
-                    name: lean_drivable_mask(NuScenesMap(root, map_name=name)) for name in MAP_DIMS
+                    name: lean_drivable_mask(NuScenesMap(root, map_name=name)) for name in MAP_EXTENTS
                 }
             return _mask_cache[root]
 

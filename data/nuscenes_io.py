@@ -16,6 +16,15 @@ from nuscenes.prediction import PredictHelper
 
 MAP_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 CHALLENGE_SPLITS = ("mini_train", "mini_val", "train", "train_val", "val")
+# Map extents hard-coded in nuscenes-devkit 1.2.0 (metres, [width, height]) = the real canvas_edge;
+# every agent and every predicted point must lie inside (outside counts as off-road).
+MAP_EXTENTS: dict[str, tuple[float, float]] = {
+    "singapore-onenorth": (1585.6, 2025.0),
+    "singapore-hollandvillage": (2808.3, 2922.9),
+    "singapore-queenstown": (3228.6, 3687.1),
+    "boston-seaport": (2979.5, 2118.1),
+}
+
 # The 13 tables every nuScenes version folder holds (the devkit reads each at load).
 NUSCENES_TABLES = (
     "category",

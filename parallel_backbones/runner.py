@@ -595,6 +595,38 @@ def _evaluate(engine: FanInEngine, dataset: Any, cfg: Any, batch_size: int) -> d
     return out
 
 
+def build_engine(
+    cfg: Any,
+    model: nn.Module,
+    placement: Placement,
+    role: RankRole,
+    mesh: Any,
+    device: torch.device,
+    micro_batches: int = 1,
+) -> tuple[FanInEngine, torch.optim.Optimizer]:
+    """The training :class:`FanInEngine` of this rank (the trainer's loss, DDP over the mesh's ``dp``
+    group when dp > 1) and an optimizer over the parameters this rank holds."""
+    from launch import trainer as T
+
+    def loss_fn(
+        fused: tuple[Tensor, Tensor], hyps: list[Any], target: Tensor
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        return T.loss_from_outputs(fused, hyps, {"target": target}, cfg.loss)
+
+    engine = FanInEngine(
+        model,
+        placement,
+        role,
+        loss_fn,
+        device,
+        micro_batches,
+        dp_group=mesh["dp"].get_group() if placement.dp > 1 else None,
+    )
+    holder = nn.Module()
+    holder.parameters = engine.parameters  # type: ignore[method-assign]
+    return engine, T.make_optimizer(holder, cfg)
+
+
 def train_distributed(
     cfg: Any,
     out: str | Path,
@@ -758,25 +790,8 @@ def _train_rank(
         ckpt = read_checkpoint(out / "last.pt")
         check_arch(ckpt["arch"], arch, out / "last.pt")
         model.load_state_dict(ckpt["model"])
-    loss_cfg = cfg.loss
 
-    def loss_fn(
-        fused: tuple[Tensor, Tensor], hyps: list[Any], target: Tensor
-    ) -> tuple[Tensor, dict[str, Tensor]]:
-        return T.loss_from_outputs(fused, hyps, {"target": target}, loss_cfg)
-
-    engine = FanInEngine(
-        model,
-        placement,
-        role,
-        loss_fn,
-        device,
-        settings.micro_batches,
-        dp_group=mesh["dp"].get_group() if placement.dp > 1 else None,
-    )
-    holder = nn.Module()
-    holder.parameters = engine.parameters  # type: ignore[method-assign]
-    optimizer = T.make_optimizer(holder, cfg)
+    engine, optimizer = build_engine(cfg, model, placement, role, mesh, device, settings.micro_batches)
     if ckpt is not None:
         load_optimizer_state_by_name(optimizer, ckpt["optimizer"], engine.named_parameters())
         set_rng_state(ckpt["rng"])

@@ -13,8 +13,8 @@ from nuscenes.eval.prediction.data_classes import Prediction
 from nuscenes.eval.prediction.metrics import OffRoadRate, flatten_metrics
 from nuscenes.prediction.models.physics import ConstantVelocityHeading, PhysicsOracle
 
-from data.devkit_eval import MAP_DIMS, LeanOffRoadRate, score_submission
-from data.nuscenes_io import open_nuscenes, split_tokens
+from data.devkit_eval import LeanOffRoadRate, score_submission
+from data.nuscenes_io import MAP_EXTENTS, open_nuscenes, split_tokens
 
 VERSION = "v1.0-mini"
 
@@ -49,7 +49,7 @@ def test_lean_offroad_equals_devkit_class(mini_world: Path, devkit_config) -> No
     _, helper = open_nuscenes(mini_world, VERSION)
     full = next(m for m in devkit_config.metrics if isinstance(m, OffRoadRate))
     lean = LeanOffRoadRate(helper, full.aggregators)
-    for name, (w, h) in MAP_DIMS.items():
+    for name, (w, h) in MAP_EXTENTS.items():
         big, small = full.drivable_area_polygons[name], lean.drivable_area_polygons[name]
         assert big.shape == (round(h * 10), round(w * 10))
         rows, cols = small.shape

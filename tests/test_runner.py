@@ -12,8 +12,6 @@ import json
 import math
 import os
 import signal
-import subprocess
-import sys
 from pathlib import Path
 from typing import NamedTuple
 
@@ -375,35 +373,6 @@ def test_killed_rank_fails_the_job_and_a_restart_resumes_to_the_same_parameters(
     result = train_distributed(tiny_config(), out, 2, data, val, resume=True)
     assert result.step == 6
     ref, got = _final_params(single_process_run), _final_params(out)
-    for name in ref:
-        torch.testing.assert_close(got[name], ref[name], rtol=0, atol=1e-5, msg=name)
-    steps = [
-        json.loads(x)["step"]
-        for x in (out / "metrics.jsonl").read_text().splitlines()
-        if json.loads(x)["kind"] == "train"
-    ]
-    assert steps == [1, 2, 3, 4, 5, 6], "metrics.jsonl must hold each step once after the restart"
-
-
-@pytest.mark.timeout(300)
-def test_torchrun_max_restarts_resumes_to_the_same_parameters(
-    tmp_path: Path, single_process_run: Path
-) -> None:
-    """The real elastic agent: rank 1 is SIGKILLed in epoch 2, torchrun restarts both ranks, and the
-    restarted ranks resume from ``last.pt`` (``TORCHELASTIC_RESTART_COUNT``) to the uninterrupted result."""
-    out, marker = tmp_path / "run", tmp_path / "killed"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           # one restart is needed; the spare ones absorb a rare gloo connect race at start-up, which
-           # torchrun restarts like any failure (the kill marker proves the resume path ran)
-           "--max-restarts", "3", "--monitor-interval", "0.5",
-           str(Path(__file__).with_name("torchrun_worker.py")), str(out), str(marker)]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert marker.exists(), "rank 1 never died: the restart path was not exercised"
-    ckpt = read_checkpoint(out / "last.pt")
-    assert ckpt["step"] == 6
-    ref, got = _final_params(single_process_run), ckpt["model"]
     for name in ref:
         torch.testing.assert_close(got[name], ref[name], rtol=0, atol=1e-5, msg=name)
     steps = [

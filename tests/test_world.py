@@ -19,10 +19,10 @@ from nuscenes.map_expansion import arcline_path_utils
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.utils.splits import create_splits_scenes
 
-from data.nuscenes_io import DatarootError, default_splits, open_nuscenes, split_tokens
+from data.nuscenes_io import MAP_EXTENTS, DatarootError, default_splits, open_nuscenes, split_tokens
 from data.world import presets
 from data.world.build import WorldExistsError, build_world
-from data.world.check import MAP_DIMS, check_world
+from data.world.check import check_world
 from data.world.sumo_city import SumoError
 
 VERSION = "v1.0-mini"
@@ -45,7 +45,7 @@ def test_devkit_loads_mini_world(mini_world: Path) -> None:
         inst, samp = tok.split("_")
         assert helper.get_future_for_agent(inst, samp, 6, in_agent_frame=True).shape == (12, 2)
         assert helper.get_past_for_agent(inst, samp, 2, in_agent_frame=True).shape == (4, 2)
-    for location in MAP_DIMS:
+    for location in MAP_EXTENTS:
         m = NuScenesMap(str(mini_world), map_name=location)
         assert m.lane and m.lane_connector and m.drivable_area and m.walkway and m.ped_crossing
         # get_closest_lane works (it crashes on lanes without arclines) and finds the lane under its centre

@@ -19,31 +19,11 @@ from typing import Any
 
 import numpy as np
 
-MAP_DIMS: dict[str, tuple[float, float]] = {
-    "singapore-onenorth": (1585.6, 2025.0),
-    "singapore-hollandvillage": (2808.3, 2922.9),
-    "singapore-queenstown": (3228.6, 3687.1),
-    "boston-seaport": (2979.5, 2118.1),
-}
-REQUIRED_MAP_KEYS = (
-    "polygon",
-    "line",
-    "node",
-    "drivable_area",
-    "road_segment",
-    "road_block",
-    "lane",
-    "ped_crossing",
-    "walkway",
-    "stop_line",
-    "carpark_area",
-    "road_divider",
-    "lane_divider",
-    "traffic_light",
-    "lane_connector",
-    "arcline_path_3",
-    "connectivity",
-)
+from data.nuscenes_io import MAP_EXTENTS
+
+from .map_export import MAP_KEYS
+
+REQUIRED_MAP_KEYS = MAP_KEYS
 PAPER_PHYSICS_ORACLE_MISSRATE_2_1 = 0.88  # nuScenes val, as reported in the paper
 MIN_ORACLE_MISSRATE = 0.5
 MAX_GT_OFFROAD = 0.01
@@ -192,7 +172,9 @@ def _check_tables(nusc: Any, report: CheckReport, world: bool) -> None:
         "categories: devkit-colourable names", not cats, _first(cats) or f"{len(nusc.category)} categories"
     )
     map_logs = {t for m in nusc.map for t in m["log_tokens"]}
-    bad = [lg["logfile"] for lg in nusc.log if lg["token"] not in map_logs or lg["location"] not in MAP_DIMS]
+    bad = [
+        lg["logfile"] for lg in nusc.log if lg["token"] not in map_logs or lg["location"] not in MAP_EXTENTS
+    ]
     report.add("logs: known locations, each in a map record", not bad, _first(bad) or f"{len(nusc.log)} logs")
     missing = [m["filename"] for m in nusc.map if not (Path(nusc.dataroot) / m["filename"]).exists()]
     report.add("maps: semantic-prior files exist", not missing, _first(missing) or f"{len(nusc.map)} files")
@@ -209,7 +191,7 @@ def _check_tables(nusc: Any, report: CheckReport, world: bool) -> None:
         loc = nusc.get(
             "log", nusc.get("scene", nusc.get("sample", a["sample_token"])["scene_token"])["log_token"]
         )
-        w, h = MAP_DIMS.get(loc["location"], (0.0, 0.0))
+        w, h = MAP_EXTENTS.get(loc["location"], (0.0, 0.0))
         x, y = a["translation"][:2]
         if not (0.0 <= x < w and 0.0 <= y < h):
             out.append(f"{a['token']} at ({x:.1f}, {y:.1f}) in {loc['location']}")
@@ -226,7 +208,7 @@ def _check_maps(dataroot: Path, report: CheckReport) -> dict[str, Any]:
     from nuscenes.map_expansion.map_api import NuScenesMap
 
     maps = {}
-    for loc, (w, h) in MAP_DIMS.items():
+    for loc, (w, h) in MAP_EXTENTS.items():
         path = dataroot / "maps" / "expansion" / f"{loc}.json"
         raw = json.loads(path.read_text())
         missing = [k for k in REQUIRED_MAP_KEYS if k not in raw]

@@ -38,6 +38,8 @@ POLYGON_LAYERS = (
     "lane_connector",
 )
 LINE_LAYERS = ("road_divider", "lane_divider", "traffic_light")
+# Every key of a map-expansion JSON the devkit's NuScenesMap reads (lists, then the two dicts).
+MAP_KEYS = ("polygon", "line", "node", *POLYGON_LAYERS, *LINE_LAYERS, "arcline_path_3", "connectivity")
 GRID = 0.001  # coordinates are written in millimetres
 
 

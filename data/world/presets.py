@@ -9,13 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-# Map extents hard-coded in nuscenes-devkit 1.2.0 (metres, [width, height]) = the real canvas_edge.
-MAP_EXTENTS: dict[str, tuple[float, float]] = {
-    "singapore-onenorth": (1585.6, 2025.0),
-    "singapore-hollandvillage": (2808.3, 2922.9),
-    "singapore-queenstown": (3228.6, 3687.1),
-    "boston-seaport": (2979.5, 2118.1),
-}
+from data.nuscenes_io import MAP_EXTENTS
 
 # Real map tokens: the semantic-prior PNGs are named after them (maps/<token>.png).
 MAP_TOKENS: dict[str, str] = {

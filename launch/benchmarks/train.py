@@ -213,27 +213,12 @@ def _run_spec(spec: BenchSpec, device: torch.device, distributed: bool) -> list[
             step_fn = train_step if spec.train else infer_step
         else:
             from parallel_backbones.placement import Placement
-            from parallel_backbones.runner import FanInEngine
+            from parallel_backbones.runner import build_engine
 
             placement = Placement.from_world(len(model.branches), lay.world, dp=lay.dp)
             mesh = placement.build_mesh(device.type)
             role = placement.role_from_mesh(mesh)
-
-            def loss_fn(fused: Any, hyps: Any, target: torch.Tensor) -> Any:
-                return T.loss_from_outputs(fused, hyps, {"target": target}, cfg.loss)
-
-            engine = FanInEngine(
-                model,
-                placement,
-                role,
-                loss_fn,
-                device,
-                lay.micro_batches,
-                dp_group=mesh["dp"].get_group() if placement.dp > 1 else None,
-            )
-            holder = nn.Module()
-            holder.parameters = engine.parameters  # type: ignore[method-assign]
-            opt = T.make_optimizer(holder, cfg)
+            engine, opt = build_engine(cfg, model, placement, role, mesh, device, lay.micro_batches)
             col = {k: engine.column_shard(v) for k, v in batch.items()}
 
             def fan_in_step() -> None:
