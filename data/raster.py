@@ -206,6 +206,12 @@ def _angle_diff(x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
     return np.where(diff > np.pi, diff - 2 * np.pi, diff)
 
 
+# color_by_yaw's hsv_to_rgb(h, 1, 1) per sextant i of the hue: channel = _HSV_A[i] + _HSV_B[i] * f, which
+# evaluates to exactly colorsys's 1, 0, f or 1 - f
+_HSV_A = np.array([[1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 1, 1], [0, 0, 1], [1, 0, 1]], np.float64)
+_HSV_B = np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1], [0, -1, 0], [1, 0, 0], [0, 0, -1]], np.float64)
+
+
 def lane_colors(agent_yaw: float, lane_yaw: np.ndarray) -> np.ndarray:
     """``static_layers.color_by_yaw`` for many poses: [N] yaws -> [N, 3] float RGB in [0, 255]."""
     angle = (_angle_diff(agent_yaw, lane_yaw) + np.pi) * 180 / np.pi
@@ -213,11 +219,7 @@ def lane_colors(agent_yaw: float, lane_yaw: np.ndarray) -> np.ndarray:
     i = (h * 6.0).astype(np.int64)
     f = h * 6.0 - i
     i = i % 6
-    one, zero = np.ones_like(f), np.zeros_like(f)
-    r = np.choose(i, [one, 1 - f, zero, zero, f, one])
-    g = np.choose(i, [f, one, one, 1 - f, zero, zero])
-    b = np.choose(i, [zero, zero, f, one, one, 1 - f])
-    return np.stack([r, g, b], axis=-1) * 255
+    return (_HSV_A[i] + _HSV_B[i] * f[..., None]) * 255
 
 
 def _box_corners(
@@ -423,6 +425,14 @@ class _PolygonLayer:
     def __post_init__(self) -> None:
         pr = np.asarray(self.poly_rings, np.int64).reshape(-1, 2)
         self.poly_first, self.poly_count = pr[:, 0].copy(), pr[:, 1].copy()
+        # per ring: bounding box (to skip the holes far from a patch) and its polygon
+        self.ring_bbox = np.zeros((len(self.ring_start), 4))
+        if len(self.ring_start):
+            for k, (col, fn) in enumerate(
+                ((0, np.minimum), (1, np.minimum), (0, np.maximum), (1, np.maximum))
+            ):
+                self.ring_bbox[:, k] = fn.reduceat(self.verts[:, col], self.ring_start)
+        self.ring_poly = np.repeat(np.arange(len(pr)), self.poly_count)
 
 
 def _ranges(first: np.ndarray, count: np.ndarray) -> np.ndarray:
@@ -518,6 +528,20 @@ def lane_color_table(agent_yaw: float) -> np.ndarray:
     table = np.zeros((256, 1, 3), np.uint8)
     table[1 : _LANE_LEVELS + 1, 0] = np.floor(lane_colors(agent_yaw, yaws)).astype(np.uint8)
     return table
+
+
+def _colorize(codes: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 codes -> (H, W, 3) uint8 through a [256, 1, 3] table, one plane at a time (OpenCV's
+    single-channel lookup is several times faster than its 3-channel one); equal planes are looked up once."""
+    looked_up: dict[bytes, np.ndarray] = {}
+    planes = []
+    for c in range(3):
+        col = np.ascontiguousarray(table[:, 0, c])
+        key = col.tobytes()
+        if key not in looked_up:
+            looked_up[key] = cv2.LUT(codes, col)
+        planes.append(looked_up[key])
+    return cv2.merge(planes)
 
 
 @dataclass
@@ -878,6 +902,18 @@ class LayerRasterizer:
         xoff = x - x * cosp + y * sinp
         yoff = y - x * sinp - y * cosp
         ring_ids = _ranges(layer.poly_first[cand], layer.poly_count[cand])
+        # holes whose box misses the patch's reach square clip away to nothing: skip them before the work
+        reach = self._half * math.sqrt(2.0) + 1.0
+        bb = layer.ring_bbox[ring_ids]
+        near = (
+            (bb[:, 0] <= x + reach)
+            & (bb[:, 2] >= x - reach)
+            & (bb[:, 1] <= y + reach)
+            & (bb[:, 3] >= y - reach)
+        )
+        near |= ring_ids == layer.poly_first[layer.ring_poly[ring_ids]]  # exteriors always stay
+        ring_ids = ring_ids[near]
+        n_rings_of = np.bincount(np.searchsorted(cand, layer.ring_poly[ring_ids]), minlength=len(cand))
         lens = layer.ring_len[ring_ids]
         idx = _ranges(layer.ring_start[ring_ids], lens)
         v = layer.verts[idx]
@@ -894,8 +930,7 @@ class LayerRasterizer:
         pts = np.stack([np.round(px), np.round(py)], -1).astype(np.int32)
         offs = np.concatenate([[0], np.cumsum(lens)])
         r = 0
-        for p in cand:
-            n_rings = layer.poly_rings[p][1]
+        for n_rings in n_rings_of.tolist():
             rings = [pts[offs[r + k] : offs[r + k + 1]] for k in range(n_rings)]
             r += n_rings
             if len(rings[0]) < 3:  # exterior clipped away: nothing of this polygon in the patch
@@ -917,8 +952,8 @@ class LayerRasterizer:
         """Sample the canvas channel ``which`` (0 static bits, 1 lane codes) at the nearest grid pixel of
         ``out_to_grid`` (3 x 3, output (col, row) -> global grid (col, row)) for every output pixel.
 
-        Each tile the output reaches is sampled straight from its own array (no copy), into the part of the
-        output that maps onto it; pixels mapping outside every drawn tile stay 0."""
+        A window inside one tile is sampled straight from the tile's array; one over several tiles from a
+        mosaic of the parts they hold (one copy, one warp); pixels mapping outside every drawn tile stay 0."""
         H, W = self._H, self._W
         T = canvas.tile
         corners = out_to_grid[:2] @ np.array([[-1, W, -1, W], [-1, -1, H, H], [1, 1, 1, 1]], np.float64)
@@ -939,30 +974,22 @@ class LayerRasterizer:
             m[0, 2] -= tj * T
             m[1, 2] -= ti * T
             return cv2.warpAffine(tile.arrays[which], m, (W, H), flags=flags, borderMode=cv2.BORDER_CONSTANT)
-        out = np.zeros((H, W), np.uint8)
-        grid_to_out = cv2.invertAffineTransform(out_to_grid[:2]) if tiles else None
+        if not tiles:
+            return np.zeros((H, W), np.uint8)
+        # several tiles: copy the parts of the window each holds into one mosaic, then warp once
+        mosaic = np.zeros((r1 - r0, c1 - c0), np.uint8)
         for ti, tj, tile in tiles:
-            gx = np.array([tj * T - 1, (tj + 1) * T, tj * T - 1, (tj + 1) * T], np.float64)
-            gy = np.array([ti * T - 1, ti * T - 1, (ti + 1) * T, (ti + 1) * T], np.float64)
-            o = grid_to_out @ np.stack([gx, gy, np.ones(4)])
-            x0 = max(0, int(np.floor(o[0].min())) - 1)
-            x1 = min(W, int(np.ceil(o[0].max())) + 2)
-            y0 = max(0, int(np.floor(o[1].min())) - 1)
-            y1 = min(H, int(np.ceil(o[1].max())) + 2)
-            if x1 <= x0 or y1 <= y0:
-                continue
-            m = out_to_grid[:2] @ np.array([[1, 0, x0], [0, 1, y0], [0, 0, 1]], np.float64)
-            m[0, 2] -= tj * T
-            m[1, 2] -= ti * T
-            cv2.warpAffine(
-                tile.arrays[which],
-                m,
-                (x1 - x0, y1 - y0),
-                dst=out[y0:y1, x0:x1],
-                flags=flags,
-                borderMode=cv2.BORDER_TRANSPARENT,
-            )
-        return out
+            tr0, tc0 = ti * T, tj * T
+            a0, a1 = max(r0, tr0), min(r1, tr0 + T)
+            b0, b1 = max(c0, tc0), min(c1, tc0 + T)
+            if a1 > a0 and b1 > b0:
+                mosaic[a0 - r0 : a1 - r0, b0 - c0 : b1 - c0] = tile.arrays[which][
+                    a0 - tr0 : a1 - tr0, b0 - tc0 : b1 - tc0
+                ]
+        m = out_to_grid[:2].copy()
+        m[0, 2] -= c0
+        m[1, 2] -= r0
+        return cv2.warpAffine(mosaic, m, (W, H), flags=flags, borderMode=cv2.BORDER_CONSTANT)
 
     def _canvas_layers(
         self,
@@ -992,14 +1019,8 @@ class LayerRasterizer:
         out: dict[str, np.ndarray] = {}
         if static_names:
             static = self._canvas_window(canvas, to_grid @ to_global @ self._out_to_patch, 0)
-            if len(static_names) == 1:
-                out[static_names[0]] = cv2.LUT(
-                    cv2.merge([static, static, static]), self._static_luts[static_names[0]]
-                )
-            else:
-                s3 = cv2.merge([static, static, static])
-                for name in static_names:
-                    out[name] = cv2.LUT(s3, self._static_luts[name])
+            for name in static_names:
+                out[name] = _colorize(static, self._static_luts[name])
         # lanes: output -> devkit canvas pixels (inverse rotation) -> grid pixels, minus half a pixel
         inv = np.vstack([cv2.invertAffineTransform(rot), [0, 0, 1]])
         c = float(int(self._P / 2))
@@ -1010,7 +1031,7 @@ class LayerRasterizer:
         else:  # floor of the point: the fringe grows down/right
             shift = np.array([[1, 0, x / res - c], [0, 1, -y / res - c], [0, 0, 1]])
         codes = self._canvas_window(canvas, shift @ inv, 1)
-        out["lane"] = cv2.LUT(cv2.merge([codes, codes, codes]), lane_color_table(yaw))
+        out["lane"] = _colorize(codes, lane_color_table(yaw))
         return out
 
     def _rotation(self, yaw: float) -> np.ndarray:
@@ -1092,16 +1113,66 @@ class LayerRasterizer:
                 cand = cand[hit]
             cand = cand[lanes.length[cand] >= 2]
             if cand.size:
-                self._draw_lanes(canvas, lanes, cand, x, y, yaw)
-        return cv2.cvtColor(self._warp(canvas, rot), cv2.COLOR_RGBA2RGB)
+                boxes = self._draw_lanes(canvas, lanes, cand, x, y, yaw, rot)
+                return cv2.cvtColor(self._warp_boxes(canvas, rot, boxes), cv2.COLOR_RGBA2RGB)
+        return np.zeros((self._H, self._W, 3), np.uint8)
+
+    def _warp_boxes(
+        self, canvas: np.ndarray, rot: np.ndarray, boxes: np.ndarray, block: int = 32
+    ) -> np.ndarray:
+        """The bilinear rotation of ``canvas`` into the (H, W, 4) output, computed only in the output blocks
+        (``block`` x ``block`` pixels) that the boxes ``[N, 4]`` (col0, row0, col1, row1 in output pixels,
+        every drawn pixel's reach included) touch; the other blocks read only zeros and stay 0. Marked
+        blocks of one block row are warped as one window."""
+        H, W = self._H, self._W
+        out = np.zeros((H, W, 4), np.uint8)
+        if not len(boxes):
+            return out
+        nby, nbx = -(-H // block), -(-W // block)
+        b = np.floor(boxes / block).astype(np.int64)
+        bx0 = np.clip(b[:, 0], 0, nbx)
+        by0 = np.clip(b[:, 1], 0, nby)
+        bx1 = np.clip(b[:, 2] + 1, 0, nbx)
+        by1 = np.clip(b[:, 3] + 1, 0, nby)
+        ok = (bx1 > bx0) & (by1 > by0)
+        diff = np.zeros((nby + 1, nbx + 1), np.int64)  # 2-D difference array: one rectangle per box
+        np.add.at(diff, (by0[ok], bx0[ok]), 1)
+        np.add.at(diff, (by0[ok], bx1[ok]), -1)
+        np.add.at(diff, (by1[ok], bx0[ok]), -1)
+        np.add.at(diff, (by1[ok], bx1[ok]), 1)
+        marked = diff.cumsum(0).cumsum(1)[:nby, :nbx] > 0
+        if marked.mean() > 0.75:  # nearly everything: one full warp is cheaper than many windows
+            return self._warp(canvas, rot)
+        edges = np.diff(np.pad(marked, ((0, 0), (1, 1))).astype(np.int8), axis=1)
+        for by in range(nby):
+            starts = np.flatnonzero(edges[by] == 1)
+            ends = np.flatnonzero(edges[by] == -1)
+            for a, e in zip(starts.tolist(), ends.tolist(), strict=True):
+                self._warp(
+                    canvas, rot, (by * block, min(H, (by + 1) * block), a * block, min(W, e * block)), out
+                )
+        return out
 
     def _draw_lanes(
-        self, canvas: np.ndarray, lanes: _LaneLayer, cand: np.ndarray, x: float, y: float, yaw: float
-    ) -> None:
+        self,
+        canvas: np.ndarray,
+        lanes: _LaneLayer,
+        cand: np.ndarray,
+        x: float,
+        y: float,
+        yaw: float,
+        rot: np.ndarray | None = None,
+    ) -> np.ndarray:
         """``draw_lanes_on_image`` for the lanes ``cand`` (in devkit order), vectorised preparation.
 
         Consecutive segments of one lane with one colour form a run, drawn as one polyline (the same pixels
-        as separate ``cv2.line`` calls).
+        as separate ``cv2.line`` calls). With ``rot`` (canvas -> output), segments that cannot reach the
+        output crop are skipped: a thick line with round caps marks pixels within ``thickness / 2 + 1`` of
+        the segment, and the bilinear rotation reads one more pixel, so a segment whose bounding box stays
+        a margin of ``thickness + 4`` pixels outside the crop changes no output pixel.
+
+        :return: with ``rot``, [S, 4] output-pixel boxes (col0, row0, col1, row1) holding everything each
+            drawn segment can change in the output (for ``_warp_boxes``); otherwise an empty array.
         """
         lens = lanes.length[cand]
         total = int(lens.sum())
@@ -1113,19 +1184,37 @@ class LayerRasterizer:
         colors = np.floor(lane_colors(yaw, poses[:, 2])).astype(np.int32)  # colour of the segment from here
         last = np.zeros(total, bool)
         last[first + lens - 1] = True  # a lane's last pose starts no segment
-        brk = np.ones(total, bool)
-        brk[1:] = np.any(colors[1:] != colors[:-1], axis=1) | last[:-1]
-        brk &= ~last
-        run_start = np.flatnonzero(brk)
-        nxt = np.flatnonzero(brk | last)
-        run_end = nxt[np.searchsorted(nxt, run_start, side="right")]  # pose that ends each run
         thick = self.config.lane_thickness
+        valid = ~last
+        if rot is not None and total:
+            o = pts.astype(np.float64) @ rot[:, :2].T + rot[:, 2]  # pose -> output (col, row)
+            nxt = np.minimum(np.arange(1, total + 1), total - 1)
+            lo = np.minimum(o, o[nxt])
+            hi = np.maximum(o, o[nxt])
+            m = float(thick + 4)
+            valid &= (hi[:, 0] >= -m) & (lo[:, 0] <= self._W - 1 + m)
+            valid &= (hi[:, 1] >= -m) & (lo[:, 1] <= self._H - 1 + m)
+        brk = valid.copy()
+        brk[1:] &= ~valid[:-1] | np.any(colors[1:] != colors[:-1], axis=1)
+        run_start = np.flatnonzero(brk)
+        stop = np.flatnonzero(brk | ~valid)
+        run_end = stop[np.searchsorted(stop, run_start, side="right")]  # pose that ends each run
         run_colors = np.concatenate([colors[run_start], np.zeros((len(run_start), 1), np.int32)], 1).tolist()
         for a, b, color in zip(run_start.tolist(), (run_end + 1).tolist(), run_colors, strict=True):
             cv2.polylines(canvas, [pts[a:b]], False, color, thickness=thick)
+        if rot is None or not total:
+            return np.zeros((0, 4))
+        reach = thick / 2.0 + 3.0  # a thick line's pixels and the bilinear read around them
+        return np.concatenate([lo[valid] - reach, hi[valid] + reach], axis=1)
 
     def _agent_layer(self, ann: int, s: int, rot: np.ndarray) -> np.ndarray:
-        """``AgentBoxesWithFadedHistory`` cropped: every agent of the sample (and its history), target red."""
+        """``AgentBoxesWithFadedHistory`` cropped: every agent of the sample (and its history), target red.
+
+        Boxes are drawn as the devkit does (``cv2.fillPoly`` of truncated ``boxPoints`` on its square
+        canvas, in track order, faded history first), but only those that reach the output crop, and only
+        the output windows they land in are rotated (bilinear): a box whose rotated corners stay more than
+        two pixels outside the crop changes no output pixel.
+        """
         t = self.annotations
         P, H, W = self._P, self._H, self._W
         out = np.zeros((H, W, 4), np.uint8)
@@ -1137,37 +1226,19 @@ class LayerRasterizer:
         # cull agents that cannot reach the canvas (half diagonal + a generous box and history margin)
         anns = np.arange(lo, lo + n)
         reach = P * res / 2 * math.sqrt(2.0) + 20.0 + (seconds * 40.0)
-        near = np.max(np.abs(t.xy[anns] - (cx, cy)), axis=1) <= reach
-        tracks = [([*t.past(a, seconds)[::-1], a] if seconds > 0 else [a]) for a in anns[near]]
+        anns = anns[np.max(np.abs(t.xy[anns] - (cx, cy)), axis=1) <= reach]
+        if seconds > 0:
+            tracks = [np.asarray([*t.past(a, seconds)[::-1], a], np.int64) for a in anns.tolist()]
+        else:
+            tracks = [anns[k : k + 1] for k in range(len(anns))]
         if not tracks:
             return out[..., :3].copy()
-        flat = np.concatenate([np.asarray(tr, np.int64) for tr in tracks])
+        flat = np.concatenate(tracks)
         rows, cols = self._to_pixels(t.xy[flat], cx, cy, P / 2)
         wl = t.size_wl[flat] / res
         corners = _box_corners(cols, rows, wl[:, 1], wl[:, 0], t.yaw[flat])
         corners = corners.astype(np.intp)  # np.intp(box): truncation toward zero
-        canvas = np.zeros((P, P, 4), np.uint8)
-        k = 0
-        for tr in tracks:
-            num = len(tr)
-            for i, a in enumerate(tr):
-                if t.instance[a] == target_inst:
-                    color: tuple[float, float, float] = TARGET_COLOR
-                else:
-                    code = int(t.category[a])
-                    if code < 0:
-                        raise ValueError(
-                            f"cannot colour category {t.category_names[a]!r}: the devkit's agent colours "
-                            f"need 'vehicle', 'object', 'human' or 'animal' in the category name"
-                        )
-                    color = CATEGORY_COLORS[code]
-                if num > 1:
-                    color = _fade(color, i, num - 1)
-                cv2.fillPoly(
-                    canvas, [corners[k].reshape(-1, 1, 2)], (int(color[0]), int(color[1]), int(color[2]), 0)
-                )
-                k += 1
-        # warp only the output windows the boxes land in (most of the agents canvas is empty)
+        # the output window of every box (its rotated corners, two pixels of bilinear margin)
         dst = np.einsum("ij,nkj->nki", rot[:, :2], corners.astype(np.float64)) + rot[:, 2]
         lo_xy = np.floor(dst.min(axis=1)).astype(np.int64) - 2
         hi_xy = np.ceil(dst.max(axis=1)).astype(np.int64) + 3
@@ -1176,13 +1247,41 @@ class LayerRasterizer:
         r0 = np.clip(lo_xy[:, 1], 0, H)
         r1 = np.clip(hi_xy[:, 1], 0, H)
         keep = (c1 > c0) & (r1 > r0)
-        if keep.sum() > 32:  # many boxes: one window around all of them
+        if not keep.any():
+            return out[..., :3].copy()
+        # colours: target red, others by category; faded along each track when there is history
+        is_target = t.instance[flat] == target_inst
+        codes = t.category[flat]
+        bad = keep & ~is_target & (codes < 0)
+        if bad.any():
+            name = t.category_names[int(flat[np.flatnonzero(bad)[0]])]
+            raise ValueError(
+                f"cannot colour category {name!r}: the devkit's agent colours need 'vehicle', 'object', "
+                f"'human' or 'animal' in the category name"
+            )
+        base = np.asarray(CATEGORY_COLORS, np.float64)[np.maximum(codes, 0)]
+        base[is_target] = TARGET_COLOR
+        if seconds > 0:
+            k = 0
+            for tr in tracks:
+                num = len(tr)
+                if num > 1:
+                    for i in range(num):
+                        base[k + i] = _fade(tuple(base[k + i]), i, num - 1)
+                k += num
+        colors = np.zeros((len(flat), 4), np.int64)
+        colors[:, :3] = base.astype(np.int64)  # int(): truncation, as the devkit's tuple -> cv2 colour
+        canvas = np.zeros((P, P, 4), np.uint8)
+        polys = corners.reshape(-1, 4, 1, 2)
+        idx = np.flatnonzero(keep)
+        for k, color in zip(idx.tolist(), colors[idx].tolist(), strict=True):
+            cv2.fillPoly(canvas, [polys[k]], color)
+        if len(idx) > 32:  # many boxes: one window around all of them
             wins = [(int(r0[keep].min()), int(r1[keep].max()), int(c0[keep].min()), int(c1[keep].max()))]
         else:
-            wins = [
-                (int(a), int(b), int(c), int(d))
-                for a, b, c, d in zip(r0[keep], r1[keep], c0[keep], c1[keep], strict=True)
-            ]
+            wins = list(
+                zip(r0[idx].tolist(), r1[idx].tolist(), c0[idx].tolist(), c1[idx].tolist(), strict=True)
+            )
         for win in wins:
             self._warp(canvas, rot, win, out)
         return cv2.cvtColor(out, cv2.COLOR_RGBA2RGB)

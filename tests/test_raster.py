@@ -239,3 +239,31 @@ def test_canvas_tiles_capped_and_not_pickled(mini_world: Path, mini_version: str
     np.testing.assert_array_equal(
         again.base_layers(inst, samp)["lane"], roomy.base_layers(inst, samp)["lane"]
     )
+
+
+def test_lane_culling_changes_no_output_pixel(
+    devkit_rasterizer: LayerRasterizer, mini_world: Path, mini_version: str, tokens: list[str]
+) -> None:
+    """Segments skipped because they cannot reach the crop leave every output pixel as drawing all lanes
+    does (at both geometries: the paper's pixels are larger, its margins in metres smaller)."""
+    paper = LayerRasterizer(
+        mini_world, mini_version, RasterConfig.preset("paper"), annotations=devkit_rasterizer.annotations
+    )
+    for r in (devkit_rasterizer, paper):
+        t = r.annotations
+        skipped = 0
+        for tok in _spread(tokens, 12):
+            inst, samp = tok.split("_")
+            ann, s = t.annotation_id(inst, samp), t.sample_id(samp)
+            lanes = r.map_tables(t.sample_map[s]).lanes
+            x, y = t.xy[ann]
+            yaw = float(t.yaw[ann])
+            rot = r._rotation(yaw)
+            cand = np.flatnonzero(lanes.length >= 2)
+            full = np.zeros((r._P, r._P, 4), np.uint8)
+            culled = np.zeros_like(full)
+            r._draw_lanes(full, lanes, cand, x, y, yaw)
+            r._draw_lanes(culled, lanes, cand, x, y, yaw, rot)
+            skipped += int((full.any(-1) & ~culled.any(-1)).sum())
+            np.testing.assert_array_equal(r._warp(culled, rot), r._warp(full, rot))
+        assert skipped > 0  # the culling did leave out canvas pixels outside the crop

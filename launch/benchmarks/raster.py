@@ -4,7 +4,8 @@
 
 1. One process, the same samples: the devkit's ``InputRepresentation(StaticLayerRasterizer,
    AgentBoxesWithFadedHistory, Rasterizer)`` against our five base layers (``LayerRasterizer.base_layers``),
-   at the devkit's 500 px and at the paper's 300 px; samples/s and the speed-up.
+   at the devkit's 500 px and at the paper's 300 px; samples/s and the speed-up. Ours renders the
+   devkit's ``--devkit-samples`` samples (spread over the split), repeated up to ``--samples`` calls.
 2. ``DataLoader`` over ``PredictionDataset`` (on-the-fly rasterizer, paper geometry, the paper's four
    branches) with 0, 1 and 2 workers: samples/s and each worker's peak RSS (and, on Linux, its private
    memory).
@@ -34,7 +35,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--split", default=None, help="challenge split (default: the version's training split)"
     )
     parser.add_argument("--devkit-samples", type=int, default=30, help="samples timed with the (slow) devkit")
-    parser.add_argument("--samples", type=int, default=300, help="samples timed with ours and the loader")
+    parser.add_argument(
+        "--samples",
+        type=int,
+        default=300,
+        help="calls timed with ours (the devkit's samples, repeated) and samples through the loader",
+    )
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2], help="DataLoader worker counts")
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--json", type=Path, default=Path("report/bench_raster.json"), help="output JSON")
@@ -158,8 +164,11 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     engines = list(getattr(args, "engines", None) or ["direct"])
     for preset in ("devkit", "paper"):
         cfg = RasterConfig.preset(preset, engine=engines[0])
+        # the same samples for both: ours renders the devkit's samples, repeated up to --samples calls
         dev_tokens = _spread(tokens, args.devkit_samples)
-        our_tokens = _spread(tokens, args.samples)
+        our_tokens = (dev_tokens * (-(-args.samples // len(dev_tokens))))[
+            : max(args.samples, len(dev_tokens))
+        ]
         static = StaticLayerRasterizer(
             helper,
             resolution=cfg.resolution,
