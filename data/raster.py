@@ -1071,7 +1071,10 @@ class LayerRasterizer:
             (c1 - c0, r1 - r0),
             dst=out[r0:r1, c0:c1],
             flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_TRANSPARENT,
+            # constant, not transparent: at the canvas edge the bilinear read blends with 0 as in the full
+            # warp (a window recomputes every pixel it covers, from the same canvas, so overlaps agree)
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
         )
         return out
 

@@ -304,6 +304,26 @@ def write_tables(out_dir: Path, name: str, title: str, rows: list[Row], caption:
 # --------------------------------------------------------------------------------------------------
 
 
+def _row_train_args(pr: PlanRow, extra: list[str] | None) -> list[str]:
+    """The plan's extra training arguments for one row: a row that trains a single-image baseline
+    (``model.arch=mtp`` / ``covernet``, which train in one process) drops ``--nproc`` (the branch-parallel
+    runner's option), so ``--train-arg=--nproc=2`` can serve a whole table."""
+    extra = list(extra or [])
+    arch = next((o.split("=", 1)[1].strip().strip("\"'") for o in pr.overrides
+                 if o.split("=", 1)[0].strip() == "model.arch"), "parallelnet")
+    if arch == "parallelnet":
+        return extra
+    out, skip = [], False
+    for a in extra:
+        if skip:
+            skip = False
+        elif a == "--nproc":
+            skip = True
+        elif not a.startswith("--nproc="):
+            out.append(a)
+    return out
+
+
 def plan_rows(plan: Plan, root: Path, split: str, dataroot: str | None, version: str | None,
               extra_train: list[str] | None = None) -> tuple[list[Row], list[list[str]]]:
     """Rows of a plan (evaluated folders under ``root``) and the commands still to run, as argv lists."""
@@ -312,7 +332,7 @@ def plan_rows(plan: Plan, root: Path, split: str, dataroot: str | None, version:
         run_dir = Path(root) / pr.name
         ev = plan_evaluate_command(run_dir, split, pr.baseline, dataroot, version)
         cmds = [] if pr.baseline else [train_command(run_dir, pr.config, pr.overrides, dataroot, version,
-                                                     extra_train)]
+                                                     _row_train_args(pr, extra_train))]
         cmds.append(ev)
         config = None if pr.baseline else " ".join([str(pr.config), *(f"--set {o}" for o in pr.overrides)])
         if find_summary(run_dir, split) is not None:

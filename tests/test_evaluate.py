@@ -303,6 +303,14 @@ def test_plans_list_what_reproduces_each_row(tmp_path, baseline_runs):
     assert len(todo) == 2 * len(plan.rows)  # train + evaluate each
     assert todo[0][:4] == ["parallelnet", "train", "--config", "quick"]
     assert "--set" in todo[0] and any("branch_layers" in a for a in todo[0])
+    # --nproc reaches the ParallelNet rows only: the single-image baselines train in one process
+    base_rows, base_todo = compare.plan_rows(compare.builtin_plan("baselines", "quick"), tmp_path, "val",
+                                             "worlds/small", "v1.0-trainval", ["--nproc=2", "--seed", "3"])
+    trains = {r.label: r.commands[0] for r in base_rows if r.commands[0].startswith("parallelnet train")}
+    assert set(trains) == {"MTP", "CoverNet", "ParallelNet"}
+    assert "--nproc=2" in trains["ParallelNet"] and "--seed 3" in trains["ParallelNet"]
+    assert "--nproc" not in trains["MTP"] and "--seed 3" in trains["MTP"]
+    assert "--nproc" not in trains["CoverNet"]
     plan_file = tmp_path / "mine.toml"
     plan_file.write_text('title = "mine"\n[[row]]\nlabel = "CV"\nname = "constant_velocity"\n'
                          'baseline = "constant_velocity"\n[[row]]\nlabel = "six modes"\nconfig = "quick"\n'

@@ -263,7 +263,13 @@ def test_lane_culling_changes_no_output_pixel(
             full = np.zeros((r._P, r._P, 4), np.uint8)
             culled = np.zeros_like(full)
             r._draw_lanes(full, lanes, cand, x, y, yaw)
-            r._draw_lanes(culled, lanes, cand, x, y, yaw, rot)
+            boxes = r._draw_lanes(culled, lanes, cand, x, y, yaw, rot)
             skipped += int((full.any(-1) & ~culled.any(-1)).sum())
-            np.testing.assert_array_equal(r._warp(culled, rot), r._warp(full, rot))
+            reference = r._warp(full, rot)
+            np.testing.assert_array_equal(r._warp(culled, rot), reference)
+            # warping only the blocks the drawn segments reach: every drawn pixel is there; values differ
+            # only by OpenCV's sub-pixel rounding of a window's coordinates (a few levels, on the fringe)
+            blocks = r._warp_boxes(culled, rot, boxes)
+            assert _iou(blocks, reference) > 0.998
+            assert np.abs(blocks.astype(int) - reference.astype(int)).max() <= 16
         assert skipped > 0  # the culling did leave out canvas pixels outside the crop
