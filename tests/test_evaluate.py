@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -311,6 +312,11 @@ def test_plans_list_what_reproduces_each_row(tmp_path, baseline_runs):
     assert "--nproc=2" in trains["ParallelNet"] and "--seed 3" in trains["ParallelNet"]
     assert "--nproc" not in trains["MTP"] and "--seed 3" in trains["MTP"]
     assert "--nproc" not in trains["CoverNet"]
+    # the shipped plan parses and its configs load
+    seeds = compare.load_plan(str(Path(__file__).resolve().parents[1] / "launch" / "plans" / "seeds.toml"))
+    assert [r.name for r in seeds.rows] == ["layers-1234", "seed-1", "seed-2", "mtp-seed-1"]
+    for r in seeds.rows:
+        load_config(r.config, r.overrides)
     plan_file = tmp_path / "mine.toml"
     plan_file.write_text('title = "mine"\n[[row]]\nlabel = "CV"\nname = "constant_velocity"\n'
                          'baseline = "constant_velocity"\n[[row]]\nlabel = "six modes"\nconfig = "quick"\n'
