@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -828,11 +829,26 @@ class LayerRasterizer:
     def image_size(self) -> tuple[int, int]:
         return self._H, self._W
 
-    def base_layers(self, instance: str, sample: str) -> dict[str, np.ndarray]:
+    def base_layers(
+        self, instance: str, sample: str, timings: dict[str, float] | None = None
+    ) -> dict[str, np.ndarray]:
         """The five base layers of one agent at one sample.
 
+        :param timings: if given, the CPU seconds of each part are added to it, keyed ``lane`` (``canvas``
+            for the canvas engines' map layers), ``drivable``, ``ped_crossing``, ``walkway``, ``agents``
+            (what ``parallelnet bench raster`` reports as the per-layer breakdown).
         :return: ``{name: (H, W, 3) uint8}`` for every name in ``BASE_LAYERS``.
         """
+        clock = time.process_time if timings is not None else None
+        t0 = clock() if clock else 0.0
+
+        def lap(key: str) -> None:
+            nonlocal t0
+            if clock is not None and timings is not None:
+                now = clock()
+                timings[key] = timings.get(key, 0.0) + now - t0
+                t0 = now
+
         ann = self.annotations.annotation_id(instance, sample)
         s = self.annotations.sample_id(sample)
         tables = self.map_tables(self.annotations.sample_map[s])
@@ -842,12 +858,16 @@ class LayerRasterizer:
         from_canvas = _CANVAS_STATIC[self.config.engine]
         if self.config.engine != "direct":
             out = self._canvas_layers(self.map_canvas(tables.name), x, y, yaw, rot, from_canvas)
+            lap("canvas")
         else:
             out = {"lane": self._lane_layer(tables.lanes, x, y, yaw, rot)}
+            lap("lane")
         for name in ("drivable", "ped_crossing", "walkway"):
             if name not in from_canvas:
                 out[name] = self._static_layer(tables.layers[name], x, y, yaw, STATIC_COLORS[name])
+                lap(name)
         out["agents"] = self._agent_layer(ann, s, rot)
+        lap("agents")
         return {name: out[name] for name in BASE_LAYERS}
 
     def base_stack(self, instance: str, sample: str) -> np.ndarray:

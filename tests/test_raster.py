@@ -94,6 +94,13 @@ def test_base_layers_shape_and_content(devkit_rasterizer: LayerRasterizer, token
     assert layers["drivable"].any() and layers["lane"].any()
     colours = {tuple(c) for c in np.unique(layers["drivable"].reshape(-1, 3), axis=0).tolist()}
     assert colours == {(0, 0, 0), (255, 255, 255)}
+    # the per-part timings (the benchmark's breakdown) cover every layer and do not change the pixels
+    timings: dict[str, float] = {}
+    timed = devkit_rasterizer.base_layers(inst, samp, timings=timings)
+    assert set(timings) == {"lane", "drivable", "ped_crossing", "walkway", "agents"}
+    assert all(v >= 0 for v in timings.values()) and sum(timings.values()) > 0
+    for name in BASE_LAYERS:
+        np.testing.assert_array_equal(timed[name], layers[name])
 
 
 def test_branch_images_compose_in_order(devkit_rasterizer: LayerRasterizer, tokens: list[str]) -> None:

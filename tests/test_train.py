@@ -175,9 +175,9 @@ def test_cli_trains_on_the_mini_world(tmp_path: Path, mini_world: Path) -> None:
 @pytest.mark.timeout(240)
 def test_parallelnet_overfits_16_real_samples(mini_world: Path) -> None:
     """Devkit issue #561: MTP "will not even overfit 4 samples". ParallelNet must fit 16: minADE5 from
-    ~8.5 m to under 0.8 m. (At this tiny size, 40 px and a 128-unit head, the fit bottoms out at 0.45-0.55 m
-    and then wanders between 0.5 and 1.1 m with a constant or a decaying learning rate; the best value is
-    sensitive to single pixels of input, so the bound leaves a margin rather than asking for 0.5 m.)"""
+    ~8.5 m to under 0.8 m. (At this tiny size, 40 px and a 128-unit head, the fit does not keep improving
+    and its best value moves with a few input pixels: 0.44 m, then 0.53 m after a rasterizer fix; the
+    bound leaves a margin rather than asking for 0.5 m.)"""
     from launch.trainer import build_dataset
 
     cfg = load_config("quick", ["raster.image_size=40", "model.hidden=128", "loss.angle_scaling=none",

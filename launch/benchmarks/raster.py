@@ -202,6 +202,9 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
                 ours.base_layers(*tok.split("_"))
             t_prep = time.perf_counter() - t_prep
             t_ours, c_ours = _time_calls(ours.base_layers, our_tokens)
+            parts: dict[str, float] = {}  # where the time goes: one more pass, timed layer by layer
+            for tok in our_tokens:
+                ours.base_layers(*tok.split("_"), timings=parts)
             dev_sps, our_sps = len(dev_tokens) / t_dev, len(our_tokens) / t_ours
             key = preset if engine == engines[0] else f"{preset}/{engine}"
             result["single_process"][key] = {
@@ -218,6 +221,7 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
                 "speedup_cpu": (len(our_tokens) / c_ours) / (len(dev_tokens) / c_dev),
                 "ours_ms_per_sample": 1000 * t_ours / len(our_tokens),
                 "devkit_ms_per_sample": 1000 * t_dev / len(dev_tokens),
+                "ms_per_part": {k: 1000 * v / len(our_tokens) for k, v in parts.items()},
                 "first_pass_s": t_prep,
                 "canvas_mb": ours.canvas_bytes / 2**20,
                 "devkit_failures": failures,
@@ -304,6 +308,16 @@ def print_raster_benchmark(result: dict[str, Any]) -> None:
             f"{m['speedup_cpu']:.0f}x",
         )
     console.print(t)
+    parts = Table(title="where our time goes (CPU ms a sample, each part timed in a separate pass)")
+    names = sorted({k for m in result["single_process"].values() for k in m.get("ms_per_part", {})})
+    parts.add_column("geometry (engine)")
+    for n in names:
+        parts.add_column(n, justify="right")
+    for preset, m in result["single_process"].items():
+        h, w = m["image_size"]
+        p = m.get("ms_per_part", {})
+        parts.add_row(f"{preset} {h}x{w} ({m['engine']})", *(f"{p[n]:.2f}" if n in p else "-" for n in names))
+    console.print(parts)
     t = Table(title="DataLoader over PredictionDataset (rasterizer on the fly, paper 300x300, 4 branches)")
     for c in (
         "workers",
