@@ -286,6 +286,9 @@ def _render_shard(args: tuple[str, int, list[str]]) -> tuple[int, dict[str, Any]
     return shard_id, write_shard(Path(out), shard_id, tokens, _WORKER_RASTERIZER)
 
 
+_RENDER_BATCH = 16  # samples rendered per LayerRasterizer.base_layers_batch call
+
+
 def write_shard(out: Path, shard_id: int, tokens: list[str], rasterizer: LayerRasterizer) -> dict[str, Any]:
     """Render ``tokens`` into ``out/shards/shard_<id>.npy`` (temporary name, then rename) and its sidecar."""
     shards = out / "shards"
@@ -298,9 +301,9 @@ def write_shard(out: Path, shard_id: int, tokens: list[str], rasterizer: LayerRa
         arr = np.lib.format.open_memmap(
             tmp, mode="w+", dtype=np.uint8, shape=(len(tokens), len(BASE_LAYERS), h, w, 3)
         )
-        for r, tok in enumerate(tokens):
-            inst, samp = tok.split("_")
-            arr[r] = rasterizer.base_stack(inst, samp)
+        for r in range(0, len(tokens), _RENDER_BATCH):
+            pairs = [tuple(tok.split("_")) for tok in tokens[r : r + _RENDER_BATCH]]
+            arr[r : r + len(pairs)] = rasterizer.base_stacks(pairs)
         arr.flush()
         del arr
         info = {

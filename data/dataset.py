@@ -87,23 +87,32 @@ class PredictionDataset(Dataset):
 
     def images(self, i: int) -> np.ndarray:
         """Branch images of row ``i``: [n_branches, 3, H, W] uint8."""
+        return self.images_batch([i])[0]
+
+    def images_batch(self, rows: list[int]) -> list[np.ndarray]:
+        """Branch images of several rows, each [n_branches, 3, H, W] uint8; on the fly they are rendered
+        as one batch (``LayerRasterizer.base_layers_batch``: the same pixels, less time per sample)."""
         if self.cache is not None:
             assert self._rows is not None
-            layers = self.cache.base_layers(int(self._rows[i]), self._needed)
-        else:
-            assert self.rasterizer is not None
-            full = self.rasterizer.base_layers(
-                str(self.index.instance_tokens[i]), str(self.index.sample_tokens[i])
-            )
-            layers = {n: full[n] for n in self._needed}
-        return compose_branches(layers, self.branch_names)
+            return [
+                compose_branches(self.cache.base_layers(int(self._rows[i]), self._needed), self.branch_names)
+                for i in rows
+            ]
+        assert self.rasterizer is not None
+        pairs = [(str(self.index.instance_tokens[i]), str(self.index.sample_tokens[i])) for i in rows]
+        return [
+            compose_branches({n: full[n] for n in self._needed}, self.branch_names)
+            for full in self.rasterizer.base_layers_batch(pairs)
+        ]
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
+    def _row(self, i: int) -> int:
         if not -len(self) <= i < len(self):
             raise IndexError(f"index {i} out of range for a dataset of {len(self)} samples")
-        i = int(i) % len(self)
+        return int(i) % len(self)
+
+    def _item(self, i: int, images: np.ndarray) -> dict[str, Any]:
         return {
-            "images": torch.from_numpy(self.images(i)),
+            "images": torch.from_numpy(images),
             "state": self._state[i],
             "state_valid": self._valid[i],
             "target": self._targets[i],
@@ -112,3 +121,13 @@ class PredictionDataset(Dataset):
             "translation": self._trans[i],
             "rotation": self._rot[i],
         }
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        i = self._row(i)
+        return self._item(i, self.images(i))
+
+    def __getitems__(self, indices: list[int]) -> list[dict[str, Any]]:
+        """The items of ``indices`` (what a ``DataLoader`` with a batch size fetches): images rendered as
+        one batch, items equal to ``[self[i] for i in indices]``."""
+        rows = [self._row(i) for i in indices]
+        return [self._item(i, img) for i, img in zip(rows, self.images_batch(rows), strict=True)]

@@ -16,10 +16,12 @@ The five base layers are those the nuScenes devkit's ``InputRepresentation`` dra
 drawn once (``MapCanvas``), faster but approximate (see docs/data.md for the measured parity).
 
 Where the devkit scans every map record per sample, this module prepares each map once (polygon vertices
-and bounding boxes, lanes discretised with their yaws) and per sample only culls by bounding box, transforms
-the few vertices that matter with numpy and fills them with OpenCV, using the same rounding and truncation
-as the devkit so the pixels agree. Annotations are held as compact arrays, so a rasterizer pickles into
-DataLoader workers without the ``NuScenes`` object.
+and bounding boxes, lanes discretised with their yaws and bucketed in an 8 m grid) and per sample only culls
+by bounding box, transforms the few vertices that matter with numpy and fills them with OpenCV, using the
+same rounding and truncation as the devkit so the pixels agree. ``base_layers_batch`` does the array work
+of many samples at once (what is left per sample is the OpenCV drawing), with the same pixels as
+``base_layers``; ``PredictionDataset`` uses it for the batches a ``DataLoader`` fetches. Annotations are
+held as compact arrays, so a rasterizer pickles into DataLoader workers without the ``NuScenes`` object.
 
 Composites (``"drivable+lane"``) follow the devkit's ``Rasterizer.combine``: later non-black pixels
 overwrite earlier ones.
@@ -213,8 +215,9 @@ _HSV_A = np.array([[1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 1, 1], [0, 0, 1], [1, 0,
 _HSV_B = np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1], [0, -1, 0], [1, 0, 0], [0, 0, -1]], np.float64)
 
 
-def lane_colors(agent_yaw: float, lane_yaw: np.ndarray) -> np.ndarray:
-    """``static_layers.color_by_yaw`` for many poses: [N] yaws -> [N, 3] float RGB in [0, 255]."""
+def lane_colors(agent_yaw: float | np.ndarray, lane_yaw: np.ndarray) -> np.ndarray:
+    """``static_layers.color_by_yaw`` for many poses: [N] yaws (and one agent yaw, or [N]) -> [N, 3] float
+    RGB in [0, 255]."""
     angle = (_angle_diff(agent_yaw, lane_yaw) + np.pi) * 180 / np.pi
     h = angle / 360
     i = (h * 6.0).astype(np.int64)
@@ -262,25 +265,30 @@ def clip_rings_to_square(pts: np.ndarray, lens: np.ndarray, half: float) -> tupl
     pixels inside the square as the separate pieces GEOS returns.
     """
     for axis, sign in ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0)):
-        n = len(pts)
-        if n == 0:
+        if len(pts) == 0:
             break
-        starts = np.cumsum(lens) - lens
-        rid = np.repeat(np.arange(len(lens)), lens)
-        nxt = np.arange(1, n + 1)
-        ends = starts + lens - 1
-        nxt[ends[lens > 0]] = starts[lens > 0]
-        c = sign * pts[:, axis]
+        c = pts[:, axis] if sign > 0 else -pts[:, axis]
         inside = c <= half
-        cn, in_n = c[nxt], inside[nxt]
+        if inside.all():  # nothing beyond this side: the pass would keep every vertex
+            continue
+        n = len(pts)
+        nxt = np.arange(1, n + 1)
+        nz = lens > 0
+        ends = (np.cumsum(lens) - 1)[nz]
+        nxt[ends] = ends - lens[nz] + 1  # a ring's last vertex is followed by its first
+        in_n = inside[nxt]
         cross = inside != in_n
-        t = np.where(cross, (half - c) / np.where(cross, cn - c, 1.0), 0.0)
-        hit = pts + t[:, None] * (pts[nxt] - pts)
-        hit[cross, axis] = sign * half
-        cand = np.stack([hit, pts[nxt]], axis=1).reshape(-1, 2)  # per edge: [crossing, next vertex]
-        keep = np.stack([cross, in_n], axis=1).reshape(-1)
-        pts = cand[keep]
-        lens = np.bincount(np.repeat(rid, 2)[keep], minlength=len(lens))
+        ci = np.flatnonzero(cross)
+        cc, nc = c[ci], c[nxt[ci]]
+        p0 = pts[ci]
+        hit = p0 + ((half - cc) / (nc - cc))[:, None] * (pts[nxt[ci]] - p0)
+        hit[:, axis] = sign * half
+        cand = np.empty((n, 2, 2))  # per edge: [crossing, next vertex]
+        cand[ci, 0] = hit
+        cand[:, 1] = pts[nxt]
+        pts = cand.reshape(-1, 2)[np.stack([cross, in_n], axis=1).reshape(-1)]
+        rid = np.repeat(np.arange(len(lens)), lens)
+        lens = np.bincount(rid, weights=cross.astype(np.int64) + in_n, minlength=len(lens)).astype(np.int64)
     return pts, lens
 
 
@@ -436,6 +444,90 @@ class _PolygonLayer:
         self.ring_poly = np.repeat(np.arange(len(pr)), self.poly_count)
 
 
+_STATIC_ORDER: tuple[str, ...] = ("drivable", "ped_crossing", "walkway")
+_LANE_CELL_M = 8.0  # side of the grid cells lane segments are bucketed in (metres)
+
+
+def _fuse_layers(layers: list[_PolygonLayer]) -> tuple[_PolygonLayer, np.ndarray]:
+    """Several polygon layers as one (their polygons one after another, each layer in its record order),
+    and the [P] index of the layer each polygon came from: one sample's culling, transform and clipping
+    then run once for all static layers."""
+    verts, ring_start, ring_len, poly_rings, bbox, layer_of = [], [], [], [], [], []
+    n_verts = n_rings = 0
+    for k, layer in enumerate(layers):
+        verts.append(layer.verts)
+        ring_start.append(layer.ring_start + n_verts)
+        ring_len.append(layer.ring_len)
+        poly_rings += [(first + n_rings, count) for first, count in layer.poly_rings]
+        bbox.append(layer.bbox)
+        layer_of.append(np.full(len(layer.bbox), k, np.int64))
+        n_verts += len(layer.verts)
+        n_rings += len(layer.ring_start)
+    fused = _PolygonLayer(
+        verts=np.concatenate(verts).reshape(-1, 2),
+        ring_start=np.concatenate(ring_start).astype(np.int64),
+        ring_len=np.concatenate(ring_len).astype(np.int64),
+        poly_rings=poly_rings,
+        bbox=np.concatenate(bbox).reshape(-1, 4),
+    )
+    return fused, np.concatenate(layer_of)
+
+
+def _block_windows(
+    boxes: np.ndarray,
+    H: int,
+    W: int,
+    block: int,
+    *,
+    which: np.ndarray,
+    count: int,
+    full_above: float = 0.75,
+) -> list[list[tuple[int, int, int, int]] | None]:
+    """For each of ``count`` (H, W) images: the windows (r0, r1, c0, c1) that cover every ``block`` x
+    ``block`` block touched by one of its ``boxes`` (rows of [N, 4] col0, row0, col1, row1, inclusive, any
+    float, whose image ``which`` [N] names): the marked blocks of each block row, run by run. ``None`` for an
+    image with more than ``full_above`` of its blocks marked (one window over everything is then cheaper)."""
+    nby, nbx = -(-H // block), -(-W // block)
+    w, per = nbx + 1, (nby + 1) * (nbx + 1)
+    b = np.floor(np.asarray(boxes, np.float64).reshape(-1, 4) / block).astype(np.int64)
+    bx0 = np.clip(b[:, 0], 0, nbx)
+    by0 = np.clip(b[:, 1], 0, nby)
+    bx1 = np.clip(b[:, 2] + 1, 0, nbx)
+    by1 = np.clip(b[:, 3] + 1, 0, nby)
+    ok = (bx1 > bx0) & (by1 > by0)
+    bx0, by0, bx1, by1, base = bx0[ok], by0[ok], bx1[ok], by1[ok], np.asarray(which)[ok] * per
+    # a 2-D difference array per image (one rectangle per box), built with one bincount, summed up
+    flat = np.concatenate(
+        [base + by0 * w + bx0, base + by0 * w + bx1, base + by1 * w + bx0, base + by1 * w + bx1]
+    )
+    sign = np.repeat(np.array([1.0, -1.0, -1.0, 1.0]), len(bx0))
+    diff = np.bincount(flat, weights=sign, minlength=count * per).reshape(count, nby + 1, w)
+    marked = diff.cumsum(1).cumsum(2)[:, :nby, :nbx] > 0.5
+    full = marked.mean(axis=(1, 2)) > full_above
+    edge = np.zeros((count, nby, nbx + 2), np.int8)
+    edge[:, :, 1:-1] = marked & ~full[:, None, None]
+    d = np.diff(edge, axis=2)
+    img, rows, starts = np.nonzero(d == 1)
+    ends = np.nonzero(d == -1)[2]  # in the same order as the starts: the i-th end closes the i-th run
+    windows = list(
+        zip(
+            (rows * block).tolist(),
+            np.minimum((rows + 1) * block, H).tolist(),
+            (starts * block).tolist(),
+            np.minimum(ends * block, W).tolist(),
+            strict=True,
+        )
+    )
+    bounds = np.searchsorted(img, np.arange(count + 1)).tolist()
+    return [None if full[k] else windows[bounds[k] : bounds[k + 1]] for k in range(count)]
+
+
+def _clear(canvas: np.ndarray, box: tuple[int, int, int, int]) -> None:
+    """Zero rows ``r0:r1`` and columns ``c0:c1`` of ``canvas`` (clipped to it)."""
+    r0, r1, c0, c1 = box
+    canvas[max(r0, 0) : max(r1, 0), max(c0, 0) : max(c1, 0)] = 0
+
+
 def _ranges(first: np.ndarray, count: np.ndarray) -> np.ndarray:
     """Concatenation of ``arange(f, f + c)`` for each pair, without a Python loop."""
     total = int(count.sum())
@@ -453,6 +545,74 @@ class _LaneLayer:
     start: np.ndarray  # [L] int64 first pose of each lane
     length: np.ndarray  # [L] int64 number of poses of each lane
 
+    def __post_init__(self) -> None:
+        # segments (every pose but a lane's last starts one), bucketed by the cell of their first pose
+        drawn = self.length >= 2
+        seg = _ranges(self.start[drawn], self.length[drawn] - 1)
+        self.pose_lane = np.repeat(np.arange(len(self.length)), self.length)
+        steps = np.linalg.norm(self.poses[seg + 1, :2] - self.poses[seg, :2], axis=1)
+        self.max_step = float(steps.max()) if len(steps) else 0.0  # longest segment, metres
+        ij = np.floor(self.poses[seg, :2] / _LANE_CELL_M).astype(np.int64).reshape(-1, 2)
+        self._cell0 = ij.min(0) if len(ij) else np.zeros(2, np.int64)
+        ij -= self._cell0
+        self._cells = (ij.max(0) + 1) if len(ij) else np.zeros(2, np.int64)
+        key = ij[:, 0] * self._cells[1] + ij[:, 1]
+        order = np.argsort(key, kind="stable")
+        self._seg_by_cell, self._cell_key = seg[order], key[order]
+
+    def segments_near(
+        self, xmin: np.ndarray, ymin: np.ndarray, xmax: np.ndarray, ymax: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """For each of B boxes ([B] arrays, global metres): every segment whose first pose lies in a grid
+        cell that meets the box.
+
+        :return: ``(seg, box)``: the segments' first-pose indices and their box, sorted by box, then in
+            devkit drawing order.
+        """
+        B = len(xmin)
+        lo = np.floor(np.stack([xmin, ymin], -1) / _LANE_CELL_M).astype(np.int64) - self._cell0
+        hi = np.floor(np.stack([xmax, ymax], -1) / _LANE_CELL_M).astype(np.int64) - self._cell0
+        lo, hi = np.maximum(lo, 0), np.minimum(hi, self._cells - 1)
+        n_rows = np.where((hi >= lo).all(1), hi[:, 0] - lo[:, 0] + 1, 0)
+        box_of_row = np.repeat(np.arange(B), n_rows)
+        rows = _ranges(lo[:, 0], n_rows) * self._cells[1]
+        first = np.searchsorted(self._cell_key, rows + lo[box_of_row, 1], side="left")
+        last = np.searchsorted(self._cell_key, rows + hi[box_of_row, 1], side="right")
+        seg = self._seg_by_cell[_ranges(first, last - first)]
+        key = np.sort(np.repeat(box_of_row, last - first) * len(self.poses) + seg)
+        return key % len(self.poses), key // len(self.poses)
+
+
+@dataclass
+class _LaneRuns:
+    """Lane polylines of a batch of agents (``LayerRasterizer._lane_runs``)."""
+
+    pts: np.ndarray  # [U, 2] int32 canvas pixels (col, row) of the poses the runs pass through
+    p0: np.ndarray  # [R] first pose (index into pts) of each run
+    p1: np.ndarray  # [R] one past its last pose
+    colors: np.ndarray  # [R, 4] int32 (RGB, 0)
+    first: np.ndarray  # [B + 1]: agent k's runs are first[k]:first[k + 1]
+    boxes: np.ndarray  # [S, 4] output boxes of the drawn segments (empty without rotations)
+    box_sample: np.ndarray  # [S] the agent each box belongs to
+
+    def extent(self, k: int, margin: int) -> tuple[int, int, int, int]:
+        """Canvas rows r0:r1 and columns c0:c1 holding every pixel agent ``k``'s runs can set (their poses'
+        box, widened by ``margin``)."""
+        lo, hi = int(self.first[k]), int(self.first[k + 1])
+        if lo == hi:
+            return 0, 0, 0, 0
+        pts = self.pts[int(self.p0[lo]) : int(self.p1[hi - 1])]
+        (c0, r0), (c1, r1) = pts.min(axis=0), pts.max(axis=0)
+        return int(r0) - margin, int(r1) + margin + 1, int(c0) - margin, int(c1) + margin + 1
+
+    def draw(self, canvas: np.ndarray, k: int, thickness: int) -> None:
+        """Draw agent ``k``'s runs on its (P, P, 4) canvas, in order."""
+        lo, hi = int(self.first[k]), int(self.first[k + 1])
+        for p0, p1, color in zip(
+            self.p0[lo:hi].tolist(), self.p1[lo:hi].tolist(), self.colors[lo:hi].tolist(), strict=True
+        ):
+            cv2.polylines(canvas, [self.pts[p0:p1]], False, color, thickness=thickness)
+
 
 @dataclass
 class MapTables:
@@ -461,6 +621,9 @@ class MapTables:
     name: str
     layers: dict[str, _PolygonLayer]
     lanes: _LaneLayer
+
+    def __post_init__(self) -> None:
+        self.static, self.static_layer = _fuse_layers([self.layers[n] for n in _STATIC_ORDER])
 
     @classmethod
     def from_map_api(cls, map_api: Any, discretization: float) -> MapTables:
@@ -700,6 +863,22 @@ class CanvasCache:
         return tile
 
 
+class _Scratch(threading.local):
+    """Per-thread drawing buffers, reused from sample to sample (kept all zero between uses): a fresh
+    P x P x 4 canvas per layer and sample costs a memset and, where the allocator maps new pages, page
+    faults, for a canvas mostly left empty."""
+
+    def __init__(self) -> None:
+        self.buffers: dict[str, np.ndarray] = {}
+
+    def get(self, key: str, shape: tuple[int, ...]) -> np.ndarray:
+        """A zeroed uint8 buffer of ``shape`` (a view of a larger one when ``shape[0]`` varies)."""
+        buf = self.buffers.get(key)
+        if buf is None or buf.shape[1:] != shape[1:] or buf.shape[0] < shape[0]:
+            buf = self.buffers[key] = np.zeros(shape, np.uint8)
+        return buf[: shape[0]]
+
+
 def _open_map(dataroot: str, map_name: str) -> Any:
     """The devkit's ``NuScenesMap`` (through ``data.nuscenes_io`` when it offers a map opener)."""
     try:
@@ -753,12 +932,13 @@ class LayerRasterizer:
         self._canvases: dict[str, MapCanvas] = {}
         self._canvas_cache = CanvasCache(int(self.canvas_memory_mb * 2**20))
         self._lock = threading.Lock()
+        self._scratch = _Scratch()
         self._setup_geometry()
 
     # --- pickling: no lock, no cached geometry ----------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        for key in ("_lock", "_canvases", "_canvas_cache"):  # tiles are redrawn lazily where unpickled
+        for key in ("_lock", "_canvases", "_canvas_cache", "_scratch"):  # tiles redrawn where unpickled
             state.pop(key, None)
         return state
 
@@ -767,6 +947,7 @@ class LayerRasterizer:
         self._lock = threading.Lock()
         self._canvases = {}
         self._canvas_cache = CanvasCache(int(self.canvas_memory_mb * 2**20))
+        self._scratch = _Scratch()
 
     def _setup_geometry(self) -> None:
         c = self.config
@@ -832,12 +1013,27 @@ class LayerRasterizer:
     def base_layers(
         self, instance: str, sample: str, timings: dict[str, float] | None = None
     ) -> dict[str, np.ndarray]:
-        """The five base layers of one agent at one sample.
+        """The five base layers of one agent at one sample (``base_layers_batch`` of one pair).
 
-        :param timings: if given, the CPU seconds of each part are added to it, keyed ``lane`` (``canvas``
-            for the canvas engines' map layers), ``drivable``, ``ped_crossing``, ``walkway``, ``agents``
-            (what ``parallelnet bench raster`` reports as the per-layer breakdown).
+        :param timings: if given, the CPU seconds of each part are added to it (see ``base_layers_batch``).
         :return: ``{name: (H, W, 3) uint8}`` for every name in ``BASE_LAYERS``.
+        """
+        return self.base_layers_batch([(instance, sample)], timings)[0]
+
+    def base_layers_batch(
+        self,
+        pairs: list[tuple[str, str]] | tuple[tuple[str, str], ...],
+        timings: dict[str, float] | None = None,
+    ) -> list[dict[str, np.ndarray]]:
+        """The five base layers of several ``(instance, sample)`` pairs, the same pixels as one at a time.
+
+        The array work (culling, transforms, clipping, colours, windows) runs once for the whole batch,
+        the drawing call by call per sample: a batch of 16 costs much less per sample than 16 calls.
+
+        :param timings: if given, the CPU seconds of each part over the batch are added to it, keyed
+            ``lane`` (``canvas`` for the canvas engines' map layers), ``static`` (the drawn static layers),
+            ``agents`` (what ``parallelnet bench raster`` reports as the per-layer breakdown).
+        :return: per pair, ``{name: (H, W, 3) uint8}`` for every name in ``BASE_LAYERS``.
         """
         clock = time.process_time if timings is not None else None
         t0 = clock() if clock else 0.0
@@ -849,31 +1045,54 @@ class LayerRasterizer:
                 timings[key] = timings.get(key, 0.0) + now - t0
                 t0 = now
 
-        ann = self.annotations.annotation_id(instance, sample)
-        s = self.annotations.sample_id(sample)
-        tables = self.map_tables(self.annotations.sample_map[s])
-        x, y = self.annotations.xy[ann]
-        yaw = float(self.annotations.yaw[ann])
-        rot = self._rotation(yaw)
+        if not len(pairs):
+            return []
+        t = self.annotations
+        anns = np.array([t.annotation_id(inst, samp) for inst, samp in pairs], np.int64)
+        samples = np.array([t.sample_id(samp) for _, samp in pairs], np.int64)
+        poses = np.concatenate([t.xy[anns], t.yaw[anns, None]], axis=1).reshape(-1, 3)  # [B, 3] x, y, yaw
+        rots = np.stack([self._rotation(float(yaw)) for yaw in poses[:, 2]]).reshape(-1, 2, 3)
+        out: list[dict[str, np.ndarray]] = [{} for _ in pairs]
+        groups: dict[str, list[int]] = {}
+        for i, s in enumerate(samples.tolist()):
+            groups.setdefault(t.sample_map[s], []).append(i)
         from_canvas = _CANVAS_STATIC[self.config.engine]
-        if self.config.engine != "direct":
-            out = self._canvas_layers(self.map_canvas(tables.name), x, y, yaw, rot, from_canvas)
-            lap("canvas")
-        else:
-            out = {"lane": self._lane_layer(tables.lanes, x, y, yaw, rot)}
-            lap("lane")
-        for name in ("drivable", "ped_crossing", "walkway"):
-            if name not in from_canvas:
-                out[name] = self._static_layer(tables.layers[name], x, y, yaw, STATIC_COLORS[name])
-                lap(name)
-        out["agents"] = self._agent_layer(ann, s, rot)
+        drawn = tuple(n for n in _STATIC_ORDER if n not in from_canvas)
+        for map_name, members in groups.items():
+            tables = self.map_tables(map_name)
+            idx = np.asarray(members, np.int64)
+            if self.config.engine != "direct":
+                canvas = self.map_canvas(tables.name)
+                for i in members:
+                    x, y, yaw = poses[i]
+                    out[i].update(self._canvas_layers(canvas, x, y, float(yaw), rots[i], from_canvas))
+                lap("canvas")
+            else:
+                for i, img in zip(
+                    members, self._lane_layers(tables.lanes, poses[idx], rots[idx]), strict=True
+                ):
+                    out[i]["lane"] = img
+                lap("lane")
+            if drawn:
+                for i, layers in zip(members, self._static_layers(tables, poses[idx], drawn), strict=True):
+                    out[i].update(layers)
+                lap("static")
+        for i, img in enumerate(self._agent_layers(anns, samples, rots)):
+            out[i]["agents"] = img
         lap("agents")
-        return {name: out[name] for name in BASE_LAYERS}
+        return [{name: o[name] for name in BASE_LAYERS} for o in out]
 
     def base_stack(self, instance: str, sample: str) -> np.ndarray:
         """The base layers stacked in ``BASE_LAYERS`` order: [5, H, W, 3] uint8 (the cache's layout)."""
-        layers = self.base_layers(instance, sample)
-        return np.stack([layers[n] for n in BASE_LAYERS])
+        return self.base_stacks([(instance, sample)])[0]
+
+    def base_stacks(self, pairs: list[tuple[str, str]] | tuple[tuple[str, str], ...]) -> np.ndarray:
+        """``base_stack`` of several pairs, rendered as one batch: [B, 5, H, W, 3] uint8."""
+        out = np.zeros((len(pairs), len(BASE_LAYERS), self._H, self._W, 3), np.uint8)
+        for b, layers in enumerate(self.base_layers_batch(pairs)):
+            for k, name in enumerate(BASE_LAYERS):
+                out[b, k] = layers[name]
+        return out
 
     def branch_images(self, instance: str, sample: str, names: list[str] | tuple[str, ...]) -> np.ndarray:
         """Images for the branches named ``names`` (base names or ``a+b[+c]`` composites).
@@ -883,90 +1102,150 @@ class LayerRasterizer:
         return compose_branches(self.base_layers(instance, sample), names)
 
     # --- layers -----------------------------------------------------------------------------------
-    def _static_layer(
-        self, layer: _PolygonLayer, x: float, y: float, yaw: float, color: tuple[int, int, int]
-    ) -> np.ndarray:
-        """``StaticLayerRasterizer``: ``get_map_mask`` of one layer, row-flipped, cropped, coloured."""
+    def _static_layers(
+        self, tables: MapTables, poses: np.ndarray, names: tuple[str, ...]
+    ) -> list[dict[str, np.ndarray]]:
+        """``StaticLayerRasterizer``: ``get_map_mask`` of each of ``names`` (static layer names) for every
+        agent pose [B, 3] (x, y, yaw) on this map, row-flipped, cropped, coloured. All three layers' polygons
+        of all samples are culled, transformed and clipped together (one pass of array work), then filled
+        sample by sample, layer by layer, in record order.
+
+        :return: per pose, ``{name: (H, W, 3) uint8}``.
+        """
         H, W = self._H, self._W
-        canvas = np.zeros((H, W, 3), np.uint8)
-        if len(layer.bbox):
+        B = len(poses)
+        buf = self._scratch.get("masks", (B, len(_STATIC_ORDER), H, W))
+        masks = [[buf[k, j] if n in names else None for j, n in enumerate(_STATIC_ORDER)] for k in range(B)]
+        try:
+            self._fill_static(tables, poses, names, masks)
+            return [
+                {
+                    name: self._color_mask(mask, STATIC_COLORS[name])
+                    for name, mask in zip(_STATIC_ORDER, sample_masks, strict=True)
+                    if mask is not None
+                }
+                for sample_masks in masks
+            ]
+        finally:
+            buf.fill(0)
+
+    def _color_mask(self, mask: np.ndarray, color: tuple[int, int, int]) -> np.ndarray:
+        """(H, W) uint8 mask of 0 / 255 in ``get_map_mask`` row order -> the row-flipped (H, W, 3) uint8
+        image with ``color`` where the mask is set (intermediate planes in reused buffers)."""
+        shape = mask.shape
+        # get_map_mask's rows grow northwards; the devkit flips them
+        flipped = cv2.flip(mask, 0, dst=self._scratch.get("flipped", shape))
+        planes = [
+            flipped
+            if c == 255
+            else cv2.bitwise_and(flipped, int(c), dst=self._scratch.get(f"plane{i}", shape))
+            for i, c in enumerate(color)
+        ]
+        return cv2.merge(planes)
+
+    def _fill_static(
+        self,
+        tables: MapTables,
+        poses: np.ndarray,
+        names: tuple[str, ...],
+        masks: list[list[np.ndarray | None]],
+    ) -> None:
+        """Cull the static polygons of ``names`` for every pose and fill them into ``masks[k][layer]``."""
+        B = len(poses)
+        fused = tables.static
+        if len(fused.bbox) and B:
             reach = self._half * math.sqrt(2.0) + 1.0
-            bb = layer.bbox
-            cand = np.flatnonzero(
-                (bb[:, 0] <= x + reach)
-                & (bb[:, 2] >= x - reach)
-                & (bb[:, 1] <= y + reach)
-                & (bb[:, 3] >= y - reach)
+            bb = fused.bbox
+            x, y = poses[:, 0:1], poses[:, 1:2]
+            hit = (
+                (bb[None, :, 0] <= x + reach)
+                & (bb[None, :, 2] >= x - reach)
+                & (bb[None, :, 1] <= y + reach)
+                & (bb[None, :, 3] >= y - reach)
             )
+            if len(names) < len(_STATIC_ORDER):
+                hit &= np.isin(tables.static_layer, [_STATIC_ORDER.index(n) for n in names])[None]
+            which, cand = np.nonzero(hit)  # sample-major, record order within a sample
             if cand.size:
-                self._fill_polygons(canvas, layer, cand, x, y, yaw, color)
-        return canvas[::-1].copy()  # get_map_mask's rows grow northwards; the devkit flips them
+                self._fill_polygons(masks, fused, tables.static_layer[cand], which, cand, poses)
 
     def _fill_polygons(
         self,
-        canvas: np.ndarray,
+        masks: list[list[np.ndarray | None]],
         layer: _PolygonLayer,
+        layer_of: np.ndarray,
+        which: np.ndarray,
         cand: np.ndarray,
-        x: float,
-        y: float,
-        yaw: float,
-        color: tuple[int, int, int],
+        poses: np.ndarray,
     ) -> None:
-        # The devkit's patch angle (degrees) for this yaw: angle_of_rotation(correct_yaw(yaw)).
-        yc = -np.pi - yaw if yaw <= 0 else np.pi - yaw
-        patch_angle = ((np.pi / 2) + np.sign(-yc) * np.abs(yc)) * 180 / np.pi
-        ang = -patch_angle * math.pi / 180.0  # shapely.affinity.rotate(geom, -patch_angle)
-        cosp, sinp = math.cos(ang), math.sin(ang)
-        cosp = 0.0 if abs(cosp) < 2.5e-16 else cosp
-        sinp = 0.0 if abs(sinp) < 2.5e-16 else sinp
-        xoff = x - x * cosp + y * sinp
-        yoff = y - x * sinp - y * cosp
-        ring_ids = _ranges(layer.poly_first[cand], layer.poly_count[cand])
+        """Fill polygon ``cand[i]`` of ``layer`` (255 inside, holes 0) into ``masks[which[i]][layer_of[i]]``
+        in the patch frame of ``get_map_mask`` for pose ``poses[which[i]]``: rotated by the devkit's patch
+        angle, clipped to the patch, rounded to pixels."""
+        # per pose: the devkit's patch angle angle_of_rotation(correct_yaw(yaw)) and shapely's rotation
+        # about (x, y) by -patch_angle, with Python floats as shapely.affinity computes them
+        coef = np.zeros((len(poses), 6))
+        for k, (x, y, yaw) in enumerate(poses.tolist()):
+            yc = -np.pi - yaw if yaw <= 0 else np.pi - yaw
+            patch_angle = ((np.pi / 2) + np.sign(-yc) * np.abs(yc)) * 180 / np.pi
+            ang = -patch_angle * math.pi / 180.0
+            cosp, sinp = math.cos(ang), math.sin(ang)
+            cosp = 0.0 if abs(cosp) < 2.5e-16 else cosp
+            sinp = 0.0 if abs(sinp) < 2.5e-16 else sinp
+            coef[k] = (cosp, sinp, x - x * cosp + y * sinp, y - x * sinp - y * cosp, x, y)
+        counts = layer.poly_count[cand]
+        ring_ids = _ranges(layer.poly_first[cand], counts)
+        pair = np.repeat(np.arange(len(cand)), counts)  # the (sample, polygon) pair of every ring
         # holes whose box misses the patch's reach square clip away to nothing: skip them before the work
         reach = self._half * math.sqrt(2.0) + 1.0
         bb = layer.ring_bbox[ring_ids]
+        c = coef[which[pair]]
         near = (
-            (bb[:, 0] <= x + reach)
-            & (bb[:, 2] >= x - reach)
-            & (bb[:, 1] <= y + reach)
-            & (bb[:, 3] >= y - reach)
+            (bb[:, 0] <= c[:, 4] + reach)
+            & (bb[:, 2] >= c[:, 4] - reach)
+            & (bb[:, 1] <= c[:, 5] + reach)
+            & (bb[:, 3] >= c[:, 5] - reach)
         )
         near |= ring_ids == layer.poly_first[layer.ring_poly[ring_ids]]  # exteriors always stay
-        ring_ids = ring_ids[near]
-        n_rings_of = np.bincount(np.searchsorted(cand, layer.ring_poly[ring_ids]), minlength=len(cand))
+        ring_ids, pair, c = ring_ids[near], pair[near], c[near]
+        n_rings_of = np.bincount(pair, minlength=len(cand))
         lens = layer.ring_len[ring_ids]
         idx = _ranges(layer.ring_start[ring_ids], lens)
         v = layer.verts[idx]
+        c = np.repeat(c, lens, axis=0)
+        cosp, sinp = c[:, 0], c[:, 1]
         g = np.empty_like(v)
-        g[:, 0] = (cosp * v[:, 0] + (-sinp) * v[:, 1] + xoff) - x
-        g[:, 1] = (sinp * v[:, 0] + cosp * v[:, 1] + yoff) - y
+        g[:, 0] = (cosp * v[:, 0] + (-sinp) * v[:, 1] + c[:, 2]) - c[:, 4]
+        g[:, 1] = (sinp * v[:, 0] + cosp * v[:, 1] + c[:, 3]) - c[:, 5]
         clipped = np.zeros(len(lens), bool)
-        if np.abs(g).max() > self._half:  # the devkit clips to the patch before rounding to pixels
-            rid = np.repeat(np.arange(len(lens)), lens)
-            clipped = np.bincount(rid, weights=(np.abs(g) > self._half).any(1), minlength=len(lens)) > 0
+        outside = np.abs(g) > self._half
+        if outside.any():  # the devkit clips to the patch before rounding to pixels
+            clipped = np.logical_or.reduceat(outside.any(1), np.cumsum(lens) - lens)
             g, lens = clip_rings_to_square(g, lens, self._half)
         px = (g[:, 0] + self._half) * self._mask_scale - self._col0
         py = (g[:, 1] + self._half) * self._mask_scale - self._mask_row0
-        pts = np.stack([np.round(px), np.round(py)], -1).astype(np.int32)
-        offs = np.concatenate([[0], np.cumsum(lens)])
+        pts = np.round(np.stack([px, py], -1)).astype(np.int32)
+        offs = np.concatenate([[0], np.cumsum(lens)]).tolist()
         r = 0
-        for n_rings in n_rings_of.tolist():
-            rings = [pts[offs[r + k] : offs[r + k + 1]] for k in range(n_rings)]
-            r += n_rings
-            if len(rings[0]) < 3:  # exterior clipped away: nothing of this polygon in the patch
+        for n_rings, k, lay in zip(n_rings_of.tolist(), which.tolist(), layer_of.tolist(), strict=True):
+            canvas = masks[k][lay]
+            assert canvas is not None
+            r0, r = r, r + n_rings
+            if offs[r0 + 1] - offs[r0] < 3:  # exterior clipped away: nothing of this polygon in the patch
                 continue
-            cv2.fillPoly(canvas, rings[:1], color)
-            holes = [h for h in rings[1:] if len(h) >= 3]
+            cv2.fillPoly(canvas, [pts[offs[r0] : offs[r0 + 1]]], 255)
+            if n_rings == 1:
+                continue
+            holes = [pts[offs[q] : offs[q + 1]] for q in range(r0 + 1, r) if offs[q + 1] - offs[q] >= 3]
             if holes:
-                cv2.fillPoly(canvas, holes, (0, 0, 0))
+                cv2.fillPoly(canvas, holes, 0)
                 # a hole cut by the patch border becomes part of GEOS's exterior ring: its edge is filled
                 cut = [
-                    h
-                    for h, c in zip(rings[1:], clipped[r - n_rings + 1 : r], strict=True)
-                    if c and len(h) >= 3
+                    pts[offs[q] : offs[q + 1]]
+                    for q in range(r0 + 1, r)
+                    if clipped[q] and offs[q + 1] - offs[q] >= 3
                 ]
                 if cut:
-                    cv2.polylines(canvas, cut, True, color, thickness=1)
+                    cv2.polylines(canvas, cut, True, 255, thickness=1)
 
     def _canvas_window(self, canvas: MapCanvas, out_to_grid: np.ndarray, which: int) -> np.ndarray:
         """Sample the canvas channel ``which`` (0 static bits, 1 lane codes) at the nearest grid pixel of
@@ -1099,185 +1378,247 @@ class LayerRasterizer:
         return out
 
     def _to_pixels(
-        self, xy: np.ndarray, cx: float, cy: float, center: float
+        self, xy: np.ndarray, cx: float | np.ndarray, cy: float | np.ndarray, center: float
     ) -> tuple[np.ndarray, np.ndarray]:
-        """``utils.convert_to_pixel_coords`` (int() truncation) for [N, 2] global points."""
+        """``utils.convert_to_pixel_coords`` (int() truncation) for [N, 2] global points around the agent
+        position(s) ``cx, cy`` (scalars, or [N] arrays: one per point)."""
         res = self.config.resolution
         rows = center + (-(xy[:, 1] - cy)) / res
         cols = center + (xy[:, 0] - cx) / res
         big = float(1 << 20)
         return np.clip(rows, -big, big).astype(np.int64), np.clip(cols, -big, big).astype(np.int64)
 
-    def _lane_layer(self, lanes: _LaneLayer, x: float, y: float, yaw: float, rot: np.ndarray) -> np.ndarray:
-        """``draw_lanes_in_agent_frame`` cropped: lanes whose polygon meets the square, coloured by yaw."""
+    def _lane_hits(self, lanes: _LaneLayer, poses: np.ndarray, k: np.ndarray, lane: np.ndarray) -> np.ndarray:
+        """For pairs (pose ``k[i]``, lane ``lane[i]``): is the lane among those ``get_records_in_radius``
+        returns (its polygon meets the ``lane_radius`` square), with at least one segment to draw?"""
         import shapely
 
         r = self.config.lane_radius
-        P = self._P
-        canvas = np.zeros((P, P, 4), np.uint8)
-        bb = lanes.bbox
-        if len(bb):
-            cand = np.flatnonzero(
-                (bb[:, 0] <= x + r) & (bb[:, 2] >= x - r) & (bb[:, 1] <= y + r) & (bb[:, 3] >= y - r)
-            )
-            # bbox inside the square: the polygon meets it; otherwise ask GEOS, as the devkit does
-            inside = (
-                (bb[cand, 0] >= x - r)
-                & (bb[cand, 2] <= x + r)
-                & (bb[cand, 1] >= y - r)
-                & (bb[cand, 3] <= y + r)
-            )
-            check = cand[~inside]
-            if check.size:
-                patch = shapely.box(x - r, y - r, x + r, y + r)
-                hit = np.zeros(len(cand), bool)
-                hit[inside] = True
-                hit[~inside] = shapely.intersects(lanes.polygons[check], patch)
-                cand = cand[hit]
-            cand = cand[lanes.length[cand] >= 2]
-            if cand.size:
-                boxes = self._draw_lanes(canvas, lanes, cand, x, y, yaw, rot)
-                return cv2.cvtColor(self._warp_boxes(canvas, rot, boxes), cv2.COLOR_RGBA2RGB)
-        return np.zeros((self._H, self._W, 3), np.uint8)
+        bb = lanes.bbox[lane]
+        x, y = poses[k, 0], poses[k, 1]
+        hit = (bb[:, 0] <= x + r) & (bb[:, 2] >= x - r) & (bb[:, 1] <= y + r) & (bb[:, 3] >= y - r)
+        hit &= lanes.length[lane] >= 2
+        # bbox inside the square: the polygon meets it; otherwise ask GEOS, as the devkit does
+        inside = (bb[:, 0] >= x - r) & (bb[:, 2] <= x + r) & (bb[:, 1] >= y - r) & (bb[:, 3] <= y + r)
+        ask = np.flatnonzero(hit & ~inside)
+        if ask.size:
+            patches = shapely.box(x[ask] - r, y[ask] - r, x[ask] + r, y[ask] + r)
+            hit[ask] = shapely.intersects(lanes.polygons[lane[ask]], patches)
+        return hit
 
-    def _warp_boxes(
-        self, canvas: np.ndarray, rot: np.ndarray, boxes: np.ndarray, block: int = 32
-    ) -> np.ndarray:
-        """The bilinear rotation of ``canvas`` into the (H, W, 4) output, computed only in the output blocks
-        (``block`` x ``block`` pixels) that the boxes ``[N, 4]`` (col0, row0, col1, row1 in output pixels,
-        every drawn pixel's reach included) touch; the other blocks read only zeros and stay 0. Marked
-        blocks of one block row are warped as one window."""
+    def _lane_layers(self, lanes: _LaneLayer, poses: np.ndarray, rots: np.ndarray) -> list[np.ndarray]:
+        """``draw_lanes_in_agent_frame`` cropped, for every pose [B, 3] on this map: lanes whose polygon
+        meets the square, coloured by yaw, rotated heading-up (bilinear) in the output blocks they reach.
+
+        :return: per pose, (H, W, 3) uint8.
+        """
         H, W = self._H, self._W
-        out = np.zeros((H, W, 4), np.uint8)
-        if not len(boxes):
-            return out
-        nby, nbx = -(-H // block), -(-W // block)
-        b = np.floor(boxes / block).astype(np.int64)
-        bx0 = np.clip(b[:, 0], 0, nbx)
-        by0 = np.clip(b[:, 1], 0, nby)
-        bx1 = np.clip(b[:, 2] + 1, 0, nbx)
-        by1 = np.clip(b[:, 3] + 1, 0, nby)
-        ok = (bx1 > bx0) & (by1 > by0)
-        diff = np.zeros((nby + 1, nbx + 1), np.int64)  # 2-D difference array: one rectangle per box
-        np.add.at(diff, (by0[ok], bx0[ok]), 1)
-        np.add.at(diff, (by0[ok], bx1[ok]), -1)
-        np.add.at(diff, (by1[ok], bx0[ok]), -1)
-        np.add.at(diff, (by1[ok], bx1[ok]), 1)
-        marked = diff.cumsum(0).cumsum(1)[:nby, :nbx] > 0
-        if marked.mean() > 0.75:  # nearly everything: one full warp is cheaper than many windows
-            return self._warp(canvas, rot)
-        edges = np.diff(np.pad(marked, ((0, 0), (1, 1))).astype(np.int8), axis=1)
-        for by in range(nby):
-            starts = np.flatnonzero(edges[by] == 1)
-            ends = np.flatnonzero(edges[by] == -1)
-            for a, e in zip(starts.tolist(), ends.tolist(), strict=True):
-                self._warp(
-                    canvas, rot, (by * block, min(H, (by + 1) * block), a * block, min(W, e * block)), out
-                )
+        runs = self._lane_runs(lanes, None, poses, rots)
+        windows = _block_windows(runs.boxes, H, W, 32, which=runs.box_sample, count=len(poses))
+        out = []
+        for k in range(len(poses)):
+            if runs.first[k] == runs.first[k + 1]:
+                out.append(np.zeros((H, W, 3), np.uint8))
+                continue
+            canvas = self._scratch.get("canvas", (self._P, self._P, 4))
+            try:
+                runs.draw(canvas, k, self.config.lane_thickness)
+                out.append(self._warp_windows(canvas, rots[k], windows[k]))
+            finally:
+                _clear(canvas, runs.extent(k, self.config.lane_thickness + 2))
         return out
 
-    def _draw_lanes(
-        self,
-        canvas: np.ndarray,
-        lanes: _LaneLayer,
-        cand: np.ndarray,
-        x: float,
-        y: float,
-        yaw: float,
-        rot: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """``draw_lanes_on_image`` for the lanes ``cand`` (in devkit order), vectorised preparation.
+    def _lane_runs(
+        self, lanes: _LaneLayer, member: np.ndarray | None, poses: np.ndarray, rots: np.ndarray | None
+    ) -> _LaneRuns:
+        """``draw_lanes_on_image``'s segments for each pose [B, 3], in devkit order, as polylines: consecutive
+        segments of one lane with one colour form a run (the same pixels as separate ``cv2.line`` calls).
+        The lanes are the devkit's selection (``member=None``) or ``member[k]`` [B, L] bool.
 
-        Consecutive segments of one lane with one colour form a run, drawn as one polyline (the same pixels
-        as separate ``cv2.line`` calls). With ``rot`` (canvas -> output), segments that cannot reach the
-        output crop are skipped: a thick line with round caps marks pixels within ``thickness / 2 + 1`` of
-        the segment, and the bilinear rotation reads one more pixel, so a segment whose bounding box stays
-        a margin of ``thickness + 4`` pixels outside the crop changes no output pixel.
-
-        :return: with ``rot``, [S, 4] output-pixel boxes (col0, row0, col1, row1) holding everything each
-            drawn segment can change in the output (for ``_warp_boxes``); otherwise an empty array.
+        With ``rots`` [B, 2, 3] (canvas -> output), segments that cannot reach the output crop are left
+        out: a thick line with round caps marks pixels within ``thickness / 2 + 1`` of the segment, and the
+        bilinear rotation reads one more pixel, so a segment whose bounding box stays a margin of
+        ``thickness + 4`` pixels outside the crop changes no output pixel; the runs then carry each drawn
+        segment's output box (everything it can change, for the block windows). Without ``rots`` every
+        segment of the member lanes is drawn.
         """
-        lens = lanes.length[cand]
-        total = int(lens.sum())
-        first = np.concatenate([[0], np.cumsum(lens)[:-1]])
-        idx = np.arange(total) - np.repeat(first, lens) + np.repeat(lanes.start[cand], lens)
-        poses = lanes.poses[idx]
-        rows, cols = self._to_pixels(poses[:, :2], x, y, float(int(self._P / 2)))
-        pts = np.stack([cols, rows], -1).astype(np.int32)
-        colors = np.floor(lane_colors(yaw, poses[:, 2])).astype(np.int32)  # colour of the segment from here
-        last = np.zeros(total, bool)
-        last[first + lens - 1] = True  # a lane's last pose starts no segment
         thick = self.config.lane_thickness
-        valid = ~last
-        if rot is not None and total:
-            o = pts.astype(np.float64) @ rot[:, :2].T + rot[:, 2]  # pose -> output (col, row)
-            nxt = np.minimum(np.arange(1, total + 1), total - 1)
-            lo = np.minimum(o, o[nxt])
-            hi = np.maximum(o, o[nxt])
-            m = float(thick + 4)
-            valid &= (hi[:, 0] >= -m) & (lo[:, 0] <= self._W - 1 + m)
-            valid &= (hi[:, 1] >= -m) & (lo[:, 1] <= self._H - 1 + m)
-        brk = valid.copy()
-        brk[1:] &= ~valid[:-1] | np.any(colors[1:] != colors[:-1], axis=1)
-        run_start = np.flatnonzero(brk)
-        stop = np.flatnonzero(brk | ~valid)
-        run_end = stop[np.searchsorted(stop, run_start, side="right")]  # pose that ends each run
-        run_colors = np.concatenate([colors[run_start], np.zeros((len(run_start), 1), np.int32)], 1).tolist()
-        for a, b, color in zip(run_start.tolist(), (run_end + 1).tolist(), run_colors, strict=True):
-            cv2.polylines(canvas, [pts[a:b]], False, color, thickness=thick)
-        if rot is None or not total:
-            return np.zeros((0, 4))
-        reach = thick / 2.0 + 3.0  # a thick line's pixels and the bilinear read around them
-        return np.concatenate([lo[valid] - reach, hi[valid] + reach], axis=1)
+        H, W, B = self._H, self._W, len(poses)
+        center = float(int(self._P / 2))
+        m = float(thick + 4)
+        n_poses = len(lanes.poses)
+        if rots is None:
+            if member is None:
+                raise ValueError("_lane_runs without rotations needs the member lanes")
+            k, lane = np.nonzero(member)
+            lens = lanes.length[lane]
+            seg = _ranges(lanes.start[lane], np.maximum(lens - 1, 0))
+            which = np.repeat(k, np.maximum(lens - 1, 0))
+        else:
+            # per pose, the segments near the crop (its corners, the cull margin and 2 px of truncation,
+            # mapped to global metres, widened by the longest segment), then those of the member lanes
+            res = self.config.resolution
+            corner = np.array(
+                [[-m - 2, -m - 2], [W + m + 1, -m - 2], [-m - 2, H + m + 1], [W + m + 1, H + m + 1]]
+            )
+            # output -> canvas: the rotation's inverse is its transpose (no LAPACK, whose threads would spin)
+            d = corner[None] - rots[:, None, :, 2]  # [B, 4, 2]
+            can = np.stack(
+                [
+                    rots[:, None, 0, 0] * d[..., 0] + rots[:, None, 1, 0] * d[..., 1],
+                    rots[:, None, 0, 1] * d[..., 0] + rots[:, None, 1, 1] * d[..., 1],
+                ],
+                -1,
+            )
+            gx = poses[:, None, 0] + (can[..., 0] - center) * res
+            gy = poses[:, None, 1] - (can[..., 1] - center) * res
+            pad = lanes.max_step + 1e-6
+            seg, which = lanes.segments_near(
+                gx.min(1) - pad, gy.min(1) - pad, gx.max(1) + pad, gy.max(1) + pad
+            )
+            lane = lanes.pose_lane[seg]
+            if member is not None:
+                keep = member[which, lane]
+            else:  # the devkit's lane selection, asked once per (pose, lane) pair (lanes run in order)
+                new_pair = np.ones(len(seg), bool)
+                new_pair[1:] = (which[1:] != which[:-1]) | (lane[1:] != lane[:-1])
+                first = np.flatnonzero(new_pair)
+                hits = self._lane_hits(lanes, poses, which[first], lane[first])
+                keep = np.repeat(hits, np.diff(np.append(first, len(seg))))
+            seg, which = seg[keep], which[keep]
+            # the grid's cells overshoot the crop: keep the segments whose first pose (before truncation)
+            # lies within the cull margin plus one segment and 2 px of the crop, in output pixels
+            rot = rots[which]
+            cols = center + (lanes.poses[seg, 0] - poses[which, 0]) / res
+            rows = center - (lanes.poses[seg, 1] - poses[which, 1]) / res
+            ox = rot[:, 0, 0] * cols + rot[:, 0, 1] * rows + rot[:, 0, 2]
+            oy = rot[:, 1, 0] * cols + rot[:, 1, 1] * rows + rot[:, 1, 2]
+            lim = m + lanes.max_step / res + 2.0
+            keep = (ox >= -lim) & (ox <= W - 1 + lim) & (oy >= -lim) & (oy <= H - 1 + lim)
+            seg, which = seg[keep], which[keep]
+        key = which * n_poses + seg  # sorted: sample by sample, devkit order within a sample
+        # every segment's two poses, sorted and once each (key is sorted: a segment's end pose is the next
+        # segment's start unless that one starts elsewhere); segment i runs from used pose a[i] to a[i] + 1
+        end_new = np.ones(len(key), bool)
+        end_new[:-1] = key[1:] != key[:-1] + 1
+        used = np.stack([key, key + 1], 1).reshape(-1)[
+            np.stack([np.ones_like(end_new), end_new], 1).reshape(-1)
+        ]
+        step = 1 + end_new.astype(np.int64)
+        a = np.cumsum(step) - step
+        used_k = used // n_poses
+        xy = lanes.poses[used % n_poses]
+        rows, cols = self._to_pixels(xy[:, :2], poses[used_k, 0], poses[used_k, 1], center)
+        pts = np.stack([cols, rows], -1).astype(np.int32)
+        boxes = np.zeros((0, 4))
+        if rots is not None:
+            rot = rots[used_k]
+            p = pts.astype(np.float64)
+            o = np.stack(
+                [
+                    p[:, 0] * rot[:, 0, 0] + p[:, 1] * rot[:, 0, 1] + rot[:, 0, 2],
+                    p[:, 0] * rot[:, 1, 0] + p[:, 1] * rot[:, 1, 1] + rot[:, 1, 2],
+                ],
+                -1,
+            )  # pose -> output (col, row)
+            lo = np.minimum(o[a], o[a + 1])
+            hi = np.maximum(o[a], o[a + 1])
+            valid = (hi[:, 0] >= -m) & (lo[:, 0] <= W - 1 + m) & (hi[:, 1] >= -m) & (lo[:, 1] <= H - 1 + m)
+            key, a, which, lo, hi = key[valid], a[valid], which[valid], lo[valid], hi[valid]
+            reach = thick / 2.0 + 3.0  # a thick line's pixels and the bilinear read around them
+            boxes = np.concatenate([lo - reach, hi + reach], axis=1)
+        colors = np.floor(lane_colors(poses[which, 2], xy[a, 2])).astype(np.int32)  # segment from pose a
+        # a segment continues the previous one's polyline when it starts where that one ends, same colour
+        cont = np.zeros(len(key), bool)
+        cont[1:] = (key[1:] == key[:-1] + 1) & np.all(colors[1:] == colors[:-1], axis=1)
+        run_start = np.flatnonzero(~cont)
+        run_stop = a[np.append(run_start[1:], len(key)) - 1] + 2  # past the last run segment's end pose
+        run_colors = np.concatenate([colors[run_start], np.zeros((len(run_start), 1), np.int32)], 1)
+        first = np.searchsorted(which[run_start], np.arange(B + 1))
+        box_sample = which if rots is not None else which[:0]
+        return _LaneRuns(pts, a[run_start], run_stop, run_colors, first, boxes, box_sample)
 
-    def _agent_layer(self, ann: int, s: int, rot: np.ndarray) -> np.ndarray:
-        """``AgentBoxesWithFadedHistory`` cropped: every agent of the sample (and its history), target red.
+    def _warp_windows(
+        self, canvas: np.ndarray, rot: np.ndarray, windows: list[tuple[int, int, int, int]] | None
+    ) -> np.ndarray:
+        """The bilinear rotation of ``canvas`` into the (H, W, 3) output (alpha dropped), computed only
+        in ``windows`` (``_block_windows``; the rest reads only zeros, stays 0), or everywhere if ``None``."""
+        if windows is None:  # the full warp overwrites every pixel of the buffer
+            full = self._scratch.get("warped", (self._H, self._W, 4))
+            cv2.warpAffine(
+                canvas,
+                rot,
+                (self._W, self._H),
+                dst=full,
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+            )
+            out = cv2.cvtColor(full, cv2.COLOR_RGBA2RGB)
+            full.fill(0)
+            return out
+        out = self._scratch.get("warped", (self._H, self._W, 4))
+        try:
+            for win in windows:
+                self._warp(canvas, rot, win, out)
+            return cv2.cvtColor(out, cv2.COLOR_RGBA2RGB)
+        finally:
+            for r0, r1, c0, c1 in windows:
+                out[r0:r1, c0:c1] = 0
+
+    def _agent_layers(self, anns: np.ndarray, samples: np.ndarray, rots: np.ndarray) -> list[np.ndarray]:
+        """``AgentBoxesWithFadedHistory`` cropped, for target annotations ``anns`` [B] in ``samples`` [B]:
+        every agent of the sample (and its history), target red.
 
         Boxes are drawn as the devkit does (``cv2.fillPoly`` of truncated ``boxPoints`` on its square
         canvas, in track order, faded history first), but only those that reach the output crop, and only
-        the output windows they land in are rotated (bilinear): a box whose rotated corners stay more than
+        the output blocks they land in are rotated (bilinear): a box whose rotated corners stay more than
         two pixels outside the crop changes no output pixel.
+
+        :return: per target, (H, W, 3) uint8.
         """
         t = self.annotations
-        P, H, W = self._P, self._H, self._W
-        out = np.zeros((H, W, 4), np.uint8)
-        lo, n = int(t.start[s]), int(t.count[s])
-        cx, cy = t.xy[ann]
-        target_inst = t.instance[ann]
+        P, H, W, B = self._P, self._H, self._W, len(anns)
         seconds = self.config.seconds_of_history
         res = self.config.resolution
-        # cull agents that cannot reach the canvas (half diagonal + a generous box and history margin)
-        anns = np.arange(lo, lo + n)
+        # every annotation of each sample, culled to those that can reach the canvas (half diagonal plus a
+        # generous box and history margin)
+        counts = t.count[samples]
+        cand = _ranges(t.start[samples], counts)
+        which = np.repeat(np.arange(B), counts)
         reach = P * res / 2 * math.sqrt(2.0) + 20.0 + (seconds * 40.0)
-        anns = anns[np.max(np.abs(t.xy[anns] - (cx, cy)), axis=1) <= reach]
-        if seconds > 0:
-            tracks = [np.asarray([*t.past(a, seconds)[::-1], a], np.int64) for a in anns.tolist()]
-        else:
-            tracks = [anns[k : k + 1] for k in range(len(anns))]
-        if not tracks:
-            return out[..., :3].copy()
-        flat = np.concatenate(tracks)
-        rows, cols = self._to_pixels(t.xy[flat], cx, cy, P / 2)
-        wl = t.size_wl[flat] / res
-        corners = _box_corners(cols, rows, wl[:, 1], wl[:, 0], t.yaw[flat])
+        near = np.max(np.abs(t.xy[cand] - t.xy[anns[which]]), axis=1) <= reach
+        cand, which = cand[near], which[near]
+        track_len = np.ones(len(cand), np.int64)
+        if seconds > 0 and len(cand):
+            tracks = [np.asarray([*t.past(a, seconds)[::-1], a], np.int64) for a in cand.tolist()]
+            track_len = np.array([len(tr) for tr in tracks], np.int64)
+            cand, which = np.concatenate(tracks), np.repeat(which, track_len)
+        center = t.xy[anns[which]]
+        rows, cols = self._to_pixels(t.xy[cand], center[:, 0], center[:, 1], P / 2)
+        wl = t.size_wl[cand] / res
+        corners = _box_corners(cols, rows, wl[:, 1], wl[:, 0], t.yaw[cand])
         corners = corners.astype(np.intp)  # np.intp(box): truncation toward zero
         # the output window of every box (its rotated corners, two pixels of bilinear margin)
-        dst = np.einsum("ij,nkj->nki", rot[:, :2], corners.astype(np.float64)) + rot[:, 2]
+        rot = rots[which]
+        cf = corners.astype(np.float64)
+        dst = np.stack(
+            [
+                rot[:, None, 0, 0] * cf[..., 0] + rot[:, None, 0, 1] * cf[..., 1] + rot[:, None, 0, 2],
+                rot[:, None, 1, 0] * cf[..., 0] + rot[:, None, 1, 1] * cf[..., 1] + rot[:, None, 1, 2],
+            ],
+            -1,
+        )
         lo_xy = np.floor(dst.min(axis=1)).astype(np.int64) - 2
         hi_xy = np.ceil(dst.max(axis=1)).astype(np.int64) + 3
-        c0 = np.clip(lo_xy[:, 0], 0, W)
-        c1 = np.clip(hi_xy[:, 0], 0, W)
-        r0 = np.clip(lo_xy[:, 1], 0, H)
-        r1 = np.clip(hi_xy[:, 1], 0, H)
+        c0, c1 = np.clip(lo_xy[:, 0], 0, W), np.clip(hi_xy[:, 0], 0, W)
+        r0, r1 = np.clip(lo_xy[:, 1], 0, H), np.clip(hi_xy[:, 1], 0, H)
         keep = (c1 > c0) & (r1 > r0)
-        if not keep.any():
-            return out[..., :3].copy()
         # colours: target red, others by category; faded along each track when there is history
-        is_target = t.instance[flat] == target_inst
-        codes = t.category[flat]
+        is_target = t.instance[cand] == t.instance[anns[which]]
+        codes = t.category[cand]
         bad = keep & ~is_target & (codes < 0)
         if bad.any():
-            name = t.category_names[int(flat[np.flatnonzero(bad)[0]])]
+            name = t.category_names[int(cand[np.flatnonzero(bad)[0]])]
             raise ValueError(
                 f"cannot colour category {name!r}: the devkit's agent colours need 'vehicle', 'object', "
                 f"'human' or 'animal' in the category name"
@@ -1286,28 +1627,35 @@ class LayerRasterizer:
         base[is_target] = TARGET_COLOR
         if seconds > 0:
             k = 0
-            for tr in tracks:
-                num = len(tr)
+            for num in track_len.tolist():
                 if num > 1:
                     for i in range(num):
                         base[k + i] = _fade(tuple(base[k + i]), i, num - 1)
                 k += num
-        colors = np.zeros((len(flat), 4), np.int64)
+        colors = np.zeros((len(cand), 4), np.int64)
         colors[:, :3] = base.astype(np.int64)  # int(): truncation, as the devkit's tuple -> cv2 colour
-        canvas = np.zeros((P, P, 4), np.uint8)
         polys = corners.reshape(-1, 4, 1, 2)
         idx = np.flatnonzero(keep)
-        for k, color in zip(idx.tolist(), colors[idx].tolist(), strict=True):
-            cv2.fillPoly(canvas, [polys[k]], color)
-        if len(idx) > 32:  # many boxes: one window around all of them
-            wins = [(int(r0[keep].min()), int(r1[keep].max()), int(c0[keep].min()), int(c1[keep].max()))]
-        else:
-            wins = list(
-                zip(r0[idx].tolist(), r1[idx].tolist(), c0[idx].tolist(), c1[idx].tolist(), strict=True)
-            )
-        for win in wins:
-            self._warp(canvas, rot, win, out)
-        return cv2.cvtColor(out, cv2.COLOR_RGBA2RGB)
+        windows = _block_windows(
+            np.stack([c0[idx], r0[idx], c1[idx] - 1, r1[idx] - 1], -1), H, W, 32, which=which[idx], count=B
+        )
+        first = np.searchsorted(which[idx], np.arange(B + 1))
+        out = []
+        for k in range(B):
+            mine = idx[first[k] : first[k + 1]]
+            if not len(mine):
+                out.append(np.zeros((H, W, 3), np.uint8))
+                continue
+            canvas = self._scratch.get("canvas", (P, P, 4))
+            try:
+                for q, color in zip(mine.tolist(), colors[mine].tolist(), strict=True):
+                    cv2.fillPoly(canvas, [polys[q]], color)
+                out.append(self._warp_windows(canvas, rots[k], windows[k]))
+            finally:
+                lo = corners[mine].min(axis=(0, 1))  # fillPoly sets pixels inside the corners' box only
+                hi = corners[mine].max(axis=(0, 1))
+                _clear(canvas, (int(lo[1]) - 1, int(hi[1]) + 2, int(lo[0]) - 1, int(hi[0]) + 2))
+        return out
 
 
 def compose_branches(layers: dict[str, np.ndarray], names: list[str] | tuple[str, ...]) -> np.ndarray:

@@ -89,6 +89,15 @@ def test_dataset_items_and_loader(index: SampleIndex, small_rasterizer: LayerRas
     assert item["instance_token"] == sub.instance_tokens[0]
     expected = small_rasterizer.branch_images(sub.instance_tokens[0], sub.sample_tokens[0], PAPER_BRANCHES)
     np.testing.assert_array_equal(item["images"].numpy(), expected)
+    # the loader's batched fetch renders a batch at once: the same items as one at a time
+    batch = ds.__getitems__([5, 0, -1])
+    for got, i in zip(batch, [5, 0, len(ds) - 1], strict=True):
+        one = ds[i]
+        assert got["sample_token"] == one["sample_token"]
+        torch.testing.assert_close(got["images"], one["images"], rtol=0, atol=0)
+        torch.testing.assert_close(got["target"], one["target"])
+    with pytest.raises(IndexError, match="out of range"):
+        ds.__getitems__([0, len(ds)])
     serial = list(DataLoader(ds, batch_size=4, num_workers=0))
     parallel = list(DataLoader(ds, batch_size=4, num_workers=2, multiprocessing_context="spawn"))
     assert len(serial) == len(parallel) == 3

@@ -23,6 +23,7 @@ from data.raster import (
     LayerRasterizer,
     RasterConfig,
     UnknownTokenError,
+    _block_windows,
     combine,
     parity_report,
     parse_layer_name,
@@ -97,7 +98,7 @@ def test_base_layers_shape_and_content(devkit_rasterizer: LayerRasterizer, token
     # the per-part timings (the benchmark's breakdown) cover every layer and do not change the pixels
     timings: dict[str, float] = {}
     timed = devkit_rasterizer.base_layers(inst, samp, timings=timings)
-    assert set(timings) == {"lane", "drivable", "ped_crossing", "walkway", "agents"}
+    assert set(timings) == {"lane", "static", "agents"}
     assert all(v >= 0 for v in timings.values()) and sum(timings.values()) > 0
     for name in BASE_LAYERS:
         np.testing.assert_array_equal(timed[name], layers[name])
@@ -151,6 +152,30 @@ def test_parity_agents_with_faded_history(mini_world: Path, mini_version: str, t
     inst, samp = tokens[40].split("_")
     agents = ras.base_layers(inst, samp)["agents"].reshape(-1, 3)
     assert len(np.unique(agents, axis=0)) > 3
+
+
+def test_batches_render_the_pixels_of_single_calls(
+    devkit_rasterizer: LayerRasterizer, mini_world: Path, mini_version: str, tokens: list[str]
+) -> None:
+    """``base_layers_batch`` (one pass of array work for samples on several maps) gives exactly the pixels
+    of one call per sample, at both geometries and with history fading."""
+    t = devkit_rasterizer.annotations
+    pairs = [(tok.split("_")[0], tok.split("_")[1]) for tok in _spread(tokens, 24)]
+    assert len({t.sample_map[t.sample_id(s)] for _, s in pairs}) > 1
+    for cfg in (RasterConfig(), RasterConfig.preset("paper", seconds_of_history=1.0)):
+        r = LayerRasterizer(mini_world, mini_version, cfg, annotations=t)
+        batch = r.base_layers_batch(pairs)
+        assert len(batch) == len(pairs)
+        for (inst, samp), got in zip(pairs, batch, strict=True):
+            one = r.base_layers(inst, samp)
+            for name in BASE_LAYERS:
+                np.testing.assert_array_equal(got[name], one[name], err_msg=f"{name} of {inst}_{samp}")
+        stacks = r.base_stacks(pairs[:3])
+        assert stacks.shape == (3, len(BASE_LAYERS), *cfg.image_size, 3)
+        np.testing.assert_array_equal(stacks[1], r.base_stack(*pairs[1]))
+    assert devkit_rasterizer.base_layers_batch([]) == []
+    with pytest.raises(UnknownTokenError):
+        devkit_rasterizer.base_layers_batch([pairs[0], (pairs[0][0], "nosuchsample")])
 
 
 def test_pickles_without_the_devkit(devkit_rasterizer: LayerRasterizer, tokens: list[str]) -> None:
@@ -251,32 +276,35 @@ def test_canvas_tiles_capped_and_not_pickled(mini_world: Path, mini_version: str
 def test_lane_culling_changes_no_output_pixel(
     devkit_rasterizer: LayerRasterizer, mini_world: Path, mini_version: str, tokens: list[str]
 ) -> None:
-    """Segments skipped because they cannot reach the crop leave every output pixel as drawing all lanes
-    does (at both geometries: the paper's pixels are larger, its margins in metres smaller)."""
+    """Segments left out because they cannot reach the crop (found through the map's segment grid, then
+    culled exactly) leave every output pixel as drawing every lane of the map does (at both geometries: the
+    paper's pixels are larger, its margins in metres smaller)."""
     paper = LayerRasterizer(
         mini_world, mini_version, RasterConfig.preset("paper"), annotations=devkit_rasterizer.annotations
     )
     for r in (devkit_rasterizer, paper):
         t = r.annotations
+        thick = r.config.lane_thickness
         skipped = 0
         for tok in _spread(tokens, 12):
             inst, samp = tok.split("_")
             ann, s = t.annotation_id(inst, samp), t.sample_id(samp)
             lanes = r.map_tables(t.sample_map[s]).lanes
-            x, y = t.xy[ann]
-            yaw = float(t.yaw[ann])
-            rot = r._rotation(yaw)
-            cand = np.flatnonzero(lanes.length >= 2)
+            pose = np.array([[*t.xy[ann], t.yaw[ann]]])
+            rot = r._rotation(float(t.yaw[ann]))
+            every_lane = (lanes.length >= 2)[None]
             full = np.zeros((r._P, r._P, 4), np.uint8)
             culled = np.zeros_like(full)
-            r._draw_lanes(full, lanes, cand, x, y, yaw)
-            boxes = r._draw_lanes(culled, lanes, cand, x, y, yaw, rot)
+            r._lane_runs(lanes, every_lane, pose, None).draw(full, 0, thick)
+            runs = r._lane_runs(lanes, every_lane, pose, rot[None])
+            runs.draw(culled, 0, thick)
             skipped += int((full.any(-1) & ~culled.any(-1)).sum())
             reference = r._warp(full, rot)
             np.testing.assert_array_equal(r._warp(culled, rot), reference)
             # warping only the blocks the drawn segments reach: every drawn pixel is there; values differ
             # only by OpenCV's sub-pixel rounding of a window's coordinates (a few levels, on the fringe)
-            blocks = r._warp_boxes(culled, rot, boxes)
+            windows = _block_windows(runs.boxes, r._H, r._W, 32, which=runs.box_sample, count=1)[0]
+            blocks = r._warp_windows(culled, rot, windows)
             assert _iou(blocks, reference) > 0.998
             assert np.abs(blocks.astype(int) - reference.astype(int)).max() <= 16
         assert skipped > 0  # the culling did leave out canvas pixels outside the crop

@@ -3,9 +3,11 @@
     parallelnet bench raster --dataroot worlds/mini --version v1.0-mini --split mini_train
 
 1. One process, the same samples: the devkit's ``InputRepresentation(StaticLayerRasterizer,
-   AgentBoxesWithFadedHistory, Rasterizer)`` against our five base layers (``LayerRasterizer.base_layers``),
-   at the devkit's 500 px and at the paper's 300 px; samples/s and the speed-up. Ours renders the
-   devkit's ``--devkit-samples`` samples (spread over the split), repeated up to ``--samples`` calls.
+   AgentBoxesWithFadedHistory, Rasterizer)`` against our five base layers, at the devkit's 500 px and at
+   the paper's 300 px; samples/s and the speed-up. Ours renders the devkit's ``--devkit-samples`` samples
+   (spread over the split), repeated up to ``--samples``, in batches of ``--raster-batch``
+   (``LayerRasterizer.base_layers_batch``, as the DataLoader fetches them) and, reported beside, one at a
+   time (``base_layers``).
 2. ``DataLoader`` over ``PredictionDataset`` (on-the-fly rasterizer, paper geometry, the paper's four
    branches) with 0, 1 and 2 workers: samples/s and each worker's peak RSS (and, on Linux, its private
    memory).
@@ -42,7 +44,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="calls timed with ours (the devkit's samples, repeated) and samples through the loader",
     )
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2], help="DataLoader worker counts")
-    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--batch-size", type=int, default=16, help="DataLoader batch size")
+    parser.add_argument(
+        "--raster-batch",
+        type=int,
+        default=16,
+        help="samples per LayerRasterizer.base_layers_batch call in the single-process part (also timed "
+        "one at a time)",
+    )
     parser.add_argument("--json", type=Path, default=Path("report/bench_raster.json"), help="output JSON")
     parser.add_argument(
         "--engines",
@@ -97,14 +106,20 @@ class _MemoryProbe:
         # a worker starts its own count: never report the parent's memory from a pickled reading
         return {**self.__dict__, "_count": 0, "_last": (0, 0)}
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
-        item = self.dataset[i]
+    def _tag(self, item: dict[str, Any]) -> dict[str, Any]:
         if self._count % self.every == 0 or self._count + 1 == len(self.dataset):
             self._last = (_peak_rss_kb(), _private_kb())
         self._count += 1
         item["_pid"] = os.getpid()
         item["_maxrss_kb"], item["_private_kb"] = self._last
         return item
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self._tag(self.dataset[i])
+
+    def __getitems__(self, indices: list[int]) -> list[dict[str, Any]]:
+        # the DataLoader's batched fetch, as for the dataset itself (images rendered as one batch)
+        return [self._tag(item) for item in self.dataset.__getitems__(indices)]
 
 
 def _time_calls(fn: Any, tokens: list[str], failures: list[str] | None = None) -> tuple[float, float]:
@@ -122,6 +137,17 @@ def _time_calls(fn: Any, tokens: list[str], failures: list[str] | None = None) -
             fn(inst, samp)
         except AttributeError as exc:
             failures.append(f"{tok}: {exc}")
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
+def _time_batches(
+    rasterizer: Any, tokens: list[str], batch: int, timings: dict[str, float] | None = None
+) -> tuple[float, float]:
+    """(wall seconds, CPU seconds) to render ``tokens`` with ``base_layers_batch``, ``batch`` at a time."""
+    pairs = [(tok.split("_")[0], tok.split("_")[1]) for tok in tokens]
+    t0, c0 = time.perf_counter(), time.process_time()
+    for i in range(0, len(pairs), batch):
+        rasterizer.base_layers_batch(pairs[i : i + batch], timings)
     return time.perf_counter() - t0, time.process_time() - c0
 
 
@@ -201,10 +227,10 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
             for tok in our_tokens:
                 ours.base_layers(*tok.split("_"))
             t_prep = time.perf_counter() - t_prep
-            t_ours, c_ours = _time_calls(ours.base_layers, our_tokens)
+            t_one, c_one = _time_calls(ours.base_layers, our_tokens)
+            t_ours, c_ours = _time_batches(ours, our_tokens, args.raster_batch)
             parts: dict[str, float] = {}  # where the time goes: one more pass, timed layer by layer
-            for tok in our_tokens:
-                ours.base_layers(*tok.split("_"), timings=parts)
+            _time_batches(ours, our_tokens, args.raster_batch, parts)
             dev_sps, our_sps = len(dev_tokens) / t_dev, len(our_tokens) / t_ours
             key = preset if engine == engines[0] else f"{preset}/{engine}"
             result["single_process"][key] = {
@@ -219,6 +245,9 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
                 "devkit_samples_per_cpu_s": len(dev_tokens) / c_dev,
                 "ours_samples_per_cpu_s": len(our_tokens) / c_ours,
                 "speedup_cpu": (len(our_tokens) / c_ours) / (len(dev_tokens) / c_dev),
+                "ours_batch": args.raster_batch,
+                "ours_one_at_a_time_samples_per_s": len(our_tokens) / t_one,
+                "ours_one_at_a_time_samples_per_cpu_s": len(our_tokens) / c_one,
                 "ours_ms_per_sample": 1000 * t_ours / len(our_tokens),
                 "devkit_ms_per_sample": 1000 * t_dev / len(dev_tokens),
                 "ms_per_part": {k: 1000 * v / len(our_tokens) for k, v in parts.items()},
@@ -283,7 +312,11 @@ def print_raster_benchmark(result: dict[str, Any]) -> None:
     from rich.table import Table
 
     console = Console()
-    t = Table(title=f"rasterization, one process ({result['machine']}; {result['split']})")
+    batch = next((m.get("ours_batch") for m in result["single_process"].values()), None)
+    t = Table(
+        title=f"rasterization, one process ({result['machine']}; {result['split']}; "
+        f"ours in batches of {batch})"
+    )
     for c in (
         "geometry",
         "devkit samples/s",
@@ -293,6 +326,7 @@ def print_raster_benchmark(result: dict[str, Any]) -> None:
         "devkit /CPU-s",
         "ours /CPU-s",
         "speed-up (CPU)",
+        "ours 1 at a time /CPU-s",
     ):
         t.add_column(c, justify="right")
     for preset, m in result["single_process"].items():
@@ -306,6 +340,7 @@ def print_raster_benchmark(result: dict[str, Any]) -> None:
             f"{m['devkit_samples_per_cpu_s']:.2f}",
             f"{m['ours_samples_per_cpu_s']:.0f}",
             f"{m['speedup_cpu']:.0f}x",
+            f"{m['ours_one_at_a_time_samples_per_cpu_s']:.0f}" if "ours_batch" in m else "-",
         )
     console.print(t)
     parts = Table(title="where our time goes (CPU ms a sample, each part timed in a separate pass)")
