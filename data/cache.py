@@ -303,7 +303,7 @@ def write_shard(out: Path, shard_id: int, tokens: list[str], rasterizer: LayerRa
         )
         for r in range(0, len(tokens), _RENDER_BATCH):
             pairs = [tuple(tok.split("_")) for tok in tokens[r : r + _RENDER_BATCH]]
-            arr[r : r + len(pairs)] = rasterizer.base_stacks(pairs)
+            rasterizer.base_stacks(pairs, out=arr[r : r + len(pairs)])
         arr.flush()
         del arr
         info = {

@@ -1027,14 +1027,53 @@ class LayerRasterizer:
     ) -> list[dict[str, np.ndarray]]:
         """The five base layers of several ``(instance, sample)`` pairs, the same pixels as one at a time.
 
-        The array work (culling, transforms, clipping, colours, windows) runs once for the whole batch,
-        the drawing call by call per sample: a batch of 16 costs much less per sample than 16 calls.
+        The array work (culling, transforms, clipping, colours, windows) runs once for the whole batch (per
+        map), the drawing call by call per sample: a batch of 16 costs much less per sample than 16 calls.
+        A sample's five images are views of one [5, H, W, 3] array.
 
         :param timings: if given, the CPU seconds of each part over the batch are added to it, keyed
             ``lane`` (``canvas`` for the canvas engines' map layers), ``static`` (the drawn static layers),
             ``agents`` (what ``parallelnet bench raster`` reports as the per-layer breakdown).
         :return: per pair, ``{name: (H, W, 3) uint8}`` for every name in ``BASE_LAYERS``.
         """
+        H, W = self._H, self._W
+        # one array per sample (a size the allocator recycles from batch to batch, unlike one batch block)
+        stacks = [np.empty((len(BASE_LAYERS), H, W, 3), np.uint8) for _ in pairs]
+        self._render(pairs, stacks, timings)
+        return [{name: stack[k] for k, name in enumerate(BASE_LAYERS)} for stack in stacks]
+
+    def base_stack(self, instance: str, sample: str) -> np.ndarray:
+        """The base layers stacked in ``BASE_LAYERS`` order: [5, H, W, 3] uint8 (the cache's layout)."""
+        return self.base_stacks([(instance, sample)])[0]
+
+    def base_stacks(
+        self,
+        pairs: list[tuple[str, str]] | tuple[tuple[str, str], ...],
+        out: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """``base_stack`` of several pairs, rendered as one batch (see ``base_layers_batch``).
+
+        :param out: a [B, 5, H, W, 3] uint8 array to render into (e.g. a slice of a cache shard), or None.
+        :return: ``out`` (a new array if None), layers in ``BASE_LAYERS`` order.
+        """
+        shape = (len(pairs), len(BASE_LAYERS), self._H, self._W, 3)
+        if out is None:
+            out = np.empty(shape, np.uint8)
+        elif out.shape != shape or out.dtype != np.uint8:
+            raise ValueError(
+                f"base_stacks(out=...) needs a uint8 array of shape {shape}, got {out.dtype} {out.shape}"
+            )
+        self._render(pairs, list(out), None)
+        return out
+
+    def _render(
+        self,
+        pairs: list[tuple[str, str]] | tuple[tuple[str, str], ...],
+        stacks: list[np.ndarray],
+        timings: dict[str, float] | None,
+    ) -> None:
+        """Render every pair's five base layers into ``stacks[b]`` ([5, H, W, 3] uint8, C-contiguous; every
+        pixel is written), the array work batched per map, the drawing per sample."""
         clock = time.process_time if timings is not None else None
         t0 = clock() if clock else 0.0
 
@@ -1045,14 +1084,20 @@ class LayerRasterizer:
                 timings[key] = timings.get(key, 0.0) + now - t0
                 t0 = now
 
-        if not len(pairs):
-            return []
+        shape = (len(BASE_LAYERS), self._H, self._W, 3)
+        if len(stacks) != len(pairs) or any(
+            a.shape != shape or a.dtype != np.uint8 or not a.flags.c_contiguous for a in stacks
+        ):  # OpenCV would write a non-contiguous destination into a new array of its own, silently
+            raise ValueError(f"_render needs one C-contiguous uint8 {shape} array per pair")
+        slot = {name: k for k, name in enumerate(BASE_LAYERS)}
         t = self.annotations
         anns = np.array([t.annotation_id(inst, samp) for inst, samp in pairs], np.int64)
         samples = np.array([t.sample_id(samp) for _, samp in pairs], np.int64)
+        if not len(pairs):
+            return
+        block = stacks  # block[i][slot] is sample i's image of that layer
         poses = np.concatenate([t.xy[anns], t.yaw[anns, None]], axis=1).reshape(-1, 3)  # [B, 3] x, y, yaw
         rots = np.stack([self._rotation(float(yaw)) for yaw in poses[:, 2]]).reshape(-1, 2, 3)
-        out: list[dict[str, np.ndarray]] = [{} for _ in pairs]
         groups: dict[str, list[int]] = {}
         for i, s in enumerate(samples.tolist()):
             groups.setdefault(t.sample_map[s], []).append(i)
@@ -1065,34 +1110,22 @@ class LayerRasterizer:
                 canvas = self.map_canvas(tables.name)
                 for i in members:
                     x, y, yaw = poses[i]
-                    out[i].update(self._canvas_layers(canvas, x, y, float(yaw), rots[i], from_canvas))
+                    for name, img in self._canvas_layers(
+                        canvas, x, y, float(yaw), rots[i], from_canvas
+                    ).items():
+                        block[i][slot[name]] = img
                 lap("canvas")
             else:
-                for i, img in zip(
-                    members, self._lane_layers(tables.lanes, poses[idx], rots[idx]), strict=True
-                ):
-                    out[i]["lane"] = img
+                self._lane_layers(
+                    tables.lanes, poses[idx], rots[idx], [block[i][slot["lane"]] for i in members]
+                )
                 lap("lane")
             if drawn:
-                for i, layers in zip(members, self._static_layers(tables, poses[idx], drawn), strict=True):
-                    out[i].update(layers)
+                dst = {n: [block[i][slot[n]] for i in members] for n in drawn}
+                self._static_layers(tables, poses[idx], drawn, dst)
                 lap("static")
-        for i, img in enumerate(self._agent_layers(anns, samples, rots)):
-            out[i]["agents"] = img
+        self._agent_layers(anns, samples, rots, [block[i][slot["agents"]] for i in range(len(pairs))])
         lap("agents")
-        return [{name: o[name] for name in BASE_LAYERS} for o in out]
-
-    def base_stack(self, instance: str, sample: str) -> np.ndarray:
-        """The base layers stacked in ``BASE_LAYERS`` order: [5, H, W, 3] uint8 (the cache's layout)."""
-        return self.base_stacks([(instance, sample)])[0]
-
-    def base_stacks(self, pairs: list[tuple[str, str]] | tuple[tuple[str, str], ...]) -> np.ndarray:
-        """``base_stack`` of several pairs, rendered as one batch: [B, 5, H, W, 3] uint8."""
-        out = np.zeros((len(pairs), len(BASE_LAYERS), self._H, self._W, 3), np.uint8)
-        for b, layers in enumerate(self.base_layers_batch(pairs)):
-            for k, name in enumerate(BASE_LAYERS):
-                out[b, k] = layers[name]
-        return out
 
     def branch_images(self, instance: str, sample: str, names: list[str] | tuple[str, ...]) -> np.ndarray:
         """Images for the branches named ``names`` (base names or ``a+b[+c]`` composites).
@@ -1103,14 +1136,14 @@ class LayerRasterizer:
 
     # --- layers -----------------------------------------------------------------------------------
     def _static_layers(
-        self, tables: MapTables, poses: np.ndarray, names: tuple[str, ...]
-    ) -> list[dict[str, np.ndarray]]:
+        self, tables: MapTables, poses: np.ndarray, names: tuple[str, ...], dst: dict[str, list[np.ndarray]]
+    ) -> None:
         """``StaticLayerRasterizer``: ``get_map_mask`` of each of ``names`` (static layer names) for every
         agent pose [B, 3] (x, y, yaw) on this map, row-flipped, cropped, coloured. All three layers' polygons
         of all samples are culled, transformed and clipped together (one pass of array work), then filled
         sample by sample, layer by layer, in record order.
 
-        :return: per pose, ``{name: (H, W, 3) uint8}``.
+        :param dst: per name, the (H, W, 3) uint8 image of each pose to write.
         """
         H, W = self._H, self._W
         B = len(poses)
@@ -1118,20 +1151,16 @@ class LayerRasterizer:
         masks = [[buf[k, j] if n in names else None for j, n in enumerate(_STATIC_ORDER)] for k in range(B)]
         try:
             self._fill_static(tables, poses, names, masks)
-            return [
-                {
-                    name: self._color_mask(mask, STATIC_COLORS[name])
-                    for name, mask in zip(_STATIC_ORDER, sample_masks, strict=True)
-                    if mask is not None
-                }
-                for sample_masks in masks
-            ]
+            for k, sample_masks in enumerate(masks):
+                for name, mask in zip(_STATIC_ORDER, sample_masks, strict=True):
+                    if mask is not None:
+                        self._color_mask(mask, STATIC_COLORS[name], dst[name][k])
         finally:
             buf.fill(0)
 
-    def _color_mask(self, mask: np.ndarray, color: tuple[int, int, int]) -> np.ndarray:
-        """(H, W) uint8 mask of 0 / 255 in ``get_map_mask`` row order -> the row-flipped (H, W, 3) uint8
-        image with ``color`` where the mask is set (intermediate planes in reused buffers)."""
+    def _color_mask(self, mask: np.ndarray, color: tuple[int, int, int], dst: np.ndarray) -> None:
+        """(H, W) uint8 mask of 0 / 255 in ``get_map_mask`` row order -> ``dst``, the row-flipped (H, W, 3)
+        uint8 image with ``color`` where the mask is set (intermediate planes in reused buffers)."""
         shape = mask.shape
         # get_map_mask's rows grow northwards; the devkit flips them
         flipped = cv2.flip(mask, 0, dst=self._scratch.get("flipped", shape))
@@ -1141,7 +1170,7 @@ class LayerRasterizer:
             else cv2.bitwise_and(flipped, int(c), dst=self._scratch.get(f"plane{i}", shape))
             for i, c in enumerate(color)
         ]
-        return cv2.merge(planes)
+        cv2.merge(planes, dst=dst)
 
     def _fill_static(
         self,
@@ -1406,27 +1435,26 @@ class LayerRasterizer:
             hit[ask] = shapely.intersects(lanes.polygons[lane[ask]], patches)
         return hit
 
-    def _lane_layers(self, lanes: _LaneLayer, poses: np.ndarray, rots: np.ndarray) -> list[np.ndarray]:
+    def _lane_layers(
+        self, lanes: _LaneLayer, poses: np.ndarray, rots: np.ndarray, dst: list[np.ndarray]
+    ) -> None:
         """``draw_lanes_in_agent_frame`` cropped, for every pose [B, 3] on this map: lanes whose polygon
-        meets the square, coloured by yaw, rotated heading-up (bilinear) in the output blocks they reach.
-
-        :return: per pose, (H, W, 3) uint8.
+        meets the square, coloured by yaw, rotated heading-up (bilinear) in the output blocks they reach,
+        written to ``dst[k]`` (H, W, 3) uint8.
         """
         H, W = self._H, self._W
         runs = self._lane_runs(lanes, None, poses, rots)
         windows = _block_windows(runs.boxes, H, W, 32, which=runs.box_sample, count=len(poses))
-        out = []
         for k in range(len(poses)):
             if runs.first[k] == runs.first[k + 1]:
-                out.append(np.zeros((H, W, 3), np.uint8))
+                dst[k].fill(0)
                 continue
             canvas = self._scratch.get("canvas", (self._P, self._P, 4))
             try:
                 runs.draw(canvas, k, self.config.lane_thickness)
-                out.append(self._warp_windows(canvas, rots[k], windows[k]))
+                self._warp_windows(canvas, rots[k], windows[k], dst[k])
             finally:
                 _clear(canvas, runs.extent(k, self.config.lane_thickness + 2))
-        return out
 
     def _lane_runs(
         self, lanes: _LaneLayer, member: np.ndarray | None, poses: np.ndarray, rots: np.ndarray | None
@@ -1539,33 +1567,28 @@ class LayerRasterizer:
         return _LaneRuns(pts, a[run_start], run_stop, run_colors, first, boxes, box_sample)
 
     def _warp_windows(
-        self, canvas: np.ndarray, rot: np.ndarray, windows: list[tuple[int, int, int, int]] | None
-    ) -> np.ndarray:
-        """The bilinear rotation of ``canvas`` into the (H, W, 3) output (alpha dropped), computed only
+        self,
+        canvas: np.ndarray,
+        rot: np.ndarray,
+        windows: list[tuple[int, int, int, int]] | None,
+        dst: np.ndarray,
+    ) -> None:
+        """The bilinear rotation of ``canvas`` into ``dst`` (H, W, 3, the alpha plane dropped), computed only
         in ``windows`` (``_block_windows``; the rest reads only zeros, stays 0), or everywhere if ``None``."""
-        if windows is None:  # the full warp overwrites every pixel of the buffer
-            full = self._scratch.get("warped", (self._H, self._W, 4))
-            cv2.warpAffine(
-                canvas,
-                rot,
-                (self._W, self._H),
-                dst=full,
-                flags=cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_CONSTANT,
-            )
-            out = cv2.cvtColor(full, cv2.COLOR_RGBA2RGB)
-            full.fill(0)
-            return out
         out = self._scratch.get("warped", (self._H, self._W, 4))
+        if windows is None:  # the full warp (one window over everything: the same as warping the image)
+            windows = [(0, self._H, 0, self._W)]
         try:
             for win in windows:
                 self._warp(canvas, rot, win, out)
-            return cv2.cvtColor(out, cv2.COLOR_RGBA2RGB)
+            cv2.cvtColor(out, cv2.COLOR_RGBA2RGB, dst=dst)
         finally:
             for r0, r1, c0, c1 in windows:
                 out[r0:r1, c0:c1] = 0
 
-    def _agent_layers(self, anns: np.ndarray, samples: np.ndarray, rots: np.ndarray) -> list[np.ndarray]:
+    def _agent_layers(
+        self, anns: np.ndarray, samples: np.ndarray, rots: np.ndarray, dst: list[np.ndarray]
+    ) -> None:
         """``AgentBoxesWithFadedHistory`` cropped, for target annotations ``anns`` [B] in ``samples`` [B]:
         every agent of the sample (and its history), target red.
 
@@ -1574,7 +1597,7 @@ class LayerRasterizer:
         the output blocks they land in are rotated (bilinear): a box whose rotated corners stay more than
         two pixels outside the crop changes no output pixel.
 
-        :return: per target, (H, W, 3) uint8.
+        :param dst: per target, the (H, W, 3) uint8 image to write.
         """
         t = self.annotations
         P, H, W, B = self._P, self._H, self._W, len(anns)
@@ -1601,15 +1624,15 @@ class LayerRasterizer:
         # the output window of every box (its rotated corners, two pixels of bilinear margin)
         rot = rots[which]
         cf = corners.astype(np.float64)
-        dst = np.stack(
+        out_xy = np.stack(
             [
                 rot[:, None, 0, 0] * cf[..., 0] + rot[:, None, 0, 1] * cf[..., 1] + rot[:, None, 0, 2],
                 rot[:, None, 1, 0] * cf[..., 0] + rot[:, None, 1, 1] * cf[..., 1] + rot[:, None, 1, 2],
             ],
             -1,
         )
-        lo_xy = np.floor(dst.min(axis=1)).astype(np.int64) - 2
-        hi_xy = np.ceil(dst.max(axis=1)).astype(np.int64) + 3
+        lo_xy = np.floor(out_xy.min(axis=1)).astype(np.int64) - 2
+        hi_xy = np.ceil(out_xy.max(axis=1)).astype(np.int64) + 3
         c0, c1 = np.clip(lo_xy[:, 0], 0, W), np.clip(hi_xy[:, 0], 0, W)
         r0, r1 = np.clip(lo_xy[:, 1], 0, H), np.clip(hi_xy[:, 1], 0, H)
         keep = (c1 > c0) & (r1 > r0)
@@ -1640,22 +1663,20 @@ class LayerRasterizer:
             np.stack([c0[idx], r0[idx], c1[idx] - 1, r1[idx] - 1], -1), H, W, 32, which=which[idx], count=B
         )
         first = np.searchsorted(which[idx], np.arange(B + 1))
-        out = []
         for k in range(B):
             mine = idx[first[k] : first[k + 1]]
             if not len(mine):
-                out.append(np.zeros((H, W, 3), np.uint8))
+                dst[k].fill(0)
                 continue
             canvas = self._scratch.get("canvas", (P, P, 4))
             try:
                 for q, color in zip(mine.tolist(), colors[mine].tolist(), strict=True):
                     cv2.fillPoly(canvas, [polys[q]], color)
-                out.append(self._warp_windows(canvas, rots[k], windows[k]))
+                self._warp_windows(canvas, rots[k], windows[k], dst[k])
             finally:
                 lo = corners[mine].min(axis=(0, 1))  # fillPoly sets pixels inside the corners' box only
                 hi = corners[mine].max(axis=(0, 1))
                 _clear(canvas, (int(lo[1]) - 1, int(hi[1]) + 2, int(lo[0]) - 1, int(hi[0]) + 2))
-        return out
 
 
 def compose_branches(layers: dict[str, np.ndarray], names: list[str] | tuple[str, ...]) -> np.ndarray:

@@ -304,7 +304,8 @@ def test_lane_culling_changes_no_output_pixel(
             # warping only the blocks the drawn segments reach: every drawn pixel is there; values differ
             # only by OpenCV's sub-pixel rounding of a window's coordinates (a few levels, on the fringe)
             windows = _block_windows(runs.boxes, r._H, r._W, 32, which=runs.box_sample, count=1)[0]
-            blocks = r._warp_windows(culled, rot, windows)  # RGB: the alpha plane dropped
+            blocks = np.empty((r._H, r._W, 3), np.uint8)
+            r._warp_windows(culled, rot, windows, blocks)  # RGB: the alpha plane dropped
             reference = reference[..., :3]
             assert _iou(blocks, reference) > 0.998
             assert np.abs(blocks.astype(int) - reference.astype(int)).max() <= 16
