@@ -18,7 +18,7 @@ from torch.utils.data import Dataset
 
 from data.cache import CacheError, RasterCache, open_cache
 from data.index import SampleIndex
-from data.raster import LayerRasterizer, compose_branches, parse_layer_name
+from data.raster import BASE_LAYERS, LayerRasterizer, compose_branches, parse_layer_name
 
 
 class PredictionDataset(Dataset):
@@ -57,6 +57,7 @@ class PredictionDataset(Dataset):
         self._needed = tuple(dict.fromkeys(p for ps in parts for p in ps))
         self.index = index
         self.rasterizer = rasterizer
+        self._stack_buffer: np.ndarray | None = None  # per process, see images_batch
         self.cache: RasterCache | None = None
         self._rows: np.ndarray | None = None
         if cache is not None:
@@ -82,6 +83,9 @@ class PredictionDataset(Dataset):
         assert src is not None
         return src.image_size
 
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_stack_buffer": None}  # a worker makes its own
+
     def __len__(self) -> int:
         return len(self.index)
 
@@ -100,9 +104,20 @@ class PredictionDataset(Dataset):
             ]
         assert self.rasterizer is not None
         pairs = [(str(self.index.instance_tokens[i]), str(self.index.sample_tokens[i])) for i in rows]
+        # render into a buffer reused from batch to batch (fresh memory costs page faults on every batch);
+        # the branch images composed from it are new arrays, so nothing of the buffer escapes
+        h, w = self.rasterizer.image_size
+        shape = (len(BASE_LAYERS), h, w, 3)
+        if (
+            self._stack_buffer is None
+            or len(self._stack_buffer) < len(pairs)
+            or self._stack_buffer.shape[1:] != shape
+        ):
+            self._stack_buffer = np.empty((len(pairs), *shape), np.uint8)
+        stacks = self.rasterizer.base_stacks(pairs, out=self._stack_buffer[: len(pairs)])
+        slot = {n: k for k, n in enumerate(BASE_LAYERS)}
         return [
-            compose_branches({n: full[n] for n in self._needed}, self.branch_names)
-            for full in self.rasterizer.base_layers_batch(pairs)
+            compose_branches({n: stack[slot[n]] for n in self._needed}, self.branch_names) for stack in stacks
         ]
 
     def _row(self, i: int) -> int:

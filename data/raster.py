@@ -446,6 +446,8 @@ class _PolygonLayer:
 
 _STATIC_ORDER: tuple[str, ...] = ("drivable", "ped_crossing", "walkway")
 _LANE_CELL_M = 8.0  # side of the grid cells lane segments are bucketed in (metres)
+_LANE_BLOCK = 32  # output block size (pixels) of the lane layer's windowed rotation
+_AGENT_BLOCK = 32  # the same for the agents layer
 
 
 def _fuse_layers(layers: list[_PolygonLayer]) -> tuple[_PolygonLayer, np.ndarray]:
@@ -590,7 +592,7 @@ class _LaneRuns:
     pts: np.ndarray  # [U, 2] int32 canvas pixels (col, row) of the poses the runs pass through
     p0: np.ndarray  # [R] first pose (index into pts) of each run
     p1: np.ndarray  # [R] one past its last pose
-    colors: np.ndarray  # [R, 4] int32 (RGB, 0)
+    colors: np.ndarray  # [R, 3] int32 RGB
     first: np.ndarray  # [B + 1]: agent k's runs are first[k]:first[k + 1]
     boxes: np.ndarray  # [S, 4] output boxes of the drawn segments (empty without rotations)
     box_sample: np.ndarray  # [S] the agent each box belongs to
@@ -606,7 +608,7 @@ class _LaneRuns:
         return int(r0) - margin, int(r1) + margin + 1, int(c0) - margin, int(c1) + margin + 1
 
     def draw(self, canvas: np.ndarray, k: int, thickness: int) -> None:
-        """Draw agent ``k``'s runs on its (P, P, 4) canvas, in order."""
+        """Draw agent ``k``'s runs on its (P, P, 3) canvas, in order."""
         lo, hi = int(self.first[k]), int(self.first[k + 1])
         for p0, p1, color in zip(
             self.p0[lo:hi].tolist(), self.p1[lo:hi].tolist(), self.colors[lo:hi].tolist(), strict=True
@@ -1164,9 +1166,12 @@ class LayerRasterizer:
         shape = mask.shape
         # get_map_mask's rows grow northwards; the devkit flips them
         flipped = cv2.flip(mask, 0, dst=self._scratch.get("flipped", shape))
+        zero = self._scratch.get("zero", shape)  # never written: stays 0
         planes = [
             flipped
             if c == 255
+            else zero
+            if c == 0
             else cv2.bitwise_and(flipped, int(c), dst=self._scratch.get(f"plane{i}", shape))
             for i, c in enumerate(color)
         ]
@@ -1377,8 +1382,8 @@ class LayerRasterizer:
         window: tuple[int, int, int, int] | None = None,
         out: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Rotate a 4-channel canvas into the (H, W, 4) output, or only into ``window`` (r0, r1, c0, c1) of
-        ``out``. Bilinear like the devkit's ``cv2.warpAffine``; 4 channels take OpenCV's fast path."""
+        """Rotate a canvas into the (H, W, C) output, or only into ``window`` (r0, r1, c0, c1) of ``out``.
+        Bilinear like the devkit's ``cv2.warpAffine``."""
         if window is None:
             return cv2.warpAffine(
                 canvas,
@@ -1444,12 +1449,12 @@ class LayerRasterizer:
         """
         H, W = self._H, self._W
         runs = self._lane_runs(lanes, None, poses, rots)
-        windows = _block_windows(runs.boxes, H, W, 32, which=runs.box_sample, count=len(poses))
+        windows = _block_windows(runs.boxes, H, W, _LANE_BLOCK, which=runs.box_sample, count=len(poses))
         for k in range(len(poses)):
             if runs.first[k] == runs.first[k + 1]:
                 dst[k].fill(0)
                 continue
-            canvas = self._scratch.get("canvas", (self._P, self._P, 4))
+            canvas = self._scratch.get("canvas", (self._P, self._P, 3))
             try:
                 runs.draw(canvas, k, self.config.lane_thickness)
                 self._warp_windows(canvas, rots[k], windows[k], dst[k])
@@ -1561,7 +1566,7 @@ class LayerRasterizer:
         cont[1:] = (key[1:] == key[:-1] + 1) & np.all(colors[1:] == colors[:-1], axis=1)
         run_start = np.flatnonzero(~cont)
         run_stop = a[np.append(run_start[1:], len(key)) - 1] + 2  # past the last run segment's end pose
-        run_colors = np.concatenate([colors[run_start], np.zeros((len(run_start), 1), np.int32)], 1)
+        run_colors = colors[run_start]
         first = np.searchsorted(which[run_start], np.arange(B + 1))
         box_sample = which if rots is not None else which[:0]
         return _LaneRuns(pts, a[run_start], run_stop, run_colors, first, boxes, box_sample)
@@ -1573,18 +1578,14 @@ class LayerRasterizer:
         windows: list[tuple[int, int, int, int]] | None,
         dst: np.ndarray,
     ) -> None:
-        """The bilinear rotation of ``canvas`` into ``dst`` (H, W, 3, the alpha plane dropped), computed only
-        in ``windows`` (``_block_windows``; the rest reads only zeros, stays 0), or everywhere if ``None``."""
-        out = self._scratch.get("warped", (self._H, self._W, 4))
+        """The bilinear rotation of ``canvas`` straight into ``dst`` (H, W, 3), computed only in ``windows``
+        (``_block_windows``; the rest reads only zeros and is set to 0), or everywhere if ``None``."""
         if windows is None:  # the full warp (one window over everything: the same as warping the image)
-            windows = [(0, self._H, 0, self._W)]
-        try:
-            for win in windows:
-                self._warp(canvas, rot, win, out)
-            cv2.cvtColor(out, cv2.COLOR_RGBA2RGB, dst=dst)
-        finally:
-            for r0, r1, c0, c1 in windows:
-                out[r0:r1, c0:c1] = 0
+            self._warp(canvas, rot, (0, self._H, 0, self._W), dst)
+            return
+        dst.fill(0)
+        for win in windows:
+            self._warp(canvas, rot, win, dst)
 
     def _agent_layers(
         self, anns: np.ndarray, samples: np.ndarray, rots: np.ndarray, dst: list[np.ndarray]
@@ -1655,12 +1656,16 @@ class LayerRasterizer:
                     for i in range(num):
                         base[k + i] = _fade(tuple(base[k + i]), i, num - 1)
                 k += num
-        colors = np.zeros((len(cand), 4), np.int64)
-        colors[:, :3] = base.astype(np.int64)  # int(): truncation, as the devkit's tuple -> cv2 colour
+        colors = base.astype(np.int64)  # int(): truncation, as the devkit's tuple -> cv2 colour
         polys = corners.reshape(-1, 4, 1, 2)
         idx = np.flatnonzero(keep)
         windows = _block_windows(
-            np.stack([c0[idx], r0[idx], c1[idx] - 1, r1[idx] - 1], -1), H, W, 32, which=which[idx], count=B
+            np.stack([c0[idx], r0[idx], c1[idx] - 1, r1[idx] - 1], -1),
+            H,
+            W,
+            _AGENT_BLOCK,
+            which=which[idx],
+            count=B,
         )
         first = np.searchsorted(which[idx], np.arange(B + 1))
         for k in range(B):
@@ -1668,7 +1673,7 @@ class LayerRasterizer:
             if not len(mine):
                 dst[k].fill(0)
                 continue
-            canvas = self._scratch.get("canvas", (P, P, 4))
+            canvas = self._scratch.get("canvas", (P, P, 3))
             try:
                 for q, color in zip(mine.tolist(), colors[mine].tolist(), strict=True):
                     cv2.fillPoly(canvas, [polys[q]], color)

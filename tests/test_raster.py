@@ -293,7 +293,7 @@ def test_lane_culling_changes_no_output_pixel(
             pose = np.array([[*t.xy[ann], t.yaw[ann]]])
             rot = r._rotation(float(t.yaw[ann]))
             every_lane = (lanes.length >= 2)[None]
-            full = np.zeros((r._P, r._P, 4), np.uint8)
+            full = np.zeros((r._P, r._P, 3), np.uint8)
             culled = np.zeros_like(full)
             r._lane_runs(lanes, every_lane, pose, None).draw(full, 0, thick)
             runs = r._lane_runs(lanes, every_lane, pose, rot[None])
@@ -305,8 +305,7 @@ def test_lane_culling_changes_no_output_pixel(
             # only by OpenCV's sub-pixel rounding of a window's coordinates (a few levels, on the fringe)
             windows = _block_windows(runs.boxes, r._H, r._W, 32, which=runs.box_sample, count=1)[0]
             blocks = np.empty((r._H, r._W, 3), np.uint8)
-            r._warp_windows(culled, rot, windows, blocks)  # RGB: the alpha plane dropped
-            reference = reference[..., :3]
+            r._warp_windows(culled, rot, windows, blocks)
             assert _iou(blocks, reference) > 0.998
             assert np.abs(blocks.astype(int) - reference.astype(int)).max() <= 16
         assert skipped > 0  # the culling did leave out canvas pixels outside the crop

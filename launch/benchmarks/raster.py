@@ -5,9 +5,10 @@
 1. One process, the same samples: the devkit's ``InputRepresentation(StaticLayerRasterizer,
    AgentBoxesWithFadedHistory, Rasterizer)`` against our five base layers, at the devkit's 500 px and at
    the paper's 300 px; samples/s and the speed-up. Ours renders the devkit's ``--devkit-samples`` samples
-   (spread over the split), repeated up to ``--samples``, in batches of ``--raster-batch``
-   (``LayerRasterizer.base_layers_batch``, as the DataLoader fetches them) and, reported beside, one at a
-   time (``base_layers``).
+   (spread over the split), repeated up to ``--samples``, in batches of ``--raster-batch`` rendered into
+   one reused buffer (``LayerRasterizer.base_stacks(out=...)``, as ``PredictionDataset`` and the cache
+   writer do) and, reported beside, into new arrays (``base_layers_batch``) and one at a time
+   (``base_layers``).
 2. ``DataLoader`` over ``PredictionDataset`` (on-the-fly rasterizer, paper geometry, the paper's four
    branches) with 0, 1 and 2 workers: samples/s and each worker's peak RSS (and, on Linux, its private
    memory).
@@ -141,13 +142,25 @@ def _time_calls(fn: Any, tokens: list[str], failures: list[str] | None = None) -
 
 
 def _time_batches(
-    rasterizer: Any, tokens: list[str], batch: int, timings: dict[str, float] | None = None
+    rasterizer: Any,
+    tokens: list[str],
+    batch: int,
+    timings: dict[str, float] | None = None,
+    reuse: bool = True,
 ) -> tuple[float, float]:
-    """(wall seconds, CPU seconds) to render ``tokens`` with ``base_layers_batch``, ``batch`` at a time."""
+    """(wall seconds, CPU seconds) to render ``tokens`` ``batch`` at a time: into one reused [batch, 5, H, W,
+    3] buffer (``base_stacks(out=...)``, what the dataset and the cache writer do), or with ``reuse=False``
+    into new arrays (``base_layers_batch``)."""
     pairs = [(tok.split("_")[0], tok.split("_")[1]) for tok in tokens]
+    h, w = rasterizer.image_size
+    buf = np.empty((batch, 5, h, w, 3), np.uint8)
     t0, c0 = time.perf_counter(), time.process_time()
     for i in range(0, len(pairs), batch):
-        rasterizer.base_layers_batch(pairs[i : i + batch], timings)
+        chunk = pairs[i : i + batch]
+        if reuse and timings is None:
+            rasterizer.base_stacks(chunk, out=buf[: len(chunk)])
+        else:
+            rasterizer.base_layers_batch(chunk, timings)
     return time.perf_counter() - t0, time.process_time() - c0
 
 
@@ -228,6 +241,7 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
                 ours.base_layers(*tok.split("_"))
             t_prep = time.perf_counter() - t_prep
             t_one, c_one = _time_calls(ours.base_layers, our_tokens)
+            t_new, c_new = _time_batches(ours, our_tokens, args.raster_batch, reuse=False)
             t_ours, c_ours = _time_batches(ours, our_tokens, args.raster_batch)
             parts: dict[str, float] = {}  # where the time goes: one more pass, timed layer by layer
             _time_batches(ours, our_tokens, args.raster_batch, parts)
@@ -246,6 +260,8 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
                 "ours_samples_per_cpu_s": len(our_tokens) / c_ours,
                 "speedup_cpu": (len(our_tokens) / c_ours) / (len(dev_tokens) / c_dev),
                 "ours_batch": args.raster_batch,
+                "ours_new_arrays_samples_per_s": len(our_tokens) / t_new,
+                "ours_new_arrays_samples_per_cpu_s": len(our_tokens) / c_new,
                 "ours_one_at_a_time_samples_per_s": len(our_tokens) / t_one,
                 "ours_one_at_a_time_samples_per_cpu_s": len(our_tokens) / c_one,
                 "ours_ms_per_sample": 1000 * t_ours / len(our_tokens),
@@ -315,7 +331,7 @@ def print_raster_benchmark(result: dict[str, Any]) -> None:
     batch = next((m.get("ours_batch") for m in result["single_process"].values()), None)
     t = Table(
         title=f"rasterization, one process ({result['machine']}; {result['split']}; "
-        f"ours in batches of {batch})"
+        f"ours in batches of {batch} into a reused buffer)"
     )
     for c in (
         "geometry",
@@ -326,6 +342,7 @@ def print_raster_benchmark(result: dict[str, Any]) -> None:
         "devkit /CPU-s",
         "ours /CPU-s",
         "speed-up (CPU)",
+        "ours into new arrays /CPU-s",
         "ours 1 at a time /CPU-s",
     ):
         t.add_column(c, justify="right")
@@ -340,6 +357,9 @@ def print_raster_benchmark(result: dict[str, Any]) -> None:
             f"{m['devkit_samples_per_cpu_s']:.2f}",
             f"{m['ours_samples_per_cpu_s']:.0f}",
             f"{m['speedup_cpu']:.0f}x",
+            f"{m['ours_new_arrays_samples_per_cpu_s']:.0f}"
+            if "ours_new_arrays_samples_per_cpu_s" in m
+            else "-",
             f"{m['ours_one_at_a_time_samples_per_cpu_s']:.0f}" if "ours_batch" in m else "-",
         )
     console.print(t)
