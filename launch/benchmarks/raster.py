@@ -8,7 +8,8 @@
    (spread over the split), repeated up to ``--samples``, in batches of ``--raster-batch`` rendered into
    one reused buffer (``LayerRasterizer.base_stacks(out=...)``, as ``PredictionDataset`` and the cache
    writer do) and, reported beside, into new arrays (``base_layers_batch``) and one at a time
-   (``base_layers``).
+   (``base_layers``). Each is timed ``--repeats`` times (ours interleaved) and the fastest pass counts,
+   for the devkit as for ours: a shared VM's speed drifts from minute to minute.
 2. ``DataLoader`` over ``PredictionDataset`` (on-the-fly rasterizer, paper geometry, the paper's four
    branches) with 0, 1 and 2 workers: samples/s and each worker's peak RSS (and, on Linux, its private
    memory).
@@ -52,6 +53,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=16,
         help="samples per LayerRasterizer.base_layers_batch call in the single-process part (also timed "
         "one at a time)",
+    )
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="timed passes of each variant (the devkit's too); the fastest counts, as with timeit",
     )
     parser.add_argument("--json", type=Path, default=Path("report/bench_raster.json"), help="output JSON")
     parser.add_argument(
@@ -188,6 +195,10 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
 
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
+    if getattr(args, "quick", False):  # a pass or two of everything (what the tests run)
+        args.devkit_samples, args.samples = min(args.devkit_samples, 4), min(args.samples, 32)
+        args.repeats = 1
+        args.workers = [w for w in args.workers if w <= 1] or [0]
     split = args.split or default_splits(args.version)[0]
     nusc, helper = open_nuscenes(args.dataroot, args.version)
     tokens = split_tokens(split, args.dataroot)
@@ -228,8 +239,11 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         devkit = InputRepresentation(static, agents, Rasterizer())
         failures: list[str] = []
         _time_calls(devkit.make_input_representation, dev_tokens[:1], failures)  # warm-up
-        failures.clear()
-        t_dev, c_dev = _time_calls(devkit.make_input_representation, dev_tokens, failures)
+        dev_runs = []
+        for _ in range(args.repeats):
+            failures.clear()
+            dev_runs.append(_time_calls(devkit.make_input_representation, dev_tokens, failures))
+        t_dev, c_dev = min(dev_runs, key=lambda r: r[1])
         for engine in engines:
             ours = LayerRasterizer(
                 args.dataroot, args.version, RasterConfig.preset(preset, engine=engine), annotations=table
@@ -240,9 +254,14 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
             for tok in our_tokens:
                 ours.base_layers(*tok.split("_"))
             t_prep = time.perf_counter() - t_prep
-            t_one, c_one = _time_calls(ours.base_layers, our_tokens)
-            t_new, c_new = _time_batches(ours, our_tokens, args.raster_batch, reuse=False)
-            t_ours, c_ours = _time_batches(ours, our_tokens, args.raster_batch)
+            runs: dict[str, list[tuple[float, float]]] = {"one": [], "new": [], "reuse": []}
+            for _ in range(args.repeats):  # interleaved, so a slow spell of the machine hits all three
+                runs["one"].append(_time_calls(ours.base_layers, our_tokens))
+                runs["new"].append(_time_batches(ours, our_tokens, args.raster_batch, reuse=False))
+                runs["reuse"].append(_time_batches(ours, our_tokens, args.raster_batch))
+            (t_one, c_one), (t_new, c_new), (t_ours, c_ours) = (
+                min(runs[k], key=lambda r: r[1]) for k in ("one", "new", "reuse")
+            )
             parts: dict[str, float] = {}  # where the time goes: one more pass, timed layer by layer
             _time_batches(ours, our_tokens, args.raster_batch, parts)
             dev_sps, our_sps = len(dev_tokens) / t_dev, len(our_tokens) / t_ours
@@ -260,6 +279,9 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
                 "ours_samples_per_cpu_s": len(our_tokens) / c_ours,
                 "speedup_cpu": (len(our_tokens) / c_ours) / (len(dev_tokens) / c_dev),
                 "ours_batch": args.raster_batch,
+                "repeats": args.repeats,
+                "devkit_cpu_s_per_repeat": [c for _, c in dev_runs],
+                "ours_cpu_s_per_repeat": {k: [c for _, c in v] for k, v in runs.items()},
                 "ours_new_arrays_samples_per_s": len(our_tokens) / t_new,
                 "ours_new_arrays_samples_per_cpu_s": len(our_tokens) / c_new,
                 "ours_one_at_a_time_samples_per_s": len(our_tokens) / t_one,
