@@ -867,7 +867,7 @@ class CanvasCache:
 
 class _Scratch(threading.local):
     """Per-thread drawing buffers, reused from sample to sample (kept all zero between uses): a fresh
-    P x P x 4 canvas per layer and sample costs a memset and, where the allocator maps new pages, page
+    P x P x 3 canvas per layer and sample costs a memset and, where the allocator maps new pages, page
     faults, for a canvas mostly left empty."""
 
     def __init__(self) -> None:
@@ -1097,7 +1097,6 @@ class LayerRasterizer:
         samples = np.array([t.sample_id(samp) for _, samp in pairs], np.int64)
         if not len(pairs):
             return
-        block = stacks  # block[i][slot] is sample i's image of that layer
         poses = np.concatenate([t.xy[anns], t.yaw[anns, None]], axis=1).reshape(-1, 3)  # [B, 3] x, y, yaw
         rots = np.stack([self._rotation(float(yaw)) for yaw in poses[:, 2]]).reshape(-1, 2, 3)
         groups: dict[str, list[int]] = {}
@@ -1115,18 +1114,18 @@ class LayerRasterizer:
                     for name, img in self._canvas_layers(
                         canvas, x, y, float(yaw), rots[i], from_canvas
                     ).items():
-                        block[i][slot[name]] = img
+                        stacks[i][slot[name]] = img
                 lap("canvas")
             else:
                 self._lane_layers(
-                    tables.lanes, poses[idx], rots[idx], [block[i][slot["lane"]] for i in members]
+                    tables.lanes, poses[idx], rots[idx], [stacks[i][slot["lane"]] for i in members]
                 )
                 lap("lane")
             if drawn:
-                dst = {n: [block[i][slot[n]] for i in members] for n in drawn}
+                dst = {n: [stacks[i][slot[n]] for i in members] for n in drawn}
                 self._static_layers(tables, poses[idx], drawn, dst)
                 lap("static")
-        self._agent_layers(anns, samples, rots, [block[i][slot["agents"]] for i in range(len(pairs))])
+        self._agent_layers(anns, samples, rots, [stacks[i][slot["agents"]] for i in range(len(pairs))])
         lap("agents")
 
     def branch_images(self, instance: str, sample: str, names: list[str] | tuple[str, ...]) -> np.ndarray:
