@@ -286,7 +286,7 @@ def _render_shard(args: tuple[str, int, list[str]]) -> tuple[int, dict[str, Any]
     return shard_id, write_shard(Path(out), shard_id, tokens, _WORKER_RASTERIZER)
 
 
-_RENDER_BATCH = 16  # samples rendered per LayerRasterizer.base_layers_batch call
+_RENDER_BATCH = 16  # samples rendered per LayerRasterizer.base_stacks call
 
 
 def write_shard(out: Path, shard_id: int, tokens: list[str], rasterizer: LayerRasterizer) -> dict[str, Any]:

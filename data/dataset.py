@@ -95,7 +95,7 @@ class PredictionDataset(Dataset):
 
     def images_batch(self, rows: list[int]) -> list[np.ndarray]:
         """Branch images of several rows, each [n_branches, 3, H, W] uint8; on the fly they are rendered
-        as one batch (``LayerRasterizer.base_layers_batch``: the same pixels, less time per sample)."""
+        as one batch (``LayerRasterizer.base_stacks``: the same pixels, less time per sample)."""
         if self.cache is not None:
             assert self._rows is not None
             return [

@@ -22,9 +22,13 @@ def _np(x: np.ndarray | torch.Tensor, dtype: type | None = np.float64) -> np.nda
     return np.asarray(x, dtype=dtype)
 
 
-def per_sample_metrics(traj: np.ndarray | torch.Tensor, probs: np.ndarray | torch.Tensor,
-                       target: np.ndarray | torch.Tensor, ks: Sequence[int] = (1, 5, 10),
-                       miss_tolerance: float = 2.0) -> dict[str, np.ndarray]:
+def per_sample_metrics(
+    traj: np.ndarray | torch.Tensor,
+    probs: np.ndarray | torch.Tensor,
+    target: np.ndarray | torch.Tensor,
+    ks: Sequence[int] = (1, 5, 10),
+    miss_tolerance: float = 2.0,
+) -> dict[str, np.ndarray]:
     """Per-sample values. traj [B, K, T, 2], probs [B, K] (probabilities or logits: only the order
     matters), target [B, T, 2] -> dict of [B] float64 arrays ``minADE_k``, ``minFDE_k``, ``MissRate_k``."""
     traj, target = _np(traj), _np(target)
@@ -49,10 +53,16 @@ def per_sample_metrics(traj: np.ndarray | torch.Tensor, probs: np.ndarray | torc
     return out
 
 
-def prediction_metrics(traj: np.ndarray | torch.Tensor, probs: np.ndarray | torch.Tensor,
-                       target: np.ndarray | torch.Tensor, ks: Sequence[int] = (1, 5, 10),
-                       miss_tolerance: float = 2.0) -> dict[str, float]:
+def prediction_metrics(
+    traj: np.ndarray | torch.Tensor,
+    probs: np.ndarray | torch.Tensor,
+    target: np.ndarray | torch.Tensor,
+    ks: Sequence[int] = (1, 5, 10),
+    miss_tolerance: float = 2.0,
+) -> dict[str, float]:
     """Batch means. traj [B, K, 12, 2], probs [B, K], target [B, 12, 2] ->
     {minADE_1, minADE_5, minADE_10, minFDE_1, ..., MissRate_10} (for ``ks`` = (1, 5, 10))."""
-    return {name: float(v.mean()) for name, v in per_sample_metrics(traj, probs, target, ks,
-                                                                     miss_tolerance).items()}
+    return {
+        name: float(v.mean())
+        for name, v in per_sample_metrics(traj, probs, target, ks, miss_tolerance).items()
+    }

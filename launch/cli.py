@@ -43,8 +43,12 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (module, help_text) in _available().items():
         mod = importlib.import_module(module)
         description = (mod.__doc__ or help_text).strip().splitlines()[0]
-        p = sub.add_parser(name, help=help_text, description=description,
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        p = sub.add_parser(
+            name,
+            help=help_text,
+            description=description,
+            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        )
         mod.add_arguments(p)
         p.set_defaults(_module=mod)
     return parser

@@ -75,25 +75,43 @@ def builtin_plan(name: str, config: str = "paper") -> Plan:
     (:data:`FULL_RASTER`), as the devkit's ``InputRepresentation`` draws it.
     """
     if name == "baselines":
-        return Plan("baselines", "Comparison with the baselines (paper Table 3 layout)", [
-            PlanRow("MTP", "mtp", config, ["model.arch=mtp", FULL_RASTER_OVERRIDE]),
-            PlanRow("CoverNet", "covernet", config, ["model.arch=covernet", FULL_RASTER_OVERRIDE]),
-            PlanRow("Physics oracle", "physics_oracle", baseline="physics_oracle"),
-            PlanRow("Constant velocity", "constant_velocity", baseline="constant_velocity"),
-            PlanRow("ParallelNet", "parallelnet", config, []),
-        ])
+        return Plan(
+            "baselines",
+            "Comparison with the baselines (paper Table 3 layout)",
+            [
+                PlanRow("MTP", "mtp", config, ["model.arch=mtp", FULL_RASTER_OVERRIDE]),
+                PlanRow("CoverNet", "covernet", config, ["model.arch=covernet", FULL_RASTER_OVERRIDE]),
+                PlanRow("Physics oracle", "physics_oracle", baseline="physics_oracle"),
+                PlanRow("Constant velocity", "constant_velocity", baseline="constant_velocity"),
+                PlanRow("ParallelNet", "parallelnet", config, []),
+            ],
+        )
     if name == "loss":
         rows = []
         for modes in (12, 3):
-            rows.append(PlanRow(f"Angle scaled loss {modes} modes", f"loss-angle-{modes}", config,
-                                [f"model.num_modes={modes}", "loss.angle_scaling=described"]))
-            rows.append(PlanRow(f"MTP loss {modes} modes", f"loss-mtp-{modes}", config,
-                                [f"model.num_modes={modes}", "loss.angle_scaling=none"]))
+            rows.append(
+                PlanRow(
+                    f"Angle scaled loss {modes} modes",
+                    f"loss-angle-{modes}",
+                    config,
+                    [f"model.num_modes={modes}", "loss.angle_scaling=described"],
+                )
+            )
+            rows.append(
+                PlanRow(
+                    f"MTP loss {modes} modes",
+                    f"loss-mtp-{modes}",
+                    config,
+                    [f"model.num_modes={modes}", "loss.angle_scaling=none"],
+                )
+            )
         return Plan("loss", "Loss function ablation (paper Table 1 layout)", rows)
     if name == "layers":
         sets = ((2, 3, 4), (1, 2, 4), (1, 2, 3), (1, 2, 3, 4))
-        rows = [PlanRow(", ".join(map(str, ids)), "layers-" + "".join(map(str, ids)), config, [_layers(ids)])
-                for ids in sets]
+        rows = [
+            PlanRow(", ".join(map(str, ids)), "layers-" + "".join(map(str, ids)), config, [_layers(ids)])
+            for ids in sets
+        ]
         caption = "rasterized layer ablation, " + ", ".join(f"{i}: {n}" for i, n in PAPER_LAYERS.items())
         return Plan("layers", "Rasterized layer ablation (paper Table 2 layout)", rows, caption)
     raise ValueError(f"unknown plan {name!r}; built-in plans are baselines, loss, layers (or a TOML path)")
@@ -102,14 +120,14 @@ def builtin_plan(name: str, config: str = "paper") -> Plan:
 def load_plan(spec: str, config: str = "paper") -> Plan:
     """A built-in plan name or a TOML file::
 
-        title = "My table"
-        [[row]]
-        label = "ParallelNet, 6 modes"
-        config = "quick"
-        set = ["model.num_modes=6"]
-        [[row]]
-        label = "Constant velocity"
-        baseline = "constant_velocity"
+    title = "My table"
+    [[row]]
+    label = "ParallelNet, 6 modes"
+    config = "quick"
+    set = ["model.num_modes=6"]
+    [[row]]
+    label = "Constant velocity"
+    baseline = "constant_velocity"
     """
     path = Path(spec)
     if not path.suffix == ".toml":
@@ -122,8 +140,10 @@ def load_plan(spec: str, config: str = "paper") -> Plan:
     for i, r in enumerate(doc.get("row", [])):
         unknown = set(r) - {"label", "name", "config", "set", "baseline"}
         if unknown:
-            raise ValueError(f"{path}: row {i} has unknown keys {sorted(unknown)} "
-                             "(allowed: label, name, config, set, baseline)")
+            raise ValueError(
+                f"{path}: row {i} has unknown keys {sorted(unknown)} "
+                "(allowed: label, name, config, set, baseline)"
+            )
         if "label" not in r or ("config" not in r and "baseline" not in r):
             raise ValueError(f"{path}: row {i} needs a label and either config or baseline")
         if r.get("baseline") and r["baseline"] not in BASELINES:
@@ -168,8 +188,14 @@ def find_summary(path: Path, split: str | None) -> Path | None:
     return found[0] if len(found) == 1 else None
 
 
-def train_command(run_dir: Path, config: str | None, overrides: list[str], dataroot: str | None,
-                  version: str | None, extra: list[str] | None = None) -> str:
+def train_command(
+    run_dir: Path,
+    config: str | None,
+    overrides: list[str],
+    dataroot: str | None,
+    version: str | None,
+    extra: list[str] | None = None,
+) -> str:
     """The ``parallelnet train`` command line that writes ``run_dir``."""
     parts = ["parallelnet", "train", "--config", config or str(Path(run_dir) / "config.toml")]
     if dataroot:
@@ -183,12 +209,22 @@ def train_command(run_dir: Path, config: str | None, overrides: list[str], datar
     return " ".join(shlex.quote(p) for p in parts)
 
 
-def plan_evaluate_command(run_dir: Path, split: str | None, baseline: str | None = None,
-                          dataroot: str | None = None, version: str | None = None) -> str:
+def plan_evaluate_command(
+    run_dir: Path,
+    split: str | None,
+    baseline: str | None = None,
+    dataroot: str | None = None,
+    version: str | None = None,
+) -> str:
     """The ``parallelnet evaluate`` command line of a plan row (a run folder or a physics baseline)."""
     if baseline:
-        return evaluate_command(baseline=baseline, split=split, dataroot=dataroot, version=version,
-                                out=Path(run_dir) / "eval" / str(split))
+        return evaluate_command(
+            baseline=baseline,
+            split=split,
+            dataroot=dataroot,
+            version=version,
+            out=Path(run_dir) / "eval" / str(split),
+        )
     return evaluate_command(run=Path(run_dir), split=split, dataroot=dataroot, version=version)
 
 
@@ -198,8 +234,16 @@ def row_from_folder(path: Path, split: str | None, label: str | None = None) -> 
     summary_path = find_summary(path, split)
     if summary_path is None:
         cmd = plan_evaluate_command(path, split)
-        return Row(label or path.name, str(path), None, "?", None, split, [cmd],
-                   note=f"not evaluated on {split or 'any split'}: `{cmd}`")
+        return Row(
+            label or path.name,
+            str(path),
+            None,
+            "?",
+            None,
+            split,
+            [cmd],
+            note=f"not evaluated on {split or 'any split'}: `{cmd}`",
+        )
     s = json.loads(summary_path.read_text())
     run_dir = Path(s.get("run") or path)
     commands = []
@@ -207,14 +251,27 @@ def row_from_folder(path: Path, split: str | None, label: str | None = None) -> 
         commands.append(train_command(run_dir, s.get("config"), [], s.get("dataroot"), s.get("version")))
     commands.append(s.get("command") or plan_evaluate_command(run_dir, s.get("split")))
     timing = s.get("timing") or {}
-    return Row(label or _default_label(s, run_dir), str(run_dir), s.get("config"), s.get("arch", "?"),
-               scalar_metrics(s["metrics"]), s.get("split"), commands, s.get("num_predictions"),
-               timing.get("ms_per_scene"))
+    return Row(
+        label or _default_label(s, run_dir),
+        str(run_dir),
+        s.get("config"),
+        s.get("arch", "?"),
+        scalar_metrics(s["metrics"]),
+        s.get("split"),
+        commands,
+        s.get("num_predictions"),
+        timing.get("ms_per_scene"),
+    )
 
 
 def _default_label(summary: dict[str, Any], run_dir: Path) -> str:
-    names = {"parallelnet": "ParallelNet", "mtp": "MTP", "covernet": "CoverNet",
-             "physics_oracle": "Physics oracle", "constant_velocity": "Constant velocity"}
+    names = {
+        "parallelnet": "ParallelNet",
+        "mtp": "MTP",
+        "covernet": "CoverNet",
+        "physics_oracle": "Physics oracle",
+        "constant_velocity": "Constant velocity",
+    }
     arch = summary.get("arch", "")
     base = names.get(arch, arch or run_dir.name)
     return base if run_dir.name in (arch, base) else f"{base} ({run_dir.name})"
@@ -228,8 +285,9 @@ def _default_label(summary: dict[str, Any], run_dir: Path) -> str:
 def _best(rows: list[Row]) -> dict[str, float]:
     best = {}
     for _, key in PAPER_COLUMNS:
-        vals = [r.metrics[key] for r in rows
-                if r.metrics and key in r.metrics and math.isfinite(r.metrics[key])]
+        vals = [
+            r.metrics[key] for r in rows if r.metrics and key in r.metrics and math.isfinite(r.metrics[key])
+        ]
         if vals:
             best[key] = min(vals)  # every column of the paper's table is lower-is-better
     return best
@@ -251,8 +309,13 @@ def to_markdown(title: str, rows: list[Row], caption: str = "", context: str = "
                 continue
             v = f"{r.metrics[key]:.3f}"
             cells.append(f"**{v}**" if len(rows) > 1 and r.metrics[key] == best.get(key) else v)
-        lines.append(f"| {r.label} | " + " | ".join(cells) + f" | `{r.run}` | "
-                     + (f"`{r.config}`" if r.config else "devkit physics model") + " |")
+        lines.append(
+            f"| {r.label} | "
+            + " | ".join(cells)
+            + f" | `{r.run}` | "
+            + (f"`{r.config}`" if r.config else "devkit physics model")
+            + " |"
+        )
     if caption:
         lines += ["", f"*{caption}*"]
     lines += ["", "Reproduce:", ""]
@@ -283,16 +346,25 @@ def to_rich(title: str, rows: list[Row]) -> Table:
     return table
 
 
-def write_tables(out_dir: Path, name: str, title: str, rows: list[Row], caption: str = "",
-                 context: str = "") -> tuple[Path, Path]:
+def write_tables(
+    out_dir: Path, name: str, title: str, rows: list[Row], caption: str = "", context: str = ""
+) -> tuple[Path, Path]:
     """``out_dir/<name>.md`` and ``out_dir/<name>.json`` (atomic writes)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     md = out_dir / f"{name}.md"
     js = out_dir / f"{name}.json"
-    atomic_write_json(js, {"title": title, "caption": caption, "context": context,
-                           "columns": [{"header": h, "devkit_name": k} for h, k in PAPER_COLUMNS],
-                           "rows": [asdict(r) for r in rows]}, indent=2)
+    atomic_write_json(
+        js,
+        {
+            "title": title,
+            "caption": caption,
+            "context": context,
+            "columns": [{"header": h, "devkit_name": k} for h, k in PAPER_COLUMNS],
+            "rows": [asdict(r) for r in rows],
+        },
+        indent=2,
+    )
     tmp = md.with_name(f".{md.name}.tmp")
     tmp.write_text(to_markdown(title, rows, caption, context))
     tmp.replace(md)
@@ -309,8 +381,14 @@ def _row_train_args(pr: PlanRow, extra: list[str] | None) -> list[str]:
     (``model.arch=mtp`` / ``covernet``, which train in one process) drops ``--nproc`` (the branch-parallel
     runner's option), so ``--train-arg=--nproc=2`` can serve a whole table."""
     extra = list(extra or [])
-    arch = next((o.split("=", 1)[1].strip().strip("\"'") for o in pr.overrides
-                 if o.split("=", 1)[0].strip() == "model.arch"), "parallelnet")
+    arch = next(
+        (
+            o.split("=", 1)[1].strip().strip("\"'")
+            for o in pr.overrides
+            if o.split("=", 1)[0].strip() == "model.arch"
+        ),
+        "parallelnet",
+    )
     if arch == "parallelnet":
         return extra
     out, skip = [], False
@@ -324,15 +402,28 @@ def _row_train_args(pr: PlanRow, extra: list[str] | None) -> list[str]:
     return out
 
 
-def plan_rows(plan: Plan, root: Path, split: str, dataroot: str | None, version: str | None,
-              extra_train: list[str] | None = None) -> tuple[list[Row], list[list[str]]]:
+def plan_rows(
+    plan: Plan,
+    root: Path,
+    split: str,
+    dataroot: str | None,
+    version: str | None,
+    extra_train: list[str] | None = None,
+) -> tuple[list[Row], list[list[str]]]:
     """Rows of a plan (evaluated folders under ``root``) and the commands still to run, as argv lists."""
     rows, todo = [], []
     for pr in plan.rows:
         run_dir = Path(root) / pr.name
         ev = plan_evaluate_command(run_dir, split, pr.baseline, dataroot, version)
-        cmds = [] if pr.baseline else [train_command(run_dir, pr.config, pr.overrides, dataroot, version,
-                                                     _row_train_args(pr, extra_train))]
+        cmds = (
+            []
+            if pr.baseline
+            else [
+                train_command(
+                    run_dir, pr.config, pr.overrides, dataroot, version, _row_train_args(pr, extra_train)
+                )
+            ]
+        )
         cmds.append(ev)
         config = None if pr.baseline else " ".join([str(pr.config), *(f"--set {o}" for o in pr.overrides)])
         if find_summary(run_dir, split) is not None:
@@ -345,8 +436,9 @@ def plan_rows(plan: Plan, root: Path, split: str, dataroot: str | None, version:
             missing.append(shlex.split(cmds[0]))
         missing.append(shlex.split(ev))
         todo.extend(missing)
-        rows.append(Row(pr.label, str(run_dir), config, pr.baseline or "?", None, split, cmds,
-                        note="not run yet"))
+        rows.append(
+            Row(pr.label, str(run_dir), config, pr.baseline or "?", None, split, cmds, note="not run yet")
+        )
     return rows, todo
 
 
@@ -359,38 +451,53 @@ def _run_cli(argv: list[str]) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``parallelnet compare`` options."""
-    parser.add_argument("runs", nargs="*", type=Path,
-                        help="evaluated run folders (RUN with RUN/eval/SPLIT/summary.json) or "
-                        "evaluation folders")
+    parser.add_argument(
+        "runs",
+        nargs="*",
+        type=Path,
+        help="evaluated run folders (RUN with RUN/eval/SPLIT/summary.json) or evaluation folders",
+    )
     parser.add_argument("--labels", nargs="*", default=None, help="row labels for the positional runs")
-    parser.add_argument("--plan", default=None,
-                        help="baselines | loss | layers (the paper's tables) or a plan TOML file "
-                        "with [[row]]s")
-    parser.add_argument("--config", default="paper",
-                        help="training config (preset or TOML) for built-in plans")
+    parser.add_argument(
+        "--plan",
+        default=None,
+        help="baselines | loss | layers (the paper's tables) or a plan TOML file with [[row]]s",
+    )
+    parser.add_argument(
+        "--config", default="paper", help="training config (preset or TOML) for built-in plans"
+    )
     parser.add_argument("--root", type=Path, default=Path("runs"), help="where a plan's run folders live")
-    parser.add_argument("--split", default=None,
-                        help="split to tabulate (default: val, or the one evaluated)")
+    parser.add_argument(
+        "--split", default=None, help="split to tabulate (default: val, or the one evaluated)"
+    )
     parser.add_argument("--dataroot", default=None, help="dataroot for the plan's train/evaluate commands")
     parser.add_argument("--version", default=None, help="version for the plan's train/evaluate commands")
-    parser.add_argument("--train-arg", action="append", default=[],
-                        help="extra argument for every plan training command (repeat), "
-                        "e.g. --train-arg=--nproc=2")
-    parser.add_argument("--execute", action="store_true",
-                        help="train and evaluate the plan's missing rows (one subprocess a stage) "
-                        "before tabulating")
+    parser.add_argument(
+        "--train-arg",
+        action="append",
+        default=[],
+        help="extra argument for every plan training command (repeat), e.g. --train-arg=--nproc=2",
+    )
+    parser.add_argument(
+        "--execute",
+        action="store_true",
+        help="train and evaluate the plan's missing rows (one subprocess a stage) before tabulating",
+    )
     parser.add_argument("--title", default=None, help="table title")
-    parser.add_argument("--name", default=None,
-                        help="file stem of the outputs (default: the plan name or 'compare')")
-    parser.add_argument("--out", type=Path, default=Path("report") / "tables",
-                        help="folder for NAME.md and NAME.json")
+    parser.add_argument(
+        "--name", default=None, help="file stem of the outputs (default: the plan name or 'compare')"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=Path("report") / "tables", help="folder for NAME.md and NAME.json"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Entry of ``parallelnet compare``."""
     if not args.runs and not args.plan:
-        err_console.print("[bold red]compare:[/] give evaluated run folders or "
-                      "--plan baselines|loss|layers|FILE.toml")
+        err_console.print(
+            "[bold red]compare:[/] give evaluated run folders or --plan baselines|loss|layers|FILE.toml"
+        )
         return 2
     caption, context = "", ""
     if args.plan:
@@ -403,8 +510,9 @@ def run(args: argparse.Namespace) -> int:
         rows, todo = plan_rows(plan, args.root, split, args.dataroot, args.version, args.train_arg)
         if todo and args.execute:
             if any(r.baseline for r in plan.rows) and not (args.dataroot and args.version):
-                err_console.print("[bold red]compare:[/] --execute with physics baselines needs "
-                              "--dataroot and --version")
+                err_console.print(
+                    "[bold red]compare:[/] --execute with physics baselines needs --dataroot and --version"
+                )
                 return 2
             for argv in todo:
                 rc = _run_cli(argv)
@@ -422,8 +530,9 @@ def run(args: argparse.Namespace) -> int:
         if labels and len(labels) != len(args.runs):
             err_console.print(f"[bold red]compare:[/] {len(labels)} labels for {len(args.runs)} runs")
             return 2
-        rows = [row_from_folder(p, args.split, labels[i] if labels else None)
-                for i, p in enumerate(args.runs)]
+        rows = [
+            row_from_folder(p, args.split, labels[i] if labels else None) for i, p in enumerate(args.runs)
+        ]
         title, name = args.title or "Comparison", args.name or "compare"
     splits = sorted({r.split for r in rows if r.metrics is not None and r.split})
     if len(splits) > 1:

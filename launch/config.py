@@ -66,12 +66,19 @@ class RasterSettings:
         """The ``data.raster.RasterConfig`` of these settings (same field of view, ``image_size`` rows)."""
         from data.raster import RasterConfig
 
-        rc = RasterConfig(resolution=self.resolution, meters_ahead=self.meters_ahead,
-                          meters_behind=self.meters_behind, meters_left=self.meters_left,
-                          meters_right=self.meters_right, seconds_of_history=self.seconds_of_history)
+        rc = RasterConfig(
+            resolution=self.resolution,
+            meters_ahead=self.meters_ahead,
+            meters_behind=self.meters_behind,
+            meters_left=self.meters_left,
+            meters_right=self.meters_right,
+            seconds_of_history=self.seconds_of_history,
+        )
         if rc.image_size[0] != self.image_size:
-            raise ConfigError(f"raster.image_size={self.image_size} gives {rc.image_size[0]} rows at "
-                              f"resolution {self.resolution}; choose a size that divides the field of view")
+            raise ConfigError(
+                f"raster.image_size={self.image_size} gives {rc.image_size[0]} rows at "
+                f"resolution {self.resolution}; choose a size that divides the field of view"
+            )
         return rc
 
 
@@ -102,16 +109,21 @@ class ModelConfig:
         if self.arch not in ARCHS:
             raise ConfigError(f"model.arch={self.arch!r} is not valid; choose one of {list(ARCHS)}")
         if not self.branch_layers:
-            raise ConfigError("model.branch_layers is empty; give at least one layer name, e.g. "
-                              f"{PAPER_BRANCHES}")
+            raise ConfigError(
+                f"model.branch_layers is empty; give at least one layer name, e.g. {PAPER_BRANCHES}"
+            )
         _check_layer_names(self.branch_layers)
         if self.arch in ("mtp", "covernet") and len(self.branch_layers) != 1:
-            raise ConfigError(f"model.arch={self.arch!r} takes exactly one image (the stacked full raster); "
-                              f"got branch_layers={self.branch_layers}. Set e.g. "
-                              "model.branch_layers=[\"drivable+lane+ped_crossing+walkway+agents\"]")
+            raise ConfigError(
+                f"model.arch={self.arch!r} takes exactly one image (the stacked full raster); "
+                f"got branch_layers={self.branch_layers}. Set e.g. "
+                'model.branch_layers=["drivable+lane+ped_crossing+walkway+agents"]'
+            )
         if not 1 <= self.num_modes <= MAX_SUBMISSION_MODES:
-            raise ConfigError(f"model.num_modes={self.num_modes}: the nuScenes prediction challenge accepts "
-                              f"1 to {MAX_SUBMISSION_MODES} modes; choose a value in that range")
+            raise ConfigError(
+                f"model.num_modes={self.num_modes}: the nuScenes prediction challenge accepts "
+                f"1 to {MAX_SUBMISSION_MODES} modes; choose a value in that range"
+            )
         if self.num_branch_modes < 1:
             raise ConfigError("model.num_branch_modes must be >= 1")
         if not 0 < self.width_mult <= 4:
@@ -119,8 +131,10 @@ class ModelConfig:
         if self.hidden < 1 or self.fusion_dim < 1 or self.fusion_layers < 0 or self.fusion_inducing < 0:
             raise ConfigError("model.hidden, fusion_dim must be >= 1 and fusion_layers, fusion_inducing >= 0")
         if self.fusion_dim % self.fusion_heads != 0:
-            raise ConfigError(f"model.fusion_dim={self.fusion_dim} must be a multiple of "
-                              f"model.fusion_heads={self.fusion_heads}")
+            raise ConfigError(
+                f"model.fusion_dim={self.fusion_dim} must be a multiple of "
+                f"model.fusion_heads={self.fusion_heads}"
+            )
         if self.image_size < 32:
             raise ConfigError(f"model.image_size={self.image_size} is too small for MobileNetV2 (>= 32 px)")
         if self.traj_scale <= 0:
@@ -128,8 +142,10 @@ class ModelConfig:
         if self.covernet_eps <= 0:
             raise ConfigError("model.covernet_eps must be > 0 (metres)")
         if self.branch_executor not in BRANCH_EXECUTORS:
-            raise ConfigError(f"model.branch_executor={self.branch_executor!r} is not valid; choose one of "
-                              f"{list(BRANCH_EXECUTORS)}")
+            raise ConfigError(
+                f"model.branch_executor={self.branch_executor!r} is not valid; choose one of "
+                f"{list(BRANCH_EXECUTORS)}"
+            )
 
 
 @dataclass
@@ -183,11 +199,13 @@ class GpuConfig:
         if self.channels_last not in ("auto", "on", "off"):
             raise ConfigError(f"gpu.channels_last={self.channels_last!r}; choose auto, on or off")
         if self.autocast not in ("off", "bf16"):
-            raise ConfigError(f"gpu.autocast={self.autocast!r}; choose off or bf16 (fp16 would need a "
-                              "gradient scaler)")
+            raise ConfigError(
+                f"gpu.autocast={self.autocast!r}; choose off or bf16 (fp16 would need a gradient scaler)"
+            )
         if self.compile_mode not in ("default", "reduce-overhead", "max-autotune"):
-            raise ConfigError(f"gpu.compile_mode={self.compile_mode!r}; choose default, reduce-overhead or "
-                              "max-autotune")
+            raise ConfigError(
+                f"gpu.compile_mode={self.compile_mode!r}; choose default, reduce-overhead or max-autotune"
+            )
 
 
 @dataclass
@@ -205,8 +223,10 @@ class RunConfig:
         if self.model.image_size == 0:
             self.model.image_size = self.raster.image_size
         elif self.model.image_size != self.raster.image_size:
-            raise ConfigError(f"model.image_size={self.model.image_size} differs from raster.image_size="
-                              f"{self.raster.image_size}; set only raster.image_size")
+            raise ConfigError(
+                f"model.image_size={self.model.image_size} differs from raster.image_size="
+                f"{self.raster.image_size}; set only raster.image_size"
+            )
         self.model.validate()
         self.gpu.validate()
         try:
@@ -233,9 +253,11 @@ def _check_layer_names(names: list[str]) -> None:
             parts = tuple(name.split("+"))
             bad = [p for p in parts if p not in base]
             if bad or not name:
-                raise ValueError(f"unknown layer {name!r}; a layer is one or more of {list(base)} "
-                                 "joined by '+'")
+                raise ValueError(
+                    f"unknown layer {name!r}; a layer is one or more of {list(base)} joined by '+'"
+                )
             return parts
+
     for n in names:
         try:
             parse_layer_name(n)
@@ -284,8 +306,10 @@ def _apply(obj: Any, table: dict[str, Any], prefix: str = "") -> None:
     for key, value in table.items():
         where = f"{prefix}{key}"
         if key not in types_:
-            raise ConfigError(f"unknown config key {where!r}; valid keys in "
-                              f"{prefix.rstrip('.') or 'the top level'}: {sorted(types_)}")
+            raise ConfigError(
+                f"unknown config key {where!r}; valid keys in "
+                f"{prefix.rstrip('.') or 'the top level'}: {sorted(types_)}"
+            )
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):
@@ -327,8 +351,10 @@ def _read_toml(preset_or_path: str) -> dict[str, Any]:
     if not (path.suffix == ".toml" or path.exists()):
         path = PRESET_DIR / f"{preset_or_path}.toml"
         if not path.exists():
-            raise ConfigError(f"unknown preset {preset_or_path!r}; presets: {preset_names()}, "
-                              "or give the path to a .toml file")
+            raise ConfigError(
+                f"unknown preset {preset_or_path!r}; presets: {preset_names()}, "
+                "or give the path to a .toml file"
+            )
     if not path.exists():
         raise ConfigError(f"config file {path} does not exist")
     with open(path, "rb") as f:

@@ -88,40 +88,152 @@ def build_stages(p: DemoPlan) -> list[Stage]:
     cv, po = p.runs / "constant_velocity", p.runs / "physics_oracle"
     figs = p.report / "figures"
     stages = [
-        Stage("world", _cli("world", "--out", str(p.world), "--preset", p.preset, "--seed", str(p.seed)),
-              p.world / "world.json"),
-        Stage("train ParallelNet", _cli("train", "--config", "quick", "--nproc", str(p.nproc), *common,
-                                        "--out", str(pn), "--seed", str(p.seed), *p.train_args),
-              pn / "best.pt"),
-        Stage("train MTP", _cli("train", "--config", "quick", *common, "--out", str(mtp),
-                                "--seed", str(p.seed), "--set", "model.arch=mtp",
-                                "--set", f'model.branch_layers=["{FULL_RASTER}"]',
-                                *p.mtp_args), mtp / "best.pt"),
-        Stage("evaluate ParallelNet", _cli("evaluate", "--run", str(pn), *common, "--split", p.split),
-              pn / "eval" / p.split / "summary.json"),
-        Stage("evaluate MTP", _cli("evaluate", "--run", str(mtp), *common, "--split", p.split),
-              mtp / "eval" / p.split / "summary.json"),
-        Stage("evaluate constant velocity", _cli("evaluate", "--baseline", "constant_velocity", *common,
-                                                 "--split", p.split, "--out", str(cv / "eval" / p.split)),
-              cv / "eval" / p.split / "summary.json"),
-        Stage("evaluate physics oracle", _cli("evaluate", "--baseline", "physics_oracle", *common,
-                                              "--split", p.split, "--out", str(po / "eval" / p.split)),
-              po / "eval" / p.split / "summary.json"),
-        Stage("compare", _cli("compare", str(pn), str(mtp), str(po), str(cv), "--split", p.split,
-                              "--labels", "ParallelNet (quick)", "MTP (quick)", "Physics oracle",
-                              "Constant velocity", "--title", f"Demo: quick models on the {p.preset} world",
-                              "--name", "demo", "--out", str(p.report / "tables"))),
-        Stage("pictures: predictions", _cli("visualize", "predictions", "--run", str(pn), "--split", p.split,
-                                            "--select", "turning", "--out", str(figs / "predictions.png"))),
-        Stage("pictures: MTP predictions", _cli("visualize", "predictions", "--run", str(mtp), "--split",
-                                                p.split, "--select", "turning",
-                                                "--out", str(figs / "predictions_mtp.png"))),
-        Stage("pictures: layers", _cli("visualize", "layers", "--run", str(pn), "--split", p.split,
-                                       "--out", str(figs / "layers.png"))),
-        Stage("pictures: curves", _cli("visualize", "curves", str(pn), str(mtp),
-                                       "--out", str(figs / "curves.png"))),
-        Stage("pictures: map", _cli("visualize", "map", *common, "--split", p.split,
-                                    "--out", str(figs / "map.png"))),
+        Stage(
+            "world",
+            _cli("world", "--out", str(p.world), "--preset", p.preset, "--seed", str(p.seed)),
+            p.world / "world.json",
+        ),
+        Stage(
+            "train ParallelNet",
+            _cli(
+                "train",
+                "--config",
+                "quick",
+                "--nproc",
+                str(p.nproc),
+                *common,
+                "--out",
+                str(pn),
+                "--seed",
+                str(p.seed),
+                *p.train_args,
+            ),
+            pn / "best.pt",
+        ),
+        Stage(
+            "train MTP",
+            _cli(
+                "train",
+                "--config",
+                "quick",
+                *common,
+                "--out",
+                str(mtp),
+                "--seed",
+                str(p.seed),
+                "--set",
+                "model.arch=mtp",
+                "--set",
+                f'model.branch_layers=["{FULL_RASTER}"]',
+                *p.mtp_args,
+            ),
+            mtp / "best.pt",
+        ),
+        Stage(
+            "evaluate ParallelNet",
+            _cli("evaluate", "--run", str(pn), *common, "--split", p.split),
+            pn / "eval" / p.split / "summary.json",
+        ),
+        Stage(
+            "evaluate MTP",
+            _cli("evaluate", "--run", str(mtp), *common, "--split", p.split),
+            mtp / "eval" / p.split / "summary.json",
+        ),
+        Stage(
+            "evaluate constant velocity",
+            _cli(
+                "evaluate",
+                "--baseline",
+                "constant_velocity",
+                *common,
+                "--split",
+                p.split,
+                "--out",
+                str(cv / "eval" / p.split),
+            ),
+            cv / "eval" / p.split / "summary.json",
+        ),
+        Stage(
+            "evaluate physics oracle",
+            _cli(
+                "evaluate",
+                "--baseline",
+                "physics_oracle",
+                *common,
+                "--split",
+                p.split,
+                "--out",
+                str(po / "eval" / p.split),
+            ),
+            po / "eval" / p.split / "summary.json",
+        ),
+        Stage(
+            "compare",
+            _cli(
+                "compare",
+                str(pn),
+                str(mtp),
+                str(po),
+                str(cv),
+                "--split",
+                p.split,
+                "--labels",
+                "ParallelNet (quick)",
+                "MTP (quick)",
+                "Physics oracle",
+                "Constant velocity",
+                "--title",
+                f"Demo: quick models on the {p.preset} world",
+                "--name",
+                "demo",
+                "--out",
+                str(p.report / "tables"),
+            ),
+        ),
+        Stage(
+            "pictures: predictions",
+            _cli(
+                "visualize",
+                "predictions",
+                "--run",
+                str(pn),
+                "--split",
+                p.split,
+                "--select",
+                "turning",
+                "--out",
+                str(figs / "predictions.png"),
+            ),
+        ),
+        Stage(
+            "pictures: MTP predictions",
+            _cli(
+                "visualize",
+                "predictions",
+                "--run",
+                str(mtp),
+                "--split",
+                p.split,
+                "--select",
+                "turning",
+                "--out",
+                str(figs / "predictions_mtp.png"),
+            ),
+        ),
+        Stage(
+            "pictures: layers",
+            _cli(
+                "visualize", "layers", "--run", str(pn), "--split", p.split, "--out", str(figs / "layers.png")
+            ),
+        ),
+        Stage(
+            "pictures: curves",
+            _cli("visualize", "curves", str(pn), str(mtp), "--out", str(figs / "curves.png")),
+        ),
+        Stage(
+            "pictures: map",
+            _cli("visualize", "map", *common, "--split", p.split, "--out", str(figs / "map.png")),
+        ),
     ]
     return stages
 
@@ -136,8 +248,9 @@ def run_stage(stage: Stage, log_dir: Path) -> int:
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": os.environ.get("COLUMNS", "110")}
     t0 = time.perf_counter()
     with open(log_path, "w") as log:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                                bufsize=1)
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, bufsize=1
+        )
         assert proc.stdout is not None
         for line in proc.stdout:
             log.write(line)
@@ -178,11 +291,15 @@ def _world_line(world: Path) -> str:
     info = json.loads(info_path.read_text())
     args = info.get("arguments", {})
     splits = info.get("splits", {})
-    text = f"`{world}` (preset `{args.get('preset', '?')}`, seed {args.get('seed', '?')}, SUMO " \
-           f"{info.get('sumo_version', '?')}"
+    text = (
+        f"`{world}` (preset `{args.get('preset', '?')}`, seed {args.get('seed', '?')}, SUMO "
+        f"{info.get('sumo_version', '?')}"
+    )
     if splits:
-        text += "; " + ", ".join(f"{k}: {v.get('scenes', '?')} scenes / {v.get('challenge_agents', '?')} "
-                                 "challenge agents" for k, v in splits.items())
+        text += "; " + ", ".join(
+            f"{k}: {v.get('scenes', '?')} scenes / {v.get('challenge_agents', '?')} challenge agents"
+            for k, v in splits.items()
+        )
     return text + ")"
 
 
@@ -192,38 +309,57 @@ def goal_check(pn: dict[str, float] | None, cv: dict[str, float] | None) -> tupl
         return None, "not available (a stage failed)"
     a = pn["MinADEK_5"] < cv["MinADEK_5"]
     b = pn["MissRateTopK_2_5"] < cv["MissRateTopK_2_5"]
-    text = (f"minADE5 {pn['MinADEK_5']:.3f} vs {cv['MinADEK_5']:.3f} ({'better' if a else 'NOT better'}), "
-            f"MissRateTop5 {pn['MissRateTopK_2_5']:.3f} vs {cv['MissRateTopK_2_5']:.3f} "
-            f"({'better' if b else 'NOT better'})")
+    text = (
+        f"minADE5 {pn['MinADEK_5']:.3f} vs {cv['MinADEK_5']:.3f} ({'better' if a else 'NOT better'}), "
+        f"MissRateTop5 {pn['MissRateTopK_2_5']:.3f} vs {cv['MissRateTopK_2_5']:.3f} "
+        f"({'better' if b else 'NOT better'})"
+    )
     return a and b, text
 
 
 def write_report(p: DemoPlan, stages: list[Stage], total_s: float) -> Path:
     """``report/REPORT.md``: what ran, the table, the goal, the pictures, what the numbers mean."""
     split = p.split
-    runs = {"ParallelNet (quick)": p.runs / "parallelnet", "MTP (quick)": p.runs / "mtp",
-            "Physics oracle": p.runs / "physics_oracle", "Constant velocity": p.runs / "constant_velocity"}
+    runs = {
+        "ParallelNet (quick)": p.runs / "parallelnet",
+        "MTP (quick)": p.runs / "mtp",
+        "Physics oracle": p.runs / "physics_oracle",
+        "Constant velocity": p.runs / "constant_velocity",
+    }
     summaries = {k: _summary(v, split) for k, v in runs.items()}
     metrics = {k: scalar_metrics(s["metrics"]) if s else None for k, s in summaries.items()}
     ok, goal_text = goal_check(metrics["ParallelNet (quick)"], metrics["Constant velocity"])
     tables_md = p.report / "tables" / "demo.md"
     lines = ["# ParallelNet demo report", ""]
-    lines += [f"Generated by `parallelnet demo` on {time.strftime('%Y-%m-%d %H:%M %Z')}; machine: "
-              f"{platform.machine()} CPU, {os.cpu_count()} cores, Python {platform.python_version()}, "
-              f"{platform.system()}. Total wall time {total_s / 60:.1f} min.", ""]
-    lines += ["## What ran", "", f"- World: {_world_line(p.world)}, version `{p.version}`, evaluated split "
-              f"`{split}`."]
+    lines += [
+        f"Generated by `parallelnet demo` on {time.strftime('%Y-%m-%d %H:%M %Z')}; machine: "
+        f"{platform.machine()} CPU, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"{platform.system()}. Total wall time {total_s / 60:.1f} min.",
+        "",
+    ]
+    lines += [
+        "## What ran",
+        "",
+        f"- World: {_world_line(p.world)}, version `{p.version}`, evaluated split `{split}`.",
+    ]
     for k in ("ParallelNet (quick)", "MTP (quick)"):
         s = summaries[k]
         if s:
             t = s.get("timing") or {}
-            lines.append(f"- {k}: run `{s['run']}`, {s['num_modes']} modes, branches "
-                         f"{', '.join(f'`{b}`' for b in s.get('branch_layers', []))}; inference "
-                         f"{t.get('ms_per_scene', float('nan')):.2f} ms/scene at batch "
-                         f"{t.get('batch_size', '?')} "
-                         f"({t.get('threads', '?')} threads, {t.get('device', 'cpu')}; model forward only).")
-    lines += ["", "Stages (each one `parallelnet` command in its own process):", "",
-              "| stage | status | time | command |", "|---|---|---|---|"]
+            lines.append(
+                f"- {k}: run `{s['run']}`, {s['num_modes']} modes, branches "
+                f"{', '.join(f'`{b}`' for b in s.get('branch_layers', []))}; inference "
+                f"{t.get('ms_per_scene', float('nan')):.2f} ms/scene at batch "
+                f"{t.get('batch_size', '?')} "
+                f"({t.get('threads', '?')} threads, {t.get('device', 'cpu')}; model forward only)."
+            )
+    lines += [
+        "",
+        "Stages (each one `parallelnet` command in its own process):",
+        "",
+        "| stage | status | time | command |",
+        "|---|---|---|---|",
+    ]
     for s in stages:
         cmd = " ".join(shlex.quote(a) for a in s.argv)
         lines.append(f"| {s.name} | {s.status} | {s.seconds:.0f} s | `{cmd}` |")
@@ -232,46 +368,66 @@ def write_report(p: DemoPlan, stages: list[Stage], total_s: float) -> Path:
         lines += [tables_md.read_text().replace("### ", "#### "), ""]
     else:
         lines += ["(the comparison table was not written: see the stage table)", ""]
-    lines += [f"**Demo goal** (ParallelNet beats constant velocity on minADE5 and MissRateTop5): "
-              f"{'met' if ok else ('NOT met' if ok is False else 'unknown')}: {goal_text}.", ""]
-    lines += ["For scale only, the paper's numbers on real nuScenes val (its Table 3, challenge "
-              "leaderboard):", "",
-              "| Method | " + " | ".join(h for h, _ in PAPER_COLUMNS) + " |",
-              "|" + "---|" * (len(PAPER_COLUMNS) + 1)]
+    lines += [
+        f"**Demo goal** (ParallelNet beats constant velocity on minADE5 and MissRateTop5): "
+        f"{'met' if ok else ('NOT met' if ok is False else 'unknown')}: {goal_text}.",
+        "",
+    ]
+    lines += [
+        "For scale only, the paper's numbers on real nuScenes val (its Table 3, challenge leaderboard):",
+        "",
+        "| Method | " + " | ".join(h for h, _ in PAPER_COLUMNS) + " |",
+        "|" + "---|" * (len(PAPER_COLUMNS) + 1),
+    ]
     for name, vals in PAPER_TABLE.items():
         lines.append(f"| {name} (paper, nuScenes) | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
-    lines += ["", "## What these numbers mean, and what they do not", "",
-              "- They are the official devkit metrics (minADE_k / minFDE_k: metres, best of the k most "
-              "probable modes; MissRateTopK: fraction of agents whose k most probable modes all stray "
-              ">= 2 m from the ground truth at some step; OffRoadRate: fraction of modes leaving the "
-              "drivable area) computed on the submission file in `runs/*/eval/*/submission.json`, which the "
-              "devkit's own `python -m nuscenes.eval.prediction.compute_metrics` scores to the same values "
-              "(OffRoadRate here through the memory-lean variant tested equal to the devkit's class).",
-              "- They are **not nuScenes results**. The data is a SUMO-simulated city written in the "
-              "nuScenes format: simulated drivers follow lanes and signals far more regularly than real "
-              "ones, the maps are generated networks, and the split is small. Do not put these numbers "
-              "next to leaderboard entries; the paper's table above is there for scale only.",
-              "- The models are the `quick` preset (small rasters, MobileNetV2 at width 0.25, minutes of "
-              "CPU training), not the paper's configuration; the ranking between ParallelNet and MTP at "
-              "this budget says little about the ranking at the paper's budget. The physics oracle "
-              "picks its kinematic model with the ground truth: it is an upper bound for one-mode physics, "
-              "not a fair competitor.",
-              "- The inference timing is the model's forward pass on this CPU at batch 100, rasterization "
-              "excluded; the paper's 5.4 ms/scene is on a V100 GPU.",
-              "- What they do show: the whole pipeline (world -> rasters -> branch-parallel training -> "
-              "challenge submission -> devkit scores) runs end to end on a fresh clone"
-              + (", and a ParallelNet trained for minutes on a CPU predicts multi-modal futures that beat "
-                 "constant velocity on minADE5 and MissRateTop5 on this world." if ok else
-                 "; this run did not reach the demo goal (see above), so it shows no more than that."), ""]
+    lines += [
+        "",
+        "## What these numbers mean, and what they do not",
+        "",
+        "- They are the official devkit metrics (minADE_k / minFDE_k: metres, best of the k most "
+        "probable modes; MissRateTopK: fraction of agents whose k most probable modes all stray "
+        ">= 2 m from the ground truth at some step; OffRoadRate: fraction of modes leaving the "
+        "drivable area) computed on the submission file in `runs/*/eval/*/submission.json`, which the "
+        "devkit's own `python -m nuscenes.eval.prediction.compute_metrics` scores to the same values "
+        "(OffRoadRate here through the memory-lean variant tested equal to the devkit's class).",
+        "- They are **not nuScenes results**. The data is a SUMO-simulated city written in the "
+        "nuScenes format: simulated drivers follow lanes and signals far more regularly than real "
+        "ones, the maps are generated networks, and the split is small. Do not put these numbers "
+        "next to leaderboard entries; the paper's table above is there for scale only.",
+        "- The models are the `quick` preset (small rasters, MobileNetV2 at width 0.25, minutes of "
+        "CPU training), not the paper's configuration; the ranking between ParallelNet and MTP at "
+        "this budget says little about the ranking at the paper's budget. The physics oracle "
+        "picks its kinematic model with the ground truth: it is an upper bound for one-mode physics, "
+        "not a fair competitor.",
+        "- The inference timing is the model's forward pass on this CPU at batch 100, rasterization "
+        "excluded; the paper's 5.4 ms/scene is on a V100 GPU.",
+        "- What they do show: the whole pipeline (world -> rasters -> branch-parallel training -> "
+        "challenge submission -> devkit scores) runs end to end on a fresh clone"
+        + (
+            ", and a ParallelNet trained for minutes on a CPU predicts multi-modal futures that beat "
+            "constant velocity on minADE5 and MissRateTop5 on this world."
+            if ok
+            else "; this run did not reach the demo goal (see above), so it shows no more than that."
+        ),
+        "",
+    ]
     figs = p.report / "figures"
-    pictures = [("predictions.png", "ParallelNet: validation samples (figure 7 style): drivable+lane raster, "
-                 "agent (red), ground truth (black), top-5 modes (orange, opacity by probability); half the "
-                 "panels are the most-turning agents"),
-                ("predictions_mtp.png", "MTP baseline on the same samples"),
-                ("layers.png", "Layer inputs of one sample: the five base layers and the four branch inputs "
-                 "(figure 3)"),
-                ("curves.png", "Training curves from metrics.jsonl"),
-                ("map.png", "The world map of the evaluated split with agent tracks")]
+    pictures = [
+        (
+            "predictions.png",
+            "ParallelNet: validation samples (figure 7 style): drivable+lane raster, "
+            "agent (red), ground truth (black), top-5 modes (orange, opacity by probability); half the "
+            "panels are the most-turning agents",
+        ),
+        ("predictions_mtp.png", "MTP baseline on the same samples"),
+        (
+            "layers.png",
+            "Layer inputs of one sample: the five base layers and the four branch inputs (figure 3)",
+        ),
+        ("curves.png", "Training curves from metrics.jsonl"),
+        ("map.png", "The world map of the evaluated split with agent tracks"),
+    ]
     lines += ["## Pictures", ""]
     for name, caption in pictures:
         if (figs / name).is_file():
@@ -300,11 +456,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--report", type=Path, default=Path("report"), help="report folder")
     parser.add_argument("--nproc", type=int, default=2, help="branch-parallel processes for ParallelNet")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--max-steps", type=int, default=DEMO_MAX_STEPS,
-                        help="cap the training steps of both models (0: the quick preset's epochs)")
+    parser.add_argument(
+        "--max-steps",
+        type=int,
+        default=DEMO_MAX_STEPS,
+        help="cap the training steps of both models (0: the quick preset's epochs)",
+    )
     parser.add_argument("--epochs", type=int, default=None, help="epochs of both models (default: quick's)")
-    parser.add_argument("--set", action="append", default=[], dest="overrides",
-                        help="extra config override for both trainings (repeat)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="overrides",
+        help="extra config override for both trainings (repeat)",
+    )
     parser.add_argument("--fresh", action="store_true", help="redo every stage, even those already done")
 
 
@@ -321,9 +486,18 @@ def run(args: argparse.Namespace) -> int:
         train_args += ["--epochs", str(args.epochs)]
     for o in args.overrides:
         train_args += ["--set", o]
-    plan = DemoPlan(world=world, version=version, preset=args.preset, runs=args.runs, report=args.report,
-                    split=split, nproc=args.nproc, train_args=train_args, mtp_args=list(train_args),
-                    seed=args.seed)
+    plan = DemoPlan(
+        world=world,
+        version=version,
+        preset=args.preset,
+        runs=args.runs,
+        report=args.report,
+        split=split,
+        nproc=args.nproc,
+        train_args=train_args,
+        mtp_args=list(train_args),
+        seed=args.seed,
+    )
     stages = build_stages(plan)
     if args.fresh:
         for path in (plan.runs, plan.report / "figures", plan.report / "tables"):
@@ -337,12 +511,18 @@ def run(args: argparse.Namespace) -> int:
             console.print(f"[cyan]{stage.name}: done already ({stage.done_when}); skipped[/]")
             continue
         # a failed training leaves no model to evaluate; later independent stages still run
-        deps = {"evaluate ParallelNet": "train ParallelNet", "evaluate MTP": "train MTP",
-                "pictures: predictions": "evaluate ParallelNet", "pictures: MTP predictions": "evaluate MTP",
-                "pictures: layers": "train ParallelNet", "pictures: curves": "train ParallelNet"}
+        deps = {
+            "evaluate ParallelNet": "train ParallelNet",
+            "evaluate MTP": "train MTP",
+            "pictures: predictions": "evaluate ParallelNet",
+            "pictures: MTP predictions": "evaluate MTP",
+            "pictures: layers": "train ParallelNet",
+            "pictures: curves": "train ParallelNet",
+        }
         dep = deps.get(stage.name)
         if stages[0].status.startswith("failed") or (
-                dep and next(s for s in stages if s.name == dep).status.startswith(("failed", "not run"))):
+            dep and next(s for s in stages if s.name == dep).status.startswith(("failed", "not run"))
+        ):
             stage.status = "not run (dependency failed)"
             continue
         rc = run_stage(stage, plan.report / "logs")

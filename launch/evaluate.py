@@ -74,9 +74,14 @@ class EvaluationError(RuntimeError):
 # --------------------------------------------------------------------------------------------------
 
 
-def to_global_predictions(trajectories: np.ndarray, probabilities: np.ndarray,
-                          instance_tokens: Sequence[str], sample_tokens: Sequence[str],
-                          translations: np.ndarray, rotations: np.ndarray) -> list[dict[str, Any]]:
+def to_global_predictions(
+    trajectories: np.ndarray,
+    probabilities: np.ndarray,
+    instance_tokens: Sequence[str],
+    sample_tokens: Sequence[str],
+    translations: np.ndarray,
+    rotations: np.ndarray,
+) -> list[dict[str, Any]]:
     """Agent-frame model output -> the challenge's serialized global-frame predictions.
 
     :param trajectories: [B, K, 12, 2] agent frame (the devkit's: heading along +y), metres.
@@ -96,11 +101,15 @@ def to_global_predictions(trajectories: np.ndarray, probabilities: np.ndarray,
         raise SubmissionError(f"trajectories must be [B, K, {NUM_STEPS}, 2]; got {tuple(trajectories.shape)}")
     b, k, t, _ = trajectories.shape
     if t != NUM_STEPS:
-        raise SubmissionError(f"the challenge scores {NUM_STEPS} future steps (6 s at 2 Hz); the model "
-                              f"predicts {t}. Train with a 12-step head.")
+        raise SubmissionError(
+            f"the challenge scores {NUM_STEPS} future steps (6 s at 2 Hz); the model "
+            f"predicts {t}. Train with a 12-step head."
+        )
     if k > MAX_MODES:
-        raise SubmissionError(f"the challenge accepts at most {MAX_MODES} modes; the model predicts {k}. "
-                              "Set model.num_modes <= 25.")
+        raise SubmissionError(
+            f"the challenge accepts at most {MAX_MODES} modes; the model predicts {k}. "
+            "Set model.num_modes <= 25."
+        )
     if probabilities.shape != (b, k):
         raise SubmissionError(f"probabilities must be [B, K] = [{b}, {k}]; got {tuple(probabilities.shape)}")
     if not (len(instance_tokens) == len(sample_tokens) == len(translations) == len(rotations) == b):
@@ -109,16 +118,24 @@ def to_global_predictions(trajectories: np.ndarray, probabilities: np.ndarray,
     for i in range(b):
         translation = tuple(float(v) for v in translations[i])
         rotation = tuple(float(v) for v in rotations[i])
-        modes = np.stack([convert_local_coords_to_global(trajectories[i, m], translation, rotation)
-                          for m in range(k)])
-        out.append(Prediction(str(instance_tokens[i]), str(sample_tokens[i]), modes,
-                              probabilities[i].copy()).serialize())
+        modes = np.stack(
+            [convert_local_coords_to_global(trajectories[i, m], translation, rotation) for m in range(k)]
+        )
+        out.append(
+            Prediction(
+                str(instance_tokens[i]), str(sample_tokens[i]), modes, probabilities[i].copy()
+            ).serialize()
+        )
     return out
 
 
-def validate_submission(predictions: Sequence[dict[str, Any]], helper: Any, *,
-                        expected_tokens: Iterable[str] | None = None,
-                        check_frame: bool = True) -> None:
+def validate_submission(
+    predictions: Sequence[dict[str, Any]],
+    helper: Any,
+    *,
+    expected_tokens: Iterable[str] | None = None,
+    check_frame: bool = True,
+) -> None:
     """Check a submission the way the challenge server would, plus the mistakes it scores silently.
 
     Every entry must deserialize with the devkit's ``Prediction`` (``is_valid``: ndarray shapes,
@@ -155,7 +172,8 @@ def validate_submission(predictions: Sequence[dict[str, Any]], helper: Any, *,
         if pred.prediction.shape[1:] != (NUM_STEPS, 2):
             raise SubmissionError(
                 f"entry {i} ({pred.instance}_{pred.sample}): prediction has shape "
-                f"{tuple(pred.prediction.shape)}; each mode must be [{NUM_STEPS}, 2] (6 s at 2 Hz, x/y)")
+                f"{tuple(pred.prediction.shape)}; each mode must be [{NUM_STEPS}, 2] (6 s at 2 Hz, x/y)"
+            )
         if not (np.all(np.isfinite(pred.prediction)) and np.all(np.isfinite(pred.probabilities))):
             raise SubmissionError(f"entry {i} ({pred.instance}_{pred.sample}): non-finite values")
         key = (pred.instance, pred.sample)
@@ -165,7 +183,8 @@ def validate_submission(predictions: Sequence[dict[str, Any]], helper: Any, *,
         if (pred.sample, pred.instance) not in helper.inst_sample_to_ann:
             raise SubmissionError(
                 f"entry {i}: {pred.instance}_{pred.sample} is not an annotation of this dataset; "
-                "score a submission against the dataroot/version it was made for")
+                "score a submission against the dataroot/version it was made for"
+            )
         parsed.append(pred)
     if expected_tokens is not None:
         expected = {tuple(t.split("_")) for t in expected_tokens}
@@ -175,7 +194,8 @@ def validate_submission(predictions: Sequence[dict[str, Any]], helper: Any, *,
             raise SubmissionError(
                 f"the submission does not cover the split: {len(lack)} agents missing, {len(extra)} not in "
                 f"it (e.g. {'_'.join(next(iter(lack or extra)))}); predict every '<instance>_<sample>' "
-                "of get_prediction_challenge_split")
+                "of get_prediction_challenge_split"
+            )
     if not check_frame:
         return
     for i, pred in enumerate(parsed):
@@ -202,7 +222,8 @@ def validate_submission(predictions: Sequence[dict[str, Any]], helper: Any, *,
             f"(+{FRAME_CHECK_EXTENT_MARGIN_M:.0f} m; predictions span "
             f"x [{pred_lo[0]:.0f}, {pred_hi[0]:.0f}], y [{pred_lo[1]:.0f}, {pred_hi[1]:.0f}]). "
             "Agent-frame trajectories must be mapped with "
-            "nuscenes.prediction.helper.convert_local_coords_to_global(coords, translation, rotation).")
+            "nuscenes.prediction.helper.convert_local_coords_to_global(coords, translation, rotation)."
+        )
 
 
 def atomic_write_json(path: Path, obj: Any, indent: int | None = None) -> None:
@@ -281,8 +302,9 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
     return e / e.sum(axis=-1, keepdims=True)
 
 
-def predict_dataset(model: Any, dataset: Any, batch_size: int = 100, num_workers: int = 0,
-                    progress: bool = True) -> ModelOutputs:
+def predict_dataset(
+    model: Any, dataset: Any, batch_size: int = 100, num_workers: int = 0, progress: bool = True
+) -> ModelOutputs:
     """Run ``model`` (eval mode, no gradients) over every item of a ``PredictionDataset``.
 
     :param model: ``forward(images [B,N,3,H,W] uint8, state [B,3]) -> (traj [B,K,12,2], logits [B,K])``.
@@ -296,8 +318,15 @@ def predict_dataset(model: Any, dataset: Any, batch_size: int = 100, num_workers
     model.eval()
     device = next(model.parameters()).device
     trajs, logits_all, inst, samp, trans, rots = [], [], [], [], [], []
-    with Progress(TextColumn("inference"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  console=console, disable=not progress, transient=True) as bar:
+    with Progress(
+        TextColumn("inference"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=not progress,
+        transient=True,
+    ) as bar:
         task = bar.add_task("infer", total=len(dataset))
         with torch.inference_mode():
             for batch in loader:
@@ -309,12 +338,19 @@ def predict_dataset(model: Any, dataset: Any, batch_size: int = 100, num_workers
                 trans.append(np.asarray(batch["translation"], dtype=np.float64))
                 rots.append(np.asarray(batch["rotation"], dtype=np.float64))
                 bar.advance(task, len(batch["instance_token"]))
-    return ModelOutputs(np.concatenate(trajs), _softmax(np.concatenate(logits_all).astype(np.float64)),
-                        inst, samp, np.concatenate(trans), np.concatenate(rots))
+    return ModelOutputs(
+        np.concatenate(trajs),
+        _softmax(np.concatenate(logits_all).astype(np.float64)),
+        inst,
+        samp,
+        np.concatenate(trans),
+        np.concatenate(rots),
+    )
 
 
-def time_inference(model: Any, dataset: Any, batch_size: int = 100, repeats: int = 5,
-                   warmup: int = 1) -> InferenceTiming:
+def time_inference(
+    model: Any, dataset: Any, batch_size: int = 100, repeats: int = 5, warmup: int = 1
+) -> InferenceTiming:
     """Median model-forward time for one batch of ``batch_size`` real samples (repeated if the split is
     smaller), reported per scene as the paper does (5.4 ms/scene on a V100 at batch 100)."""
     import torch
@@ -338,10 +374,15 @@ def time_inference(model: Any, dataset: Any, batch_size: int = 100, repeats: int
             if r >= warmup:
                 times.append(time.perf_counter() - t0)
     ms = 1000.0 * float(np.median(times))
-    return InferenceTiming(batch_size=batch_size, ms_per_batch=ms, ms_per_scene=ms / batch_size,
-                           repeats=repeats, threads=torch.get_num_threads(), device=str(device),
-                           spread_ms_per_scene=(1000.0 * min(times) / batch_size,
-                                                1000.0 * max(times) / batch_size))
+    return InferenceTiming(
+        batch_size=batch_size,
+        ms_per_batch=ms,
+        ms_per_scene=ms / batch_size,
+        repeats=repeats,
+        threads=torch.get_num_threads(),
+        device=str(device),
+        spread_ms_per_scene=(1000.0 * min(times) / batch_size, 1000.0 * max(times) / batch_size),
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -388,8 +429,9 @@ def full_metrics_table(metrics: dict[str, Any], title: str) -> Table:
     return table
 
 
-def write_evaluation(out_dir: Path, predictions: list[dict[str, Any]], metrics: dict[str, Any],
-                     summary: dict[str, Any]) -> Path:
+def write_evaluation(
+    out_dir: Path, predictions: list[dict[str, Any]], metrics: dict[str, Any], summary: dict[str, Any]
+) -> Path:
     """Write ``submission.json``, ``metrics.json`` and ``summary.json`` into ``out_dir`` as one unit:
     everything goes to a temporary sibling folder that replaces ``out_dir`` only when complete."""
     out_dir = Path(out_dir)
@@ -449,12 +491,15 @@ def _split_tokens(split: str, dataroot: str | Path, version: str) -> list[str]:
     try:
         tokens = split_tokens(split, dataroot)
     except (ValueError, KeyError, FileNotFoundError) as err:
-        raise EvaluationError(f"split {split!r} cannot be evaluated on {dataroot} ({version}): "
-                              f"{err}") from err
+        raise EvaluationError(
+            f"split {split!r} cannot be evaluated on {dataroot} ({version}): {err}"
+        ) from err
     if not tokens:
-        raise EvaluationError(f"split {split!r} has no challenge agents in {dataroot}; "
-                              "pick one of the splits the dataroot has (mini_val for v1.0-mini, "
-                              "val otherwise)")
+        raise EvaluationError(
+            f"split {split!r} has no challenge agents in {dataroot}; "
+            "pick one of the splits the dataroot has (mini_val for v1.0-mini, "
+            "val otherwise)"
+        )
     return tokens
 
 
@@ -464,9 +509,17 @@ def _default_split(version: str) -> str:
     return default_splits(version)[1]
 
 
-def evaluate_command(*, run: Path | None = None, baseline: str | None = None, split: str | None = None,
-                     dataroot: str | Path | None = None, version: str | None = None,
-                     out: Path | None = None, which: str = "best", nproc: int = 1) -> str:
+def evaluate_command(
+    *,
+    run: Path | None = None,
+    baseline: str | None = None,
+    split: str | None = None,
+    dataroot: str | Path | None = None,
+    version: str | None = None,
+    out: Path | None = None,
+    which: str = "best",
+    nproc: int = 1,
+) -> str:
     """The ``parallelnet evaluate`` command line that reproduces an evaluation."""
     parts = ["parallelnet", "evaluate"]
     parts += ["--baseline", baseline] if baseline else ["--run", str(run)]
@@ -489,18 +542,25 @@ def check_run_dir(run_dir: Path, which: str = "best") -> Path:
     """The checkpoint ``evaluate`` will load, or an :class:`EvaluationError` that says what to do."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise EvaluationError(f"run folder {run_dir} does not exist; train one with "
-                              f"`parallelnet train --config quick --out {run_dir}`")
+        raise EvaluationError(
+            f"run folder {run_dir} does not exist; train one with "
+            f"`parallelnet train --config quick --out {run_dir}`"
+        )
     ckpt = run_dir / f"{which}.pt"
     if not ckpt.is_file():
         present = sorted(p.name for p in run_dir.glob("*.pt"))
-        hint = (f"it has {', '.join(present)}: pass --checkpoint {present[0][:-3]}" if present
-                else "train it first (or resume) with `parallelnet train ... --out "
-                f"{run_dir}`; training writes best.pt and last.pt")
+        hint = (
+            f"it has {', '.join(present)}: pass --checkpoint {present[0][:-3]}"
+            if present
+            else "train it first (or resume) with `parallelnet train ... --out "
+            f"{run_dir}`; training writes best.pt and last.pt"
+        )
         raise EvaluationError(f"run folder {run_dir} has no checkpoint {ckpt.name}; {hint}")
     if not (run_dir / "config.toml").is_file():
-        raise EvaluationError(f"run folder {run_dir} has no config.toml; it was not written by "
-                              "`parallelnet train` (the resolved config is needed to rebuild the model)")
+        raise EvaluationError(
+            f"run folder {run_dir} has no config.toml; it was not written by "
+            "`parallelnet train` (the resolved config is needed to rebuild the model)"
+        )
     return ckpt
 
 
@@ -525,8 +585,16 @@ def build_eval_dataset(cfg: Any, dataroot: str | Path, version: str, split: str)
     return PredictionDataset(index, list(cfg.model.branch_layers), rasterizer=rasterizer)
 
 
-def _distributed_predict(run_dir: Path, which: str, dataset: Any, nproc: int, batch_size: int,
-                         dataroot: str | Path, version: str, split: str) -> tuple[ModelOutputs, dict | None]:
+def _distributed_predict(
+    run_dir: Path,
+    which: str,
+    dataset: Any,
+    nproc: int,
+    batch_size: int,
+    dataroot: str | Path,
+    version: str,
+    split: str,
+) -> tuple[ModelOutputs, dict | None]:
     """Branch-parallel inference over ``nproc`` spawned gloo/NCCL ranks (the distributed runner's
     placement and ``FanInEngine.infer``; imported lazily, another package owns them).
 
@@ -539,40 +607,51 @@ def _distributed_predict(run_dir: Path, which: str, dataset: Any, nproc: int, ba
         from launch.distributed import launch
         from parallel_backbones import runner
     except ImportError as err:
-        raise EvaluationError(f"--nproc {nproc} needs parallel_backbones.runner and launch.distributed, "
-                              f"which are not importable ({err}); evaluate with --nproc 1") from err
+        raise EvaluationError(
+            f"--nproc {nproc} needs parallel_backbones.runner and launch.distributed, "
+            f"which are not importable ({err}); evaluate with --nproc 1"
+        ) from err
     fn = getattr(runner, "distributed_inference", None)
     if fn is not None:
         traj, logits = fn(run_dir, dataset, nproc=nproc, batch_size=batch_size, which=which)
         return ModelOutputs(np.asarray(traj), _softmax(np.asarray(logits, dtype=np.float64))), None
     if not hasattr(runner, "FanInEngine"):
-        raise EvaluationError("parallel_backbones.runner has no FanInEngine/distributed_inference; "
-                              "evaluate with --nproc 1")
+        raise EvaluationError(
+            "parallel_backbones.runner has no FanInEngine/distributed_inference; evaluate with --nproc 1"
+        )
     from launch.trainer import load_run_model
 
     _, cfg = load_run_model(run_dir, which=which)
     if cfg.model.arch != "parallelnet":
-        raise EvaluationError(f"--nproc {nproc}: branch-parallel inference runs ParallelNet; this run is "
-                              f"{cfg.model.arch!r}: evaluate it with --nproc 1")
+        raise EvaluationError(
+            f"--nproc {nproc}: branch-parallel inference runs ParallelNet; this run is "
+            f"{cfg.model.arch!r}: evaluate it with --nproc 1"
+        )
     try:
         runner.placement_for(cfg, nproc)  # refuse a bad layout before any process starts
     except ValueError as err:
         raise EvaluationError(f"--nproc {nproc}: {err}") from err
     with tempfile.TemporaryDirectory(prefix="parallelnet-infer-") as tmp:
         out_file = Path(tmp) / "outputs.npz"
-        launch(_infer_rank, nproc, (str(run_dir), which, str(dataroot), version, split, batch_size,
-                                    str(out_file)), cores=runner.dist_settings(cfg).cores)
+        launch(
+            _infer_rank,
+            nproc,
+            (str(run_dir), which, str(dataroot), version, split, batch_size, str(out_file)),
+            cores=runner.dist_settings(cfg).cores,
+        )
         with np.load(out_file, allow_pickle=False) as z:
             traj, logits = z["trajectories"], z["logits"]
             timing = json.loads(str(z["timing"]))
     if len(traj) != len(dataset):
-        raise EvaluationError(f"branch-parallel inference returned {len(traj)} predictions for "
-                              f"{len(dataset)} samples")
+        raise EvaluationError(
+            f"branch-parallel inference returned {len(traj)} predictions for {len(dataset)} samples"
+        )
     return ModelOutputs(traj, _softmax(logits.astype(np.float64))), timing
 
 
-def _infer_rank(run_dir: str, which: str, dataroot: str, version: str, split: str, batch_size: int,
-                out_file: str) -> None:
+def _infer_rank(
+    run_dir: str, which: str, dataroot: str, version: str, split: str, batch_size: int, out_file: str
+) -> None:
     """One rank of branch-parallel inference: this rank's branches (it rasterizes only their layers),
     the fusion on the fusion ranks, predictions gathered on rank 0 and written to ``out_file``."""
     import copy
@@ -587,19 +666,28 @@ def _infer_rank(run_dir: str, which: str, dataroot: str, version: str, split: st
     model, cfg = load_run_model(run_dir, which=which)
     settings = dist_settings(cfg)
     placement = placement_for(cfg, int(os.environ["WORLD_SIZE"]))
-    env = init_distributed(settings.timeout_s, device="cpu" if settings.backend == "gloo" else None,
-                           cores=settings.cores)
+    env = init_distributed(
+        settings.timeout_s, device="cpu" if settings.backend == "gloo" else None, cores=settings.cores
+    )
     try:
         mesh = placement.build_mesh(env.device.type)
         role = placement.role_from_mesh(mesh)
         local_cfg = copy.deepcopy(cfg)
         local_cfg.model.branch_layers = [cfg.model.branch_layers[i] for i in role.branches] or [
-            cfg.model.branch_layers[0]]
+            cfg.model.branch_layers[0]
+        ]
         if str(dataroot) != str(cfg.data.dataroot) or version != cfg.data.version:
             local_cfg.data.cache = ""
         dataset = build_eval_dataset(local_cfg, dataroot, version, split)
-        engine = FanInEngine(model, placement, role, None, env.device, settings.micro_batches,
-                             dp_group=mesh["dp"].get_group() if placement.dp > 1 else None)
+        engine = FanInEngine(
+            model,
+            placement,
+            role,
+            None,
+            env.device,
+            settings.micro_batches,
+            dp_group=mesh["dp"].get_group() if placement.dp > 1 else None,
+        )
         engine.eval()
         from torch.utils.data import DataLoader
 
@@ -629,10 +717,17 @@ def _infer_rank(run_dir: str, which: str, dataroot: str, version: str, split: st
                 times.append(time.perf_counter() - t0)
         if dist.get_rank() == 0:
             ms = 1000.0 * float(np.median(times))
-            timing = asdict(InferenceTiming(100, ms, ms / 100, len(times), torch.get_num_threads(),
-                                            f"{env.device} x {dist.get_world_size()} ranks "
-                                            f"({placement.describe()})",
-                                            (1000 * min(times) / 100, 1000 * max(times) / 100)))
+            timing = asdict(
+                InferenceTiming(
+                    100,
+                    ms,
+                    ms / 100,
+                    len(times),
+                    torch.get_num_threads(),
+                    f"{env.device} x {dist.get_world_size()} ranks ({placement.describe()})",
+                    (1000 * min(times) / 100, 1000 * max(times) / 100),
+                )
+            )
         parts: list[Any] | None = [None] * dist.get_world_size() if dist.get_rank() == 0 else None
         dist.gather_object(mine, parts, dst=0)
         if parts is not None:
@@ -654,12 +749,19 @@ def _dataset_meta(dataset: Any) -> tuple[list[str], list[str], np.ndarray, np.nd
     index = getattr(dataset, "index", None)
     fields = ("instance_tokens", "sample_tokens", "translation", "rotation")
     if index is not None and all(hasattr(index, f) for f in fields):
-        return ([str(t) for t in index.instance_tokens], [str(t) for t in index.sample_tokens],
-                np.asarray(index.translation, dtype=np.float64), np.asarray(index.rotation, dtype=np.float64))
+        return (
+            [str(t) for t in index.instance_tokens],
+            [str(t) for t in index.sample_tokens],
+            np.asarray(index.translation, dtype=np.float64),
+            np.asarray(index.rotation, dtype=np.float64),
+        )
     items = [dataset[i] for i in range(len(dataset))]
-    return ([it["instance_token"] for it in items], [it["sample_token"] for it in items],
-            np.stack([np.asarray(it["translation"]) for it in items]),
-            np.stack([np.asarray(it["rotation"]) for it in items]))
+    return (
+        [it["instance_token"] for it in items],
+        [it["sample_token"] for it in items],
+        np.stack([np.asarray(it["translation"]) for it in items]),
+        np.stack([np.asarray(it["rotation"]) for it in items]),
+    )
 
 
 @dataclass
@@ -671,10 +773,20 @@ class EvaluationResult:
     summary: dict[str, Any]
 
 
-def evaluate_run(run_dir: Path, split: str | None = None, dataroot: str | Path | None = None,
-                 version: str | None = None, which: str = "best", nproc: int = 1, batch_size: int = 100,
-                 num_workers: int = 0, out_dir: Path | None = None, timing: bool = True,
-                 command: str | None = None, progress: bool = True) -> EvaluationResult:
+def evaluate_run(
+    run_dir: Path,
+    split: str | None = None,
+    dataroot: str | Path | None = None,
+    version: str | None = None,
+    which: str = "best",
+    nproc: int = 1,
+    batch_size: int = 100,
+    num_workers: int = 0,
+    out_dir: Path | None = None,
+    timing: bool = True,
+    command: str | None = None,
+    progress: bool = True,
+) -> EvaluationResult:
     """Predict a split with a trained run, write the submission, score it with the devkit."""
     import torch
 
@@ -700,17 +812,25 @@ def evaluate_run(run_dir: Path, split: str | None = None, dataroot: str | Path |
     t0 = time.perf_counter()
     parallel_timing = None
     if nproc > 1:
-        outputs, parallel_timing = _distributed_predict(run_dir, which, dataset, nproc, batch_size, dataroot,
-                                                        version, split)
+        outputs, parallel_timing = _distributed_predict(
+            run_dir, which, dataset, nproc, batch_size, dataroot, version, split
+        )
         inst, samp, trans, rots = _dataset_meta(dataset)
         outputs.instance_tokens, outputs.sample_tokens = inst, samp
         outputs.translations, outputs.rotations = trans, rots
     else:
-        outputs = predict_dataset(model, dataset, batch_size=batch_size, num_workers=num_workers,
-                                  progress=progress)
+        outputs = predict_dataset(
+            model, dataset, batch_size=batch_size, num_workers=num_workers, progress=progress
+        )
     infer_s = time.perf_counter() - t0
-    predictions = to_global_predictions(outputs.trajectories, outputs.probabilities, outputs.instance_tokens,
-                                        outputs.sample_tokens, outputs.translations, outputs.rotations)
+    predictions = to_global_predictions(
+        outputs.trajectories,
+        outputs.probabilities,
+        outputs.instance_tokens,
+        outputs.sample_tokens,
+        outputs.translations,
+        outputs.rotations,
+    )
     validate_submission(predictions, helper, expected_tokens=tokens)
     metrics = score(predictions, helper)
     timing_info = asdict(time_inference(model, dataset, batch_size=100)) if timing else None
@@ -722,27 +842,45 @@ def evaluate_run(run_dir: Path, split: str | None = None, dataroot: str | Path |
         "arch": _cfg_get(cfg, "model.arch", "parallelnet"),
         "branch_layers": list(_cfg_get(cfg, "model.branch_layers", []) or []),
         "num_modes": int(outputs.trajectories.shape[1]),
-        "dataroot": str(dataroot), "version": version, "split": split,
+        "dataroot": str(dataroot),
+        "version": version,
+        "split": split,
         "num_predictions": len(predictions),
-        "nproc": nproc, "batch_size": batch_size,
+        "nproc": nproc,
+        "batch_size": batch_size,
         "inference_s": infer_s,
         "timing": timing_info,
         "timing_branch_parallel": parallel_timing,
         "torch_threads": torch.get_num_threads(),
         "metrics": metrics,
-        "command": command or evaluate_command(
-            run=run_dir, split=split, dataroot=dataroot, version=version, which=which, nproc=nproc,
-            out=None if out_dir == eval_dir(run_dir, split) else out_dir),
-        "devkit_command": ("python -m nuscenes.eval.prediction.compute_metrics "
-                           f"--version {version} --data_root {dataroot} --submission_path "
-                           f"{out_dir / 'submission.json'}"),
+        "command": command
+        or evaluate_command(
+            run=run_dir,
+            split=split,
+            dataroot=dataroot,
+            version=version,
+            which=which,
+            nproc=nproc,
+            out=None if out_dir == eval_dir(run_dir, split) else out_dir,
+        ),
+        "devkit_command": (
+            "python -m nuscenes.eval.prediction.compute_metrics "
+            f"--version {version} --data_root {dataroot} --submission_path "
+            f"{out_dir / 'submission.json'}"
+        ),
     }
     out = write_evaluation(out_dir, predictions, metrics, summary)
     return EvaluationResult(out, metrics, summary)
 
 
-def evaluate_baseline(name: str, dataroot: str | Path, version: str, split: str | None = None,
-                      out_dir: Path | None = None, command: str | None = None) -> EvaluationResult:
+def evaluate_baseline(
+    name: str,
+    dataroot: str | Path,
+    version: str,
+    split: str | None = None,
+    out_dir: Path | None = None,
+    command: str | None = None,
+) -> EvaluationResult:
     """Score the devkit's ``ConstantVelocityHeading`` / ``PhysicsOracle`` on a split (no run needed)."""
     split = split or _default_split(version)
     _nusc, helper = _open(dataroot, version)
@@ -755,16 +893,27 @@ def evaluate_baseline(name: str, dataroot: str | Path, version: str, split: str 
     out_dir = eval_dir(Path("runs") / name, split) if out_dir is None else Path(out_dir)
     run_dir = out_dir.parent.parent if out_dir.parent.name == "eval" else out_dir
     summary = {
-        "kind": "baseline", "run": str(run_dir), "arch": name, "config": None, "checkpoint": None,
-        "branch_layers": [], "num_modes": 1,
-        "dataroot": str(dataroot), "version": version, "split": split,
-        "num_predictions": len(predictions), "inference_s": infer_s, "timing": None,
+        "kind": "baseline",
+        "run": str(run_dir),
+        "arch": name,
+        "config": None,
+        "checkpoint": None,
+        "branch_layers": [],
+        "num_modes": 1,
+        "dataroot": str(dataroot),
+        "version": version,
+        "split": split,
+        "num_predictions": len(predictions),
+        "inference_s": infer_s,
+        "timing": None,
         "metrics": metrics,
-        "command": command or evaluate_command(baseline=name, split=split, dataroot=dataroot, version=version,
-                                               out=out_dir),
-        "devkit_command": ("python -m nuscenes.eval.prediction.compute_metrics "
-                           f"--version {version} --data_root {dataroot} --submission_path "
-                           f"{out_dir / 'submission.json'}"),
+        "command": command
+        or evaluate_command(baseline=name, split=split, dataroot=dataroot, version=version, out=out_dir),
+        "devkit_command": (
+            "python -m nuscenes.eval.prediction.compute_metrics "
+            f"--version {version} --data_root {dataroot} --submission_path "
+            f"{out_dir / 'submission.json'}"
+        ),
     }
     out = write_evaluation(out_dir, predictions, metrics, summary)
     return EvaluationResult(out, metrics, summary)
@@ -773,25 +922,39 @@ def evaluate_baseline(name: str, dataroot: str | Path, version: str, split: str 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``parallelnet evaluate`` options."""
     what = parser.add_mutually_exclusive_group(required=True)
-    what.add_argument("--run", type=Path,
-                      help="run folder written by `parallelnet train` (config.toml, best.pt)")
-    what.add_argument("--baseline", choices=BASELINES,
-                      help="score the devkit's physics model instead of a run (needs --dataroot/--version)")
-    parser.add_argument("--split", default=None,
-                        help="challenge split to predict (default: mini_val for v1.0-mini, else val)")
+    what.add_argument(
+        "--run", type=Path, help="run folder written by `parallelnet train` (config.toml, best.pt)"
+    )
+    what.add_argument(
+        "--baseline",
+        choices=BASELINES,
+        help="score the devkit's physics model instead of a run (needs --dataroot/--version)",
+    )
+    parser.add_argument(
+        "--split", default=None, help="challenge split to predict (default: mini_val for v1.0-mini, else val)"
+    )
     parser.add_argument("--dataroot", default=None, help="nuScenes dataroot (default: the run's)")
-    parser.add_argument("--version", default=None,
-                        help="nuScenes version, e.g. v1.0-trainval (default: the run's)")
-    parser.add_argument("--checkpoint", default="best", choices=("best", "last"),
-                        help="which checkpoint to load")
-    parser.add_argument("--nproc", type=int, default=1,
-                        help="processes for branch-parallel inference (parallel_backbones.runner); "
-                        "1 = in-process")
+    parser.add_argument(
+        "--version", default=None, help="nuScenes version, e.g. v1.0-trainval (default: the run's)"
+    )
+    parser.add_argument(
+        "--checkpoint", default="best", choices=("best", "last"), help="which checkpoint to load"
+    )
+    parser.add_argument(
+        "--nproc",
+        type=int,
+        default=1,
+        help="processes for branch-parallel inference (parallel_backbones.runner); 1 = in-process",
+    )
     parser.add_argument("--batch-size", type=int, default=100, help="inference batch size")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader workers for rasterization")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="folder for submission.json, metrics.json, summary.json "
-                        "(default: RUN/eval/SPLIT; for --baseline: runs/BASELINE/eval/SPLIT)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="folder for submission.json, metrics.json, summary.json "
+        "(default: RUN/eval/SPLIT; for --baseline: runs/BASELINE/eval/SPLIT)",
+    )
     parser.add_argument("--no-timing", action="store_true", help="skip the batch-100 inference timing")
 
 
@@ -800,16 +963,26 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.baseline:
             if not (args.dataroot and args.version):
-                raise EvaluationError("--baseline needs --dataroot and --version "
-                                      "(there is no run to read them from)")
+                raise EvaluationError(
+                    "--baseline needs --dataroot and --version (there is no run to read them from)"
+                )
             result = evaluate_baseline(args.baseline, args.dataroot, args.version, args.split, args.out)
             label = args.baseline
         else:
             if args.nproc < 1:
                 raise EvaluationError(f"--nproc must be >= 1; got {args.nproc}")
-            result = evaluate_run(args.run, args.split, args.dataroot, args.version, which=args.checkpoint,
-                                  nproc=args.nproc, batch_size=args.batch_size, num_workers=args.workers,
-                                  out_dir=args.out, timing=not args.no_timing)
+            result = evaluate_run(
+                args.run,
+                args.split,
+                args.dataroot,
+                args.version,
+                which=args.checkpoint,
+                nproc=args.nproc,
+                batch_size=args.batch_size,
+                num_workers=args.workers,
+                out_dir=args.out,
+                timing=not args.no_timing,
+            )
             label = str(args.run)
     except (EvaluationError, SubmissionError) as err:
         err_console.print(f"[bold red]evaluate:[/] {err}")
@@ -820,14 +993,18 @@ def run(args: argparse.Namespace) -> int:
     console.print(full_metrics_table(result.metrics, "all devkit metrics (predict_2020_icra)"))
     if s.get("timing"):
         t = s["timing"]
-        console.print(f"inference: {t['ms_per_scene']:.2f} ms/scene at batch {t['batch_size']} "
-                      f"(median of {t['repeats']}, range {t['spread_ms_per_scene'][0]:.2f}-"
-                      f"{t['spread_ms_per_scene'][1]:.2f}; model forward only, {t['device']}, "
-                      f"{t['threads']} threads; the paper: 5.4 ms on a V100)")
+        console.print(
+            f"inference: {t['ms_per_scene']:.2f} ms/scene at batch {t['batch_size']} "
+            f"(median of {t['repeats']}, range {t['spread_ms_per_scene'][0]:.2f}-"
+            f"{t['spread_ms_per_scene'][1]:.2f}; model forward only, {t['device']}, "
+            f"{t['threads']} threads; the paper: 5.4 ms on a V100)"
+        )
     if s.get("timing_branch_parallel"):
         t = s["timing_branch_parallel"]
-        console.print(f"branch-parallel inference: {t['ms_per_scene']:.2f} ms/scene at batch "
-                      f"{t['batch_size']} ({t['device']}, {t['threads']} thread(s) a rank)")
+        console.print(
+            f"branch-parallel inference: {t['ms_per_scene']:.2f} ms/scene at batch "
+            f"{t['batch_size']} ({t['device']}, {t['threads']} thread(s) a rank)"
+        )
     console.print(f"wrote {result.out_dir}/{{submission,metrics,summary}}.json")
     console.print(f"devkit check: {s['devkit_command']}")
     return 0

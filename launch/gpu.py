@@ -37,7 +37,8 @@ def prepare_model(model: nn.Module, gpu: Any, device: torch.device) -> nn.Module
         mode = None if gpu.compile_mode == "default" else gpu.compile_mode
         if hasattr(model, "forward_with_hypotheses"):
             model.forward_with_hypotheses = torch.compile(  # type: ignore[method-assign]
-                model.forward_with_hypotheses, mode=mode)
+                model.forward_with_hypotheses, mode=mode
+            )
         else:
             model.compile(mode=mode)
     return model

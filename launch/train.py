@@ -29,24 +29,46 @@ if __package__ in (None, ""):  # run as a script: `python launch/train.py` / `to
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default="quick",
-                        help="preset name (quick, paper) or path to a TOML config file")
-    parser.add_argument("--dataroot", default=None, help="nuScenes dataroot (real nuScenes or an embedded "
-                        "world); default: the config's data.dataroot")
-    parser.add_argument("--version", default=None, help="dataset version, e.g. v1.0-mini, v1.0-trainval; "
-                        "default: the config's data.version")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="run folder to write (default: runs/<config>-<timestamp>)")
+    parser.add_argument(
+        "--config", default="quick", help="preset name (quick, paper) or path to a TOML config file"
+    )
+    parser.add_argument(
+        "--dataroot",
+        default=None,
+        help="nuScenes dataroot (real nuScenes or an embedded world); default: the config's data.dataroot",
+    )
+    parser.add_argument(
+        "--version",
+        default=None,
+        help="dataset version, e.g. v1.0-mini, v1.0-trainval; default: the config's data.version",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="run folder to write (default: runs/<config>-<timestamp>)"
+    )
     parser.add_argument("--epochs", type=int, default=None, help="override train.epochs")
-    parser.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps "
-                        "(override train.max_steps; 0 = no limit)")
+    parser.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="stop after this many optimizer steps (override train.max_steps; 0 = no limit)",
+    )
     parser.add_argument("--seed", type=int, default=None, help="override train.seed")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config field, e.g. --set model.num_modes=6 (repeatable)")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue the run in --out from its last.pt (its config.toml, plus overrides)")
-    parser.add_argument("--nproc", type=int, default=1,
-                        help="processes for branch-parallel training (1 = this process)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field, e.g. --set model.num_modes=6 (repeatable)",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its last.pt (its config.toml, plus overrides)",
+    )
+    parser.add_argument(
+        "--nproc", type=int, default=1, help="processes for branch-parallel training (1 = this process)"
+    )
     parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
 
 
@@ -115,18 +137,23 @@ def run(args: argparse.Namespace) -> int:
         return 1
     if result is not None:
         v = result.last_val
-        console.print(f"run folder [bold]{result.run_dir}[/bold]: {result.step} steps, "
-                      f"{result.epoch} epochs; "
-                      f"val minADE_5 {v.get('minADE_5', float('nan')):.3f} minADE_10 "
-                      f"{v.get('minADE_10', float('nan')):.3f} "
-                      f"MissRate_5 {v.get('MissRate_5', float('nan')):.3f}; "
-                      f"best {cfg.train.best_metric} {result.best_value:.4f}")
+        console.print(
+            f"run folder [bold]{result.run_dir}[/bold]: {result.step} steps, "
+            f"{result.epoch} epochs; "
+            f"val minADE_5 {v.get('minADE_5', float('nan')):.3f} minADE_10 "
+            f"{v.get('minADE_10', float('nan')):.3f} "
+            f"MissRate_5 {v.get('MissRate_5', float('nan')):.3f}; "
+            f"best {cfg.train.best_metric} {result.best_value:.4f}"
+        )
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="launch/train.py", description=__doc__.strip().splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="launch/train.py",
+        description=__doc__.strip().splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     add_arguments(parser)
     return run(parser.parse_args(argv))
 

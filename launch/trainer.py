@@ -72,8 +72,13 @@ class TrainError(RuntimeError):
 
 
 # ------------------------------------------------------------------------------------------------ data
-def build_dataset(cfg: RunConfig, split: str, dataroot: str | Path | None = None,
-                  version: str | None = None, max_samples: int = 0) -> Dataset:
+def build_dataset(
+    cfg: RunConfig,
+    split: str,
+    dataroot: str | Path | None = None,
+    version: str | None = None,
+    max_samples: int = 0,
+) -> Dataset:
     """The ``PredictionDataset`` of ``split`` with the run's raster settings and branch layers.
 
     With ``cfg.data.cache`` set, reads ``<cache>/<split>`` (written by ``parallelnet rasterize --out``;
@@ -91,13 +96,15 @@ def build_dataset(cfg: RunConfig, split: str, dataroot: str | Path | None = None
         from data.index import SampleIndex
 
         folder = Path(cfg.data.cache) / split
-        cache = open_cache(folder, config=cfg.raster.to_raster_config(), version=version, split=split,
-                           verify="size")
+        cache = open_cache(
+            folder, config=cfg.raster.to_raster_config(), version=version, split=split, verify="size"
+        )
         ds = PredictionDataset(SampleIndex.load(folder / "index.npz"), layers, cache=cache)
     else:
         index = build_index(dataroot, version, split)
-        ds = PredictionDataset(index, layers, rasterizer=LayerRasterizer(dataroot, version,
-                                                                          cfg.raster.to_raster_config()))
+        ds = PredictionDataset(
+            index, layers, rasterizer=LayerRasterizer(dataroot, version, cfg.raster.to_raster_config())
+        )
     if max_samples and max_samples < len(ds):
         ds = torch.utils.data.Subset(ds, list(range(max_samples)))
     return ds
@@ -107,8 +114,10 @@ def default_datasets(cfg: RunConfig) -> tuple[Dataset, Dataset]:
     from data.nuscenes_io import default_splits
 
     tr, va = default_splits(cfg.data.version)
-    return (build_dataset(cfg, cfg.data.train_split or tr, max_samples=cfg.data.max_train_samples),
-            build_dataset(cfg, cfg.data.val_split or va, max_samples=cfg.data.max_val_samples))
+    return (
+        build_dataset(cfg, cfg.data.train_split or tr, max_samples=cfg.data.max_train_samples),
+        build_dataset(cfg, cfg.data.val_split or va, max_samples=cfg.data.max_val_samples),
+    )
 
 
 def dataset_futures(dataset: Dataset) -> np.ndarray:
@@ -140,25 +149,35 @@ def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> list[list[i
     a single sample is joined to the one before (BatchNorm cannot train on one sample)."""
     g = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
     perm = torch.randperm(n, generator=g).tolist()
-    batches = [perm[i:i + batch_size] for i in range(0, n, batch_size)]
+    batches = [perm[i : i + batch_size] for i in range(0, n, batch_size)]
     if len(batches) > 1 and len(batches[-1]) == 1:
         batches[-2].extend(batches.pop())
     return batches
 
 
 def make_loader(dataset: Dataset, batches: list[list[int]], num_workers: int, seed: int) -> DataLoader:
-    return DataLoader(dataset, batch_sampler=_ListBatchSampler(batches), num_workers=num_workers,
-                      generator=torch.Generator().manual_seed(seed), pin_memory=False)
+    return DataLoader(
+        dataset,
+        batch_sampler=_ListBatchSampler(batches),
+        num_workers=num_workers,
+        generator=torch.Generator().manual_seed(seed),
+        pin_memory=False,
+    )
 
 
 def to_device(batch: Batch, device: torch.device) -> dict[str, Any]:
-    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v)
-            for k, v in batch.items()}
+    return {
+        k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()
+    }
 
 
 # ------------------------------------------------------------------------------------------------ loss
-def loss_from_outputs(fused: tuple[torch.Tensor, torch.Tensor], hypotheses: Sequence[Any] | None,
-                      batch: Batch, loss_cfg: LossConfig) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def loss_from_outputs(
+    fused: tuple[torch.Tensor, torch.Tensor],
+    hypotheses: Sequence[Any] | None,
+    batch: Batch,
+    loss_cfg: LossConfig,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The training loss of one batch from the model outputs (what the distributed fusion rank calls).
 
     fused: (trajectories [B, K, 12, 2], logits [B, K]); hypotheses: the branches' ``BranchOutput`` list
@@ -168,8 +187,9 @@ def loss_from_outputs(fused: tuple[torch.Tensor, torch.Tensor], hypotheses: Sequ
     return total_loss(fused, hypotheses, target, loss_cfg)
 
 
-def forward_loss(model: nn.Module, batch: Batch, loss_cfg: LossConfig
-                 ) -> tuple[torch.Tensor, dict[str, Any], tuple[torch.Tensor, torch.Tensor]]:
+def forward_loss(
+    model: nn.Module, batch: Batch, loss_cfg: LossConfig
+) -> tuple[torch.Tensor, dict[str, Any], tuple[torch.Tensor, torch.Tensor]]:
     """One forward pass of any model on ``batch``.
 
     -> (loss, terms, (trajectories [B, K, 12, 2], logits [B, K]))."""
@@ -207,8 +227,14 @@ def preserved_rng() -> Iterator[None]:
 
 
 @torch.no_grad()
-def evaluate(model: nn.Module, dataset: Dataset, loss_cfg: LossConfig, batch_size: int, device: torch.device,
-             num_workers: int = 0) -> dict[str, float]:
+def evaluate(
+    model: nn.Module,
+    dataset: Dataset,
+    loss_cfg: LossConfig,
+    batch_size: int,
+    device: torch.device,
+    num_workers: int = 0,
+) -> dict[str, float]:
     """Validation: mean loss and the vectorised prediction metrics (modes ranked by softmax(logits)).
 
     The loss uses the deterministic best-mode fallback (``closest``) whatever ``loss_cfg.fallback`` says,
@@ -217,8 +243,9 @@ def evaluate(model: nn.Module, dataset: Dataset, loss_cfg: LossConfig, batch_siz
     was_training = model.training
     model.eval()
     n = len(dataset)
-    loader = make_loader(dataset, [list(range(i, min(i + batch_size, n))) for i in range(0, n, batch_size)],
-                         num_workers, 0)
+    loader = make_loader(
+        dataset, [list(range(i, min(i + batch_size, n))) for i in range(0, n, batch_size)], num_workers, 0
+    )
     trajs, probs, targets, loss_sum = [], [], [], 0.0
     with preserved_rng():
         for batch in loader:
@@ -270,8 +297,12 @@ def model_for_data(cfg: RunConfig, train_set: Dataset | None) -> nn.Module:
     if cfg.model.arch == "covernet":
         if train_set is None:
             raise TrainError("CoverNet needs the training set to build its trajectory set")
-        lattice = greedy_epsilon_cover(dataset_futures(train_set), cfg.model.covernet_eps,
-                                       cfg.model.covernet_max_candidates, cfg.train.seed)
+        lattice = greedy_epsilon_cover(
+            dataset_futures(train_set),
+            cfg.model.covernet_eps,
+            cfg.model.covernet_max_candidates,
+            cfg.train.seed,
+        )
     return build_model(cfg.model, lattice)
 
 
@@ -288,8 +319,11 @@ class _JsonlLog:
     def __init__(self, path: Path, resume_step: int | None) -> None:
         self.path = path
         if resume_step is not None and path.exists():  # drop lines written after the checkpoint
-            keep = [ln for ln in path.read_text().splitlines() if ln.strip()
-                    and json.loads(ln).get("step", 0) <= resume_step]
+            keep = [
+                ln
+                for ln in path.read_text().splitlines()
+                if ln.strip() and json.loads(ln).get("step", 0) <= resume_step
+            ]
             tmp = path.with_name(path.name + ".tmp")
             tmp.write_text("".join(ln + "\n" for ln in keep))
             tmp.replace(path)
@@ -305,15 +339,23 @@ class _JsonlLog:
 def _check_run_dir(out: Path, resume: bool) -> None:
     if resume:
         if not (out / "last.pt").is_file():
-            raise TrainError(f"cannot resume: {out / 'last.pt'} does not exist; start a new run "
-                             "without --resume")
+            raise TrainError(
+                f"cannot resume: {out / 'last.pt'} does not exist; start a new run without --resume"
+            )
     elif (out / "last.pt").exists() or (out / "metrics.jsonl").exists():
-        raise TrainError(f"run folder {out} already holds a run; pass --resume to continue it or choose "
-                         "another --out")
+        raise TrainError(
+            f"run folder {out} already holds a run; pass --resume to continue it or choose another --out"
+        )
 
 
-def train(cfg: RunConfig, out: str | Path, train_set: Dataset | None = None, val_set: Dataset | None = None,
-          resume: bool = False, console: Console | None = None) -> TrainResult:
+def train(
+    cfg: RunConfig,
+    out: str | Path,
+    train_set: Dataset | None = None,
+    val_set: Dataset | None = None,
+    resume: bool = False,
+    console: Console | None = None,
+) -> TrainResult:
     """Train ``cfg.model`` on ``train_set`` (default: ``cfg.data``'s train split), validating on
     ``val_set`` each epoch; write the run folder ``out``. ``resume=True`` continues from ``out/last.pt``."""
     out = Path(out)
@@ -358,9 +400,15 @@ def train(cfg: RunConfig, out: str | Path, train_set: Dataset | None = None, val
     last_val: dict[str, float] = {}
 
     def save_last(next_epoch: int, next_batch: int) -> None:
-        ckpt = make_checkpoint(model, arch, optimizer, step, next_epoch,
-                               sampler={"epoch": next_epoch, "batch": next_batch, "seed": t.seed},
-                               extra={"best_value": best})
+        ckpt = make_checkpoint(
+            model,
+            arch,
+            optimizer,
+            step,
+            next_epoch,
+            sampler={"epoch": next_epoch, "batch": next_batch, "seed": t.seed},
+            extra={"best_value": best},
+        )
         atomic_torch_save(ckpt, out / "last.pt")
 
     def validate(ep: int, partial: bool) -> None:
@@ -369,38 +417,55 @@ def train(cfg: RunConfig, out: str | Path, train_set: Dataset | None = None, val
         log.write({"kind": "val", "step": step, "epoch": ep, "partial_epoch": partial, **last_val})
         value = last_val.get(t.best_metric)
         if value is None:
-            raise TrainError(f"train.best_metric={t.best_metric!r} is not a validation value; "
-                             f"choose one of {sorted(last_val)}")
+            raise TrainError(
+                f"train.best_metric={t.best_metric!r} is not a validation value; "
+                f"choose one of {sorted(last_val)}"
+            )
         if value < best or not (out / "best.pt").exists():
             best = min(best, value)
-            atomic_torch_save(make_checkpoint(model, arch, None, step, ep, extra={"best_value": value,
-                                                                                 t.best_metric: value}),
-                              out / "best.pt")
+            atomic_torch_save(
+                make_checkpoint(
+                    model, arch, None, step, ep, extra={"best_value": value, t.best_metric: value}
+                ),
+                out / "best.pt",
+            )
 
-    progress = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
-                        TextColumn("{task.fields[info]}"),
-                        TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=not t.progress,
-                        transient=False)
+    progress = Progress(
+        TextColumn("[bold]train"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=not t.progress,
+        transient=False,
+    )
     stopped = bool(t.max_steps) and step >= t.max_steps  # a resumed run that already reached max_steps
     if stopped or epoch >= t.epochs:
-        console.print(f"{out}: nothing to train (step {step}, epoch {epoch}; train.epochs={t.epochs}, "
-                      f"train.max_steps={t.max_steps}); raise --epochs or --max-steps to continue")
+        console.print(
+            f"{out}: nothing to train (step {step}, epoch {epoch}; train.epochs={t.epochs}, "
+            f"train.max_steps={t.max_steps}); raise --epochs or --max-steps to continue"
+        )
     with progress:
         task = progress.add_task("train", total=total_steps, completed=min(step, total_steps), info="")
         model.train()
         win_t, win_n = time.perf_counter(), 0
         while epoch < t.epochs and not stopped:
             batches = epoch_batches(len(train_set), t.batch_size, t.seed, epoch)
-            loader = make_loader(train_set, batches[start_batch:], cfg.data.num_workers,
-                                 t.seed * 7919 + epoch)
+            loader = make_loader(
+                train_set, batches[start_batch:], cfg.data.num_workers, t.seed * 7919 + epoch
+            )
             for bi, batch in enumerate(loader, start_batch):
                 batch = to_device(batch, device)
                 with autocast_context(cfg.gpu, device):
                     loss, terms = compute_loss(model, batch, cfg.loss)
                 if not torch.isfinite(loss):
                     save_last(epoch, bi)
-                    raise TrainError(f"loss is {float(loss)} at step {step + 1}; lower optim.lr or set "
-                                     "optim.grad_clip (last.pt holds the state before this step)")
+                    raise TrainError(
+                        f"loss is {float(loss)} at step {step + 1}; lower optim.lr or set "
+                        "optim.grad_clip (last.pt holds the state before this step)"
+                    )
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.optim.grad_clip > 0:
@@ -412,9 +477,14 @@ def train(cfg: RunConfig, out: str | Path, train_set: Dataset | None = None, val
                     now = time.perf_counter()
                     sps = win_n / max(now - win_t, 1e-9)
                     win_t, win_n = now, 0
-                    rec = {"kind": "train", "step": step, "epoch": epoch,
-                           **{k: float(v) for k, v in terms.items()},
-                           "lr": optimizer.param_groups[0]["lr"], "samples_per_s": sps}
+                    rec = {
+                        "kind": "train",
+                        "step": step,
+                        "epoch": epoch,
+                        **{k: float(v) for k, v in terms.items()},
+                        "lr": optimizer.param_groups[0]["lr"],
+                        "samples_per_s": sps,
+                    }
                     log.write(rec)
                     progress.update(task, info=f"loss {rec['loss']:.3f}  {sps:.1f} samples/s")
                 progress.update(task, completed=min(step, total_steps))
@@ -436,14 +506,16 @@ def train(cfg: RunConfig, out: str | Path, train_set: Dataset | None = None, val
 
 
 # --------------------------------------------------------------------------------------------- loading
-def load_run_model(run_dir: str | Path, which: str = "best", device: str | torch.device = "cpu"
-                   ) -> tuple[nn.Module, RunConfig]:
+def load_run_model(
+    run_dir: str | Path, which: str = "best", device: str | torch.device = "cpu"
+) -> tuple[nn.Module, RunConfig]:
     """The trained model of a run folder (``which``: ``best``, ``last`` or a checkpoint file name), in
     eval mode, and the run's config."""
     run_dir = Path(run_dir)
     if not (run_dir / "config.toml").is_file():
-        raise FileNotFoundError(f"{run_dir} has no config.toml; it is not a run folder written by "
-                                "`parallelnet train`")
+        raise FileNotFoundError(
+            f"{run_dir} has no config.toml; it is not a run folder written by `parallelnet train`"
+        )
     cfg = load_config(str(run_dir / "config.toml"))
     path = run_dir / (which if which.endswith(".pt") else f"{which}.pt")
     ckpt = read_checkpoint(path)
@@ -457,5 +529,17 @@ def load_run_model(run_dir: str | Path, which: str = "best", device: str | torch
     return model.to(device).eval(), cfg
 
 
-__all__ = ["TrainError", "TrainResult", "build_dataset", "compute_loss", "dataset_futures", "epoch_batches",
-           "evaluate", "forward_loss", "load_run_model", "loss_from_outputs", "make_optimizer", "train"]
+__all__ = [
+    "TrainError",
+    "TrainResult",
+    "build_dataset",
+    "compute_loss",
+    "dataset_futures",
+    "epoch_batches",
+    "evaluate",
+    "forward_loss",
+    "load_run_model",
+    "loss_from_outputs",
+    "make_optimizer",
+    "train",
+]

@@ -124,8 +124,9 @@ def _agent_box(helper: Any, instance: str, sample: str) -> np.ndarray:
     return np.array([[-w / 2, -length / 2], [w / 2, -length / 2], [w / 2, length / 2], [-w / 2, length / 2]])
 
 
-def select_samples(predictions: Sequence[dict[str, Any]], helper: Any, n: int,
-                   how: str = "spread") -> list[int]:
+def select_samples(
+    predictions: Sequence[dict[str, Any]], helper: Any, n: int, how: str = "spread"
+) -> list[int]:
     """Indices of ``n`` submission entries to draw: ``spread`` (evenly over the split), ``turning``
     (half the panels the agents whose ground truth turns most, the rest spread), ``worst`` (largest
     minADE over all modes); ``turning`` and ``worst`` show each agent once while there are enough."""
@@ -167,9 +168,17 @@ def select_samples(predictions: Sequence[dict[str, Any]], helper: Any, n: int,
     return chosen
 
 
-def plot_prediction_grid(predictions: Sequence[dict[str, Any]], helper: Any, rasterizer: Any,
-                         geometry: RasterGeometry, indices: Sequence[int], cols: int = 4,
-                         title: str = "", layer: str = "drivable+lane", top_k: int = 5) -> plt.Figure:
+def plot_prediction_grid(
+    predictions: Sequence[dict[str, Any]],
+    helper: Any,
+    rasterizer: Any,
+    geometry: RasterGeometry,
+    indices: Sequence[int],
+    cols: int = 4,
+    title: str = "",
+    layer: str = "drivable+lane",
+    top_k: int = 5,
+) -> plt.Figure:
     """The paper's figure 7: for each chosen entry of a (global-frame) submission, the ``layer`` raster,
     the agent, the ground truth and the ``top_k`` most probable modes (opacity by probability)."""
     from matplotlib import patheffects
@@ -179,8 +188,9 @@ def plot_prediction_grid(predictions: Sequence[dict[str, Any]], helper: Any, ras
 
     outline = [patheffects.Stroke(linewidth=3.4, foreground="white"), patheffects.Normal()]
     rows = max(1, math.ceil(len(indices) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 3.75 * rows), squeeze=False,
-                             layout="constrained")
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(3.3 * cols, 3.75 * rows), squeeze=False, layout="constrained"
+    )
     for ax in axes.ravel():
         ax.axis("off")
     for ax, idx in zip(axes.ravel(), indices, strict=False):
@@ -195,19 +205,38 @@ def plot_prediction_grid(predictions: Sequence[dict[str, Any]], helper: Any, ras
         order = np.argsort(-prob)[:top_k]
         p_max = prob[order[0]] if prob[order[0]] > 0 else 1.0
         gt = helper.get_future_for_agent(inst, samp, 6, in_agent_frame=False)
-        min_ade = float(np.min(np.linalg.norm(pred[order] - gt[None], axis=-1).mean(-1))) \
-            if gt.shape == (NUM_STEPS, 2) else float("nan")
+        min_ade = (
+            float(np.min(np.linalg.norm(pred[order] - gt[None], axis=-1).mean(-1)))
+            if gt.shape == (NUM_STEPS, 2)
+            else float("nan")
+        )
         for rank, m in enumerate(order[::-1]):  # most probable drawn last, on top
             local = convert_global_coords_to_local(pred[m], ann["translation"], ann["rotation"])
             px = geometry.to_pixels(np.vstack([[0.0, 0.0], local]))
             alpha = 0.25 + 0.75 * float(prob[m] / p_max)
-            ax.plot(px[:, 0], px[:, 1], "-o", color=MODE_COLOR, alpha=alpha, lw=1.8, ms=2.2,
-                    label="predicted modes" if rank == len(order) - 1 else None)
+            ax.plot(
+                px[:, 0],
+                px[:, 1],
+                "-o",
+                color=MODE_COLOR,
+                alpha=alpha,
+                lw=1.8,
+                ms=2.2,
+                label="predicted modes" if rank == len(order) - 1 else None,
+            )
         if gt.size:
             local_gt = convert_global_coords_to_local(gt, ann["translation"], ann["rotation"])
             px = geometry.to_pixels(np.vstack([[0.0, 0.0], local_gt]))
-            ax.plot(px[:, 0], px[:, 1], "-o", color=GT_COLOR, lw=2.0, ms=2.5, label="ground truth",
-                    path_effects=outline)
+            ax.plot(
+                px[:, 0],
+                px[:, 1],
+                "-o",
+                color=GT_COLOR,
+                lw=2.0,
+                ms=2.5,
+                label="ground truth",
+                path_effects=outline,
+            )
         box = geometry.to_pixels(_agent_box(helper, inst, samp))
         ax.fill(box[:, 0], box[:, 1], fc=AGENT_COLOR, ec="black", lw=0.8, label="agent")
         h, w = image.shape[:2]
@@ -227,8 +256,9 @@ def plot_prediction_grid(predictions: Sequence[dict[str, Any]], helper: Any, ras
 # --------------------------------------------------------------------------------------------------
 
 
-def plot_layers(rasterizer: Any, instance: str, sample: str, branch_layers: Sequence[str],
-                title: str = "") -> plt.Figure:
+def plot_layers(
+    rasterizer: Any, instance: str, sample: str, branch_layers: Sequence[str], title: str = ""
+) -> plt.Figure:
     """The five base layers and the branch inputs of one sample, one panel each."""
     base = rasterizer.base_layers(instance, sample)
     branches = rasterizer.branch_images(instance, sample, list(branch_layers))
@@ -241,7 +271,7 @@ def plot_layers(rasterizer: Any, instance: str, sample: str, branch_layers: Sequ
     for i, (name, img) in enumerate(panels[: len(base)]):
         axes[0, i].imshow(_hwc(img), interpolation="nearest")
         axes[0, i].set_title(name, fontsize=9)
-    for i, (name, img) in enumerate(panels[len(base):]):
+    for i, (name, img) in enumerate(panels[len(base) :]):
         axes[1, i].imshow(_hwc(img), interpolation="nearest")
         axes[1, i].set_title(name, fontsize=9)
     if title:
@@ -295,32 +325,47 @@ def plot_training_curves(runs: dict[str, Path]) -> plt.Figure:
         if not path.is_file():
             raise VisualizeError(f"{path} does not exist; train the run first (`parallelnet train`)")
         rows = read_metrics_jsonl(path)
-        is_val = [r.get("kind") == "val" or "val_loss" in r or _val_value(r, "minADE_5") is not None
-                  for r in rows]
+        is_val = [
+            r.get("kind") == "val" or "val_loss" in r or _val_value(r, "minADE_5") is not None for r in rows
+        ]
         train = [r for r, v in zip(rows, is_val, strict=True) if not v and "loss" in r and "step" in r]
         val = [r for r, v in zip(rows, is_val, strict=True) if v]
         if train:
             steps = np.array([r["step"] for r in train])
             loss = np.array([r["loss"] for r in train], dtype=np.float64)
             few = len(loss) < 20
-            ax_loss.plot(steps, loss, "-o" if few else "-", color=color, alpha=1.0 if few else 0.3, lw=1,
-                         ms=4, label=label if few else None)
+            ax_loss.plot(
+                steps,
+                loss,
+                "-o" if few else "-",
+                color=color,
+                alpha=1.0 if few else 0.3,
+                lw=1,
+                ms=4,
+                label=label if few else None,
+            )
             if not few:
                 w = max(2, len(loss) // 20)
                 smooth = np.convolve(loss, np.ones(w) / w, mode="valid")
-                ax_loss.plot(steps[w - 1:], smooth, color=color, lw=2, label=f"{label} (mean of {w})")
+                ax_loss.plot(steps[w - 1 :], smooth, color=color, lw=2, label=f"{label} (mean of {w})")
             thr = [(r["step"], r["samples_per_s"]) for r in train if "samples_per_s" in r]
             if thr:
-                ax_thr.plot(*zip(*thr, strict=True), "-o" if len(thr) < 20 else "-", ms=4, color=color,
-                            label=label)
+                ax_thr.plot(
+                    *zip(*thr, strict=True), "-o" if len(thr) < 20 else "-", ms=4, color=color, label=label
+                )
         if val and any("val_loss" in r for r in val):
             pts = [(r.get("step", i), r["val_loss"]) for i, r in enumerate(val) if "val_loss" in r]
             ax_loss.plot(*zip(*pts, strict=True), "--s", color=color, ms=5, label=f"{label} val_loss")
-        for ax, keys in ((ax_ade, (("minADE_5", "-o"), ("minADE_10", "--s"), ("minFDE_1", ":^"))),
-                         (ax_mr, (("MissRate_5", "-o"), ("MissRate_10", "--s")))):
+        for ax, keys in (
+            (ax_ade, (("minADE_5", "-o"), ("minADE_10", "--s"), ("minFDE_1", ":^"))),
+            (ax_mr, (("MissRate_5", "-o"), ("MissRate_10", "--s"))),
+        ):
             for key, style in keys:
-                pts = [(r.get("step", i), _val_value(r, key)) for i, r in enumerate(val)
-                       if _val_value(r, key) is not None]
+                pts = [
+                    (r.get("step", i), _val_value(r, key))
+                    for i, r in enumerate(val)
+                    if _val_value(r, key) is not None
+                ]
                 if pts:
                     any_val = True
                     ax.plot(*zip(*pts, strict=True), style, color=color, ms=5, label=f"{label} {key}")
@@ -344,8 +389,13 @@ def plot_training_curves(runs: dict[str, Path]) -> plt.Figure:
 # --------------------------------------------------------------------------------------------------
 
 
-def plot_world_map(nusc: Any, dataroot: str | Path, map_name: str | None = None,
-                   scene_names: set[str] | None = None, max_tracks: int = 400) -> plt.Figure:
+def plot_world_map(
+    nusc: Any,
+    dataroot: str | Path,
+    map_name: str | None = None,
+    scene_names: set[str] | None = None,
+    max_tracks: int = 400,
+) -> plt.Figure:
     """One map location: drivable area, lanes, ped crossings, walkways, and the annotated tracks of
     vehicles (blue) and pedestrians (green) of its scenes (optionally only ``scene_names``)."""
     from matplotlib.patches import Polygon as MplPolygon
@@ -362,12 +412,16 @@ def plot_world_map(nusc: Any, dataroot: str | Path, map_name: str | None = None,
     if map_name is None:
         map_name = max(scenes_by_map, key=lambda k: len(scenes_by_map[k]))
     if map_name not in scenes_by_map:
-        raise VisualizeError(f"map {map_name!r} has no scenes here; maps with scenes: "
-                             f"{sorted(scenes_by_map)}")
+        raise VisualizeError(
+            f"map {map_name!r} has no scenes here; maps with scenes: {sorted(scenes_by_map)}"
+        )
     nmap = NuScenesMap(dataroot=str(dataroot), map_name=map_name)
     fig, ax = plt.subplots(figsize=(10, 10))
-    styles = (("drivable_area", "#d4d4d4", 1.0), ("ped_crossing", "#f4c542", 0.8),
-              ("walkway", "#b7dfb3", 0.8))
+    styles = (
+        ("drivable_area", "#d4d4d4", 1.0),
+        ("ped_crossing", "#f4c542", 0.8),
+        ("walkway", "#b7dfb3", 0.8),
+    )
     for layer, color, alpha in styles:
         for rec in getattr(nmap, layer):
             tokens = rec.get("polygon_tokens") or ([rec["polygon_token"]] if "polygon_token" in rec else [])
@@ -375,16 +429,28 @@ def plot_world_map(nusc: Any, dataroot: str | Path, map_name: str | None = None,
                 poly = nmap.extract_polygon(tok)
                 if poly.is_empty:
                     continue
-                ax.add_patch(MplPolygon(np.asarray(poly.exterior.coords)[:, :2], closed=True, fc=color,
-                                        ec="none", alpha=alpha))
+                ax.add_patch(
+                    MplPolygon(
+                        np.asarray(poly.exterior.coords)[:, :2], closed=True, fc=color, ec="none", alpha=alpha
+                    )
+                )
                 for hole in poly.interiors:
-                    ax.add_patch(MplPolygon(np.asarray(hole.coords)[:, :2], closed=True, fc="white",
-                                            ec="none"))
+                    ax.add_patch(
+                        MplPolygon(np.asarray(hole.coords)[:, :2], closed=True, fc="white", ec="none")
+                    )
     for rec in nmap.lane + nmap.lane_connector:  # lane outlines only: the road stays readable
         poly = nmap.extract_polygon(rec["polygon_token"])
         if not poly.is_empty:
-            ax.add_patch(MplPolygon(np.asarray(poly.exterior.coords)[:, :2], closed=True, fc="none",
-                                    ec="#8c9fc4", lw=0.4, alpha=0.8))
+            ax.add_patch(
+                MplPolygon(
+                    np.asarray(poly.exterior.coords)[:, :2],
+                    closed=True,
+                    fc="none",
+                    ec="#8c9fc4",
+                    lw=0.4,
+                    alpha=0.8,
+                )
+            )
     tracks: dict[str, list[tuple[float, float, int]]] = defaultdict(list)
     categories: dict[str, str] = {}
     scenes = scenes_by_map[map_name]
@@ -394,8 +460,9 @@ def plot_world_map(nusc: Any, dataroot: str | Path, map_name: str | None = None,
             sample = nusc.get("sample", token)
             for ann_token in sample["anns"]:
                 ann = nusc.get("sample_annotation", ann_token)
-                tracks[ann["instance_token"]].append((ann["translation"][0], ann["translation"][1],
-                                                      sample["timestamp"]))
+                tracks[ann["instance_token"]].append(
+                    (ann["translation"][0], ann["translation"][1], sample["timestamp"])
+                )
                 categories[ann["instance_token"]] = ann["category_name"]
             token = sample["next"]
     rng = np.random.default_rng(0)
@@ -412,18 +479,30 @@ def plot_world_map(nusc: Any, dataroot: str | Path, map_name: str | None = None,
         color = "#2ca02c" if is_ped else cmap(n_veh % 10 if n_veh % 10 != 2 else 0)
         ax.plot(pts[:, 0], pts[:, 1], "-", lw=1.0 if is_ped else 1.3, alpha=0.8, color=color)
         if len(pts) >= 2 and not is_ped:  # direction of travel at the track's end
-            ax.annotate("", xy=pts[-1], xytext=pts[-2],
-                        arrowprops={"arrowstyle": "->", "color": color, "lw": 1.0})
-    ego = np.array([nusc.get("ego_pose", nusc.get("sample_data", nusc.get("sample", s["first_sample_token"])
-                                                  ["data"]["LIDAR_TOP"])["ego_pose_token"])["translation"][:2]
-                    for s in scenes])
+            ax.annotate(
+                "", xy=pts[-1], xytext=pts[-2], arrowprops={"arrowstyle": "->", "color": color, "lw": 1.0}
+            )
+    ego = np.array(
+        [
+            nusc.get(
+                "ego_pose",
+                nusc.get("sample_data", nusc.get("sample", s["first_sample_token"])["data"]["LIDAR_TOP"])[
+                    "ego_pose_token"
+                ],
+            )["translation"][:2]
+            for s in scenes
+        ]
+    )
     ax.plot(ego[:, 0], ego[:, 1], "*", color=AGENT_COLOR, ms=8, label="scene start (ego)")
     ax.plot([], [], "-", color=cmap(0), label=f"vehicle tracks ({n_veh}, one colour each, arrow at end)")
     ax.plot([], [], "-", color="#2ca02c", label=f"pedestrian tracks ({n_ped})")
     ax.autoscale_view()
     ax.set_aspect("equal")
-    ax.set(xlabel="x (m, global)", ylabel="y (m, global)",
-           title=f"{map_name}: {len(scenes)} scenes, {len(tracks)} tracked agents (showing {len(keys)})")
+    ax.set(
+        xlabel="x (m, global)",
+        ylabel="y (m, global)",
+        title=f"{map_name}: {len(scenes)} scenes, {len(tracks)} tracked agents (showing {len(keys)})",
+    )
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     return fig
@@ -439,9 +518,10 @@ def _load_run_eval(run_dir: Path, split: str | None) -> tuple[list[dict], dict[s
 
     summary_path = find_summary(run_dir, split)
     if summary_path is None:
-        raise VisualizeError(f"{run_dir} has no evaluation for split {split or '(any)'}; run "
-                             f"`parallelnet evaluate --run {run_dir}"
-                             + (f" --split {split}`" if split else "`"))
+        raise VisualizeError(
+            f"{run_dir} has no evaluation for split {split or '(any)'}; run "
+            f"`parallelnet evaluate --run {run_dir}" + (f" --split {split}`" if split else "`")
+        )
     summary = json.loads(summary_path.read_text())
     with open(summary_path.parent / "submission.json") as f:
         predictions = json.load(f)
@@ -457,8 +537,15 @@ def _run_config(summary: dict[str, Any]) -> Any | None:
     return load_config(str(cfg_path), [])
 
 
-def draw_predictions(run_dir: Path, out: Path, split: str | None = None, n: int = 8, cols: int = 4,
-                     select: str = "spread", top_k: int = 5) -> Path:
+def draw_predictions(
+    run_dir: Path,
+    out: Path,
+    split: str | None = None,
+    n: int = 8,
+    cols: int = 4,
+    select: str = "spread",
+    top_k: int = 5,
+) -> Path:
     """Figure 7 for an evaluated run (or physics baseline) folder."""
     from data.nuscenes_io import open_nuscenes
 
@@ -470,15 +557,25 @@ def draw_predictions(run_dir: Path, out: Path, split: str | None = None, n: int 
     indices = select_samples(predictions, helper, n, select)
     metrics = summary.get("metrics", {})
     ade5 = metrics.get("MinADEK_5")
-    title = (f"{summary.get('arch', '')} ({Path(run_dir).name}) on {summary['split']}: top-{top_k} modes "
-             f"(opacity by probability)" + (f", split minADE5 {ade5:.2f} m" if ade5 is not None else ""))
-    fig = plot_prediction_grid(predictions, helper, rasterizer, geometry, indices, cols=cols, title=title,
-                               top_k=top_k)
+    title = (
+        f"{summary.get('arch', '')} ({Path(run_dir).name}) on {summary['split']}: top-{top_k} modes "
+        f"(opacity by probability)" + (f", split minADE5 {ade5:.2f} m" if ade5 is not None else "")
+    )
+    fig = plot_prediction_grid(
+        predictions, helper, rasterizer, geometry, indices, cols=cols, title=title, top_k=top_k
+    )
     return save_figure(fig, out)
 
 
-def draw_layers(dataroot: str | Path, version: str, out: Path, split: str | None = None, index: int = 0,
-                branch_layers: Sequence[str] = PAPER_BRANCHES, cfg: Any | None = None) -> Path:
+def draw_layers(
+    dataroot: str | Path,
+    version: str,
+    out: Path,
+    split: str | None = None,
+    index: int = 0,
+    branch_layers: Sequence[str] = PAPER_BRANCHES,
+    cfg: Any | None = None,
+) -> Path:
     """Figure 3: the base layers and branch inputs of the ``index``-th challenge agent of a split."""
     from data.nuscenes_io import default_splits, split_tokens
 
@@ -488,13 +585,19 @@ def draw_layers(dataroot: str | Path, version: str, out: Path, split: str | None
         raise VisualizeError(f"--index {index} is outside the split ({len(tokens)} agents)")
     instance, sample = tokens[index].split("_")
     rasterizer = make_rasterizer(dataroot, version, cfg)
-    fig = plot_layers(rasterizer, instance, sample, branch_layers,
-                      title=f"layer inputs of agent {index} of {split} ({instance[:8]}..., {sample[:8]}...)")
+    fig = plot_layers(
+        rasterizer,
+        instance,
+        sample,
+        branch_layers,
+        title=f"layer inputs of agent {index} of {split} ({instance[:8]}..., {sample[:8]}...)",
+    )
     return save_figure(fig, out)
 
 
-def draw_map(dataroot: str | Path, version: str, out: Path, split: str | None = None,
-             map_name: str | None = None) -> Path:
+def draw_map(
+    dataroot: str | Path, version: str, out: Path, split: str | None = None, map_name: str | None = None
+) -> Path:
     """The world map of the location with the most scenes of ``split`` (all scenes when None)."""
     from nuscenes.utils.splits import create_splits_scenes
 
@@ -550,12 +653,22 @@ def draw_all(run_dir: Path, out_dir: Path, split: str | None = None) -> list[Pat
     cfg = _run_config(summary)
     branches = list(summary.get("branch_layers") or PAPER_BRANCHES)
     out_dir = Path(out_dir)
-    paths = [draw_predictions(run_dir, out_dir / "predictions.png", summary["split"]),
-             draw_layers(summary["dataroot"], summary["version"], out_dir / "layers.png", summary["split"],
-                         0, branches, cfg)]
+    paths = [
+        draw_predictions(run_dir, out_dir / "predictions.png", summary["split"]),
+        draw_layers(
+            summary["dataroot"],
+            summary["version"],
+            out_dir / "layers.png",
+            summary["split"],
+            0,
+            branches,
+            cfg,
+        ),
+    ]
     if (Path(run_dir) / "metrics.jsonl").is_file():
-        paths.append(save_figure(plot_training_curves({Path(run_dir).name: Path(run_dir)}),
-                                 out_dir / "curves.png"))
+        paths.append(
+            save_figure(plot_training_curves({Path(run_dir).name: Path(run_dir)}), out_dir / "curves.png")
+        )
     paths.append(draw_map(summary["dataroot"], summary["version"], out_dir / "map.png", summary["split"]))
     return paths
 
@@ -564,8 +677,9 @@ def run(args: argparse.Namespace) -> int:
     """Entry of ``parallelnet visualize``."""
     try:
         if args.picture == "predictions":
-            paths = [draw_predictions(args.run, args.out, args.split, args.n, args.cols, args.select,
-                                      args.top_k)]
+            paths = [
+                draw_predictions(args.run, args.out, args.split, args.n, args.cols, args.select, args.top_k)
+            ]
         elif args.picture == "layers":
             cfg = None
             dataroot, version, layers = args.dataroot, args.version, args.layers
@@ -578,8 +692,11 @@ def run(args: argparse.Namespace) -> int:
                 layers = layers or list(cfg.model.branch_layers)
             if not (dataroot and version):
                 raise VisualizeError("layers needs --dataroot and --version (or --run)")
-            paths = [draw_layers(dataroot, version, args.out, args.split, args.index,
-                                 layers or PAPER_BRANCHES, cfg)]
+            paths = [
+                draw_layers(
+                    dataroot, version, args.out, args.split, args.index, layers or PAPER_BRANCHES, cfg
+                )
+            ]
         elif args.picture == "curves":
             paths = [save_figure(plot_training_curves({p.name: p for p in args.runs}), args.out)]
         elif args.picture == "map":

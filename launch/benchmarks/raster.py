@@ -157,14 +157,16 @@ def _time_batches(
 ) -> tuple[float, float]:
     """(wall seconds, CPU seconds) to render ``tokens`` ``batch`` at a time: into one reused [batch, 5, H, W,
     3] buffer (``base_stacks(out=...)``, what the dataset and the cache writer do), or with ``reuse=False``
-    into new arrays (``base_layers_batch``)."""
+    into new arrays (``base_layers_batch``, which also fills ``timings`` per part)."""
+    if reuse and timings is not None:
+        raise ValueError("per-part timings come from base_layers_batch: pass reuse=False")
     pairs = [(tok.split("_")[0], tok.split("_")[1]) for tok in tokens]
     h, w = rasterizer.image_size
     buf = np.empty((batch, 5, h, w, 3), np.uint8)
     t0, c0 = time.perf_counter(), time.process_time()
     for i in range(0, len(pairs), batch):
         chunk = pairs[i : i + batch]
-        if reuse and timings is None:
+        if reuse:
             rasterizer.base_stacks(chunk, out=buf[: len(chunk)])
         else:
             rasterizer.base_layers_batch(chunk, timings)
@@ -263,7 +265,7 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
                 min(runs[k], key=lambda r: r[1]) for k in ("one", "new", "reuse")
             )
             parts: dict[str, float] = {}  # where the time goes: one more pass, timed layer by layer
-            _time_batches(ours, our_tokens, args.raster_batch, parts)
+            _time_batches(ours, our_tokens, args.raster_batch, parts, reuse=False)
             dev_sps, our_sps = len(dev_tokens) / t_dev, len(our_tokens) / t_ours
             key = preset if engine == engines[0] else f"{preset}/{engine}"
             result["single_process"][key] = {

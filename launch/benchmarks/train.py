@@ -341,8 +341,9 @@ def stage_times(cfg: Any, batch: int, warmup: int, steps: int) -> dict[str, floa
 EXECUTOR_CHOICES = ("sequential", "streams", "batched")
 
 
-def executor_comparison(cfg: Any, batch: int, warmup: int, steps: int, repeats: int, train: bool
-                        ) -> dict[str, Any]:
+def executor_comparison(
+    cfg: Any, batch: int, warmup: int, steps: int, repeats: int, train: bool
+) -> dict[str, Any]:
     """ParallelNet in this process on ``cfg.train.device`` (1 thread on CPU) with each branch executor
     (``parallel_backbones.executors``), same batch and weights. -> {"device", "auto", "fastest", "rows"}:
     rows of executor, runs_as (``streams`` runs as ``sequential`` off CUDA), samples/s (min..max), step ms,
@@ -360,11 +361,22 @@ def executor_comparison(cfg: Any, batch: int, warmup: int, steps: int, repeats: 
     rows = []
     for name, times in zip(EXECUTOR_CHOICES, run_layouts(specs), strict=True):
         s = summarize(times, batch)
-        rows.append({"executor": name, "runs_as": resolve_executor(name, device), **s,
-                     "ms_per_scene": 1000 / s["samples_per_s"]})
+        rows.append(
+            {
+                "executor": name,
+                "runs_as": resolve_executor(name, device),
+                **s,
+                "ms_per_scene": 1000 / s["samples_per_s"],
+            }
+        )
     fastest = max(rows, key=lambda r: r["samples_per_s"])["executor"]
-    return {"device": str(device), "auto": resolve_executor("auto", device), "fastest": fastest,
-            "train": train, "rows": rows}
+    return {
+        "device": str(device),
+        "auto": resolve_executor("auto", device),
+        "fastest": fastest,
+        "train": train,
+        "rows": rows,
+    }
 
 
 def print_executor_table(console: Any, comp: dict[str, Any], batch: int) -> None:
@@ -376,14 +388,22 @@ def print_executor_table(console: Any, comp: dict[str, Any], batch: int) -> None
     for col in ("executor", "runs as", "samples/s", "spread", "step ms", "ms / scene"):
         table.add_column(col, justify="left" if col in ("executor", "runs as") else "right")
     for r in comp["rows"]:
-        table.add_row(r["executor"], r["runs_as"], f"{r['samples_per_s']:.1f}",
-                      f"{r['min']:.1f}..{r['max']:.1f}", f"{r['step_ms']:.1f}", f"{r['ms_per_scene']:.3f}")
+        table.add_row(
+            r["executor"],
+            r["runs_as"],
+            f"{r['samples_per_s']:.1f}",
+            f"{r['min']:.1f}..{r['max']:.1f}",
+            f"{r['step_ms']:.1f}",
+            f"{r['ms_per_scene']:.3f}",
+        )
     console.print(table)
     if not comp["device"].startswith("cuda"):
         console.print("  (no CUDA here: 'streams' runs as 'sequential', the same code path)")
     note = "" if comp["auto"] == comp["fastest"] else " [yellow](auto is not the fastest measured here)[/]"
-    console.print(f"  model.branch_executor=auto picks '{comp['auto']}' on {comp['device']}; "
-                  f"fastest measured: '{comp['fastest']}'{note}")
+    console.print(
+        f"  model.branch_executor=auto picks '{comp['auto']}' on {comp['device']}; "
+        f"fastest measured: '{comp['fastest']}'{note}"
+    )
 
 
 def machine() -> dict[str, Any]:
@@ -577,10 +597,16 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
 
 def add_device_arguments(parser: Any) -> None:
     """``--device`` and ``--skip-executors`` (shared by ``bench train`` and ``bench infer``)."""
-    parser.add_argument("--device", default="", help="cpu | cuda | cuda:N | auto (default: the config's "
-                        "train.device, auto = CUDA when available)")
-    parser.add_argument("--skip-executors", action="store_true",
-                        help="do not compare the branch executors (sequential / streams / batched)")
+    parser.add_argument(
+        "--device",
+        default="",
+        help="cpu | cuda | cuda:N | auto (default: the config's train.device, auto = CUDA when available)",
+    )
+    parser.add_argument(
+        "--skip-executors",
+        action="store_true",
+        help="do not compare the branch executors (sequential / streams / batched)",
+    )
 
 
 def add_arguments(parser: Any) -> None:
