@@ -446,8 +446,11 @@ class _PolygonLayer:
 
 _STATIC_ORDER: tuple[str, ...] = ("drivable", "ped_crossing", "walkway")
 _LANE_CELL_M = 8.0  # side of the grid cells lane segments are bucketed in (metres)
-_LANE_BLOCK = 32  # output block size (pixels) of the lane layer's windowed rotation
+_LANE_BLOCK = (32, 16)  # output block (rows, columns) of the lane layer's windowed rotation
 _AGENT_BLOCK = 32  # the same for the agents layer
+# the fixed cost of one windowed warpAffine call (Python and OpenCV set-up, ~4 us on the 2-core x86 VM) in
+# pixels of 3-channel bilinear warping (~5 ns each there): what a window must save to be worth a call
+_WARP_CALL_PX = 800
 
 
 def _fuse_layers(layers: list[_PolygonLayer]) -> tuple[_PolygonLayer, np.ndarray]:
@@ -479,23 +482,26 @@ def _block_windows(
     boxes: np.ndarray,
     H: int,
     W: int,
-    block: int,
+    block: int | tuple[int, int],
     *,
     which: np.ndarray,
     count: int,
     full_above: float = 0.75,
 ) -> list[list[tuple[int, int, int, int]] | None]:
-    """For each of ``count`` (H, W) images: the windows (r0, r1, c0, c1) that cover every ``block`` x
-    ``block`` block touched by one of its ``boxes`` (rows of [N, 4] col0, row0, col1, row1, inclusive, any
-    float, whose image ``which`` [N] names): the marked blocks of each block row, run by run. ``None`` for an
-    image with more than ``full_above`` of its blocks marked (one window over everything is then cheaper)."""
-    nby, nbx = -(-H // block), -(-W // block)
+    """For each of ``count`` (H, W) images: windows (r0, r1, c0, c1) that cover every block (``block``
+    pixels square, or (rows, columns)) touched by one of its ``boxes`` (rows of [N, 4] col0, row0, col1,
+    row1, inclusive, any float, whose image ``which`` [N] names), each block once: the marked blocks of each
+    block row, run by run, and runs of the same columns in consecutive block rows merged into one window
+    (a vertical lane is one tall window, not one a row). ``None`` for an image with more than
+    ``full_above`` of its blocks marked (one window over everything is then cheaper)."""
+    bh, bw = (block, block) if isinstance(block, int) else block
+    nby, nbx = -(-H // bh), -(-W // bw)
     w, per = nbx + 1, (nby + 1) * (nbx + 1)
-    b = np.floor(np.asarray(boxes, np.float64).reshape(-1, 4) / block).astype(np.int64)
-    bx0 = np.clip(b[:, 0], 0, nbx)
-    by0 = np.clip(b[:, 1], 0, nby)
-    bx1 = np.clip(b[:, 2] + 1, 0, nbx)
-    by1 = np.clip(b[:, 3] + 1, 0, nby)
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    bx0 = np.clip(np.floor(b[:, 0] / bw).astype(np.int64), 0, nbx)
+    by0 = np.clip(np.floor(b[:, 1] / bh).astype(np.int64), 0, nby)
+    bx1 = np.clip(np.floor(b[:, 2] / bw).astype(np.int64) + 1, 0, nbx)
+    by1 = np.clip(np.floor(b[:, 3] / bh).astype(np.int64) + 1, 0, nby)
     ok = (bx1 > bx0) & (by1 > by0)
     bx0, by0, bx1, by1, base = bx0[ok], by0[ok], bx1[ok], by1[ok], np.asarray(which)[ok] * per
     # a 2-D difference array per image (one rectangle per box), built with one bincount, summed up
@@ -511,17 +517,51 @@ def _block_windows(
     d = np.diff(edge, axis=2)
     img, rows, starts = np.nonzero(d == 1)
     ends = np.nonzero(d == -1)[2]  # in the same order as the starts: the i-th end closes the i-th run
+    # merge runs with the same image and columns in consecutive block rows
+    order = np.lexsort((rows, ends, starts, img))
+    img, rows, starts, ends = img[order], rows[order], starts[order], ends[order]
+    cont = np.zeros(len(img), bool)
+    cont[1:] = (img[1:] == img[:-1]) & (starts[1:] == starts[:-1]) & (ends[1:] == ends[:-1])
+    cont[1:] &= rows[1:] == rows[:-1] + 1
+    head = np.flatnonzero(~cont)
+    last = np.append(head[1:], len(img))[: len(head)] - 1
+    img, top, bottom, starts, ends = img[head], rows[head], rows[last], starts[head], ends[head]
+    order = np.lexsort((starts, top, img))  # image by image, top to bottom, left to right
+    img, top, bottom, starts, ends = img[order], top[order], bottom[order], starts[order], ends[order]
     windows = list(
         zip(
-            (rows * block).tolist(),
-            np.minimum((rows + 1) * block, H).tolist(),
-            (starts * block).tolist(),
-            np.minimum(ends * block, W).tolist(),
+            (top * bh).tolist(),
+            np.minimum((bottom + 1) * bh, H).tolist(),
+            (starts * bw).tolist(),
+            np.minimum(ends * bw, W).tolist(),
             strict=True,
         )
     )
     bounds = np.searchsorted(img, np.arange(count + 1)).tolist()
     return [None if full[k] else windows[bounds[k] : bounds[k + 1]] for k in range(count)]
+
+
+def _cheaper_windows(
+    blocks: list[list[tuple[int, int, int, int]] | None], boxes: np.ndarray, first: np.ndarray
+) -> list[list[tuple[int, int, int, int]] | None]:
+    """Per image, the cheaper of two window sets for a windowed warp: its ``_block_windows`` (``None``:
+    the full image) or one window per box (``boxes`` [N, 4] r0, r1, c0, c1, clipped to the image; image
+    k's are ``first[k]:first[k + 1]``): small scattered boxes (agents) cover far fewer pixels one by one.
+    The cost of a set is its pixels plus ``_WARP_CALL_PX`` a window (a call's fixed cost)."""
+    area = (boxes[:, 1] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 2])
+    csum = np.concatenate([[0], np.cumsum(area)])
+    n = np.diff(first)
+    box_cost = (csum[first[1:]] - csum[first[:-1]] + n * _WARP_CALL_PX).tolist()
+    out: list[list[tuple[int, int, int, int]] | None] = []
+    for k, wins in enumerate(blocks):
+        if wins is None:
+            block_cost = float("inf")  # the full warp: H * W pixels, more than any box set worth using
+        else:
+            block_cost = sum((r1 - r0) * (c1 - c0) + _WARP_CALL_PX for r0, r1, c0, c1 in wins)
+        if box_cost[k] < block_cost:
+            wins = [tuple(b) for b in boxes[first[k] : first[k + 1]].tolist()]
+        out.append(wins)
+    return out
 
 
 def _clear(canvas: np.ndarray, box: tuple[int, int, int, int]) -> None:
@@ -1142,50 +1182,27 @@ class LayerRasterizer:
         """``StaticLayerRasterizer``: ``get_map_mask`` of each of ``names`` (static layer names) for every
         agent pose [B, 3] (x, y, yaw) on this map, row-flipped, cropped, coloured. All three layers' polygons
         of all samples are culled, transformed and clipped together (one pass of array work), then filled
-        sample by sample, layer by layer, in record order.
+        sample by sample, layer by layer, in record order, in the layer's colour straight into the output
+        (a mask set to 255 or 0 and coloured is the same image), whose rows are then flipped in place.
 
         :param dst: per name, the (H, W, 3) uint8 image of each pose to write.
         """
-        H, W = self._H, self._W
         B = len(poses)
-        buf = self._scratch.get("masks", (B, len(_STATIC_ORDER), H, W))
-        masks = [[buf[k, j] if n in names else None for j, n in enumerate(_STATIC_ORDER)] for k in range(B)]
-        try:
-            self._fill_static(tables, poses, names, masks)
-            for k, sample_masks in enumerate(masks):
-                for name, mask in zip(_STATIC_ORDER, sample_masks, strict=True):
-                    if mask is not None:
-                        self._color_mask(mask, STATIC_COLORS[name], dst[name][k])
-        finally:
-            buf.fill(0)
-
-    def _color_mask(self, mask: np.ndarray, color: tuple[int, int, int], dst: np.ndarray) -> None:
-        """(H, W) uint8 mask of 0 / 255 in ``get_map_mask`` row order -> ``dst``, the row-flipped (H, W, 3)
-        uint8 image with ``color`` where the mask is set (intermediate planes in reused buffers)."""
-        shape = mask.shape
-        # get_map_mask's rows grow northwards; the devkit flips them
-        flipped = cv2.flip(mask, 0, dst=self._scratch.get("flipped", shape))
-        zero = self._scratch.get("zero", shape)  # never written: stays 0
-        planes = [
-            flipped
-            if c == 255
-            else zero
-            if c == 0
-            else cv2.bitwise_and(flipped, int(c), dst=self._scratch.get(f"plane{i}", shape))
-            for i, c in enumerate(color)
-        ]
-        cv2.merge(planes, dst=dst)
+        images = [[dst[n][k] if n in names else None for n in _STATIC_ORDER] for k in range(B)]
+        self._fill_static(tables, poses, names, images)
 
     def _fill_static(
         self,
         tables: MapTables,
         poses: np.ndarray,
         names: tuple[str, ...],
-        masks: list[list[np.ndarray | None]],
+        images: list[list[np.ndarray | None]],
     ) -> None:
-        """Cull the static polygons of ``names`` for every pose and fill them into ``masks[k][layer]``."""
+        """Cull the static polygons of ``names`` for every pose and fill them into ``images[k][layer]``
+        ((H, W, 3) uint8, every pixel written: zeroed, filled, row-flipped)."""
         B = len(poses)
         fused = tables.static
+        which = cand = np.zeros(0, np.int64)
         if len(fused.bbox) and B:
             reach = self._half * math.sqrt(2.0) + 1.0
             bb = fused.bbox
@@ -1199,21 +1216,27 @@ class LayerRasterizer:
             if len(names) < len(_STATIC_ORDER):
                 hit &= np.isin(tables.static_layer, [_STATIC_ORDER.index(n) for n in names])[None]
             which, cand = np.nonzero(hit)  # sample-major, record order within a sample
-            if cand.size:
-                self._fill_polygons(masks, fused, tables.static_layer[cand], which, cand, poses)
+        if cand.size:
+            self._fill_polygons(images, fused, tables.static_layer[cand], which, cand, poses)
+        for k in sorted(set(range(B)) - set(which.tolist())):  # nothing to draw
+            for img in images[k]:
+                if img is not None:
+                    img.fill(0)
 
     def _fill_polygons(
         self,
-        masks: list[list[np.ndarray | None]],
+        images: list[list[np.ndarray | None]],
         layer: _PolygonLayer,
         layer_of: np.ndarray,
         which: np.ndarray,
         cand: np.ndarray,
         poses: np.ndarray,
     ) -> None:
-        """Fill polygon ``cand[i]`` of ``layer`` (255 inside, holes 0) into ``masks[which[i]][layer_of[i]]``
-        in the patch frame of ``get_map_mask`` for pose ``poses[which[i]]``: rotated by the devkit's patch
-        angle, clipped to the patch, rounded to pixels."""
+        """Fill polygon ``cand[i]`` of ``layer`` (its layer's colour inside, holes 0) into
+        ``images[which[i]][layer_of[i]]`` in the patch frame of ``get_map_mask`` for pose
+        ``poses[which[i]]``: rotated by the devkit's patch angle, clipped to the patch, rounded to pixels.
+        ``which`` is sorted: each sample's images are zeroed before its first polygon and row-flipped in
+        place (``get_map_mask``'s rows grow northwards; the devkit flips them) after its last, while hot."""
         # per pose: the devkit's patch angle angle_of_rotation(correct_yaw(yaw)) and shapely's rotation
         # about (x, y) by -patch_angle, with Python floats as shapely.affinity computes them
         coef = np.zeros((len(poses), 6))
@@ -1258,14 +1281,29 @@ class LayerRasterizer:
         py = (g[:, 1] + self._half) * self._mask_scale - self._mask_row0
         pts = np.round(np.stack([px, py], -1)).astype(np.int32)
         offs = np.concatenate([[0], np.cumsum(lens)]).tolist()
-        r = 0
+        colors = [STATIC_COLORS[n] for n in _STATIC_ORDER]
+        r, current = 0, -1
+
+        def flip(k: int) -> None:
+            for img in images[k]:
+                if img is not None:
+                    cv2.flip(img, 0, dst=img)
+
         for n_rings, k, lay in zip(n_rings_of.tolist(), which.tolist(), layer_of.tolist(), strict=True):
-            canvas = masks[k][lay]
+            if k != current:
+                if current >= 0:
+                    flip(current)
+                current = k
+                for img in images[k]:
+                    if img is not None:
+                        img.fill(0)
+            canvas = images[k][lay]
             assert canvas is not None
+            color = colors[lay]
             r0, r = r, r + n_rings
             if offs[r0 + 1] - offs[r0] < 3:  # exterior clipped away: nothing of this polygon in the patch
                 continue
-            cv2.fillPoly(canvas, [pts[offs[r0] : offs[r0 + 1]]], 255)
+            cv2.fillPoly(canvas, [pts[offs[r0] : offs[r0 + 1]]], color)
             if n_rings == 1:
                 continue
             holes = [pts[offs[q] : offs[q + 1]] for q in range(r0 + 1, r) if offs[q + 1] - offs[q] >= 3]
@@ -1278,7 +1316,9 @@ class LayerRasterizer:
                     if clipped[q] and offs[q + 1] - offs[q] >= 3
                 ]
                 if cut:
-                    cv2.polylines(canvas, cut, True, 255, thickness=1)
+                    cv2.polylines(canvas, cut, True, color, thickness=1)
+        if current >= 0:
+            flip(current)
 
     def _canvas_window(self, canvas: MapCanvas, out_to_grid: np.ndarray, which: int) -> np.ndarray:
         """Sample the canvas channel ``which`` (0 static bits, 1 lane codes) at the nearest grid pixel of
@@ -1667,6 +1707,7 @@ class LayerRasterizer:
             count=B,
         )
         first = np.searchsorted(which[idx], np.arange(B + 1))
+        windows = _cheaper_windows(windows, np.stack([r0[idx], r1[idx], c0[idx], c1[idx]], -1), first)
         for k in range(B):
             mine = idx[first[k] : first[k + 1]]
             if not len(mine):

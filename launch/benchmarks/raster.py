@@ -153,20 +153,22 @@ def _time_batches(
     tokens: list[str],
     batch: int,
     timings: dict[str, float] | None = None,
-    reuse: bool = True,
+    buf: np.ndarray | None = None,
 ) -> tuple[float, float]:
-    """(wall seconds, CPU seconds) to render ``tokens`` ``batch`` at a time: into one reused [batch, 5, H, W,
-    3] buffer (``base_stacks(out=...)``, what the dataset and the cache writer do), or with ``reuse=False``
-    into new arrays (``base_layers_batch``, which also fills ``timings`` per part)."""
-    if reuse and timings is not None:
-        raise ValueError("per-part timings come from base_layers_batch: pass reuse=False")
+    """(wall seconds, CPU seconds) to render ``tokens`` ``batch`` at a time: into ``buf``, one reused
+    [batch, 5, H, W, 3] buffer (``base_stacks(out=...)``, what the dataset and the cache writer do), or
+    without ``buf`` into new arrays (``base_layers_batch``, which also fills ``timings`` per part).
+
+    The caller allocates ``buf`` once and touches it before timing: a loader reuses its buffer for the
+    whole run, so mapping its pages (page faults and, on Linux, the compaction of transparent huge pages
+    that the first touch of a large NumPy array can cost) is a one-off, not a per-sample cost."""
+    if buf is not None and timings is not None:
+        raise ValueError("per-part timings come from base_layers_batch: pass no buffer")
     pairs = [(tok.split("_")[0], tok.split("_")[1]) for tok in tokens]
-    h, w = rasterizer.image_size
-    buf = np.empty((batch, 5, h, w, 3), np.uint8)
     t0, c0 = time.perf_counter(), time.process_time()
     for i in range(0, len(pairs), batch):
         chunk = pairs[i : i + batch]
-        if reuse:
+        if buf is not None:
             rasterizer.base_stacks(chunk, out=buf[: len(chunk)])
         else:
             rasterizer.base_layers_batch(chunk, timings)
@@ -257,15 +259,16 @@ def run_raster_benchmark(args: argparse.Namespace) -> dict[str, Any]:
                 ours.base_layers(*tok.split("_"))
             t_prep = time.perf_counter() - t_prep
             runs: dict[str, list[tuple[float, float]]] = {"one": [], "new": [], "reuse": []}
+            buf = np.zeros((args.raster_batch, 5, *ours.image_size, 3), np.uint8)  # allocated and touched
             for _ in range(args.repeats):  # interleaved, so a slow spell of the machine hits all three
                 runs["one"].append(_time_calls(ours.base_layers, our_tokens))
-                runs["new"].append(_time_batches(ours, our_tokens, args.raster_batch, reuse=False))
-                runs["reuse"].append(_time_batches(ours, our_tokens, args.raster_batch))
+                runs["new"].append(_time_batches(ours, our_tokens, args.raster_batch))
+                runs["reuse"].append(_time_batches(ours, our_tokens, args.raster_batch, buf=buf))
             (t_one, c_one), (t_new, c_new), (t_ours, c_ours) = (
                 min(runs[k], key=lambda r: r[1]) for k in ("one", "new", "reuse")
             )
             parts: dict[str, float] = {}  # where the time goes: one more pass, timed layer by layer
-            _time_batches(ours, our_tokens, args.raster_batch, parts, reuse=False)
+            _time_batches(ours, our_tokens, args.raster_batch, parts)
             dev_sps, our_sps = len(dev_tokens) / t_dev, len(our_tokens) / t_ours
             key = preset if engine == engines[0] else f"{preset}/{engine}"
             result["single_process"][key] = {
