@@ -1183,7 +1183,7 @@ class LayerRasterizer:
         agent pose [B, 3] (x, y, yaw) on this map, row-flipped, cropped, coloured. All three layers' polygons
         of all samples are culled, transformed and clipped together (one pass of array work), then filled
         sample by sample, layer by layer, in record order, in the layer's colour straight into the output
-        (a mask set to 255 or 0 and coloured is the same image), whose rows are then flipped in place.
+        (a mask set to 255 or 0 and coloured is the same image) at row-flipped coordinates.
 
         :param dst: per name, the (H, W, 3) uint8 image of each pose to write.
         """
@@ -1199,7 +1199,7 @@ class LayerRasterizer:
         images: list[list[np.ndarray | None]],
     ) -> None:
         """Cull the static polygons of ``names`` for every pose and fill them into ``images[k][layer]``
-        ((H, W, 3) uint8, every pixel written: zeroed, filled, row-flipped)."""
+        ((H, W, 3) uint8, every pixel written)."""
         B = len(poses)
         fused = tables.static
         which = cand = np.zeros(0, np.int64)
@@ -1234,9 +1234,8 @@ class LayerRasterizer:
     ) -> None:
         """Fill polygon ``cand[i]`` of ``layer`` (its layer's colour inside, holes 0) into
         ``images[which[i]][layer_of[i]]`` in the patch frame of ``get_map_mask`` for pose
-        ``poses[which[i]]``: rotated by the devkit's patch angle, clipped to the patch, rounded to pixels.
-        ``which`` is sorted: each sample's images are zeroed before its first polygon and row-flipped in
-        place (``get_map_mask``'s rows grow northwards; the devkit flips them) after its last, while hot."""
+        ``poses[which[i]]``: rotated by the devkit's patch angle, clipped to the patch, rounded to pixels,
+        row-flipped. ``which`` is sorted: each sample's images are zeroed before its first polygon."""
         # per pose: the devkit's patch angle angle_of_rotation(correct_yaw(yaw)) and shapely's rotation
         # about (x, y) by -patch_angle, with Python floats as shapely.affinity computes them
         coef = np.zeros((len(poses), 6))
@@ -1280,19 +1279,15 @@ class LayerRasterizer:
         px = (g[:, 0] + self._half) * self._mask_scale - self._col0
         py = (g[:, 1] + self._half) * self._mask_scale - self._mask_row0
         pts = np.round(np.stack([px, py], -1)).astype(np.int32)
+        # get_map_mask's rows grow northwards and the devkit flips them: draw at the flipped rows (a pass
+        # over every layer saved; the same pixels as flipping the drawn mask but for OpenCV's edge
+        # tie-breaks, a few pixels in hundreds of samples by a one-off check on the embedded worlds)
+        pts[:, 1] = (self._H - 1) - pts[:, 1]
         offs = np.concatenate([[0], np.cumsum(lens)]).tolist()
         colors = [STATIC_COLORS[n] for n in _STATIC_ORDER]
         r, current = 0, -1
-
-        def flip(k: int) -> None:
-            for img in images[k]:
-                if img is not None:
-                    cv2.flip(img, 0, dst=img)
-
         for n_rings, k, lay in zip(n_rings_of.tolist(), which.tolist(), layer_of.tolist(), strict=True):
-            if k != current:
-                if current >= 0:
-                    flip(current)
+            if k != current:  # a new sample: zero its images before its first polygon
                 current = k
                 for img in images[k]:
                     if img is not None:
@@ -1317,8 +1312,6 @@ class LayerRasterizer:
                 ]
                 if cut:
                     cv2.polylines(canvas, cut, True, color, thickness=1)
-        if current >= 0:
-            flip(current)
 
     def _canvas_window(self, canvas: MapCanvas, out_to_grid: np.ndarray, which: int) -> np.ndarray:
         """Sample the canvas channel ``which`` (0 static bits, 1 lane codes) at the nearest grid pixel of
@@ -1548,6 +1541,18 @@ class LayerRasterizer:
             seg, which = lanes.segments_near(
                 gx.min(1) - pad, gy.min(1) - pad, gx.max(1) + pad, gy.max(1) + pad
             )
+            # the grid's cells overshoot the crop: keep the segments whose first pose (before truncation)
+            # lies within the cull margin plus one segment and 2 px of the crop, in output pixels (first:
+            # it is cheaper than the lane selection and leaves it fewer segments)
+            rot = rots[which]
+            pxy = lanes.poses[seg]
+            cols = center + (pxy[:, 0] - poses[which, 0]) / res
+            rows = center - (pxy[:, 1] - poses[which, 1]) / res
+            ox = rot[:, 0, 0] * cols + rot[:, 0, 1] * rows + rot[:, 0, 2]
+            oy = rot[:, 1, 0] * cols + rot[:, 1, 1] * rows + rot[:, 1, 2]
+            lim = m + lanes.max_step / res + 2.0
+            keep = (ox >= -lim) & (ox <= W - 1 + lim) & (oy >= -lim) & (oy <= H - 1 + lim)
+            seg, which = seg[keep], which[keep]
             lane = lanes.pose_lane[seg]
             if member is not None:
                 keep = member[which, lane]
@@ -1557,16 +1562,6 @@ class LayerRasterizer:
                 first = np.flatnonzero(new_pair)
                 hits = self._lane_hits(lanes, poses, which[first], lane[first])
                 keep = np.repeat(hits, np.diff(np.append(first, len(seg))))
-            seg, which = seg[keep], which[keep]
-            # the grid's cells overshoot the crop: keep the segments whose first pose (before truncation)
-            # lies within the cull margin plus one segment and 2 px of the crop, in output pixels
-            rot = rots[which]
-            cols = center + (lanes.poses[seg, 0] - poses[which, 0]) / res
-            rows = center - (lanes.poses[seg, 1] - poses[which, 1]) / res
-            ox = rot[:, 0, 0] * cols + rot[:, 0, 1] * rows + rot[:, 0, 2]
-            oy = rot[:, 1, 0] * cols + rot[:, 1, 1] * rows + rot[:, 1, 2]
-            lim = m + lanes.max_step / res + 2.0
-            keep = (ox >= -lim) & (ox <= W - 1 + lim) & (oy >= -lim) & (oy <= H - 1 + lim)
             seg, which = seg[keep], which[keep]
         key = which * n_poses + seg  # sorted: sample by sample, devkit order within a sample
         # every segment's two poses, sorted and once each (key is sorted: a segment's end pose is the next
