@@ -592,6 +592,16 @@ class _LaneLayer:
         drawn = self.length >= 2
         seg = _ranges(self.start[drawn], self.length[drawn] - 1)
         self.pose_lane = np.repeat(np.arange(len(self.length)), self.length)
+        # does each pose lie on its lane's polygon (boundary included)? Then a square holding the pose meets
+        # the polygon, and the lane selection needs no GEOS call for it
+        if len(self.poses):
+            import shapely
+
+            self.pose_on_lane = shapely.intersects_xy(
+                self.polygons[self.pose_lane], self.poses[:, 0], self.poses[:, 1]
+            ).astype(bool)
+        else:
+            self.pose_on_lane = np.zeros(0, bool)
         steps = np.linalg.norm(self.poses[seg + 1, :2] - self.poses[seg, :2], axis=1)
         self.max_step = float(steps.max()) if len(steps) else 0.0  # longest segment, metres
         ij = np.floor(self.poses[seg, :2] / _LANE_CELL_M).astype(np.int64).reshape(-1, 2)
@@ -1454,21 +1464,28 @@ class LayerRasterizer:
         big = float(1 << 20)
         return np.clip(rows, -big, big).astype(np.int64), np.clip(cols, -big, big).astype(np.int64)
 
-    def _lane_hits(self, lanes: _LaneLayer, poses: np.ndarray, k: np.ndarray, lane: np.ndarray) -> np.ndarray:
+    def _lane_hits(
+        self, lanes: _LaneLayer, poses: np.ndarray, k: np.ndarray, lane: np.ndarray, pose: np.ndarray
+    ) -> np.ndarray:
         """For pairs (pose ``k[i]``, lane ``lane[i]``): is the lane among those ``get_records_in_radius``
-        returns (its polygon meets the ``lane_radius`` square), with at least one segment to draw?"""
+        returns (its polygon meets the ``lane_radius`` square), with at least one segment to draw?
+        ``pose[i]`` is one of the lane's discretised poses (index into ``lanes.poses``)."""
         import shapely
 
         r = self.config.lane_radius
         bb = lanes.bbox[lane]
         x, y = poses[k, 0], poses[k, 1]
-        hit = (bb[:, 0] <= x + r) & (bb[:, 2] >= x - r) & (bb[:, 1] <= y + r) & (bb[:, 3] >= y - r)
+        x0, x1, y0, y1 = x - r, x + r, y - r, y + r  # the devkit's patch, as shapely.box gets it
+        hit = (bb[:, 0] <= x1) & (bb[:, 2] >= x0) & (bb[:, 1] <= y1) & (bb[:, 3] >= y0)
         hit &= lanes.length[lane] >= 2
-        # bbox inside the square: the polygon meets it; otherwise ask GEOS, as the devkit does
-        inside = (bb[:, 0] >= x - r) & (bb[:, 2] <= x + r) & (bb[:, 1] >= y - r) & (bb[:, 3] <= y + r)
+        # bbox inside the square, or a pose on the polygon inside it: the polygon meets the square;
+        # otherwise ask GEOS, as the devkit does
+        inside = (bb[:, 0] >= x0) & (bb[:, 2] <= x1) & (bb[:, 1] >= y0) & (bb[:, 3] <= y1)
+        px, py = lanes.poses[pose, 0], lanes.poses[pose, 1]
+        inside |= lanes.pose_on_lane[pose] & (px >= x0) & (px <= x1) & (py >= y0) & (py <= y1)
         ask = np.flatnonzero(hit & ~inside)
         if ask.size:
-            patches = shapely.box(x[ask] - r, y[ask] - r, x[ask] + r, y[ask] + r)
+            patches = shapely.box(x0[ask], y0[ask], x1[ask], y1[ask])
             hit[ask] = shapely.intersects(lanes.polygons[lane[ask]], patches)
         return hit
 
@@ -1560,7 +1577,7 @@ class LayerRasterizer:
                 new_pair = np.ones(len(seg), bool)
                 new_pair[1:] = (which[1:] != which[:-1]) | (lane[1:] != lane[:-1])
                 first = np.flatnonzero(new_pair)
-                hits = self._lane_hits(lanes, poses, which[first], lane[first])
+                hits = self._lane_hits(lanes, poses, which[first], lane[first], seg[first])
                 keep = np.repeat(hits, np.diff(np.append(first, len(seg))))
             seg, which = seg[keep], which[keep]
         key = which * n_poses + seg  # sorted: sample by sample, devkit order within a sample
@@ -1618,8 +1635,17 @@ class LayerRasterizer:
             self._warp(canvas, rot, (0, self._H, 0, self._W), dst)
             return
         dst.fill(0)
-        for win in windows:
-            self._warp(canvas, rot, win, dst)
+        if not windows:
+            return
+        # what _warp does for each window, its matrices shifted in one array operation (a few us a call of
+        # Python saved: a sample has tens of windows)
+        win = np.asarray(windows, np.int64).reshape(-1, 4)
+        mats = np.repeat(rot[None], len(win), axis=0)
+        mats[:, 0, 2] -= win[:, 2]
+        mats[:, 1, 2] -= win[:, 0]
+        linear, constant, warp = cv2.INTER_LINEAR, cv2.BORDER_CONSTANT, cv2.warpAffine
+        for m, (r0, r1, c0, c1) in zip(mats, windows, strict=True):
+            warp(canvas, m, (c1 - c0, r1 - r0), dst[r0:r1, c0:c1], linear, constant, 0)
 
     def _agent_layers(
         self, anns: np.ndarray, samples: np.ndarray, rots: np.ndarray, dst: list[np.ndarray]

@@ -17,6 +17,8 @@ import pytest
 
 from data.nuscenes_io import DatarootError, open_nuscenes, split_tokens
 from data.raster import (
+    _LANE_BLOCK,
+    _WARP_CALL_PX,
     BASE_LAYERS,
     LANE_HUE_GOAL_DEG,
     PARITY_GOALS,
@@ -24,6 +26,7 @@ from data.raster import (
     RasterConfig,
     UnknownTokenError,
     _block_windows,
+    _cheaper_windows,
     combine,
     parity_report,
     parse_layer_name,
@@ -303,9 +306,105 @@ def test_lane_culling_changes_no_output_pixel(
             np.testing.assert_array_equal(r._warp(culled, rot), reference)
             # warping only the blocks the drawn segments reach: every drawn pixel is there; values differ
             # only by OpenCV's sub-pixel rounding of a window's coordinates (a few levels, on the fringe)
-            windows = _block_windows(runs.boxes, r._H, r._W, 32, which=runs.box_sample, count=1)[0]
+            windows = _block_windows(runs.boxes, r._H, r._W, _LANE_BLOCK, which=runs.box_sample, count=1)[0]
             blocks = np.empty((r._H, r._W, 3), np.uint8)
             r._warp_windows(culled, rot, windows, blocks)
             assert _iou(blocks, reference) > 0.998
             assert np.abs(blocks.astype(int) - reference.astype(int)).max() <= 16
         assert skipped > 0  # the culling did leave out canvas pixels outside the crop
+
+
+def _coverage(windows: list[tuple[int, int, int, int]], H: int, W: int) -> np.ndarray:
+    count = np.zeros((H, W), np.int64)
+    for r0, r1, c0, c1 in windows:
+        assert 0 <= r0 < r1 <= H and 0 <= c0 < c1 <= W
+        count[r0:r1, c0:c1] += 1
+    return count
+
+
+@pytest.mark.parametrize("block", [32, (32, 16)])
+def test_block_windows_cover_each_touched_block_once(block: int | tuple[int, int]) -> None:
+    """Windows of random boxes over several images: every block a box touches is covered exactly once,
+    nothing else is; runs of the same columns in consecutive block rows are one window; an image with most
+    of its blocks touched is one full warp (None)."""
+    rng = np.random.default_rng(7)
+    H, W, count = 300, 500, 5
+    bh, bw = (block, block) if isinstance(block, int) else block
+    n = 60
+    centre = rng.uniform(-40, [W + 40, H + 40], (n, 2))
+    half = rng.uniform(1, 25, (n, 2))
+    boxes = np.concatenate([centre - half, centre + half], 1)  # col0, row0, col1, row1 (inclusive)
+    which = np.sort(rng.integers(0, count - 2, n))  # the last image gets no box
+    # a vertical bar, alone in its image: the same block columns in every block row
+    boxes = np.concatenate([boxes, [[3 * bw + 2, -5, 3 * bw + 5, H + 5]]])
+    which = np.concatenate([which, [count - 2]])
+    order = np.argsort(which, kind="stable")
+    boxes, which = boxes[order], which[order]
+    windows = _block_windows(boxes, H, W, block, which=which, count=count)
+    for k in range(count):
+        expect = np.zeros((H, W), np.int64)
+        for c0, r0, c1, r1 in boxes[which == k]:
+            ys = slice(max(int(np.floor(r0 / bh)), 0) * bh, max(int(np.floor(r1 / bh)) + 1, 0) * bh)
+            xs = slice(max(int(np.floor(c0 / bw)), 0) * bw, max(int(np.floor(c1 / bw)) + 1, 0) * bw)
+            expect[ys, xs] = 1
+        assert windows[k] is not None
+        np.testing.assert_array_equal(_coverage(windows[k], H, W), expect)
+        tops = {(c0, c1, r0) for r0, _, c0, c1 in windows[k]}
+        assert not any((c0, c1, r1) in tops for _, r1, c0, c1 in windows[k])  # merged down the rows
+    assert windows[count - 1] == []
+    assert windows[count - 2] == [(0, H, 3 * bw, 4 * bw)]
+    # nearly everything touched: one full warp
+    assert _block_windows(np.array([[0.0, 0.0, W - 1.0, H - 1.0]]), H, W, block, which=[0], count=1) == [None]
+
+
+def test_cheaper_windows_pick_boxes_only_when_cheaper() -> None:
+    """Per image, one window per box when that costs less (pixels plus _WARP_CALL_PX a window) than its
+    block windows; every box stays covered either way."""
+    H = W = 256
+    small = np.array([[10, 14, 10, 14], [200, 205, 30, 36]])  # r0, r1, c0, c1
+    # many boxes of one dense area: one window per box costs more calls than the blocks save
+    dense = np.array([[r, r + 6, c, c + 6] for r in range(64, 128, 4) for c in range(64, 128, 4)])
+    boxes = np.concatenate([small, dense])
+    first = np.array([0, len(small), len(boxes)])
+    as_blocks = np.stack([boxes[:, 2], boxes[:, 0], boxes[:, 3] - 1, boxes[:, 1] - 1], -1)
+    which = np.repeat([0, 1], np.diff(first))
+    blocks = _block_windows(as_blocks, H, W, 32, which=which, count=2)
+    chosen = _cheaper_windows(blocks, boxes, first)
+    assert chosen[0] == [tuple(b) for b in small.tolist()]
+    assert chosen[1] == blocks[1]
+    cost = lambda ws: sum((r1 - r0) * (c1 - c0) + _WARP_CALL_PX for r0, r1, c0, c1 in ws)  # noqa: E731
+    assert cost(chosen[0]) < cost(blocks[0]) and cost(chosen[1]) <= len(dense) * (36 + _WARP_CALL_PX)
+    for k, ws in enumerate(chosen):
+        cover = _coverage(ws, H, W)
+        for r0, r1, c0, c1 in boxes[first[k] : first[k + 1]]:
+            assert (cover[r0:r1, c0:c1] > 0).all()
+
+
+def test_lane_selection_is_the_devkits(devkit_rasterizer: LayerRasterizer, tokens: list[str]) -> None:
+    """The lanes drawn for an agent are those the devkit's ``get_records_in_radius`` returns (bounding
+    boxes, poses on the polygon, then GEOS), at agent poses and at points off the road."""
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    r = devkit_rasterizer
+    t = r.annotations
+    radius = r.config.lane_radius
+    rng = np.random.default_rng(3)
+    checked = 0
+    for tok in _spread(tokens, 8):
+        inst, samp = tok.split("_")
+        ann, s = t.annotation_id(inst, samp), t.sample_id(samp)
+        name = t.sample_map[s]
+        lanes = r.map_tables(name).lanes
+        nmap = NuScenesMap(dataroot=str(r.dataroot), map_name=name)
+        order = [rec["token"] for rec in nmap.lane] + [rec["token"] for rec in nmap.lane_connector]
+        for x, y in [t.xy[ann], t.xy[ann] + rng.uniform(-80, 80, 2)]:
+            records = nmap.get_records_in_radius(float(x), float(y), radius, ["lane", "lane_connector"])
+            want = set(records["lane"]) | set(records["lane_connector"])
+            drawn = np.flatnonzero(lanes.length >= 2)
+            hit = r._lane_hits(
+                lanes, np.array([[x, y, 0.0]]), np.zeros(len(drawn), np.int64), drawn, lanes.start[drawn]
+            )
+            got = {order[i] for i in drawn[hit]}
+            assert got == {tok for tok in want if lanes.length[order.index(tok)] >= 2}
+            checked += len(got)
+    assert checked > 0
