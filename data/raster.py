@@ -448,8 +448,9 @@ _STATIC_ORDER: tuple[str, ...] = ("drivable", "ped_crossing", "walkway")
 _LANE_CELL_M = 8.0  # side of the grid cells lane segments are bucketed in (metres)
 _LANE_BLOCK = (32, 16)  # output block (rows, columns) of the lane layer's windowed rotation
 _AGENT_BLOCK = 32  # the same for the agents layer
-# the fixed cost of one windowed warpAffine call (Python and OpenCV set-up, ~4 us on the 2-core x86 VM) in
-# pixels of 3-channel bilinear warping (~5 ns each there): what a window must save to be worth a call
+# the fixed cost of one windowed warpAffine call (Python and OpenCV set-up) in pixels of 3-channel bilinear
+# warping: what a window must save to be worth a call (by an ad-hoc timing on this project's 2-core VM,
+# ~4 us a call and ~5 ns a pixel)
 _WARP_CALL_PX = 800
 
 
