@@ -606,29 +606,65 @@ class _LaneLayer:
         steps = np.linalg.norm(self.poses[seg + 1, :2] - self.poses[seg, :2], axis=1)
         self.max_step = float(steps.max()) if len(steps) else 0.0  # longest segment, metres
         ij = np.floor(self.poses[seg, :2] / _LANE_CELL_M).astype(np.int64).reshape(-1, 2)
-        self._cell0 = ij.min(0) if len(ij) else np.zeros(2, np.int64)
-        ij -= self._cell0
-        self._cells = (ij.max(0) + 1) if len(ij) else np.zeros(2, np.int64)
-        key = ij[:, 0] * self._cells[1] + ij[:, 1]
+        cell0 = ij.min(0) if len(ij) else np.zeros(2, np.int64)
+        ij -= cell0
+        cells = (ij.max(0) + 1) if len(ij) else np.zeros(2, np.int64)
+        key = ij[:, 0] * cells[1] + ij[:, 1]
         order = np.argsort(key, kind="stable")
         self._seg_by_cell, self._cell_key = seg[order], key[order]
+        # the grid of each map (one here; several in a concatenation): origin cell, cells, first key
+        self._cell0, self._cells = cell0.reshape(1, 2), cells.reshape(1, 2)
+        self._key_base = np.zeros(1, np.int64)
+
+    @classmethod
+    def concat(cls, layers: list[_LaneLayer]) -> _LaneLayer:
+        """The lanes of several maps as one layer (indices shifted, each map's grid kept: map ``m`` is
+        ``layers[m]``, named by ``segments_near(maps=...)``), without recomputing anything."""
+        out = cls.__new__(cls)
+        poses = np.cumsum([0] + [len(lay.poses) for lay in layers])
+        lanes = np.cumsum([0] + [len(lay.length) for lay in layers])
+        spans = [int(lay._key_base[-1] + np.prod(lay._cells[-1])) for lay in layers]
+        keys = np.cumsum([0] + spans)
+        polygons = np.empty(int(lanes[-1]), dtype=object)
+        polygons[:] = [p for lay in layers for p in lay.polygons]
+        out.polygons = polygons
+        out.bbox = np.concatenate([lay.bbox for lay in layers]).reshape(-1, 4)
+        out.poses = np.concatenate([lay.poses for lay in layers]).reshape(-1, 3)
+        out.start = np.concatenate([lay.start + poses[m] for m, lay in enumerate(layers)]).astype(np.int64)
+        out.length = np.concatenate([lay.length for lay in layers]).astype(np.int64)
+        out.pose_lane = np.concatenate([lay.pose_lane + lanes[m] for m, lay in enumerate(layers)])
+        out.pose_on_lane = np.concatenate([lay.pose_on_lane for lay in layers]).astype(bool)
+        out.max_step = max([lay.max_step for lay in layers], default=0.0)
+        out._seg_by_cell = np.concatenate([lay._seg_by_cell + poses[m] for m, lay in enumerate(layers)])
+        out._cell_key = np.concatenate([lay._cell_key + keys[m] for m, lay in enumerate(layers)])
+        out._cell0 = np.concatenate([lay._cell0 for lay in layers]).reshape(-1, 2)
+        out._cells = np.concatenate([lay._cells for lay in layers]).reshape(-1, 2)
+        out._key_base = np.concatenate([lay._key_base + keys[m] for m, lay in enumerate(layers)])
+        return out
 
     def segments_near(
-        self, xmin: np.ndarray, ymin: np.ndarray, xmax: np.ndarray, ymax: np.ndarray
+        self,
+        xmin: np.ndarray,
+        ymin: np.ndarray,
+        xmax: np.ndarray,
+        ymax: np.ndarray,
+        maps: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """For each of B boxes ([B] arrays, global metres): every segment whose first pose lies in a grid
-        cell that meets the box.
+        """For each of B boxes ([B] arrays, global metres, on map ``maps[b]`` of a concatenation; None: the
+        first): every segment whose first pose lies in a grid cell that meets the box.
 
         :return: ``(seg, box)``: the segments' first-pose indices and their box, sorted by box, then in
             devkit drawing order.
         """
         B = len(xmin)
-        lo = np.floor(np.stack([xmin, ymin], -1) / _LANE_CELL_M).astype(np.int64) - self._cell0
-        hi = np.floor(np.stack([xmax, ymax], -1) / _LANE_CELL_M).astype(np.int64) - self._cell0
-        lo, hi = np.maximum(lo, 0), np.minimum(hi, self._cells - 1)
+        m = np.zeros(B, np.int64) if maps is None else np.asarray(maps, np.int64)
+        cell0, cells = self._cell0[m], self._cells[m]
+        lo = np.floor(np.stack([xmin, ymin], -1) / _LANE_CELL_M).astype(np.int64) - cell0
+        hi = np.floor(np.stack([xmax, ymax], -1) / _LANE_CELL_M).astype(np.int64) - cell0
+        lo, hi = np.maximum(lo, 0), np.minimum(hi, cells - 1)
         n_rows = np.where((hi >= lo).all(1), hi[:, 0] - lo[:, 0] + 1, 0)
         box_of_row = np.repeat(np.arange(B), n_rows)
-        rows = _ranges(lo[:, 0], n_rows) * self._cells[1]
+        rows = _ranges(lo[:, 0], n_rows) * cells[box_of_row, 1] + self._key_base[m][box_of_row]
         first = np.searchsorted(self._cell_key, rows + lo[box_of_row, 1], side="left")
         last = np.searchsorted(self._cell_key, rows + hi[box_of_row, 1], side="right")
         seg = self._seg_by_cell[_ranges(first, last - first)]
@@ -723,6 +759,30 @@ class MapTables:
         start = np.concatenate([[0], np.cumsum(length)[:-1]]).astype(np.int64) if len(poses) else length
         flat = np.concatenate(poses) if poses else np.zeros((0, 3))
         return cls(name=map_api.map_name, layers=layers, lanes=_LaneLayer(parr, bbox, flat, start, length))
+
+
+@dataclass
+class _WorldTables:
+    """Several prepared maps' tables concatenated, so the array work of a batch spanning several maps is one
+    pass (a shuffled batch of 16 spans 3-4 maps): lanes with each map's grid, static polygons with the map
+    each came from."""
+
+    names: tuple[str, ...]  # map m is names[m]
+    lanes: _LaneLayer
+    static: _PolygonLayer
+    static_layer: np.ndarray  # [P] index into _STATIC_ORDER
+    static_map: np.ndarray  # [P] map index
+
+    @classmethod
+    def of(cls, tables: list[MapTables]) -> _WorldTables:
+        static, static_map = _fuse_layers([t.static for t in tables])
+        return cls(
+            names=tuple(t.name for t in tables),
+            lanes=_LaneLayer.concat([t.lanes for t in tables]),
+            static=static,
+            static_layer=np.concatenate([t.static_layer for t in tables]).astype(np.int64),
+            static_map=static_map,
+        )
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -981,6 +1041,7 @@ class LayerRasterizer:
             annotations = AnnotationTable.from_nuscenes(nusc)
         self.annotations = annotations
         self._maps: dict[str, MapTables] = {}
+        self._world: _WorldTables | None = None  # the prepared maps concatenated (rebuilt as maps are added)
         self.canvas_memory_mb = float(canvas_memory_mb)
         self._canvases: dict[str, MapCanvas] = {}
         self._canvas_cache = CanvasCache(int(self.canvas_memory_mb * 2**20))
@@ -991,7 +1052,7 @@ class LayerRasterizer:
     # --- pickling: no lock, no cached geometry ----------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        for key in ("_lock", "_canvases", "_canvas_cache", "_scratch"):  # tiles redrawn where unpickled
+        for key in ("_lock", "_canvases", "_canvas_cache", "_scratch", "_world"):  # rebuilt where unpickled
             state.pop(key, None)
         return state
 
@@ -1001,6 +1062,7 @@ class LayerRasterizer:
         self._canvases = {}
         self._canvas_cache = CanvasCache(int(self.canvas_memory_mb * 2**20))
         self._scratch = _Scratch()
+        self._world = None
 
     def _setup_geometry(self) -> None:
         c = self.config
@@ -1038,6 +1100,18 @@ class LayerRasterizer:
                     )
                     self._maps[map_name] = tables
         return tables
+
+    def _world_tables(self, map_names: set[str]) -> _WorldTables:
+        """Every prepared map's tables concatenated, ``map_names`` among them (prepared on first use)."""
+        for name in sorted(map_names):
+            self.map_tables(name)
+        world = self._world
+        if world is None or not map_names <= set(world.names):
+            with self._lock:
+                world = self._world
+                if world is None or not map_names <= set(world.names):
+                    world = self._world = _WorldTables.of(list(self._maps.values()))
+        return world
 
     def map_canvas(self, map_name: str) -> MapCanvas:
         """The tiled canvas of ``map_name`` at this rasterizer's resolution (tiles drawn on first use)."""
@@ -1080,8 +1154,9 @@ class LayerRasterizer:
     ) -> list[dict[str, np.ndarray]]:
         """The five base layers of several ``(instance, sample)`` pairs, the same pixels as one at a time.
 
-        The array work (culling, transforms, clipping, colours, windows) runs once for the whole batch (per
-        map), the drawing call by call per sample: a batch of 16 costs much less per sample than 16 calls.
+        The array work (culling, transforms, clipping, colours, windows) runs once for the whole batch,
+        whatever maps it spans, the drawing call by call per sample: a batch of 16 costs much less per
+        sample than 16 calls.
         A sample's five images are views of one [5, H, W, 3] array.
 
         :param timings: if given, the CPU seconds of each part over the batch are added to it, keyed
@@ -1126,7 +1201,8 @@ class LayerRasterizer:
         timings: dict[str, float] | None,
     ) -> None:
         """Render every pair's five base layers into ``stacks[b]`` ([5, H, W, 3] uint8, C-contiguous; every
-        pixel is written), the array work batched per map, the drawing per sample."""
+        pixel is written), the array work batched over the whole batch (``direct``: every map at once, through
+        ``_WorldTables``; the canvas engines: per map), the drawing per sample."""
         clock = time.process_time if timings is not None else None
         t0 = clock() if clock else 0.0
 
@@ -1150,28 +1226,32 @@ class LayerRasterizer:
             return
         poses = np.concatenate([t.xy[anns], t.yaw[anns, None]], axis=1).reshape(-1, 3)  # [B, 3] x, y, yaw
         rots = np.stack([self._rotation(float(yaw)) for yaw in poses[:, 2]]).reshape(-1, 2, 3)
+        from_canvas = _CANVAS_STATIC[self.config.engine]
+        drawn = tuple(n for n in _STATIC_ORDER if n not in from_canvas)
+        if self.config.engine == "direct":  # one pass of array work over the batch, whatever its maps
+            map_of = [t.sample_map[s] for s in samples.tolist()]
+            world = self._world_tables(set(map_of))
+            maps = np.array([world.names.index(n) for n in map_of], np.int64)
+            self._lane_layers(world.lanes, poses, rots, [st[slot["lane"]] for st in stacks], maps)
+            lap("lane")
+            dst = {n: [st[slot[n]] for st in stacks] for n in drawn}
+            self._static_layers(world, poses, drawn, dst, maps)
+            lap("static")
+            self._agent_layers(anns, samples, rots, [st[slot["agents"]] for st in stacks])
+            lap("agents")
+            return
         groups: dict[str, list[int]] = {}
         for i, s in enumerate(samples.tolist()):
             groups.setdefault(t.sample_map[s], []).append(i)
-        from_canvas = _CANVAS_STATIC[self.config.engine]
-        drawn = tuple(n for n in _STATIC_ORDER if n not in from_canvas)
         for map_name, members in groups.items():
             tables = self.map_tables(map_name)
             idx = np.asarray(members, np.int64)
-            if self.config.engine != "direct":
-                canvas = self.map_canvas(tables.name)
-                for i in members:
-                    x, y, yaw = poses[i]
-                    for name, img in self._canvas_layers(
-                        canvas, x, y, float(yaw), rots[i], from_canvas
-                    ).items():
-                        stacks[i][slot[name]] = img
-                lap("canvas")
-            else:
-                self._lane_layers(
-                    tables.lanes, poses[idx], rots[idx], [stacks[i][slot["lane"]] for i in members]
-                )
-                lap("lane")
+            canvas = self.map_canvas(tables.name)
+            for i in members:
+                x, y, yaw = poses[i]
+                for name, img in self._canvas_layers(canvas, x, y, float(yaw), rots[i], from_canvas).items():
+                    stacks[i][slot[name]] = img
+            lap("canvas")
             if drawn:
                 dst = {n: [stacks[i][slot[n]] for i in members] for n in drawn}
                 self._static_layers(tables, poses[idx], drawn, dst)
@@ -1188,7 +1268,12 @@ class LayerRasterizer:
 
     # --- layers -----------------------------------------------------------------------------------
     def _static_layers(
-        self, tables: MapTables, poses: np.ndarray, names: tuple[str, ...], dst: dict[str, list[np.ndarray]]
+        self,
+        tables: MapTables | _WorldTables,
+        poses: np.ndarray,
+        names: tuple[str, ...],
+        dst: dict[str, list[np.ndarray]],
+        maps: np.ndarray | None = None,
     ) -> None:
         """``StaticLayerRasterizer``: ``get_map_mask`` of each of ``names`` (static layer names) for every
         agent pose [B, 3] (x, y, yaw) on this map, row-flipped, cropped, coloured. All three layers' polygons
@@ -1197,17 +1282,19 @@ class LayerRasterizer:
         (a mask set to 255 or 0 and coloured is the same image) at row-flipped coordinates.
 
         :param dst: per name, the (H, W, 3) uint8 image of each pose to write.
+        :param maps: with world tables, the [B] map index of each pose.
         """
         B = len(poses)
         images = [[dst[n][k] if n in names else None for n in _STATIC_ORDER] for k in range(B)]
-        self._fill_static(tables, poses, names, images)
+        self._fill_static(tables, poses, names, images, maps)
 
     def _fill_static(
         self,
-        tables: MapTables,
+        tables: MapTables | _WorldTables,
         poses: np.ndarray,
         names: tuple[str, ...],
         images: list[list[np.ndarray | None]],
+        maps: np.ndarray | None = None,
     ) -> None:
         """Cull the static polygons of ``names`` for every pose and fill them into ``images[k][layer]``
         ((H, W, 3) uint8, every pixel written)."""
@@ -1226,6 +1313,8 @@ class LayerRasterizer:
             )
             if len(names) < len(_STATIC_ORDER):
                 hit &= np.isin(tables.static_layer, [_STATIC_ORDER.index(n) for n in names])[None]
+            if maps is not None and isinstance(tables, _WorldTables):  # each pose's own map only
+                hit &= tables.static_map[None, :] == np.asarray(maps)[:, None]
             which, cand = np.nonzero(hit)  # sample-major, record order within a sample
         if cand.size:
             self._fill_polygons(images, fused, tables.static_layer[cand], which, cand, poses)
@@ -1491,14 +1580,19 @@ class LayerRasterizer:
         return hit
 
     def _lane_layers(
-        self, lanes: _LaneLayer, poses: np.ndarray, rots: np.ndarray, dst: list[np.ndarray]
+        self,
+        lanes: _LaneLayer,
+        poses: np.ndarray,
+        rots: np.ndarray,
+        dst: list[np.ndarray],
+        maps: np.ndarray | None = None,
     ) -> None:
         """``draw_lanes_in_agent_frame`` cropped, for every pose [B, 3] on this map: lanes whose polygon
         meets the square, coloured by yaw, rotated heading-up (bilinear) in the output blocks they reach,
         written to ``dst[k]`` (H, W, 3) uint8.
         """
         H, W = self._H, self._W
-        runs = self._lane_runs(lanes, None, poses, rots)
+        runs = self._lane_runs(lanes, None, poses, rots, maps)
         windows = _block_windows(runs.boxes, H, W, _LANE_BLOCK, which=runs.box_sample, count=len(poses))
         for k in range(len(poses)):
             if runs.first[k] == runs.first[k + 1]:
@@ -1512,7 +1606,12 @@ class LayerRasterizer:
                 _clear(canvas, runs.extent(k, self.config.lane_thickness + 2))
 
     def _lane_runs(
-        self, lanes: _LaneLayer, member: np.ndarray | None, poses: np.ndarray, rots: np.ndarray | None
+        self,
+        lanes: _LaneLayer,
+        member: np.ndarray | None,
+        poses: np.ndarray,
+        rots: np.ndarray | None,
+        maps: np.ndarray | None = None,
     ) -> _LaneRuns:
         """``draw_lanes_on_image``'s segments for each pose [B, 3], in devkit order, as polylines: consecutive
         segments of one lane with one colour form a run (the same pixels as separate ``cv2.line`` calls).
@@ -1557,7 +1656,7 @@ class LayerRasterizer:
             gy = poses[:, None, 1] - (can[..., 1] - center) * res
             pad = lanes.max_step + 1e-6
             seg, which = lanes.segments_near(
-                gx.min(1) - pad, gy.min(1) - pad, gx.max(1) + pad, gy.max(1) + pad
+                gx.min(1) - pad, gy.min(1) - pad, gx.max(1) + pad, gy.max(1) + pad, maps
             )
             # the grid's cells overshoot the crop: keep the segments whose first pose (before truncation)
             # lies within the cull margin plus one segment and 2 px of the crop, in output pixels (first:

@@ -408,3 +408,39 @@ def test_lane_selection_is_the_devkits(devkit_rasterizer: LayerRasterizer, token
             assert got == {tok for tok in want if lanes.length[order.index(tok)] >= 2}
             checked += len(got)
     assert checked > 0
+
+
+def test_world_tables_concatenate_the_maps(mini_world: Path, mini_version: str, tokens: list[str]) -> None:
+    """The batch-wide tables (every prepared map concatenated) find, for a pose on map m, exactly the lane
+    segments and static polygons that map's own tables do (indices shifted); they are rebuilt when a batch
+    brings a new map and stay out of pickles."""
+    from data.raster import _LaneLayer
+
+    r = LayerRasterizer(mini_world, mini_version)
+    t = r.annotations
+    by_map: dict[str, list[str]] = {}
+    for tok in tokens:
+        by_map.setdefault(t.sample_map[t.sample_id(tok.split("_")[1])], []).append(tok)
+    names = sorted(by_map)
+    assert len(names) >= 2, "the mini world has samples on several maps"
+    first = r._world_tables({names[0]})
+    assert first.names == (names[0],)
+    world = r._world_tables(set(names))
+    assert set(world.names) == set(names) and world is r._world_tables({names[1]})  # no rebuild
+    offset = 0
+    for m, name in enumerate(world.names):
+        lanes = r.map_tables(name).lanes
+        inst, samp = by_map[name][0].split("_")
+        x, y = t.xy[t.annotation_id(inst, samp)]
+        box = [np.array([v]) for v in (x - 30.0, y - 30.0, x + 30.0, y + 30.0)]
+        seg, _ = lanes.segments_near(*box)
+        seg_w, _ = world.lanes.segments_near(*box, maps=np.array([m]))
+        assert len(seg) > 0
+        np.testing.assert_array_equal(seg_w, seg + offset)
+        np.testing.assert_array_equal(world.lanes.poses[seg_w], lanes.poses[seg])
+        offset += len(lanes.poses)
+        mine = world.static_map == m
+        np.testing.assert_array_equal(world.static.bbox[mine], r.map_tables(name).static.bbox)
+    alone = _LaneLayer.concat([r.map_tables(names[0]).lanes])
+    np.testing.assert_array_equal(alone._cell_key, r.map_tables(names[0]).lanes._cell_key)
+    assert pickle.loads(pickle.dumps(r))._world is None
