@@ -1507,41 +1507,18 @@ class LayerRasterizer:
         m[1, 2] -= self._row0
         return m
 
-    def _warp(
-        self,
-        canvas: np.ndarray,
-        rot: np.ndarray,
-        window: tuple[int, int, int, int] | None = None,
-        out: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """Rotate a canvas into the (H, W, C) output, or only into ``window`` (r0, r1, c0, c1) of ``out``.
-        Bilinear like the devkit's ``cv2.warpAffine``."""
-        if window is None:
-            return cv2.warpAffine(
-                canvas,
-                rot,
-                (self._W, self._H),
-                flags=cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_CONSTANT,
-                borderValue=0,
-            )
-        assert out is not None
-        r0, r1, c0, c1 = window
-        m = rot.copy()
-        m[0, 2] -= c0
-        m[1, 2] -= r0
-        cv2.warpAffine(
+    def _warp(self, canvas: np.ndarray, rot: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Rotate a canvas into the (H, W, C) output (into ``out`` if given), bilinear like the devkit's
+        ``cv2.warpAffine``."""
+        return cv2.warpAffine(
             canvas,
-            m,
-            (c1 - c0, r1 - r0),
-            dst=out[r0:r1, c0:c1],
+            rot,
+            (self._W, self._H),
+            dst=out,
             flags=cv2.INTER_LINEAR,
-            # constant, not transparent: at the canvas edge the bilinear read blends with 0 as in the full
-            # warp (a window recomputes every pixel it covers, from the same canvas, so overlaps agree)
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=0,
         )
-        return out
 
     def _to_pixels(
         self, xy: np.ndarray, cx: float | np.ndarray, cy: float | np.ndarray, center: float
@@ -1731,14 +1708,14 @@ class LayerRasterizer:
     ) -> None:
         """The bilinear rotation of ``canvas`` straight into ``dst`` (H, W, 3), computed only in ``windows``
         (``_block_windows``; the rest reads only zeros and is set to 0), or everywhere if ``None``."""
-        if windows is None:  # the full warp (one window over everything: the same as warping the image)
-            self._warp(canvas, rot, (0, self._H, 0, self._W), dst)
+        if windows is None:
+            self._warp(canvas, rot, dst)
             return
         dst.fill(0)
         if not windows:
             return
-        # what _warp does for each window, its matrices shifted in one array operation (a few us a call of
-        # Python saved: a sample has tens of windows)
+        # each window's matrix is the rotation shifted to its corner; the border is constant, not
+        # transparent: at the canvas edge the bilinear read blends with 0 as in the full warp
         win = np.asarray(windows, np.int64).reshape(-1, 4)
         mats = np.repeat(rot[None], len(win), axis=0)
         mats[:, 0, 2] -= win[:, 2]
