@@ -59,11 +59,15 @@ class Branch(nn.Module):
 
     The trajectory outputs are multiplied by ``traj_scale`` metres (1 = the devkit head exactly): with
     targets tens of metres long, predicting in units of 10 m lets the head reach them in a few steps
-    instead of hundreds (a fixed re-parametrisation; the head's shape is the devkit's).
+    instead of hundreds (a fixed re-parametrisation; the head's shape is the devkit's). With
+    ``head_init="scaled"`` the trajectory rows of the last layer start at PyTorch's default initialisation
+    divided by ``traj_scale``, so the first predictions carry the devkit head's sub-metre noise instead of
+    ``traj_scale`` times it: with the default, each of the 24 outputs starts as independent noise of several
+    metres (a zig-zag that training must first undo).
     """
 
     def __init__(self, num_modes: int, width_mult: float = 1.0, hidden: int = 4096, horizon: int = HORIZON,
-                 layer_name: str = "", traj_scale: float = 1.0) -> None:
+                 layer_name: str = "", traj_scale: float = 1.0, head_init: str = "default") -> None:
         super().__init__()
         if num_modes < 1:
             raise ValueError(f"num_modes must be >= 1, got {num_modes}")
@@ -75,6 +79,12 @@ class Branch(nn.Module):
         self.feature_dim = self.backbone.out_dim
         self.fc1 = nn.Linear(self.feature_dim + STATE_DIM, hidden)
         self.fc2 = nn.Linear(hidden, num_modes * horizon * 2 + num_modes)
+        if head_init == "scaled":  # the initial trajectories get the devkit head's sub-metre noise
+            with torch.no_grad():
+                self.fc2.weight[:-num_modes].div_(self.traj_scale)
+                self.fc2.bias[:-num_modes].div_(self.traj_scale)
+        elif head_init != "default":
+            raise ValueError(f"head_init={head_init!r} is not valid; choose default or scaled")
 
     def forward(self, images: torch.Tensor, state: torch.Tensor) -> BranchOutput:
         if images.ndim != 4 or images.shape[1] != 3:

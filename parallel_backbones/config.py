@@ -10,9 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from data.raster import parse_layer_name
+from fusion.hypothesis_fusion import FUSION_DECODERS
 
 MAX_SUBMISSION_MODES = 25  # the nuScenes prediction challenge accepts at most 25 modes per agent
 ARCHS = ("parallelnet", "mtp", "covernet")
+HEAD_INITS = ("default", "scaled")
 PAPER_BRANCHES = ["drivable+lane", "lane+agents", "drivable", "agents"]
 
 
@@ -28,12 +30,14 @@ class ModelConfig:
     width_mult: float = 1.0  # MobileNetV2 width multiplier
     hidden: int = 4096  # width of the first fully connected layer of each head
     traj_scale: float = 10.0  # metres per unit of the heads' trajectory outputs (1 = the devkit head)
+    head_init: str = "default"  # default | scaled (trajectory outputs start at 1/traj_scale of the default)
     fusion_dim: int = 128
     fusion_heads: int = 4
     fusion_layers: int = 2  # SAB (or ISAB) blocks before PMA
     fusion_inducing: int = 0  # >0: ISAB with this many inducing points instead of SAB
     fusion_use_feature: bool = True  # append each branch's pooled image feature to its hypotheses
     fusion_layer_norm: bool = False
+    fusion_decoder: str = "pma"  # pma | mixture | refine: how the K modes are read out (fusion/)
     covernet_eps: float = 4.0  # metres; greedy epsilon cover of the training futures
     covernet_max_candidates: int = 6000  # training futures considered for the cover (random subset)
 
@@ -71,6 +75,19 @@ class ModelConfig:
             raise ValueError(f"model.image_size={self.image_size} is too small for MobileNetV2 (>= 32 px)")
         if self.traj_scale <= 0:
             raise ValueError(f"model.traj_scale={self.traj_scale} must be > 0 (metres per output unit)")
+        if self.head_init not in HEAD_INITS:
+            raise ValueError(f"model.head_init={self.head_init!r} is not valid; choose one of {list(HEAD_INITS)}")
+        if self.fusion_decoder not in FUSION_DECODERS:
+            raise ValueError(f"model.fusion_decoder={self.fusion_decoder!r} is not valid; choose one of "
+                             f"{list(FUSION_DECODERS)}")
+        hypotheses = len(self.branch_layers) * self.num_branch_modes
+        if self.arch == "parallelnet" and self.fusion_decoder == "refine" and hypotheses < self.num_modes:
+            raise ValueError(
+                f"model.fusion_decoder='refine' seeds each of the {self.num_modes} modes with one of the "
+                f"{len(self.branch_layers)} x {self.num_branch_modes} = {hypotheses} branch hypotheses; raise "
+                f"model.num_branch_modes to at least {-(-self.num_modes // len(self.branch_layers))} or "
+                "lower model.num_modes"
+            )
         if self.covernet_eps <= 0:
             raise ValueError("model.covernet_eps must be > 0 (metres)")
 

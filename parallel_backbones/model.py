@@ -20,59 +20,12 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from fusion.set_transformer import ISAB, PMA, SAB
-from parallel_backbones.branch import HORIZON, Branch, BranchOutput
+from fusion.hypothesis_fusion import HypothesisFusion
+from parallel_backbones.branch import Branch, BranchOutput
 from parallel_backbones.config import ModelConfig
 from parallel_backbones.executors import run_branches
 
 __all__ = ["ModelConfig", "ParallelNet", "HypothesisFusion", "build_model"]
-
-
-class HypothesisFusion(nn.Module):
-    """Set Transformer over all branches' hypotheses -> K modes.
-
-    forward(hypotheses: N BranchOutputs with trajectories [B, K_b, 12, 2], logits [B, K_b], feature [B, D])
-    -> (trajectories [B, K, 12, 2], logits [B, K]).
-    """
-
-    def __init__(self, num_branches: int, num_modes: int, feature_dim: int, dim: int = 128, heads: int = 4,
-                 layers: int = 2, inducing: int = 0, use_feature: bool = True, layer_norm: bool = False,
-                 horizon: int = HORIZON, traj_scale: float = 10.0) -> None:
-        super().__init__()
-        self.num_branches = num_branches
-        self.num_modes = num_modes
-        self.horizon = horizon
-        self.use_feature = use_feature
-        self.traj_scale = float(traj_scale)
-        self.embed = nn.Linear(horizon * 2 + 1, dim)
-        self.branch_embedding = nn.Parameter(torch.zeros(num_branches, dim))
-        nn.init.normal_(self.branch_embedding, std=0.02)
-        self.feature_proj = nn.Linear(feature_dim, dim) if use_feature else None
-        blocks: list[nn.Module] = []
-        for _ in range(layers):
-            blocks.append(ISAB(dim, dim, heads, inducing, layer_norm) if inducing > 0
-                          else SAB(dim, dim, heads, layer_norm))
-        self.encoder = nn.Sequential(*blocks)
-        self.pool = PMA(dim, num_modes, heads, layer_norm)
-        self.decoder = SAB(dim, dim, heads, layer_norm)
-        self.traj_head = nn.Linear(dim, horizon * 2)
-        self.logit_head = nn.Linear(dim, 1)
-
-    def forward(self, hypotheses: Sequence[BranchOutput]) -> tuple[torch.Tensor, torch.Tensor]:
-        if len(hypotheses) != self.num_branches:
-            raise ValueError(f"fusion expects {self.num_branches} branch outputs, got {len(hypotheses)}")
-        elements = []
-        for b, h in enumerate(hypotheses):
-            bsz, kb = h.logits.shape
-            x = torch.cat([h.trajectories.reshape(bsz, kb, -1) / self.traj_scale,
-                           torch.log_softmax(h.logits, dim=-1).unsqueeze(-1)], dim=-1)
-            e = self.embed(x) + self.branch_embedding[b]
-            if self.feature_proj is not None:
-                e = e + self.feature_proj(h.feature).unsqueeze(1)
-            elements.append(e)
-        z = self.decoder(self.pool(self.encoder(torch.cat(elements, dim=1))))
-        traj = self.traj_head(z).reshape(z.shape[0], self.num_modes, self.horizon, 2) * self.traj_scale
-        return traj, self.logit_head(z).squeeze(-1)
 
 
 class ParallelNet(nn.Module):
@@ -92,11 +45,12 @@ class ParallelNet(nn.Module):
         self.branch_layers = list(cfg.branch_layers)
         self.branches = nn.ModuleList(
             Branch(cfg.num_branch_modes, cfg.width_mult, cfg.hidden, layer_name=name,
-                   traj_scale=cfg.traj_scale) for name in cfg.branch_layers)
+                   traj_scale=cfg.traj_scale, head_init=cfg.head_init) for name in cfg.branch_layers)
         self.fusion = HypothesisFusion(len(self.branches), cfg.num_modes, self.branches[0].feature_dim,
                                        cfg.fusion_dim, cfg.fusion_heads, cfg.fusion_layers,
                                        cfg.fusion_inducing, cfg.fusion_use_feature, cfg.fusion_layer_norm,
-                                       traj_scale=cfg.traj_scale)
+                                       traj_scale=cfg.traj_scale, decoder=cfg.fusion_decoder,
+                                       num_branch_modes=cfg.num_branch_modes)
 
     def _check(self, images: torch.Tensor, state: torch.Tensor) -> None:
         if images.ndim != 5 or images.shape[2] != 3:

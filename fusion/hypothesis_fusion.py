@@ -1,0 +1,130 @@
+"""Fusion of the branches' hypotheses into K output modes: a Set Transformer over the union of hypotheses.
+
+    fusion = HypothesisFusion(num_branches=4, num_modes=5, feature_dim=1280, decoder="refine")
+    traj, logits = fusion(hypotheses)   # N items with trajectories [B, K_b, T, 2], logits [B, K_b], feature [B, D]
+    # -> traj [B, K, T, 2], logits [B, K]
+
+Each element of the set is one hypothesis: its trajectory divided by ``traj_scale`` and its
+branch-normalised log-probability, embedded to ``dim``, plus a learned embedding of the branch it came
+from and (``use_feature``) a projection of that branch's pooled image feature. ``layers`` SAB blocks
+(ISAB with ``inducing`` > 0) encode the set. The paper fixes only this much ("fuse all predicted
+trajectories and their confidences by a Set Transformer reduced to the desired number of modes"); how the
+K modes are read out is the ``decoder``:
+
+- ``pma``: PMA with K learned seeds, one SAB over the modes, linear heads decode each mode's trajectory
+  (x ``traj_scale``) and logit from its ``dim``-wide embedding. Every mode is decoded afresh.
+- ``mixture``: the same K mode embeddings; each mode's trajectory is an attention-weighted mean of the
+  hypotheses' trajectories (its own attention over the set) plus an offset decoded from the embedding
+  (zero at initialisation, so a mode starts as a convex combination of hypotheses).
+- ``refine``: the K most probable hypotheses of the union (by their branch's own log-probability) seed
+  the K modes: each seed's encoded element queries the whole set (MAB), the modes see each other (SAB),
+  and each mode is its seed trajectory plus a decoded offset (zero at initialisation), with the seed's
+  log-probability plus a decoded correction as its logit. At initialisation the fused output is the
+  union's top K.
+
+All three are invariant to the order of the hypotheses within a branch and depend on which branch each
+came from. No torch.distributed here: the distributed runner calls this module on the fusion rank.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Protocol
+
+import torch
+from torch import nn
+
+from fusion.set_transformer import ISAB, MAB, PMA, SAB
+
+FUSION_DECODERS = ("pma", "mixture", "refine")
+
+
+class Hypotheses(Protocol):
+    """One branch's output: trajectories [B, K_b, T, 2], logits [B, K_b], feature [B, D]."""
+
+    trajectories: torch.Tensor
+    logits: torch.Tensor
+    feature: torch.Tensor
+
+
+class HypothesisFusion(nn.Module):
+    """Set Transformer over all branches' hypotheses -> K modes (see the module docstring).
+
+    forward(hypotheses: N items with trajectories [B, K_b, T, 2], logits [B, K_b], feature [B, D])
+    -> (trajectories [B, K, T, 2], logits [B, K]).
+    """
+
+    def __init__(self, num_branches: int, num_modes: int, feature_dim: int, dim: int = 128, heads: int = 4,
+                 layers: int = 2, inducing: int = 0, use_feature: bool = True, layer_norm: bool = False,
+                 horizon: int = 12, traj_scale: float = 10.0, decoder: str = "pma",
+                 num_branch_modes: int = 0) -> None:
+        super().__init__()
+        if decoder not in FUSION_DECODERS:
+            raise ValueError(f"fusion decoder {decoder!r} is not valid; choose one of {list(FUSION_DECODERS)}")
+        if decoder == "refine" and 0 < num_branch_modes * num_branches < num_modes:
+            raise ValueError(f"the refine decoder seeds {num_modes} modes from the {num_branches} x "
+                             f"{num_branch_modes} hypotheses; give at least as many hypotheses as modes")
+        self.num_branches = num_branches
+        self.num_modes = num_modes
+        self.horizon = horizon
+        self.decoder_kind = decoder
+        self.traj_scale = float(traj_scale)
+        self.embed = nn.Linear(horizon * 2 + 1, dim)
+        self.branch_embedding = nn.Parameter(torch.zeros(num_branches, dim))
+        nn.init.normal_(self.branch_embedding, std=0.02)
+        self.feature_proj = nn.Linear(feature_dim, dim) if use_feature else None
+        self.encoder = nn.Sequential(*(
+            ISAB(dim, dim, heads, inducing, layer_norm) if inducing > 0 else SAB(dim, dim, heads, layer_norm)
+            for _ in range(layers)))
+        if decoder == "refine":
+            self.pool: nn.Module = MAB(dim, dim, dim, heads, layer_norm)
+        else:
+            self.pool = PMA(dim, num_modes, heads, layer_norm)
+        self.decoder = SAB(dim, dim, heads, layer_norm)
+        self.traj_head = nn.Linear(dim, horizon * 2)
+        self.logit_head = nn.Linear(dim, 1)
+        if decoder == "mixture":
+            self.mix_q = nn.Linear(dim, dim)
+            self.mix_k = nn.Linear(dim, dim)
+        if decoder in ("mixture", "refine"):  # offsets start at zero: modes start from the hypotheses
+            nn.init.zeros_(self.traj_head.weight)
+            nn.init.zeros_(self.traj_head.bias)
+        if decoder == "refine":  # logits start as the seeds' own log-probabilities
+            nn.init.zeros_(self.logit_head.weight)
+            nn.init.zeros_(self.logit_head.bias)
+
+    def forward(self, hypotheses: Sequence[Hypotheses]) -> tuple[torch.Tensor, torch.Tensor]:
+        if len(hypotheses) != self.num_branches:
+            raise ValueError(f"fusion expects {self.num_branches} branch outputs, got {len(hypotheses)}")
+        elements, trajs, logps = [], [], []
+        for b, h in enumerate(hypotheses):
+            bsz, kb = h.logits.shape
+            flat = h.trajectories.reshape(bsz, kb, -1)  # [B, K_b, 2T]
+            logp = torch.log_softmax(h.logits, dim=-1)  # [B, K_b]
+            e = self.embed(torch.cat([flat / self.traj_scale, logp.unsqueeze(-1)], dim=-1))
+            e = e + self.branch_embedding[b]
+            if self.feature_proj is not None:
+                e = e + self.feature_proj(h.feature).unsqueeze(1)
+            elements.append(e)
+            trajs.append(flat)
+            logps.append(logp)
+        enc = self.encoder(torch.cat(elements, dim=1))  # [B, M, dim], M = N * K_b
+        traj_all = torch.cat(trajs, dim=1)  # [B, M, 2T]
+        bsz = enc.shape[0]
+        if self.decoder_kind == "refine":
+            logp_all = torch.cat(logps, dim=1)  # [B, M]
+            prior, top = logp_all.topk(self.num_modes, dim=1)  # [B, K], most probable first
+            seeds = enc.gather(1, top.unsqueeze(-1).expand(-1, -1, enc.shape[-1]))
+            z = self.decoder(self.pool(seeds, enc))  # [B, K, dim]
+            base = traj_all.gather(1, top.unsqueeze(-1).expand(-1, -1, traj_all.shape[-1]))
+            traj = base + self.traj_head(z) * self.traj_scale
+            logits = prior + self.logit_head(z).squeeze(-1)
+        else:
+            z = self.decoder(self.pool(enc))  # [B, K, dim]
+            traj = self.traj_head(z) * self.traj_scale
+            if self.decoder_kind == "mixture":
+                scores = self.mix_q(z) @ self.mix_k(enc).transpose(1, 2) / math.sqrt(enc.shape[-1])
+                traj = traj + torch.softmax(scores, dim=-1) @ traj_all  # [B, K, 2T]
+            logits = self.logit_head(z).squeeze(-1)
+        return traj.reshape(bsz, self.num_modes, self.horizon, 2), logits

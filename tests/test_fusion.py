@@ -1,0 +1,98 @@
+"""The fusion decoders (fusion/hypothesis_fusion.py) and the branch heads' initial scale."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from fusion.hypothesis_fusion import FUSION_DECODERS, HypothesisFusion
+from parallel_backbones.branch import Branch, BranchOutput
+
+B, N, KB, K, D = 6, 3, 4, 5, 16
+
+
+def _hyps(seed: int = 0) -> list[BranchOutput]:
+    g = torch.Generator().manual_seed(seed)
+    return [BranchOutput(torch.randn(B, KB, 12, 2, generator=g) * 10, torch.randn(B, KB, generator=g),
+                         torch.randn(B, D, generator=g)) for _ in range(N)]
+
+
+def _fusion(decoder: str, perturb: bool = False) -> HypothesisFusion:
+    torch.manual_seed(0)
+    f = HypothesisFusion(N, K, D, dim=32, heads=4, layers=1, decoder=decoder, num_branch_modes=KB).eval()
+    if perturb:  # the zero-initialised heads of mixture/refine, as after some training
+        with torch.no_grad():
+            for p in (*f.traj_head.parameters(), *f.logit_head.parameters()):
+                p.normal_(std=0.1)
+    return f
+
+
+def test_refine_starts_as_the_unions_most_probable_hypotheses() -> None:
+    hyps = _hyps()
+    traj, logits = _fusion("refine")(hyps)
+    union_t = torch.cat([h.trajectories for h in hyps], dim=1)  # [B, N*KB, 12, 2]
+    union_lp = torch.cat([torch.log_softmax(h.logits, -1) for h in hyps], dim=1)
+    lp, top = union_lp.topk(K, dim=1)
+    assert torch.equal(traj, union_t[torch.arange(B)[:, None], top])
+    assert torch.allclose(logits, lp)
+
+
+def test_mixture_starts_inside_the_hypotheses_hull() -> None:
+    hyps = _hyps(1)
+    traj, _ = _fusion("mixture")(hyps)
+    union_t = torch.cat([h.trajectories for h in hyps], dim=1)
+    lo, hi = union_t.amin(1, keepdim=True), union_t.amax(1, keepdim=True)
+    assert bool(((traj >= lo - 1e-4) & (traj <= hi + 1e-4)).all())
+    # identical hypotheses are reproduced exactly
+    same = [BranchOutput(hyps[0].trajectories[:, :1].expand(-1, KB, -1, -1), h.logits, h.feature) for h in hyps]
+    traj_same, _ = _fusion("mixture")(same)
+    assert torch.allclose(traj_same, hyps[0].trajectories[:, :1].expand(-1, K, -1, -1), atol=1e-4)
+
+
+@pytest.mark.parametrize("decoder", FUSION_DECODERS)
+def test_every_decoder_ignores_the_order_within_a_branch_but_not_the_branch(decoder: str) -> None:
+    f = _fusion(decoder, perturb=True)
+    hyps = _hyps(2)
+    perm = torch.tensor([2, 0, 3, 1])
+    shuffled = [BranchOutput(h.trajectories[:, perm], h.logits[:, perm], h.feature) for h in hyps]
+    a, b = f(hyps), f(shuffled)
+    assert a[0].shape == (B, K, 12, 2) and a[1].shape == (B, K)
+    assert torch.allclose(a[0], b[0], atol=1e-4) and torch.allclose(a[1], b[1], atol=1e-5)
+    swapped = f([hyps[1], hyps[0], hyps[2]])
+    assert not torch.allclose(a[0], swapped[0], atol=1e-3)
+
+
+@pytest.mark.parametrize("decoder", ("mixture", "refine"))
+def test_zero_initialised_heads_still_learn(decoder: str) -> None:
+    """The offset heads start at zero (so no gradient reaches the encoder at step 0); one optimizer step
+    later every parameter of the fusion gets a gradient."""
+    f = _fusion(decoder).train()
+    opt = torch.optim.Adam(f.parameters(), lr=1e-2)
+    target = torch.randn(B, 12, 2) * 10
+    for _ in range(2):
+        opt.zero_grad()
+        traj, logits = f(_hyps(3))
+        ((traj - target[:, None]).square().mean() + logits.square().mean()).backward()
+        opt.step()
+    for name, p in f.named_parameters():
+        assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
+
+
+def test_refine_needs_enough_hypotheses_and_decoders_are_named() -> None:
+    with pytest.raises(ValueError, match="at least as many hypotheses as modes"):
+        HypothesisFusion(2, 9, D, decoder="refine", num_branch_modes=4)
+    with pytest.raises(ValueError, match="pma"):
+        HypothesisFusion(2, 3, D, decoder="attention")
+
+
+def test_scaled_head_init_divides_the_initial_trajectories_only() -> None:
+    img = torch.randint(0, 256, (4, 3, 40, 40), dtype=torch.uint8)
+    state = torch.randn(4, 3)
+    out = {}
+    for init in ("default", "scaled"):
+        torch.manual_seed(0)
+        out[init] = Branch(3, 0.25, 32, traj_scale=10.0, head_init=init).eval()(img, state)
+    assert torch.allclose(out["scaled"].trajectories * 10.0, out["default"].trajectories, atol=1e-5)
+    assert torch.equal(out["scaled"].logits, out["default"].logits)
+    with pytest.raises(ValueError, match="head_init"):
+        Branch(3, 0.25, 32, head_init="zeros")
