@@ -1,7 +1,7 @@
 """Fusion of the branches' hypotheses into K output modes: a Set Transformer over the union of hypotheses.
 
     fusion = HypothesisFusion(num_branches=4, num_modes=5, feature_dim=1280, decoder="refine")
-    traj, logits = fusion(hypotheses)   # N items with trajectories [B, K_b, T, 2], logits [B, K_b], feature [B, D]
+    traj, logits = fusion(hypotheses)  # N items: trajectories [B, K_b, T, 2], logits [B, K_b], feature [B, D]
     # -> traj [B, K, T, 2], logits [B, K]
 
 Each element of the set is one hypothesis: its trajectory divided by ``traj_scale`` and its
@@ -61,7 +61,8 @@ class HypothesisFusion(nn.Module):
                  num_branch_modes: int = 0) -> None:
         super().__init__()
         if decoder not in FUSION_DECODERS:
-            raise ValueError(f"fusion decoder {decoder!r} is not valid; choose one of {list(FUSION_DECODERS)}")
+            raise ValueError(f"fusion decoder {decoder!r} is not valid; choose one of "
+                             f"{list(FUSION_DECODERS)}")
         if decoder == "refine" and 0 < num_branch_modes * num_branches < num_modes:
             raise ValueError(f"the refine decoder seeds {num_modes} modes from the {num_branches} x "
                              f"{num_branch_modes} hypotheses; give at least as many hypotheses as modes")

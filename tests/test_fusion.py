@@ -44,7 +44,8 @@ def test_mixture_starts_inside_the_hypotheses_hull() -> None:
     lo, hi = union_t.amin(1, keepdim=True), union_t.amax(1, keepdim=True)
     assert bool(((traj >= lo - 1e-4) & (traj <= hi + 1e-4)).all())
     # identical hypotheses are reproduced exactly
-    same = [BranchOutput(hyps[0].trajectories[:, :1].expand(-1, KB, -1, -1), h.logits, h.feature) for h in hyps]
+    one = hyps[0].trajectories[:, :1]
+    same = [BranchOutput(one.expand(-1, KB, -1, -1), h.logits, h.feature) for h in hyps]
     traj_same, _ = _fusion("mixture")(same)
     assert torch.allclose(traj_same, hyps[0].trajectories[:, :1].expand(-1, K, -1, -1), atol=1e-4)
 

@@ -95,7 +95,8 @@ def test_fusion_diagnostics_union_and_branches() -> None:
     rng = np.random.default_rng(3)
     b, n, kb = 64, 3, 4
     target = rng.normal(size=(b, 12, 2)) * 5
-    hyp = target[:, None, None] + rng.normal(size=(b, n, kb, 12, 2)) * rng.uniform(0.5, 6, size=(1, n, 1, 1, 1))
+    noise = rng.normal(size=(b, n, kb, 12, 2)) * rng.uniform(0.5, 6, size=(1, n, 1, 1, 1))
+    hyp = target[:, None, None] + noise
     hl = rng.normal(size=(b, n, kb))
     fused, fl = hyp[:, 0, :3], hl[:, 0, :3]
     d = fusion_diagnostics(fused, fl, hyp, hl, target, k=3)
