@@ -76,7 +76,9 @@ class ModelConfig:
         if self.traj_scale <= 0:
             raise ValueError(f"model.traj_scale={self.traj_scale} must be > 0 (metres per output unit)")
         if self.head_init not in HEAD_INITS:
-            raise ValueError(f"model.head_init={self.head_init!r} is not valid; choose one of {list(HEAD_INITS)}")
+            raise ValueError(
+                f"model.head_init={self.head_init!r} is not valid; choose one of {list(HEAD_INITS)}"
+            )
         if self.fusion_decoder not in FUSION_DECODERS:
             raise ValueError(f"model.fusion_decoder={self.fusion_decoder!r} is not valid; choose one of "
                              f"{list(FUSION_DECODERS)}")
@@ -84,9 +86,9 @@ class ModelConfig:
         if self.arch == "parallelnet" and self.fusion_decoder == "refine" and hypotheses < self.num_modes:
             raise ValueError(
                 f"model.fusion_decoder='refine' seeds each of the {self.num_modes} modes with one of the "
-                f"{len(self.branch_layers)} x {self.num_branch_modes} = {hypotheses} branch hypotheses; raise "
-                f"model.num_branch_modes to at least {-(-self.num_modes // len(self.branch_layers))} or "
-                "lower model.num_modes"
+                f"{len(self.branch_layers)} x {self.num_branch_modes} = {hypotheses} branch hypotheses; "
+                f"raise model.num_branch_modes to at least {-(-self.num_modes // len(self.branch_layers))} "
+                "or lower model.num_modes"
             )
         if self.covernet_eps <= 0:
             raise ValueError("model.covernet_eps must be > 0 (metres)")
