@@ -30,11 +30,26 @@ class DataConfig:
     dataroot: str = "worlds/small"
     version: str = "v1.0-trainval"
     train_split: str = ""  # "" -> data.nuscenes_io.default_splits(version)[0]
-    val_split: str = ""  # "" -> default_splits(version)[1]
+    val_split: str = ""  # "" -> selection_split(version) (train_val), else the reported split (mini_val)
     cache: str = ""  # raster cache folder ("" -> rasterize on the fly)
     num_workers: int = 0
     max_train_samples: int = 0  # 0 = all
     max_val_samples: int = 0  # 0 = all
+
+
+    def splits(self) -> tuple[str, str]:
+        """(train split, validation split): ``train_split`` / ``val_split``, else the version's train split
+        and its selection split (``train_val``) or, without one (``v1.0-mini``), its reported split."""
+        from data.nuscenes_io import default_splits, selection_split  # the devkit: not in loader workers
+
+        train, reported = default_splits(self.version)
+        return self.train_split or train, self.val_split or selection_split(self.version) or reported
+
+    def selects_on_reported_split(self) -> bool:
+        """Whether the validation split is the one results are reported on (``val``, ``mini_val``)."""
+        from data.nuscenes_io import default_splits
+
+        return self.splits()[1] == default_splits(self.version)[1]
 
 
 class PredictionDataset(Dataset):

@@ -147,8 +147,16 @@ def dataroot_identity(dataroot: str | Path, version: str) -> str:
 
 
 def default_splits(version: str) -> tuple[str, str]:
-    """(train split, val split) of the prediction challenge for a version."""
+    """(train split, reported split) of the prediction challenge for a version: what a model trains on and
+    what its results are reported on."""
     return ("mini_train", "mini_val") if version == "v1.0-mini" else ("train", "val")
+
+
+def selection_split(version: str) -> str | None:
+    """The split that chooses checkpoints and settings without touching the reported one: ``train_val``
+    (held-out training scenes of the challenge) for ``v1.0-trainval``; ``None`` for ``v1.0-mini``, which
+    has only ``mini_train`` and ``mini_val``."""
+    return None if version == "v1.0-mini" else "train_val"
 
 
 def split_tokens(split: str, dataroot: str | Path) -> list[str]:

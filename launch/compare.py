@@ -176,6 +176,7 @@ class Row:
     num_predictions: int | None = None
     ms_per_scene: float | None = None
     note: str = ""
+    selected_on: str | None = None  # the split that chose the checkpoint (None: the latest weights)
 
 
 def find_summary(path: Path, split: str | None) -> Path | None:
@@ -263,6 +264,7 @@ def row_from_folder(path: Path, split: str | None, label: str | None = None) -> 
         commands,
         s.get("num_predictions"),
         timing.get("ms_per_scene"),
+        selected_on=s.get("selected_on"),
     )
 
 
@@ -461,10 +463,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--plan",
         default=None,
-        help="baselines | loss | layers (the paper's tables) or a plan TOML file with [[row]]s",
+        help="baselines | loss | layers (the paper's tables), study (all three, seeded; launch/study.py) "
+        "or a plan TOML file with [[row]]s",
     )
     parser.add_argument(
-        "--config", default="paper", help="training config (preset or TOML) for built-in plans"
+        "--config", default=None,
+        help="training config (preset or TOML) for built-in plans (default: paper; study: the study preset)"
     )
     parser.add_argument("--root", type=Path, default=Path("runs"), help="where a plan's run folders live")
     parser.add_argument(
@@ -483,6 +487,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="train and evaluate the plan's missing rows (one subprocess a stage) before tabulating",
     )
+    parser.add_argument(
+        "--results", type=Path, default=None,
+        help="--plan study: folder of the per-run result files and tables (default: docs/results/study)",
+    )
+    parser.add_argument(
+        "--allow-selection-on-reported-split", action="store_true",
+        help="tabulate rows whose checkpoint was chosen on the split they are scored on (a leak)",
+    )
     parser.add_argument("--title", default=None, help="table title")
     parser.add_argument(
         "--name", default=None, help="file stem of the outputs (default: the plan name or 'compare')"
@@ -500,9 +512,13 @@ def run(args: argparse.Namespace) -> int:
         )
         return 2
     caption, context = "", ""
+    if args.plan == "study":
+        from launch.study import run_study
+
+        return run_study(args, console, err_console, _run_cli)
     if args.plan:
         try:
-            plan = load_plan(args.plan, args.config)
+            plan = load_plan(args.plan, args.config or "paper")
         except ValueError as err:
             err_console.print(f"[bold red]compare:[/] {err}")
             return 2
@@ -537,6 +553,14 @@ def run(args: argparse.Namespace) -> int:
     splits = sorted({r.split for r in rows if r.metrics is not None and r.split})
     if len(splits) > 1:
         err_console.print(f"[bold red]compare:[/] rows come from different splits {splits}; pass --split")
+        return 2
+    leaks = [r.label for r in rows if r.metrics is not None and r.selected_on and r.selected_on == r.split]
+    if leaks and not args.allow_selection_on_reported_split:
+        err_console.print(
+            f"[bold red]compare:[/] {', '.join(leaks)}: checkpoint chosen on {splits[0]!r}, the split the "
+            "table reports; retrain selecting on train_val (data.val_split=train_val) or pass "
+            "--allow-selection-on-reported-split"
+        )
         return 2
     context = f"Split `{splits[0]}`." if splits else ""
     console.print(to_rich(title, rows))

@@ -47,6 +47,7 @@ from data.submission import SubmissionError, to_global_predictions, validate_sub
 from launch.predict import ModelOutputs, predict_dataset
 from launch.timing import time_inference
 from launch.trainer import build_dataset, load_run_model
+from parallel_backbones.checkpoint import read_checkpoint
 from parallel_backbones.distributed import env_world_size, init_distributed, launch, shutdown_distributed
 from parallel_backbones.engine import LocalEngine, ModelLoss
 from parallel_backbones.runner import FanInEngine
@@ -221,6 +222,30 @@ def check_run_dir(run_dir: Path, which: str = "best") -> Path:
 
 
 
+def checkpoint_provenance(run_dir: Path, which: str, cfg: Any) -> dict[str, Any]:
+    """How the evaluated weights were chosen and what training them cost: ``selected_on`` (the split that
+    chose ``best.pt``; ``None``: no choice, the latest weights), ``best_metric``, ``epoch``, ``step`` and
+    ``train_wall_s`` (wall seconds of training and validation, from ``metrics.jsonl``). A ``best.pt``
+    written before the choice was recorded was chosen on ``data.val_split``, whose default then was the
+    reported split."""
+    ckpt = read_checkpoint(run_dir / f"{which}.pt")
+    extra = ckpt.get("extra") or {}
+    if which == "last":
+        selected = None
+    elif "selected_on" in extra:
+        selected = extra["selected_on"]
+    else:
+        selected = cfg.data.val_split or default_splits(cfg.data.version)[1]
+    wall = None
+    log = run_dir / "metrics.jsonl"
+    if log.is_file():
+        times = [r["elapsed_s"] for r in map(json.loads, filter(None, log.read_text().splitlines()))
+                 if r.get("kind") in ("val", "stop") and "elapsed_s" in r]
+        wall = max(times) if times else None
+    return {"selected_on": selected, "best_metric": extra.get("best_metric", cfg.train.best_metric),
+            "epoch": ckpt.get("epoch"), "step": ckpt.get("step"), "train_wall_s": wall}
+
+
 def build_eval_dataset(
     cfg: Any, dataroot: str | Path, version: str, split: str, branch_layers: list[str] | None = None
 ) -> Any:
@@ -370,6 +395,7 @@ def evaluate_run(
         "kind": "run",
         "run": str(run_dir),
         "checkpoint": f"{which}.pt",
+        **checkpoint_provenance(run_dir, which, cfg),
         "config": str(run_dir / "config.toml"),
         "arch": cfg.model.arch,
         "branch_layers": list(cfg.model.branch_layers),

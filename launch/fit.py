@@ -12,8 +12,19 @@ checkpoints and the progress bar; it knows nothing of the placement (every layou
 A run folder holds ``config.toml`` (the resolved config), ``metrics.jsonl`` (one JSON object a line:
 ``{"kind": "train", "step", "epoch", "loss", <loss terms>, "lr", "samples_per_s"}`` every
 ``train.log_every`` steps and ``{"kind": "val", "step", "epoch", "partial_epoch", "val_loss", "minADE_5",
-...}`` after each epoch), ``best.pt`` (lowest ``train.best_metric``) and ``last.pt`` (everything needed to
+...}`` after each epoch, with the fusion diagnostics of ``launch.predict.validation_metrics``; ``{"kind":
+"stop", ...}`` when ``train.patience`` ends the run), ``best.pt`` and ``last.pt`` (everything needed to
 resume), all written atomically.
+
+Selection: validation runs on ``DataConfig.splits()[1]`` - ``train_val`` for ``v1.0-trainval``, never the
+reported ``val`` unless asked for. With ``train.selection = "auto"`` (default) ``best.pt`` holds the
+lowest ``train.best_metric`` on that split, and ``train.patience`` epochs without a better value stop the
+run; when the validation split is the reported one (``v1.0-mini``: ``mini_val``; or ``data.val_split=val``)
+``auto`` selects nothing: ``best.pt`` is the latest epoch's weights and patience is off, so nothing is
+chosen on the numbers that get reported. ``best`` / ``last`` force either. ``best.pt`` records the split it
+was chosen on (``extra["selected_on"]``, ``None`` for the latest weights); ``evaluate`` and ``compare``
+read it. The learning rate follows ``optim.schedule`` (constant, or cosine to 0 over ``train.epochs``,
+after ``optim.warmup_steps`` of linear warm-up) as a function of the step alone.
 
 Determinism: the data order of epoch ``e`` is ``data.dataset.epoch_batches`` (a function of the seed and
 the epoch only); model initialisation and the random best-mode fallback use the global torch RNG seeded
@@ -50,7 +61,7 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from data.atomic import atomic_write_text
-from data.dataset import epoch_batches, make_loader
+from data.dataset import DataConfig, epoch_batches, make_loader
 from launch.predict import validate
 from parallel_backbones.checkpoint import (
     CheckpointError,
@@ -66,6 +77,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from launch.config import RunConfig
 
 log = logging.getLogger("parallelnet.fit")
+SCHEDULES = ("constant", "cosine")
+SELECTIONS = ("auto", "best", "last")
 
 
 @dataclass
@@ -78,10 +91,26 @@ class OptimConfig:
     betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
     momentum: float = 0.9  # sgd only
     grad_clip: float = 0.0  # max gradient norm; 0 = off
+    schedule: str = "constant"  # constant | cosine (from lr to 0 over train.epochs; max_steps only cuts)
+    warmup_steps: int = 0  # linear warm-up from lr / warmup_steps
 
     def validate(self) -> None:
         if self.name not in ("adam", "adamw", "sgd"):
             raise ValueError(f"optim.name={self.name!r}; choose adam, adamw or sgd")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"optim.schedule={self.schedule!r}; choose one of {list(SCHEDULES)}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"optim.warmup_steps={self.warmup_steps} must be >= 0")
+
+    def lr_at(self, step: int, total_steps: int) -> float:
+        """The learning rate of optimizer step ``step`` (0-based) of a run of ``total_steps`` steps: a
+        function of the step alone, so a resumed run follows the same schedule."""
+        if step < self.warmup_steps:
+            return self.lr * (step + 1) / self.warmup_steps
+        if self.schedule == "cosine" and total_steps > self.warmup_steps:
+            done = min(step - self.warmup_steps, total_steps - self.warmup_steps)
+            return self.lr * 0.5 * (1.0 + math.cos(math.pi * done / (total_steps - self.warmup_steps)))
+        return self.lr
 
 
 @dataclass
@@ -95,6 +124,8 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 10
     best_metric: str = "val_loss"  # val_loss or a validation metric (minADE_5, MissRate_5, ...); lower wins
+    selection: str = "auto"  # auto | best | last: how best.pt is chosen (see fit's docstring)
+    patience: int = 0  # stop after this many epochs without a better best_metric (0 = off; selection only)
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     threads: int = 0  # torch intra-op threads; 0 = torch default
     progress: bool = True
@@ -102,6 +133,15 @@ class TrainConfig:
     def validate(self) -> None:
         if self.batch_size < 1 or self.epochs < 0 or self.max_steps < 0:
             raise ValueError("train.batch_size must be >= 1, train.epochs and train.max_steps >= 0")
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"train.selection={self.selection!r}; choose one of {list(SELECTIONS)}")
+        if self.patience < 0:
+            raise ValueError(f"train.patience={self.patience} must be >= 0 (0 = no early stopping)")
+
+    def selects(self, data: DataConfig) -> bool:
+        """Whether validation chooses ``best.pt`` (and may stop the run early): ``best`` always, ``auto``
+        unless the validation split is the reported one (``val``, ``mini_val``), ``last`` never."""
+        return self.selection == "best" or (self.selection == "auto" and not data.selects_on_reported_split())
 
 
 class TrainError(RuntimeError):
@@ -179,6 +219,14 @@ class _State:
     epoch: int = 0
     batch: int = 0
     best: float = math.inf
+    best_epoch: int = -1  # the epoch whose validation gave ``best``
+    stopped_early: bool = False  # train.patience ended the run
+    elapsed_s: float = 0.0  # wall seconds of fit before this process started it (earlier attempts)
+    started: float = field(default_factory=time.perf_counter)
+
+    def wall_s(self) -> float:
+        """Wall seconds of training and validation so far, over every attempt of the run."""
+        return self.elapsed_s + time.perf_counter() - self.started
     last_val: dict[str, float] = field(default_factory=dict)
 
 
@@ -200,6 +248,8 @@ class _Run:
         self.st, self.log_file = st, log_file
         self.arch = dataclasses.asdict(cfg.model)
         self.val_loss = val_loss
+        self.val_split = cfg.data.splits()[1]
+        self.selects = cfg.train.selects(cfg.data)
 
     def save_last(self, next_epoch: int, next_batch: int) -> None:
         state = self.engine.checkpoint_state(self.optimizer)
@@ -212,7 +262,8 @@ class _Run:
             step=self.st.step,
             epoch=next_epoch,
             sampler={"epoch": next_epoch, "batch": next_batch, "seed": t.seed},
-            extra={"best_value": self.st.best},
+            extra={"best_value": self.st.best, "best_epoch": self.st.best_epoch,
+                   "stopped_early": self.st.stopped_early, "elapsed_s": self.st.wall_s()},
             model_state=state[0],
             optimizer_state=state[1],
         )
@@ -233,7 +284,8 @@ class _Run:
             return
         st.last_val = metrics
         self.log_file.write(
-            {"kind": "val", "step": st.step, "epoch": epoch, "partial_epoch": partial, **metrics}
+            {"kind": "val", "step": st.step, "epoch": epoch, "partial_epoch": partial, **metrics,
+             "elapsed_s": st.wall_s()}
         )
         value = metrics.get(t.best_metric)
         if value is None:
@@ -241,17 +293,29 @@ class _Run:
                 f"train.best_metric={t.best_metric!r} is not a validation value; "
                 f"choose one of {sorted(metrics)}"
             )
-        if value < st.best or not (self.out / "best.pt").exists():
-            st.best = min(st.best, value)
+        # best.pt: the best validation so far, or (no selection) the latest weights
+        if not self.selects or value < st.best or not (self.out / "best.pt").exists():
+            if value < st.best or not self.selects:
+                st.best, st.best_epoch = value, epoch
             ckpt = make_checkpoint(
                 None,
                 self.arch,
                 step=st.step,
                 epoch=epoch,
                 model_state=state[0],
-                extra={"best_value": value, t.best_metric: value},
+                extra={
+                    "best_value": value,
+                    t.best_metric: value,
+                    "selected_on": self.val_split if self.selects else None,
+                    "best_metric": t.best_metric,
+                },
             )
             atomic_torch_save(ckpt, self.out / "best.pt")
+
+    def patience_spent(self, epoch: int) -> bool:
+        """Early stopping: ``train.patience`` epochs since the best validation (selecting runs only)."""
+        p = self.cfg.train.patience
+        return self.selects and p > 0 and self.st.best_epoch >= 0 and epoch - self.st.best_epoch >= p
 
 
 def _restore(engine: Engine, optimizer: torch.optim.Optimizer, ckpt: dict[str, Any], path: Path) -> _State:
@@ -265,6 +329,9 @@ def _restore(engine: Engine, optimizer: torch.optim.Optimizer, ckpt: dict[str, A
         epoch=ckpt["sampler"].get("epoch", ckpt["epoch"]),
         batch=ckpt["sampler"].get("batch", 0),
         best=float(ckpt["extra"].get("best_value", math.inf)),
+        best_epoch=int(ckpt["extra"].get("best_epoch", -1)),
+        stopped_early=bool(ckpt["extra"].get("stopped_early", False)),
+        elapsed_s=float(ckpt["extra"].get("elapsed_s", 0.0)),
     )
 
 
@@ -290,7 +357,8 @@ def fit(
     log_file = RunLog(out / "metrics.jsonl", resume_step) if engine.is_writer else None
     run = _Run(engine, optimizer, cfg, out, val_set, val_loss, st, log_file)
     n_batches = len(epoch_batches(len(train_set), t.batch_size, t.seed, 0))
-    total_steps = min(t.epochs * n_batches, t.max_steps) if t.max_steps else t.epochs * n_batches
+    schedule_steps = t.epochs * n_batches  # the learning-rate schedule's length; max_steps only cuts it
+    total_steps = min(schedule_steps, t.max_steps) if t.max_steps else schedule_steps
     console = console or Console(stderr=True)
     progress = Progress(
         TextColumn("[bold]train"),
@@ -303,12 +371,13 @@ def fit(
         disable=not (t.progress and engine.is_writer),
         transient=False,
     )
-    stopped = bool(t.max_steps) and st.step >= t.max_steps  # a resumed run that already reached max_steps
+    # a resumed run that already reached max_steps, or that train.patience stopped
+    stopped = (bool(t.max_steps) and st.step >= t.max_steps) or st.stopped_early
     if (stopped or st.epoch >= t.epochs) and engine.is_writer:
-        console.print(
-            f"{out}: nothing to train (step {st.step}, epoch {st.epoch}; train.epochs={t.epochs}, "
-            f"train.max_steps={t.max_steps}); raise --epochs or --max-steps to continue"
-        )
+        why = (f"train.patience={t.patience} stopped it at epoch {st.epoch}" if st.stopped_early else
+               f"step {st.step}, epoch {st.epoch}; train.epochs={t.epochs}, train.max_steps={t.max_steps}")
+        console.print(f"{out}: nothing to train ({why}); raise --epochs or --max-steps to continue"
+                      if not st.stopped_early else f"{out}: nothing to train ({why})")
     skipped_warned = False
     with progress:
         task = progress.add_task("train", total=total_steps, completed=min(st.step, total_steps), info="")
@@ -329,6 +398,9 @@ def fit(
             )
             for (bi, _), batch in zip(kept, loader, strict=True):
                 g_size = len(batches[bi])
+                lr = cfg.optim.lr_at(st.step, schedule_steps)
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
                 optimizer.zero_grad(set_to_none=True)
                 terms = engine.train_step(
                     batch["images"], batch["state"], batch["target"], global_batch=g_size
@@ -348,7 +420,6 @@ def fit(
                     now = time.perf_counter()
                     sps = win_n / max(now - win_t, 1e-9)
                     win_t, win_n = now, 0
-                    lr = optimizer.param_groups[0]["lr"]
                     log_file.write(
                         {
                             "kind": "train",
@@ -371,8 +442,15 @@ def fit(
             st.batch = 0
             run.validate(st.epoch, partial=False)
             st.epoch += 1
+            st.stopped_early = run.patience_spent(st.epoch - 1)
             run.save_last(st.epoch, 0)
             progress.update(task, info=f"val minADE_5 {st.last_val.get('minADE_5', float('nan')):.3f}")
+            if st.stopped_early:
+                if log_file is not None:
+                    log_file.write({"kind": "stop", "step": st.step, "epoch": st.epoch - 1,
+                                    "reason": f"no better {t.best_metric} for {t.patience} epochs",
+                                    "best_epoch": st.best_epoch, "elapsed_s": st.wall_s()})
+                break
             if t.max_steps and st.step >= t.max_steps:
                 break
     if not engine.is_writer:

@@ -5,13 +5,19 @@ autocast, ``torch.compile``, event timing.
     with autocast_context(cfg.gpu, device):
         loss, terms = ModelLoss.of(model, cfg.loss)(model_output(model, images, state), target)
 
-All of it is optional and a no-op by default on CPU (``channels_last = "auto"`` means on for CUDA only,
-``autocast = "off"``, ``compile = false``). See docs/gpu.md.
+``channels_last = "auto"`` is measured: ``resolve_channels_last`` times the model's MobileNetV2 backbone
+(forward + backward, at the run's image size) in both memory formats on the run's device and keeps
+channels_last when it is at least ``CHANNELS_LAST_MIN_SPEEDUP`` faster; the training command does it once
+per run and writes the answer (``on`` / ``off``) into the run's config, so every rank and every resume uses
+the same format. ``autocast = "off"`` and ``compile = false`` by default. See docs/gpu.md.
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
+import logging
+import statistics
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -23,7 +29,10 @@ from torch import nn
 from parallel_backbones.executors import EXECUTORS
 from parallel_backbones.model import ParallelNet
 
-__all__ = ["GpuConfig", "use_channels_last", "prepare_model", "autocast_context", "StepTimer"]
+__all__ = ["GpuConfig", "use_channels_last", "resolve_channels_last", "channels_last_speedup",
+           "prepare_model", "autocast_context", "StepTimer"]
+CHANNELS_LAST_MIN_SPEEDUP = 1.05  # below this the default (contiguous) format stays: noise, not a gain
+log = logging.getLogger("parallelnet.gpu")
 
 
 @dataclass
@@ -33,7 +42,7 @@ class GpuConfig:
     record it); CPU runs ignore ``channels_last`` = auto and ``compile`` stays off unless asked for."""
 
     branch_executor: str = "auto"  # auto | sequential | streams | batched (parallel_backbones.executors)
-    channels_last: str = "auto"  # auto (on for CUDA, off on CPU) | on | off
+    channels_last: str = "auto"  # auto (measured once per run: see resolve_channels_last) | on | off
     autocast: str = "off"  # off | bf16 (torch.autocast with bfloat16 around forward + loss)
     compile: bool = False  # torch.compile the model's forward
     compile_mode: str = "default"  # default | reduce-overhead | max-autotune
@@ -56,8 +65,50 @@ class GpuConfig:
 
 
 def use_channels_last(gpu: GpuConfig, device: torch.device) -> bool:
-    """Whether ``gpu.channels_last`` (auto | on | off) applies on ``device`` (auto: CUDA only)."""
+    """Whether ``gpu.channels_last`` applies on ``device`` (an unresolved ``auto``: CUDA only)."""
     return gpu.channels_last == "on" or (gpu.channels_last == "auto" and device.type == "cuda")
+
+
+def _backbone(model: nn.Module) -> nn.Module:
+    """The convolutional part of any model of this project (a ParallelNet branch's, or the baseline's)."""
+    if isinstance(model, ParallelNet):
+        return model.branches[0].backbone
+    inner = getattr(model, "mtp", None) or getattr(model, "covernet", None)
+    if inner is None:
+        raise TypeError(f"no MobileNetV2 backbone to time in {type(model).__name__}")
+    return inner.backbone
+
+
+def channels_last_speedup(model: nn.Module, device: torch.device, image_size: int, batch: int = 8,
+                          repeats: int = 5) -> float:
+    """Seconds of a forward + backward of ``model``'s backbone on a [batch, 3, image_size, image_size]
+    batch in the contiguous format divided by the same in channels_last (median of ``repeats``,
+    interleaved, after a warm-up). Runs on a copy: the model, its BatchNorm statistics and the global RNG
+    are untouched."""
+    probe = {fmt: copy.deepcopy(_backbone(model)).to(device).train() for fmt in ("contiguous", "cl")}
+    probe["cl"] = probe["cl"].to(memory_format=torch.channels_last)
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(batch, 3, image_size, image_size, generator=g).to(device)
+    xs = {"contiguous": x, "cl": x.contiguous(memory_format=torch.channels_last)}
+    timer = StepTimer(device)
+    times: dict[str, list[float]] = {"contiguous": [], "cl": []}
+    for i in range(repeats + 1):
+        for fmt in times:
+            t = timer.time(lambda f=fmt: probe[f](xs[f]).square().mean().backward())
+            if i > 0:
+                times[fmt].append(t)
+    return statistics.median(times["contiguous"]) / statistics.median(times["cl"])
+
+
+def resolve_channels_last(gpu: GpuConfig, model: nn.Module, device: torch.device, image_size: int) -> str:
+    """``gpu.channels_last`` as ``on`` / ``off``: an ``auto`` is measured (``channels_last_speedup``) and
+    replaced in ``gpu`` (so a saved config records it); ``on`` / ``off`` are kept."""
+    if gpu.channels_last == "auto":
+        speedup = channels_last_speedup(model, device, image_size)
+        gpu.channels_last = "on" if speedup >= CHANNELS_LAST_MIN_SPEEDUP else "off"
+        log.info("gpu.channels_last=auto -> %s (channels_last %.2fx the contiguous format on %s at %d px)",
+                 gpu.channels_last, speedup, device.type, image_size)
+    return gpu.channels_last
 
 
 def prepare_model(model: nn.Module, gpu: GpuConfig, device: torch.device) -> nn.Module:

@@ -26,7 +26,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from data.dataset import make_loader, ordered_batches
-from data.metrics import prediction_metrics
+from data.metrics import fusion_diagnostics, mode_spread, prediction_metrics, roughness
 from parallel_backbones.checkpoint import preserved_rng
 from parallel_backbones.engine import Engine, ModelLoss, ModelOutput
 
@@ -56,6 +56,8 @@ class ValidationBatch:
     trajectories: Tensor  # [b, K, 12, 2]
     probabilities: Tensor  # [b, K], softmax of the logits
     target: Tensor  # [b, 12, 2]
+    hypothesis_trajectories: Tensor | None = None  # [b, N, K_b, 12, 2], ParallelNet's branches
+    hypothesis_logits: Tensor | None = None  # [b, N, K_b]
 
 
 def validation_step(output: ModelOutput, target: Tensor, loss: ModelLoss) -> ValidationBatch:
@@ -67,25 +69,39 @@ def validation_step(output: ModelOutput, target: Tensor, loss: ModelLoss) -> Val
     :param loss: the validation loss (``ModelLoss.for_validation``).
     """
     value, _ = loss(output, target)
+    hyps = output.hypotheses
     return ValidationBatch(
         float(value) * len(target),
         output.trajectories.float().cpu(),
         torch.softmax(output.logits.float(), dim=-1).cpu(),
         target.float().cpu(),
+        torch.stack([h.trajectories.float() for h in hyps], dim=1).cpu() if hyps else None,
+        torch.stack([h.logits.float() for h in hyps], dim=1).cpu() if hyps else None,
     )
 
 
 def validation_metrics(batches: list[ValidationBatch], n: int) -> dict[str, float]:
-    """``val_loss`` (mean over the ``n`` samples) and ``data.metrics.prediction_metrics`` over the batches."""
+    """``val_loss`` (mean over the ``n`` samples), ``data.metrics.prediction_metrics`` over the batches,
+    the top-5 modes' ``spread`` and the ``roughness`` of the output (``data.metrics``), and for a model
+    with branch hypotheses ``data.metrics.fusion_diagnostics`` at k = 5 (each branch's own top 5, the
+    union's top 5 and its oracle; keys ``branch{i}_*``, ``union_*``, ``fused_*``)."""
     out = {"val_loss": sum(b.loss_sum for b in batches) / max(n, 1)}
-    if batches:
-        out.update(
-            prediction_metrics(
-                torch.cat([b.trajectories for b in batches]),
-                torch.cat([b.probabilities for b in batches]),
-                torch.cat([b.target for b in batches]),
-            )
+    if not batches:
+        return out
+    traj = torch.cat([b.trajectories for b in batches])
+    probs = torch.cat([b.probabilities for b in batches])
+    target = torch.cat([b.target for b in batches])
+    out.update(prediction_metrics(traj, probs, target))
+    out["spread"] = mode_spread(traj, probs, 5)
+    out["roughness"] = roughness(traj)
+    if all(b.hypothesis_trajectories is not None for b in batches):
+        diag = fusion_diagnostics(
+            traj, probs,
+            torch.cat([b.hypothesis_trajectories for b in batches]),  # type: ignore[misc]
+            torch.cat([b.hypothesis_logits for b in batches]),  # type: ignore[misc]
+            target, k=5,
         )
+        out.update({k: v for k, v in diag.items() if not k.startswith("fused_")})
     return out
 
 

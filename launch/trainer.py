@@ -32,7 +32,7 @@ from torch.utils.data import Dataset
 from data import dataset as D
 from launch.config import RunConfig, load_config, save_config
 from launch.fit import TrainError, TrainResult, check_run_dir, fit, make_optimizer, read_resume_checkpoint
-from launch.gpu import autocast_context, prepare_model
+from launch.gpu import autocast_context, prepare_model, resolve_channels_last
 from parallel_backbones.baselines import greedy_epsilon_cover
 from parallel_backbones.checkpoint import check_arch, read_checkpoint
 from parallel_backbones.distributed import (
@@ -80,10 +80,8 @@ def build_dataset(
 
 
 def default_datasets(cfg: RunConfig, branch_layers: list[str] | None = None) -> tuple[Dataset, Dataset]:
-    """The run's train and validation sets (``data.train_split`` / ``val_split``, else the version's)."""
-    from data.nuscenes_io import default_splits
-
-    tr, va = default_splits(cfg.data.version)
+    """The run's train and validation sets (``DataConfig.splits``)."""
+    tr, va = cfg.data.splits()
     d = cfg.data
     return (
         build_dataset(cfg, d.train_split or tr, max_samples=d.max_train_samples, branch_layers=branch_layers),
@@ -169,9 +167,14 @@ def train(
         train_set, val_set = _datasets(cfg, train_set, val_set, cfg.model.branch_layers)
         seed_everything(cfg.train.seed)
         model = model_for_data(cfg, train_set)
+        resolve_channels_last(cfg.gpu, model, device, cfg.raster.image_size)  # recorded in config.toml
         return _fit(
             local_engine(cfg, model, device), model, cfg, out, train_set, val_set, checkpoint, console
         )
+    if cfg.gpu.channels_last == "auto":  # measured once here, so that every rank uses the same format
+        cuda = cfg.dist.backend != "gloo" and torch.cuda.is_available()
+        resolve_channels_last(cfg.gpu, build_model(cfg.model), torch.device("cuda" if cuda else "cpu"),
+                              cfg.raster.image_size)
     launch(_rank_entry, nproc, (cfg, str(out), train_set, val_set, resume), cores=cfg.dist.cores or None)
     return _result_from_run(out)
 
@@ -210,8 +213,14 @@ def run_rank(
         # each rank rasterizes only the layers of its own branches
         layers = [cfg.model.branch_layers[i] for i in role.branches] or [cfg.model.branch_layers[0]]
         train_set, val_set = _datasets(cfg, train_set, val_set, layers)
+        if cfg.gpu.channels_last == "auto":  # torchrun: rank 0 measures, every rank uses its answer
+            size = cfg.raster.image_size
+            answer = [resolve_channels_last(cfg.gpu, build_model(cfg.model), env.device, size)
+                      if dist.get_rank() == 0 else None]
+            dist.broadcast_object_list(answer, src=0)
+            cfg.gpu.channels_last = str(answer[0])
         seed_everything(cfg.train.seed)
-        model = model_for_data(cfg, train_set)
+        model = prepare_model(model_for_data(cfg, train_set).to(env.device), cfg.gpu, env.device)
         dp_group = mesh["dp"].get_group() if placement.dp > 1 else None
         loss = ModelLoss.of(model, cfg.loss).fan_in
         engine = FanInEngine(model, placement, role, loss, env.device, d.micro_batches, dp_group=dp_group)

@@ -1,0 +1,235 @@
+"""The seeded study: the paper's three tables, each row trained with several seeds, resumable anywhere.
+
+    parallelnet compare --plan study --config study --dataroot worlds/small --version v1.0-trainval \\
+        --root runs/study --results docs/results/study --train-arg=--nproc=2 --execute
+
+Tables (the ``study`` plan): ``baselines`` (ParallelNet with the chosen fusion, ParallelNet with the
+original PMA fusion, MTP, CoverNet: seeds 0, 1, 2; the devkit's physics oracle and constant velocity once),
+``layers`` (the branch sets {2,3,4}, {1,2,4}, {1,2,3}, {1,2,3,4}: seeds 0, 1) and ``loss`` (angle-scaled vs
+MTP loss at 12 and 3 modes: seeds 0, 1). Every run is selected on ``train_val`` (the ``study`` preset's
+``data.val_split``) and reported on ``val``; a row whose checkpoint was chosen on the reported split is
+refused.
+
+Jobs run seed by seed (every row's seed 0 first), each a ``parallelnet train`` (``--resume`` when its
+``last.pt`` exists: a killed run continues where it stopped) then ``parallelnet evaluate``; the evaluation
+summary, with the checkpoint's provenance and the training wall time, is then written to
+``<results>/<table>/<run>.json``. Those small files are the study's record (commit them): a job whose
+file exists is done, even on a machine without its run folder, so a study continues later elsewhere.
+Rows with the same training config share one run (``{1,2,3,4}`` is the chosen ParallelNet). Each table is
+written as ``<results>/<table>.md`` / ``.json``: per column the mean over the seeds and its range.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shlex
+import statistics
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rich.table import Table
+
+from data.atomic import atomic_write_json, atomic_write_text
+from launch.compare import PlanRow, builtin_plan, find_summary, plan_evaluate_command, train_command
+from launch.evaluate import PAPER_COLUMNS, scalar_metrics
+
+STUDY_TABLES = (("baselines", (0, 1, 2)), ("layers", (0, 1)), ("loss", (0, 1)))
+# the original fusion (PMA seeds decoded afresh, default head initialisation) as one named variant
+ORIGINAL_FUSION = ["model.fusion_decoder=pma", "model.head_init=default"]
+
+
+@dataclass
+class Job:
+    """One (table, row, seed): its run folder and where its result file goes."""
+
+    table: str
+    row: PlanRow
+    seed: int | None  # None: a physics baseline (deterministic, evaluated once)
+    run_dir: Path
+    result: Path
+
+
+def study_plans(config: str) -> list[tuple[Any, tuple[int, ...]]]:
+    """The study's tables as (``launch.compare.Plan``, seeds) over ``config``."""
+    out = []
+    for name, seeds in STUDY_TABLES:
+        plan = builtin_plan(name, config)
+        if name == "baselines":
+            learned = [r for r in plan.rows if not r.baseline and r.name != "parallelnet"]
+            chosen = next(r for r in plan.rows if r.name == "parallelnet")
+            chosen.label = "ParallelNet (refine fusion)"
+            original = PlanRow("ParallelNet (original PMA fusion)", "parallelnet-pma", config,
+                               list(ORIGINAL_FUSION))
+            plan.rows = [chosen, original, *learned, *(r for r in plan.rows if r.baseline)]
+        out.append((plan, seeds))
+    return out
+
+
+def _run_key(row: PlanRow) -> str:
+    """Rows that train the same thing share a run: the config and its overrides, order kept."""
+    return json.dumps([row.config, sorted(row.overrides)])
+
+
+def study_jobs(config: str, root: Path, results: Path) -> list[Job]:
+    """Every job of the study, seed-major (all rows' seed 0, then seed 1, ...)."""
+    names: dict[str, str] = {}
+    jobs: list[tuple[int, int, Job]] = []
+    for t, (plan, seeds) in enumerate(study_plans(config)):
+        for pr in plan.rows:
+            if pr.baseline:
+                result = results / plan.name / f"{pr.name}.json"
+                jobs.append((-1, t, Job(plan.name, pr, None, root / pr.name, result)))
+                continue
+            base = names.setdefault(_run_key(pr), pr.name)
+            for s in seeds:
+                run = root / f"{base}-s{s}"
+                jobs.append((s, t, Job(plan.name, pr, s, run, results / plan.name / f"{pr.name}-s{s}.json")))
+    jobs.sort(key=lambda j: (j[0], j[1]))
+    return [j for _, _, j in jobs]
+
+
+def job_commands(job: Job, split: str, dataroot: str | None, version: str | None,
+                 train_args: list[str]) -> list[list[str]]:
+    """The commands still needed for ``job`` (argv lists): train (or resume), then evaluate."""
+    ev = shlex.split(plan_evaluate_command(job.run_dir, split, job.row.baseline, dataroot, version))
+    if job.row.baseline:
+        return [] if find_summary(job.run_dir, split) else [ev]
+    cmds = []
+    last = job.run_dir / "last.pt"
+    finished = (job.run_dir / "best.pt").is_file() and _finished(job.run_dir)
+    if not finished:
+        argv = shlex.split(train_command(job.run_dir, job.row.config, job.row.overrides, dataroot, version,
+                                         [*train_args, "--seed", str(job.seed)]))
+        cmds.append([*argv, "--resume"] if last.is_file() else argv)
+    if not finished or find_summary(job.run_dir, split) is None:
+        cmds.append(ev)
+    return cmds
+
+
+def _finished(run_dir: Path) -> bool:
+    """A run whose training loop ended: its last record is the last epoch's validation, or a stop."""
+    from launch.config import load_config
+
+    log = run_dir / "metrics.jsonl"
+    if not log.is_file() or not (run_dir / "config.toml").is_file():
+        return False
+    records = [json.loads(x) for x in log.read_text().splitlines() if x.strip()]
+    epochs = load_config(str(run_dir / "config.toml")).train.epochs
+    last_epoch = [r for r in records if r.get("kind") == "val" and not r.get("partial_epoch")
+                  and r.get("epoch") == epochs - 1]
+    return bool(last_epoch) or any(r.get("kind") == "stop" for r in records)
+
+
+def record_result(job: Job, split: str) -> dict[str, Any]:
+    """Copy the job's evaluation summary (plus table, row, seed) to its result file (atomic)."""
+    path = find_summary(job.run_dir, split)
+    if path is None:
+        raise FileNotFoundError(f"{job.run_dir} has no evaluation on {split}")
+    summary = json.loads(path.read_text())
+    record = {"table": job.table, "label": job.row.label, "row": job.row.name, "seed": job.seed,
+              "config": job.row.config, "overrides": job.row.overrides, **summary}
+    record.pop("timing_branch_parallel", None)
+    atomic_write_json(job.result, record, indent=2)
+    return record
+
+
+# ------------------------------------------------------------------------------------------------ tables
+def aggregate(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean, min, max and std of every paper column over a row's seeds, and its mean training time."""
+    out: dict[str, Any] = {"n": len(records), "seeds": [r.get("seed") for r in records]}
+    for _, key in PAPER_COLUMNS:
+        vals = [scalar_metrics(r["metrics"]).get(key) for r in records]
+        vals = [v for v in vals if v is not None and math.isfinite(v)]
+        if vals:
+            out[key] = {"mean": statistics.fmean(vals), "min": min(vals), "max": max(vals),
+                        "std": statistics.pstdev(vals) if len(vals) > 1 else 0.0}
+    walls = [r["train_wall_s"] for r in records if r.get("train_wall_s")]
+    out["train_min"] = statistics.fmean(walls) / 60 if walls else None
+    out["selected_on"] = sorted({str(r.get("selected_on")) for r in records})
+    return out
+
+
+def _cell(stat: dict[str, float] | None, n: int) -> str:
+    if stat is None:
+        return "n/a"
+    return f"{stat['mean']:.3f}" + (f" ({stat['min']:.3f}-{stat['max']:.3f})" if n > 1 else "")
+
+
+def study_table(plan: Any, results: Path) -> tuple[list[dict[str, Any]], str]:
+    """A table's rows (aggregated over the result files present) and its markdown."""
+    rows = []
+    for pr in plan.rows:
+        pattern = f"{pr.name}.json" if pr.baseline else f"{pr.name}-s*.json"
+        files = sorted((results / plan.name).glob(pattern))
+        recs = [json.loads(f.read_text()) for f in files]
+        rows.append({"label": pr.label, "row": pr.name, "overrides": pr.overrides, **aggregate(recs)})
+    head = "| Method | seeds | " + " | ".join(h for h, _ in PAPER_COLUMNS) + " | train min |"
+    lines = [f"### {plan.title}", "", "Mean over seeds (min-max); selected on `train_val`, scored on `val`.",
+             "", head, "|" + "---|" * (len(PAPER_COLUMNS) + 3)]
+    for r in rows:
+        cells = [_cell(r.get(key), r["n"]) for _, key in PAPER_COLUMNS]
+        wall = f"{r['train_min']:.1f}" if r["train_min"] else "-"
+        lines.append(f"| {r['label']} | {r['n']} | " + " | ".join(cells) + f" | {wall} |")
+    if plan.caption:
+        lines += ["", f"*{plan.caption}*"]
+    return rows, "\n".join(lines) + "\n"
+
+
+def write_study_tables(config: str, results: Path) -> list[tuple[str, Table]]:
+    """``<results>/<table>.md`` and ``.json`` for every table; returns rich tables to print."""
+    shown = []
+    for plan, _ in study_plans(config):
+        rows, md = study_table(plan, results)
+        atomic_write_text(results / f"{plan.name}.md", md)
+        atomic_write_json(results / f"{plan.name}.json", {"title": plan.title, "rows": rows}, indent=2)
+        t = Table(title=plan.title)
+        t.add_column("method", no_wrap=True)
+        t.add_column("n", justify="right")
+        for h, _ in PAPER_COLUMNS:
+            t.add_column(h, justify="right")
+        for r in rows:
+            t.add_row(r["label"], str(r["n"]), *(_cell(r.get(k), r["n"]) for _, k in PAPER_COLUMNS))
+        shown.append((plan.name, t))
+    return shown
+
+
+# ------------------------------------------------------------------------------------------------ command
+def run_study(args: Any, console: Any, err_console: Any, run_cli: Any) -> int:
+    """``parallelnet compare --plan study``: list (or, with ``--execute``, run) the jobs without a result
+    file, record each as it finishes, and write the tables. Exit 2 when a result was chosen on the
+    reported split (unless ``--allow-selection-on-reported-split``)."""
+    from launch.compare import _row_train_args
+
+    config = args.config or "study"
+    results = Path(args.results or Path("docs") / "results" / "study")
+    split = args.split or "val"
+    jobs = study_jobs(config, Path(args.root), results)
+    pending = [j for j in jobs if not j.result.is_file()]
+    console.print(f"study: {len(jobs) - len(pending)} of {len(jobs)} jobs recorded in {results}")
+    for job in pending:
+        cmds = job_commands(job, split, args.dataroot, args.version, _row_train_args(job.row, args.train_arg))
+        if not args.execute:
+            for argv in cmds:
+                console.print("  " + " ".join(shlex.quote(a) for a in argv), soft_wrap=True)
+            continue
+        for argv in cmds:
+            rc = run_cli(argv)
+            if rc != 0:
+                err_console.print(f"[bold red]compare:[/] stage failed (exit {rc}): {' '.join(argv)}")
+                return rc
+        record = record_result(job, split)
+        if record.get("selected_on") == split and not args.allow_selection_on_reported_split:
+            err_console.print(
+                f"[bold red]compare:[/] {job.run_dir} was selected on {split!r}, the split it is scored on; "
+                "set data.val_split=train_val (the study preset does) or pass "
+                "--allow-selection-on-reported-split"
+            )
+            return 2
+        write_study_tables(config, results)
+    for _, table in write_study_tables(config, results):
+        console.print(table)
+    if pending and not args.execute:
+        console.print(f"[yellow]{len(pending)} jobs still to run[/] (pass --execute)")
+    return 0
