@@ -68,8 +68,10 @@ def study_plans(config: str) -> list[tuple[Any, tuple[int, ...]]]:
 
 
 def _run_key(row: PlanRow) -> str:
-    """Rows that train the same thing share a run: the config and its overrides, order kept."""
-    return json.dumps([row.config, sorted(row.overrides)])
+    """Rows that train the same thing share a run: the resolved config of the row (seed aside)."""
+    from launch.config import load_config
+
+    return json.dumps(load_config(str(row.config), row.overrides).to_dict(), sort_keys=True)
 
 
 def study_jobs(config: str, root: Path, results: Path) -> list[Job]:

@@ -1,0 +1,152 @@
+"""Model selection that never looks at the reported split, the learning-rate schedule, early stopping,
+checkpoint provenance in evaluations and compare's refusal, the seeded study plan, channels_last=auto."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from data.dataset import DataConfig
+from launch.fit import OptimConfig
+from launch.gpu import GpuConfig, resolve_channels_last
+from launch.trainer import train
+from parallel_backbones.checkpoint import read_checkpoint
+from parallel_backbones.config import ModelConfig
+from parallel_backbones.model import ParallelNet
+from tests.test_train import TensorSet, _lines, _tiny
+
+
+def test_validation_split_is_never_the_reported_one_by_default() -> None:
+    assert DataConfig(version="v1.0-trainval").splits() == ("train", "train_val")
+    assert not DataConfig(version="v1.0-trainval").selects_on_reported_split()
+    assert DataConfig(version="v1.0-trainval", val_split="val").selects_on_reported_split()
+    # v1.0-mini has no third split: validation runs on mini_val, which then chooses nothing (see below)
+    assert DataConfig(version="v1.0-mini").splits() == ("mini_train", "mini_val")
+    assert DataConfig(version="v1.0-mini").selects_on_reported_split()
+
+
+def test_cosine_schedule_with_warmup_is_a_function_of_the_step() -> None:
+    o = OptimConfig(lr=1e-3, schedule="cosine", warmup_steps=10)
+    assert o.lr_at(0, 110) == pytest.approx(1e-4) and o.lr_at(9, 110) == pytest.approx(1e-3)
+    assert o.lr_at(60, 110) == pytest.approx(5e-4)  # half way through the cosine
+    assert o.lr_at(110, 110) == pytest.approx(0.0, abs=1e-12) and o.lr_at(500, 110) == pytest.approx(0.0)
+    assert all(o.lr_at(s, 110) >= o.lr_at(s + 1, 110) for s in range(10, 120))
+    assert OptimConfig(lr=3e-4).lr_at(1234, 10) == 3e-4
+    with pytest.raises(ValueError, match="optim.schedule"):
+        OptimConfig(schedule="step").validate()
+
+
+def test_cosine_run_resumes_exactly(tmp_path: Path) -> None:
+    """max_steps cuts a cosine run without shortening its schedule: stop + resume = one run."""
+    train_set, val_set = TensorSet(20, 2, 0), TensorSet(8, 2, 1)
+    cos = ("optim.schedule=cosine", "optim.warmup_steps=2", "gpu.channels_last=off")
+    train(_tiny(*cos), tmp_path / "a", train_set, val_set)
+    train(_tiny(*cos, "train.max_steps=4"), tmp_path / "r", train_set, val_set)
+    train(_tiny(*cos), tmp_path / "r", train_set, val_set, resume=True)
+    a, r = _lines(tmp_path / "a", "train"), _lines(tmp_path / "r", "train")
+    assert [x["loss"] for x in a] == [x["loss"] for x in r]
+    assert [x["lr"] for x in a] == [x["lr"] for x in r]
+    assert a[0]["lr"] == pytest.approx(0.5e-3) and a[-1]["lr"] < a[2]["lr"]
+
+
+def test_no_selection_on_the_reported_split_and_patience(tmp_path: Path) -> None:
+    train_set, val_set = TensorSet(20, 2, 0), TensorSet(8, 2, 1)
+    # validating on the reported split: auto chooses nothing, best.pt is the latest epoch's weights
+    reported = _tiny("data.val_split=val", "train.epochs=3", "gpu.channels_last=off")
+    train(reported, tmp_path / "rep", train_set, val_set)
+    best, last = read_checkpoint(tmp_path / "rep" / "best.pt"), read_checkpoint(tmp_path / "rep" / "last.pt")
+    assert best["extra"]["selected_on"] is None and best["step"] == last["step"] == 9
+    for k, v in best["model"].items():
+        assert torch.equal(v, last["model"][k]), k
+    # selecting on train_val: lr 0 never improves after epoch 0, so patience 1 stops after epoch 1
+    flat = _tiny("optim.lr=0", "train.epochs=6", "train.patience=1", "gpu.channels_last=off")
+    res = train(flat, tmp_path / "pat", train_set, val_set)
+    stops = _lines(tmp_path / "pat", "stop")
+    assert res.epoch == 2 and len(_lines(tmp_path / "pat", "val")) == 2
+    assert len(stops) == 1 and stops[0]["best_epoch"] == 0 and stops[0]["elapsed_s"] > 0
+    sel = read_checkpoint(tmp_path / "pat" / "best.pt")
+    assert sel["extra"]["selected_on"] == "train_val" and sel["epoch"] == 0
+    again = train(flat, tmp_path / "pat", train_set, val_set, resume=True)
+    assert again.step == res.step, "a run that patience stopped stays stopped"
+    # patience is off without selection
+    train(_tiny("optim.lr=0", "train.epochs=3", "train.patience=1", "data.val_split=val",
+                "gpu.channels_last=off"), tmp_path / "nopat", train_set, val_set)
+    assert len(_lines(tmp_path / "nopat", "val")) == 3 and not _lines(tmp_path / "nopat", "stop")
+
+
+def test_validation_logs_the_fusion_diagnostics(tmp_path: Path) -> None:
+    train_set, val_set = TensorSet(16, 2, 0), TensorSet(8, 2, 1)
+    train(_tiny("train.epochs=1", "gpu.channels_last=off"), tmp_path / "run", train_set, val_set)
+    val = _lines(tmp_path / "run", "val")[0]
+    for key in ("spread", "roughness", "branch0_minADE_5", "branch1_MissRate_5", "union_minADE_5",
+                "union_oracle_minADE", "branch1_roughness", "target_roughness"):
+        assert math.isfinite(val[key]), key
+    assert val["union_oracle_minADE"] <= min(val["union_minADE_5"], val["branch0_minADE_5"])
+
+
+def test_channels_last_auto_is_measured_on_a_copy_and_recorded() -> None:
+    torch.manual_seed(0)
+    model = ParallelNet(ModelConfig(branch_layers=["drivable", "agents"], num_modes=3, num_branch_modes=2,
+                                    image_size=32, width_mult=0.25, hidden=16, fusion_dim=16))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    rng = torch.get_rng_state()
+    gpu = GpuConfig()
+    answer = resolve_channels_last(gpu, model, torch.device("cpu"), 32)
+    assert answer in ("on", "off") and gpu.channels_last == answer
+    assert torch.equal(torch.get_rng_state(), rng)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, before[k]), k  # BatchNorm statistics untouched too
+    assert resolve_channels_last(GpuConfig(channels_last="off"), model, torch.device("cpu"), 32) == "off"
+
+
+def test_study_jobs_share_runs_order_seeds_and_resume(tmp_path: Path) -> None:
+    from launch.study import aggregate, job_commands, study_jobs
+
+    jobs = study_jobs("study", tmp_path / "runs", tmp_path / "results")
+    seeds = [j.seed for j in jobs if j.seed is not None]
+    assert seeds == sorted(seeds), "every row's seed 0 runs before any seed 1"
+    by_table = {t: [j for j in jobs if j.table == t] for t in ("baselines", "layers", "loss")}
+    assert {j.seed for j in by_table["baselines"] if j.seed is not None} == {0, 1, 2}
+    assert {j.seed for j in by_table["layers"]} == {0, 1}
+    assert sum(j.seed is None for j in jobs) == 2  # the two physics baselines, once each
+    chosen = next(j for j in by_table["baselines"] if j.row.name == "parallelnet" and j.seed == 0)
+    full = next(j for j in by_table["layers"] if j.row.name == "layers-1234" and j.seed == 0)
+    assert full.run_dir == chosen.run_dir and full.result != chosen.result  # one run, two result files
+    pma = next(j for j in by_table["baselines"] if j.row.name == "parallelnet-pma")
+    assert "model.fusion_decoder=pma" in pma.row.overrides
+    # a run with a last.pt but no finished epoch list resumes; an untouched one starts
+    cmds = job_commands(chosen, "val", "W", "v1.0-trainval", [])
+    assert cmds[0][:2] == ["parallelnet", "train"] and "--resume" not in cmds[0] and "--seed" in cmds[0]
+    chosen.run_dir.mkdir(parents=True)
+    (chosen.run_dir / "last.pt").write_bytes(b"")
+    assert job_commands(chosen, "val", "W", "v1.0-trainval", [])[0][-1] == "--resume"
+    recs = [{"seed": s, "metrics": {"MinADEK_5": v, "OffRoadRate": 0.1}, "train_wall_s": 60.0 * s,
+             "selected_on": "train_val"} for s, v in ((1, 2.0), (2, 3.0))]
+    agg = aggregate(recs)
+    assert agg["MinADEK_5"] == {"mean": 2.5, "min": 2.0, "max": 3.0, "std": 0.5} and agg["n"] == 2
+    assert agg["train_min"] == pytest.approx(1.5) and agg["selected_on"] == ["train_val"]
+
+
+def test_evaluate_records_the_selection_and_compare_refuses_a_leak(
+    tmp_path: Path, quick_cache: Path, mini_world: Path, mini_version: str
+) -> None:
+    from launch.cli import main
+    from tests.settings import TINY_TRAINING
+
+    run = tmp_path / "run"
+    base = ["--config", "quick", "--dataroot", str(mini_world), "--version", mini_version]
+    sets = [x for o in [*TINY_TRAINING, "train.epochs=1", "train.selection=best", "gpu.channels_last=off",
+                        f"data.cache={json.dumps(str(quick_cache))}"] for x in ("--set", o)]
+    assert main(["train", *base, "--out", str(run), *sets]) == 0
+    assert main(["evaluate", "--run", str(run), "--split", "mini_val", "--batch-size", "32"]) == 0
+    summary = json.loads((run / "eval" / "mini_val" / "summary.json").read_text())
+    assert summary["selected_on"] == "mini_val" and summary["train_wall_s"] > 0
+    out = tmp_path / "tables"
+    assert main(["compare", str(run), "--split", "mini_val", "--out", str(out)]) == 2
+    assert not (out / "compare.md").exists()
+    assert main(["compare", str(run), "--split", "mini_val", "--out", str(out),
+                 "--allow-selection-on-reported-split"]) == 0
