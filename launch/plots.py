@@ -484,3 +484,57 @@ def plot_world_map(
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     return fig
+
+
+# --------------------------------------------------------------------------------------------------
+# What the fusion does: each branch's own hypotheses beside the fused modes
+# --------------------------------------------------------------------------------------------------
+
+
+def plot_fusion_grid(
+    images: np.ndarray,
+    fused: tuple[np.ndarray, np.ndarray],
+    hypotheses: Sequence[tuple[np.ndarray, np.ndarray]],
+    targets: np.ndarray,
+    geometry: RasterGeometry,
+    branch_names: Sequence[str],
+    top_k: int = 5,
+    title: str = "",
+) -> plt.Figure:
+    """One row a sample: the fused modes, then each branch's own hypotheses over that branch's input.
+
+    images [S, N, 3, H, W] uint8 (the branch inputs); fused (trajectories [S, K, 12, 2], logits [S, K]);
+    hypotheses: N of (trajectories [S, K_b, 12, 2], logits [S, K_b]); targets [S, 12, 2]; all in the agent
+    frame. Each panel draws its ``top_k`` most probable trajectories (opacity by probability) and the
+    ground truth, and names its minADE over them."""
+    from matplotlib import patheffects
+
+    outline = [patheffects.Stroke(linewidth=3.4, foreground="white"), patheffects.Normal()]
+    s, n = images.shape[:2]
+    fig, axes = plt.subplots(s, n + 1, figsize=(2.9 * (n + 1), 3.1 * s), squeeze=False, layout="constrained")
+    pairs = zip(branch_names, hypotheses, strict=True)
+    columns = [("fused", fused, 0), *((name, h, i) for i, (name, h) in enumerate(pairs))]
+    for row in range(s):
+        for col, (name, (traj, logits), layer) in enumerate(columns):
+            ax = axes[row, col]
+            ax.axis("off")
+            image = _hwc(images[row, layer])
+            ax.imshow(image, interpolation="nearest")
+            ax.imshow(np.ones_like(image, dtype=np.float32), alpha=0.45)
+            z = logits[row] - logits[row].max()
+            prob = np.exp(z) / np.exp(z).sum()
+            order = np.argsort(-prob)[:top_k]
+            for m in order[::-1]:
+                px = geometry.to_pixels(np.vstack([[0.0, 0.0], traj[row, m]]))
+                alpha = 0.25 + 0.75 * prob[m] / prob[order[0]]
+                ax.plot(px[:, 0], px[:, 1], "-o", color=MODE_COLOR, alpha=alpha, lw=1.6, ms=2.0)
+            px = geometry.to_pixels(np.vstack([[0.0, 0.0], targets[row]]))
+            ax.plot(px[:, 0], px[:, 1], "-o", color=GT_COLOR, lw=1.8, ms=2.2, path_effects=outline)
+            ade = np.linalg.norm(traj[row, order] - targets[row][None], axis=-1).mean(-1).min()
+            h, w = image.shape[:2]
+            ax.set_xlim(0, w)
+            ax.set_ylim(h, 0)
+            ax.set_title(f"{name}  minADE{len(order)} {ade:.2f} m", fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return fig

@@ -29,6 +29,7 @@ from launch.plots import (
     VisualizeError,
     geometry_of,
     make_rasterizer,
+    plot_fusion_grid,
     plot_layers,
     plot_prediction_grid,
     plot_training_curves,
@@ -95,6 +96,35 @@ def draw_predictions(
     return save_figure(fig, out)
 
 
+def draw_fusion(run_dir: Path, out: Path, split: str | None = None, n: int = 4, top_k: int = 5) -> Path:
+    """Each branch's own hypotheses beside the fused modes, for ``n`` agents spread over ``split``
+    (``launch.plots.plot_fusion_grid``): what the fusion keeps, moves and drops."""
+    import numpy as np
+    import torch
+
+    from data.nuscenes_io import default_splits
+    from launch.trainer import build_dataset, load_run_model
+
+    model, cfg = load_run_model(run_dir)
+    if not hasattr(model, "forward_with_hypotheses"):
+        raise VisualizeError(f"{run_dir} is a {cfg.model.arch} run: only ParallelNet has branch hypotheses")
+    split = split or default_splits(cfg.data.version)[1]
+    cfg.data.cache = ""  # draw from the dataroot itself
+    ds = build_dataset(cfg, split)
+    rows = [int(i) for i in np.linspace(0, len(ds) - 1, min(n, len(ds))).round()]
+    batch = torch.utils.data.default_collate([ds[i] for i in rows])
+    with torch.no_grad():
+        traj, logits, hyps = model.forward_with_hypotheses(batch["images"], batch["state"])
+    geometry = geometry_of(cfg.raster.to_raster_config())
+    title = f"{Path(run_dir).name} on {split}: fused modes and each branch's own top-{top_k}"
+    fig = plot_fusion_grid(
+        batch["images"].numpy(), (traj.numpy(), logits.numpy()),
+        [(h.trajectories.numpy(), h.logits.numpy()) for h in hyps], batch["target"].numpy(), geometry,
+        list(cfg.model.branch_layers), top_k, title,
+    )
+    return save_figure(fig, out)
+
+
 def draw_layers(
     dataroot: str | Path,
     version: str,
@@ -152,6 +182,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--select", default="spread", choices=("spread", "turning", "worst"))
     p.add_argument("--top-k", type=int, default=5, help="modes drawn per sample (most probable)")
     p.add_argument("--out", type=Path, default=Path("report/predictions.png"))
+    p = sub.add_parser("fusion", help="ParallelNet: each branch's own hypotheses beside the fused modes")
+    p.add_argument("--run", type=Path, required=True, help="a ParallelNet run folder (best.pt)")
+    p.add_argument("--split", default=None, help="default: the version's reported split (val, mini_val)")
+    p.add_argument("--n", type=int, default=4, help="number of agents (rows)")
+    p.add_argument("--top-k", type=int, default=5, help="trajectories drawn per panel (most probable)")
+    p.add_argument("--out", type=Path, default=Path("report/fusion.png"))
     p = sub.add_parser("layers", help="figure-3 panel: one sample's base layers and branch inputs")
     p.add_argument("--run", type=Path, default=None, help="take dataroot, raster and branches from a run")
     p.add_argument("--dataroot", default=None)
@@ -208,6 +244,8 @@ def run(args: argparse.Namespace) -> int:
             paths = [
                 draw_predictions(args.run, args.out, args.split, args.n, args.cols, args.select, args.top_k)
             ]
+        elif args.picture == "fusion":
+            paths = [draw_fusion(args.run, args.out, args.split, args.n, args.top_k)]
         elif args.picture == "layers":
             cfg = None
             dataroot, version, layers = args.dataroot, args.version, args.layers

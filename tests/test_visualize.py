@@ -142,3 +142,30 @@ def test_curves_png(tmp_path):
 
 def test_world_map_png(mini_world, tmp_path):
     _png(visualize.draw_map(mini_world, VERSION, tmp_path / "map.png", SPLIT))
+
+
+def test_fusion_png_draws_every_branch_beside_the_fused_modes(
+    mini_world, mini_version, quick_cache, tmp_path, monkeypatch
+):
+    from launch.cli import main
+    from tests.settings import TINY_TRAINING
+
+    run = tmp_path / "run"
+    sets = [x for o in [*TINY_TRAINING, "train.epochs=1", "gpu.channels_last=off",
+                        f"data.cache={json.dumps(str(quick_cache))}"] for x in ("--set", o)]
+    assert main(["train", "--config", "quick", "--dataroot", str(mini_world), "--version", mini_version,
+                 "--out", str(run), *sets]) == 0
+    grids = []
+
+    def keep(*args, **kwargs):  # the real figure, kept to read its panels
+        grids.append(plots.plot_fusion_grid(*args, **kwargs))
+        return grids[-1]
+
+    monkeypatch.setattr(visualize, "plot_fusion_grid", keep)
+    out = tmp_path / "fusion.png"
+    assert main(["visualize", "fusion", "--run", str(run), "--split", SPLIT, "--n", "3", "--top-k", "2",
+                 "--out", str(out)]) == 0
+    _png(out)
+    titles = [ax.get_title() for ax in grids[0].axes]
+    assert len(titles) == 3 * 5  # 3 agents x (fused + 4 branches)
+    assert titles[0].startswith("fused  minADE2") and titles[1].startswith("drivable+lane  minADE2")
