@@ -30,7 +30,15 @@ from shapely.ops import unary_union
 from .map_export import export_map, render_prior
 from .presets import CITIES, LOCATIONS, MAP_EXTENTS, MAP_TOKENS, WorldPreset, get_preset
 from .scenes import SAMPLES_PER_SCENE, SceneSpec, Tables, add_scene, select_egos
-from .sumo_city import STEP_S, generate_network, run_sumo, sumo_binary, sumo_version, write_demand
+from .sumo_city import (
+    STEP_S,
+    generate_network,
+    longest_vehicles,
+    run_sumo,
+    sumo_binary,
+    sumo_version,
+    write_demand,
+)
 from .tokens import TokenFactory
 
 WORLD_FORMAT = "parallelnet-world/1"
@@ -213,7 +221,12 @@ def _build_into(
         say(f"{location}: map expansion")
         t0 = time.perf_counter()
         map_json, geo = export_map(
-            city.net_file, location, MAP_EXTENTS[location], tokens, parking_bays=[b.polygon for b in bays]
+            city.net_file,
+            location,
+            MAP_EXTENTS[location],
+            tokens,
+            parking_bays=[b.polygon for b in bays],
+            vehicle_lengths=longest_vehicles(),
         )
         _write_json(root / "maps" / "expansion" / f"{location}.json", map_json)
         cv2.imwrite(
@@ -251,6 +264,9 @@ def _build_into(
             "sumo_agents": dict(sorted(kinds.items())),
             "scenes": len(mine),
             "map_records": {k: v for k, v in geo["counts"].items() if v},
+            "network": city.summary(),
+            "repairs": geo["repairs"],
+            "challenge_agents": sum(challenge_per_scene[name] for name, _ in mine),
         }
         shutil.copyfile(city.net_file, root / "maps" / f"sumo-{location}.net.xml")
         shutil.rmtree(wdir)

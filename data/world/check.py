@@ -26,6 +26,7 @@ from .map_export import MAP_KEYS
 REQUIRED_MAP_KEYS = MAP_KEYS
 PAPER_PHYSICS_ORACLE_MISSRATE_2_1 = 0.88  # nuScenes val, as reported in the paper
 MIN_ORACLE_MISSRATE = 0.5
+MAX_ORACLE_MISSRATE = 0.95  # above it almost nothing in the world follows simple physics
 MAX_GT_OFFROAD = 0.01
 TURN_DEG = 30.0
 
@@ -49,6 +50,8 @@ class CheckReport:
     checks: list[Check] = field(default_factory=list)
     splits: dict[str, dict[str, Any]] = field(default_factory=dict)
     baselines: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # map location -> {"agents": n, model name -> metrics} on the eval split's agents of that location
+    baselines_by_location: dict[str, dict[str, Any]] = field(default_factory=dict)
     eval_split: str = ""
 
     @property
@@ -72,6 +75,7 @@ class CheckReport:
             "checks": [c.__dict__ for c in self.checks],
             "splits": self.splits,
             "baselines": self.baselines,
+            "baselines_by_location": self.baselines_by_location,
             "eval_split": self.eval_split,
         }
 
@@ -322,15 +326,22 @@ def _split_stats(
     }
 
 
+def _metrics(preds: list[dict[str, Any]], helper: Any) -> dict[str, float]:
+    from data.devkit_eval import score_submission
+
+    return {
+        k: (round(float(v[0]), 4) if isinstance(v, list) else round(float(v), 4))
+        for k, v in score_submission(preds, helper).items()
+    }
+
+
 def _baselines(
     helper: Any, tokens: list[str], world: bool, report: CheckReport, split: str
 ) -> dict[str, Any]:
+    """Score the ground truth and the devkit's physics baselines on ``tokens``, overall and per location."""
     from nuscenes.eval.prediction.data_classes import Prediction
     from nuscenes.prediction.models.physics import ConstantVelocityHeading, PhysicsOracle
 
-    from data.devkit_eval import score_submission
-
-    out: dict[str, Any] = {}
     gt = []
     for tok in tokens:
         inst, samp = tok.split("_")
@@ -341,26 +352,32 @@ def _baselines(
         "ConstantVelocityHeading": ConstantVelocityHeading(6, helper),
         "PhysicsOracle": PhysicsOracle(6, helper),
     }
+    location = [helper.get_map_name_from_sample_token(tok.split("_")[1]) for tok in tokens]
+    out: dict[str, Any] = {}
+    by_location: dict[str, dict[str, Any]] = {
+        loc: {"agents": location.count(loc)} for loc in sorted(set(location))
+    }
     for name, model in models.items():
         preds = gt if model is None else [model(tok).serialize() for tok in tokens]
-        metrics = score_submission(preds, helper)
-        out[name] = {
-            k: (round(float(v[0]), 4) if isinstance(v, list) else round(float(v), 4))
-            for k, v in metrics.items()
-        }
+        out[name] = _metrics(preds, helper)
+        for loc, entry in by_location.items():
+            entry[name] = _metrics([p for p, pl in zip(preds, location, strict=True) if pl == loc], helper)
+    report.baselines_by_location = by_location
     g = out["ground_truth"]
     report.add(f"{split}: ground truth scores minADE 0", g["MinADEK_1"] == 0.0, f"MinADEK_1 {g['MinADEK_1']}")
     if world:
+        worst = max(by_location.items(), key=lambda kv: kv[1]["ground_truth"]["OffRoadRate"])
         report.add(
             f"{split}: ground truth OffRoadRate <= {MAX_GT_OFFROAD}",
             g["OffRoadRate"] <= MAX_GT_OFFROAD,
-            f"OffRoadRate {g['OffRoadRate']}",
+            f"OffRoadRate {g['OffRoadRate']} (highest in {worst[0]}: "
+            f"{worst[1]['ground_truth']['OffRoadRate']})",
         )
         miss = out["PhysicsOracle"]["MissRateTopK_2_1"]
         report.add(
-            f"{split}: physics oracle MissRateTopK_2_1 >= {MIN_ORACLE_MISSRATE} (paper nuScenes "
-            f"{PAPER_PHYSICS_ORACLE_MISSRATE_2_1})",
-            miss >= MIN_ORACLE_MISSRATE,
+            f"{split}: physics oracle MissRateTopK_2_1 in [{MIN_ORACLE_MISSRATE}, {MAX_ORACLE_MISSRATE}] "
+            f"(paper nuScenes {PAPER_PHYSICS_ORACLE_MISSRATE_2_1})",
+            MIN_ORACLE_MISSRATE <= miss <= MAX_ORACLE_MISSRATE,
             f"{miss}",
         )
     return out
@@ -479,6 +496,18 @@ def print_report(report: CheckReport, console: Any) -> None:
         for name, m in report.baselines.items():
             b.add_row(name, *(f"{m[k]:.3f}" for k in keys))
         console.print(b)
+        if len(report.baselines_by_location) > 1:
+            c = Table(title=f"per map location on {report.eval_split}")
+            for col in ("location", "agents", "ground truth OffRoadRate", "PhysicsOracle MissRateTopK_2_1"):
+                c.add_column(col)
+            for loc, entry in report.baselines_by_location.items():
+                c.add_row(
+                    loc,
+                    str(entry["agents"]),
+                    f"{entry['ground_truth']['OffRoadRate']:.3f}",
+                    f"{entry['PhysicsOracle']['MissRateTopK_2_1']:.3f}",
+                )
+            console.print(c)
         console.print(
             f"physics oracle MissRateTopK_2_1: {report.baselines['PhysicsOracle']['MissRateTopK_2_1']:.3f} "
             f"(paper, real nuScenes val: {PAPER_PHYSICS_ORACLE_MISSRATE_2_1})"

@@ -3,6 +3,7 @@
 parallelnet world --out worlds/mini --preset mini --seed 0
 parallelnet world --out worlds/small --preset small
 parallelnet world --check worlds/small            # also works on real nuScenes (--version v1.0-trainval)
+parallelnet world --sweep 30 --preset mini --start 100 --results sweep.jsonl   # build + check 30 seeds
 """
 
 from __future__ import annotations
@@ -33,6 +34,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="DATAROOT",
         help="load DATAROOT with the devkit, check its invariants, print statistics and score "
         "the devkit's physics baselines on the val split (works on real nuScenes)",
+    )
+    mode.add_argument(
+        "--sweep",
+        type=int,
+        metavar="N",
+        help="build and check N consecutive seeds from --start (with --net-only: only netgenerate and "
+        "the connectivity analysis) and print per seed and city: vehicle edges, connected share, "
+        "repairs, challenge agents, GT off-road rate, physics-oracle MR1, build time",
     )
     parser.add_argument(
         "--preset",
@@ -68,6 +77,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --check: score the baselines on at most this many val agents (evenly spaced; unset: all)",
     )
     parser.add_argument("--json", type=Path, default=None, help="with --check: also write the report as JSON")
+    sweep = parser.add_argument_group("--sweep options")
+    sweep.add_argument("--start", type=int, default=0, help="first seed of the sweep (default 0)")
+    sweep.add_argument(
+        "--net-only",
+        action="store_true",
+        help="run only the network stage (netgenerate, connectivity, regeneration or pruning): "
+        "no SUMO run, no check",
+    )
+    sweep.add_argument(
+        "--results",
+        type=Path,
+        default=None,
+        help="JSON-lines file: seeds already in it are not run again (resume), new seeds are appended",
+    )
+    sweep.add_argument(
+        "--work", type=Path, default=None, help="folder the sweep builds worlds in (default: a temporary one)"
+    )
+    sweep.add_argument("--keep", action="store_true", help="keep the sweep's worlds under --work")
+    sweep.add_argument(
+        "--markdown", type=Path, default=None, help="also write the per-seed table as Markdown to this file"
+    )
 
 
 def _summary(info: dict, out: Path, seconds: float, console: Console) -> None:
@@ -103,11 +133,40 @@ def _summary(info: dict, out: Path, seconds: float, console: Console) -> None:
     )
 
 
+def _run_sweep(args: argparse.Namespace, console: Console) -> int:
+    from .sweep import SweepConfig, markdown, print_sweep, run_sweep
+
+    if args.sweep < 1:
+        console.print(f"[red]error:[/red] --sweep needs a positive number of seeds, got {args.sweep}")
+        return 2
+    if args.preset not in PRESETS:
+        console.print(
+            f"[red]error:[/red] unknown world preset {args.preset!r}; choose one of: {', '.join(PRESETS)}"
+        )
+        return 2
+    from .sumo_city import SumoError, sumo_binary
+
+    try:
+        for binary in ("netgenerate", "netconvert", "sumo"):
+            sumo_binary(binary)
+    except SumoError as err:
+        console.print(f"[red]error:[/red] {err}")
+        return 2
+    cfg = SweepConfig(args.preset, args.start, args.sweep, args.net_only, args.results, args.work, args.keep)
+    records = run_sweep(cfg, lambda m: console.log(m))
+    print_sweep(records, console, args.net_only)
+    if args.markdown is not None and not args.net_only:
+        args.markdown.write_text(markdown(records))
+    return 0 if all(r["ok"] for r in records) else 1
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``parallelnet world``; returns the exit code."""
     console = Console()
     if not console.is_terminal:
         console = Console(width=132)  # logs and pipes: keep the tables' numbers whole
+    if args.sweep is not None:
+        return _run_sweep(args, console)
     if args.check is not None:
         from .check import check_world, print_report
 

@@ -15,6 +15,7 @@ devkit's ``discretize_lane`` reproduces exactly.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,45 @@ def _polygons(geom: Any) -> list[Polygon]:
     return [p for p in parts if not p.is_empty and p.area > 0.01 and p.is_valid]
 
 
+@dataclass
+class GeometryRepairs:
+    """How often SUMO's shapes needed repairing before GEOS would take them (recorded in world.json)."""
+
+    invalid_polygons: int = 0  # shapes (junctions, walking areas, bays) that were invalid and made valid
+    topology_retries: int = 0  # set operations GEOS refused, redone on snapped, valid inputs
+
+    def valid(self, geom: Any) -> Any:
+        """``geom`` itself when valid, else ``shapely.make_valid(geom)`` (counted)."""
+        if geom.is_empty or geom.is_valid:
+            return geom
+        self.invalid_polygons += 1
+        return shapely.make_valid(geom)
+
+    def _retry(self, op: Callable[..., Any], *geoms: Any) -> Any:
+        try:
+            return op(*geoms)
+        except shapely.errors.GEOSException:
+            self.topology_retries += 1
+        fixed = [shapely.set_precision(shapely.make_valid(g), GRID) for g in geoms]
+        try:
+            return op(*fixed)
+        except shapely.errors.GEOSException:  # last resort: a zero buffer rebuilds every ring from scratch
+            return op(*(g.buffer(0) for g in fixed))
+
+    def difference(self, a: Any, b: Any) -> Any:
+        """``a - b``; never raises a GEOS topology error."""
+        return self._retry(lambda x, y: x.difference(y), a, b)
+
+    def union(self, geoms: list[Any]) -> Any:
+        """Union of ``geoms`` (empty polygon for none); never raises a GEOS topology error."""
+        if not geoms:
+            return Polygon()
+        return self._retry(lambda *gs: unary_union(list(gs)), *geoms)
+
+    def as_dict(self) -> dict[str, int]:
+        return {"invalid_polygons": self.invalid_polygons, "topology_retries": self.topology_retries}
+
+
 def _largest(geom: Any) -> Polygon | None:
     parts = _polygons(geom)
     return max(parts, key=lambda p: p.area) if parts else None
@@ -103,6 +143,69 @@ def arcline_pieces(shape: list[tuple[float, float]]) -> list[dict[str, Any]]:
             }
         )
     return pieces
+
+
+def swept_centres(path: list[tuple[float, float]], length: float, step: float = 0.5) -> list[Polygon]:
+    """Where the box centre of a vehicle up to ``length`` long can be while its front follows ``path``.
+
+    SUMO keeps a vehicle's front and back bumpers on its route (the back ``length`` behind along the
+    lanes) and reports the heading from back to front; ``sumo_city.run_sumo`` puts the box centre half a
+    length behind the front along that heading, i.e. halfway along the chord. In a turn that chord cuts
+    the corner: a bus's centre passes up to ~2.5 m inside its lane's centreline. The region returned lies
+    between the path and the locus of those chord midpoints, so it holds the centres of all shorter
+    vehicles too. Empty for a path shorter than ``length`` or one that never turns.
+    """
+    line = LineString(_dedupe(path))
+    total = line.length
+    if total <= length:
+        return []
+    s = np.append(np.arange(length, total, step), total)
+    front = shapely.get_coordinates(shapely.line_interpolate_point(line, s))
+    back = shapely.get_coordinates(shapely.line_interpolate_point(line, s - length))
+    mid = (front + back) / 2.0
+    if float(np.max(shapely.distance(shapely.points(mid), line))) < 0.05:
+        return []  # a straight path: every centre lies on the lane itself
+    ring = np.concatenate([front, mid[::-1]])
+    return _polygons(shapely.make_valid(Polygon(ring)))
+
+
+def connection_paths(
+    net: Any, lanes: set[str], reach: float
+) -> list[tuple[list[str], list[tuple[float, float]]]]:
+    """Every lane-to-lane route through a junction as (lane ids, polyline).
+
+    The polyline runs from ``reach`` metres before the end of the incoming lane through the internal
+    lanes to ``reach`` metres into the outgoing lane; only lanes in ``lanes`` are followed.
+    """
+    from shapely.ops import substring
+
+    out = []
+    for lid in sorted(lanes):
+        lane = net.getLane(lid)
+        if lane.getEdge().getFunction() == "internal":
+            continue
+        for conn in lane.getOutgoing():
+            ids, via = [lid], conn.getViaLaneID()
+            while via and via in lanes:
+                ids.append(via)
+                nxt = [c for c in net.getLane(via).getOutgoing()]
+                via = nxt[0].getViaLaneID() if len(nxt) == 1 else ""
+                if not via and len(nxt) == 1:
+                    ids.append(nxt[0].getToLane().getID())
+            if len(ids) == 1:
+                ids.append(conn.getToLane().getID())
+            if ids[-1] not in lanes or net.getLane(ids[-1]).getEdge().getFunction() == "internal":
+                continue
+            first, last = (
+                LineString(_dedupe(net.getLane(ids[0]).getShape())),
+                LineString(_dedupe(net.getLane(ids[-1]).getShape())),
+            )
+            pts = list(substring(first, max(0.0, first.length - reach), first.length).coords)
+            for mid_id in ids[1:-1]:
+                pts += [tuple(p) for p in net.getLane(mid_id).getShape()]
+            pts += list(substring(last, 0.0, min(reach, last.length)).coords)
+            out.append((ids, [(float(x), float(y)) for x, y in pts]))
+    return out
 
 
 @dataclass
@@ -178,11 +281,15 @@ def export_map(
     canvas_edge: tuple[float, float],
     tokens: TokenFactory,
     parking_bays: list[Polygon] | None = None,
+    vehicle_lengths: dict[str, float] | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """Build the map-expansion JSON for one SUMO network.
 
     ``parking_bays`` (road-side bays cut into the sidewalk) become ``carpark_area`` records, are part of
-    the drivable area and are removed from the walkways.
+    the drivable area and are removed from the walkways. ``vehicle_lengths`` (SUMO vClass -> the
+    longest vehicle of that class) adds to the drivable area, and removes from the walkways, the
+    region the box centres of those vehicles sweep through every turn (``swept_centres``): a bus's
+    centre cuts a tight corner by up to ~2.5 m, across the kerb of SUMO's junction corners.
 
     :return: (map JSON, geometry summary with the drivable-area geometry under ``"drivable"``).
     """
@@ -190,6 +297,7 @@ def export_map(
 
     net = sumolib.net.readNet(str(net_file), withInternal=True, withPedestrianConnections=True)
     mb = MapBuilder(tokens, location, canvas_edge)
+    rep = GeometryRepairs()
     edges = sorted(net.getEdges(withInternal=True), key=lambda e: e.getID())
 
     def is_vehicle_lane(lane: Any) -> bool:
@@ -227,11 +335,26 @@ def export_map(
                     crossing.append((edge.getID(), poly))
             elif fn == "walkingarea":
                 pts = _dedupe(shape)
-                poly = _largest(Polygon(pts)) if len(pts) >= 3 else _strip(shape, lane.getWidth())
+                poly = _largest(rep.valid(Polygon(pts))) if len(pts) >= 3 else _strip(shape, lane.getWidth())
                 if poly is not None:
                     walk_polys.append(poly)
 
-    walk_union = unary_union(walk_polys) if walk_polys else Polygon()
+    walk_union = rep.union(walk_polys)
+    swept: list[Polygon] = []
+    if vehicle_lengths:
+        reach = max(vehicle_lengths.values())
+
+        def design_length(ids: list[str]) -> float:
+            lanes = [net.getLane(i) for i in ids]
+            return max(
+                (n for vc, n in vehicle_lengths.items() if all(ln.allows(vc) for ln in lanes)), default=0.0
+            )
+
+        for ids, path in connection_paths(net, set(lane_poly), reach):
+            swept += swept_centres(path, design_length(ids))
+        for lid in sorted(set(lane_poly) - internal):  # curved roads (the spider's rings) too
+            swept += swept_centres(lane_shape[lid], design_length([lid]))
+    swept_union = rep.union(swept)
     junction_polys: dict[str, Polygon] = {}
     for node in sorted(net.getNodes(), key=lambda n: n.getID()):
         shape = _dedupe([(float(x), float(y)) for x, y in node.getShape()])
@@ -240,14 +363,14 @@ def export_map(
         )
         if len(shape) < 3 or not touches_vehicles:
             continue
-        poly = _largest(Polygon(shape).difference(walk_union))
+        poly = _largest(rep.difference(rep.valid(Polygon(shape)), walk_union))
         if poly is not None:
             junction_polys[node.getID()] = poly
 
-    bays = [p for b in (parking_bays or []) for p in _polygons(b)]
+    bays = [p for b in (parking_bays or []) for p in _polygons(rep.valid(b))]
     # Drivable area: lanes + connectors + junction interiors + parking bays, closed over sub-decimetre gaps,
     # with a 0.3 m gutter so long vehicles' box centres stay on it through tight turns.
-    union = unary_union([*lane_poly.values(), *junction_polys.values(), *bays])
+    union = rep.union([*lane_poly.values(), *junction_polys.values(), *bays, *swept])
     union = union.buffer(0.45, join_style="mitre").buffer(-0.15, join_style="mitre").simplify(0.02)
     drivable_parts = sorted(_polygons(union), key=lambda p: (-p.area, p.bounds))
     drivable_tokens: list[str] = []
@@ -268,7 +391,7 @@ def export_map(
         if lid not in internal:
             by_edge.setdefault(lane_edge[lid], []).append(poly)
     for eid in sorted(by_edge):
-        poly = _largest(unary_union(by_edge[eid]).buffer(0.05, join_style="mitre"))
+        poly = _largest(rep.union(by_edge[eid]).buffer(0.05, join_style="mitre"))
         if poly is None:
             continue
         t = mb._tok("road_segment")
@@ -367,9 +490,11 @@ def export_map(
                 "road_segment_token": segment_of_node.get(node_id, ""),
             }
         )
-    bay_union = unary_union(bays) if bays else Polygon()
+    not_walkable = rep.union([*bays, swept_union]) if bays or swept else Polygon()
+    shapely.prepare(not_walkable)
     for poly in [*sidewalk_polys, *walk_polys]:
-        for part in _polygons(poly.difference(bay_union)) if bays else [poly]:
+        cut = not not_walkable.is_empty and poly.intersects(not_walkable)
+        for part in _polygons(rep.difference(poly, not_walkable)) if cut else [poly]:
             mb.layers["walkway"].append({"token": mb._tok("walkway"), "polygon_token": mb.polygon(part)})
     for poly in bays:
         mb.layers["carpark_area"].append(
@@ -382,8 +507,9 @@ def export_map(
         )
 
     summary = {
-        "drivable": unary_union(drivable_parts) if drivable_parts else Polygon(),
+        "drivable": rep.union(drivable_parts),
         "counts": {k: len(v) for k, v in mb.layers.items()},
+        "repairs": rep.as_dict(),
     }
     return mb.to_json(), summary
 

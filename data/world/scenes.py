@@ -85,7 +85,9 @@ def select_egos(
 ) -> list[tuple[int, int]]:
     """``count`` (ego agent, start step) pairs: moving cars tracked for 20 s, spread in time and space.
 
-    Two scenes overlapping in time must start at least ``2 * radius`` apart, so they see different traffic.
+    Two scenes overlapping in time start at least ``2 * radius`` apart, so they see different traffic;
+    a city too sparse for that gets ``radius``, then no spacing (distinct egos still). ``RuntimeError``
+    only when there are fewer ego cars than scenes.
     """
     first, last = agent_spans(tracks)
     slices = tracks.step_slices()
@@ -103,7 +105,11 @@ def select_egos(
     # Draw a window per candidate, then prefer the busiest ones (most vehicles around the ego at the
     # middle of the window): a prediction benchmark wants traffic in view, as nuScenes' scenes have.
     scored = []
-    for order, a in enumerate(candidates[: max(8 * count, 64)]):
+    # Score a sample of the candidates (enough for any preset); all of them if the spacing rule below
+    # cannot be met from the sample.
+    for order, a in enumerate(candidates):
+        if order == max(8 * count, 64) and _pick(scored, count, 2 * radius) is not None:
+            break
         lo, hi = max(int(first[a]), warmup_step), int(last[a]) - SAMPLES_PER_SCENE + 1
         start = rng.randint(lo, hi)
         mid = start + SAMPLES_PER_SCENE // 2
@@ -114,23 +120,33 @@ def select_egos(
         d = np.hypot(tracks.x[m0:m1] - tracks.x[mrow], tracks.y[m0:m1] - tracks.y[mrow])
         busy = int(((d <= radius) & vehicle[tracks.agent[m0:m1]]).sum())
         scored.append((-busy, order, a, start, float(tracks.x[row]), float(tracks.y[row])))
-    scored.sort()
+    # Scenes overlapping in time start 2 * radius apart; where a sparse city cannot give that many,
+    # the spacing is relaxed step by step (deterministically) before giving up.
+    for spacing in (2 * radius, radius, 0.0):
+        chosen = _pick(scored, count, spacing)
+        if chosen is not None:
+            return chosen
+    raise RuntimeError(
+        f"{location}: only {len(scored)} of {count} ego windows found; the simulation is too "
+        "short or too sparse for this preset (raise min_sim_s or the vehicle rate)"
+    )
+
+
+def _pick(
+    scored: list[tuple[int, int, int, int, float, float]], count: int, spacing: float
+) -> list[tuple[int, int]] | None:
+    """``count`` (ego, start) pairs, busiest first, with windows overlapping in time ``spacing`` apart."""
     chosen: list[tuple[int, int, float, float]] = []
-    for _busy, _order, a, start, x, y in scored:
+    for _busy, _order, a, start, x, y in sorted(scored):
         if len(chosen) == count:
             break
         if any(
-            abs(start - s) < SAMPLES_PER_SCENE and math.hypot(x - cx, y - cy) < 2 * radius
+            abs(start - s) < SAMPLES_PER_SCENE and math.hypot(x - cx, y - cy) < spacing
             for _, s, cx, cy in chosen
         ):
             continue
         chosen.append((a, start, x, y))
-    if len(chosen) < count:
-        raise RuntimeError(
-            f"{location}: only {len(chosen)} of {count} ego windows found; the simulation is too "
-            "short or too sparse for this preset (raise min_sim_s or the vehicle rate)"
-        )
-    return [(a, s) for a, s, _, _ in chosen]
+    return [(a, s) for a, s, _, _ in chosen] if len(chosen) == count else None
 
 
 @dataclass

@@ -7,6 +7,7 @@ demand is drawn from ``random.Random(seed)``, and nothing depends on wall-clock 
 from __future__ import annotations
 
 import csv
+import hashlib
 import math
 import random
 import shutil
@@ -54,6 +55,19 @@ VEHICLE_MIX: tuple[tuple[str, float], ...] = (
     ("bus", 0.04),
     ("bike", 0.10),
 )
+
+
+def longest_vehicles() -> dict[str, float]:
+    """SUMO vClass -> length of its longest vType in ``VTYPES`` (vehicles only, no pedestrians)."""
+    out: dict[str, float] = {}
+    for _cat, vclass, length, *_rest in VTYPES.values():
+        if vclass != "pedestrian":
+            out[vclass] = max(out.get(vclass, 0.0), length)
+    return out
+
+
+# A lane change takes this long (SUMO's default 0 is instantaneous: a 3 m sideways jump in one step).
+LANE_CHANGE_ARGS: tuple[str, ...] = ("--lanechange.duration", "3")
 PARKING_FRACTION = 0.06  # vehicles that park on their destination edge for a while
 
 
@@ -92,8 +106,91 @@ def sumo_version() -> str:
 def _run(cmd: list[str], cwd: Path, what: str) -> None:
     proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
-        tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-8:])
-        raise SumoError(f"{what} failed (exit {proc.returncode}): {' '.join(cmd)}\n{tail}")
+        lines = [ln.strip() for ln in (proc.stderr or proc.stdout).strip().splitlines() if ln.strip()]
+        last = lines[-1] if lines else "no output"
+        raise SumoError(
+            f"{what} failed (exit {proc.returncode}: {last}); run `{' '.join(cmd)}` in {cwd} to see "
+            "its whole output, and check that eclipse-sumo is the version in pyproject.toml"
+        )
+
+
+# A city's network is usable when its largest strongly connected vehicle part holds at least this share
+# of its vehicle lanes and at least MIN_CORE_EDGES vehicle edges; otherwise it is regenerated (another
+# derived netgenerate seed) up to NET_ATTEMPTS times, and the best attempt is pruned to that part.
+MIN_CONNECTED_SHARE = 0.9
+MIN_CORE_EDGES = 12
+NET_ATTEMPTS = 6
+# Turnarounds only where a road ends: every dead end can be left again, and no U-turn is offered at
+# ordinary junctions (plain --no-turnarounds makes each dead end a trap).
+TURNAROUND_ARGS = ("--no-turnarounds.except-deadend",)
+# A network may span up to this many times the preset's city_size a side (random nets are elongated);
+# a larger one is generated again with fewer nodes.
+FIT_SLACK = 1.5
+
+
+@dataclass(frozen=True)
+class Connectivity:
+    """Strong connectivity of a network's vehicle edges (normal edges with a passenger lane)."""
+
+    edges: tuple[str, ...]  # every vehicle edge, sorted
+    core: frozenset[str]  # the edges of the largest strongly connected part
+    lanes: int  # vehicle lanes of all vehicle edges
+    core_lanes: int  # vehicle lanes of the core's edges
+
+    @property
+    def share(self) -> float:
+        """Fraction of the vehicle lanes that lie on the core (0 for a network without vehicle lanes)."""
+        return self.core_lanes / self.lanes if self.lanes else 0.0
+
+    @property
+    def usable(self) -> bool:
+        return self.share >= MIN_CONNECTED_SHARE and len(self.core) >= MIN_CORE_EDGES
+
+
+def vehicle_edges(net: Any) -> list[Any]:
+    """Normal (non-internal) edges with at least one passenger lane, sorted by id."""
+    return sorted(
+        (
+            e
+            for e in net.getEdges()
+            if e.getFunction() == "" and any(lane.allows("passenger") for lane in e.getLanes())
+        ),
+        key=lambda e: e.getID(),
+    )
+
+
+def vehicle_connectivity(net: Any) -> Connectivity:
+    """Largest strongly connected part of the vehicle-edge graph (edge -> edge over passenger connections)."""
+    edges = vehicle_edges(net)
+    succ = {
+        e.getID(): sorted(
+            t.getID()
+            for t, conns in e.getOutgoing().items()
+            if any(c.getFromLane().allows("passenger") and c.getToLane().allows("passenger") for c in conns)
+        )
+        for e in edges
+    }
+    ids = [e.getID() for e in edges]
+    core = _largest_scc(ids, succ)
+
+    def n_lanes(e: Any) -> int:
+        return sum(1 for lane in e.getLanes() if lane.allows("passenger"))
+
+    return Connectivity(
+        tuple(ids),
+        frozenset(core),
+        sum(n_lanes(e) for e in edges),
+        sum(n_lanes(e) for e in edges if e.getID() in core),
+    )
+
+
+def network_seed(seed: int, location: str, attempt: int = 0) -> int:
+    """netgenerate's ``--seed`` for a city: derived from (world seed, location, attempt), in [0, 2**31).
+
+    Each map location gets its own layout even where two cities share a kind and a size.
+    """
+    digest = hashlib.md5(f"parallelnet-world/{seed}/{location}/net/{attempt}".encode()).hexdigest()
+    return int(digest[:8], 16) % (2**31)
 
 
 @dataclass
@@ -104,6 +201,37 @@ class CityNetwork:
     net_file: Path
     offset: tuple[float, float]
     bounds: tuple[float, float, float, float]  # xmin, ymin, xmax, ymax in global (map) metres
+    net_seed: int = 0  # netgenerate --seed of the attempt that was kept
+    attempts: int = 1  # netgenerate runs until a usable network came out (or NET_ATTEMPTS)
+    pruned_edges: int = 0  # vehicle edges outside the connected core removed (0 unless no attempt was usable)
+    connectivity: Connectivity | None = None  # of the final network
+
+    def summary(self) -> dict[str, Any]:
+        """What ``world.json`` records about the network (all plain numbers)."""
+        conn = self.connectivity
+        assert conn is not None
+        return {
+            "net_seed": self.net_seed,
+            "net_attempts": self.attempts,
+            "pruned_edges": self.pruned_edges,
+            "vehicle_edges": len(conn.edges),
+            "connected_edges": len(conn.core),
+            "vehicle_lanes": conn.lanes,
+            "connected_share": round(conn.share, 4),
+        }
+
+
+def layout_fingerprint(net_file: Path) -> str:
+    """Hash of the network's junction positions relative to its south-west corner (offset-independent).
+
+    Two cities with the same fingerprint have the same road layout.
+    """
+    import sumolib
+
+    net = sumolib.net.readNet(str(net_file))
+    x0, y0 = net.getBoundary()[:2]
+    pts = sorted((round(n.getCoord()[0] - x0, 1), round(n.getCoord()[1] - y0, 1)) for n in net.getNodes())
+    return hashlib.md5(repr(pts).encode()).hexdigest()
 
 
 def _netgenerate_args(spec: CitySpec, size: float, rng: random.Random, shrink: float) -> list[str]:
@@ -134,7 +262,9 @@ def _netgenerate_args(spec: CitySpec, size: float, rng: random.Random, shrink: f
             "--spider.omit-center",
         ]
     if spec.kind == "rand":
-        iterations = max(8, int((s / 115.0) ** 2 * 1.1))
+        # A random net grows like a random tree, so its extent grows faster than sqrt(nodes): 14 nodes
+        # span about 520 m, 29 about 800 m, 75 about 1400 m (measured over 20 seeds each).
+        iterations = max(8, round(14 * (s / 520.0) ** 1.7))
         return [
             "--rand",
             "--rand.iterations",
@@ -150,19 +280,24 @@ def _netgenerate_args(spec: CitySpec, size: float, rng: random.Random, shrink: f
     raise ValueError(f"unknown city kind {spec.kind!r}")
 
 
-def generate_network(spec: CitySpec, preset: WorldPreset, seed: int, workdir: Path) -> CityNetwork:
-    """Run ``netgenerate`` (sized to the preset); shift the net into the map extent by a non-round offset."""
+def _netgenerate(
+    spec: CitySpec,
+    size: float,
+    limits: tuple[float, float],
+    net_seed: int,
+    attempt: int,
+    seed: int,
+    raw: Path,
+) -> tuple[float, float, float, float] | None:
+    """One netgenerate attempt, shrunk until it fits ``limits`` (w, h).
+
+    :return: its boundary (xmin, ymin, xmax, ymax), or None if it never fits.
+    """
     import sumolib
 
-    rng = random.Random(f"{seed}/{spec.location}/net")
-    extent_w, extent_h = MAP_EXTENTS[spec.location]
-    raw = workdir / "raw.net.xml"
-    margin = 100.0
-    max_w, max_h = extent_w - 2 * margin - 25.0, extent_h - 2 * margin - 25.0  # room for the jitter below
-    size = min(preset.city_size, max_w, max_h)
     shrink = 1.0
-    for _attempt in range(10):
-        args = _netgenerate_args(spec, size, random.Random(f"{seed}/{spec.location}/shape"), shrink)
+    for _ in range(10):
+        args = _netgenerate_args(spec, size, random.Random(f"{seed}/{spec.location}/shape/{attempt}"), shrink)
         common = [
             "--default.lanenumber",
             str(spec.max_lanes),
@@ -175,11 +310,11 @@ def generate_network(spec: CitySpec, preset: WorldPreset, seed: int, workdir: Pa
             "--tls.guess",
             "--tls.cycle.time",
             "60",
-            "--no-turnarounds",
+            *TURNAROUND_ARGS,
             "--junctions.corner-detail",
             "5",
             "--seed",
-            str(seed % (2**31)),
+            str(net_seed),
             "-o",
             str(raw),
         ]
@@ -187,39 +322,134 @@ def generate_network(spec: CitySpec, preset: WorldPreset, seed: int, workdir: Pa
             common.append("--lefthand")
         if spec.kind == "grid":
             common += ["--tls.default-type", "static"]
-        _run([sumo_binary("netgenerate"), *args, *common], workdir, f"netgenerate for {spec.location}")
+        _run([sumo_binary("netgenerate"), *args, *common], raw.parent, f"netgenerate for {spec.location}")
         b = sumolib.net.readNet(str(raw)).getBoundary()
-        w, h = b[2] - b[0], b[3] - b[1]
-        if w <= min(size * 1.25, max_w) and h <= min(size * 1.25, max_h):
-            break
+        cap = size * FIT_SLACK
+        if b[2] - b[0] <= min(cap, limits[0]) and b[3] - b[1] <= min(cap, limits[1]):
+            return (b[0], b[1], b[2], b[3])
         shrink *= 0.9
-    if w + 2 * margin > extent_w or h + 2 * margin > extent_h:
+    return None
+
+
+def _place(raw: Path, out: Path, dx: float, dy: float, remove: list[str], what: str) -> None:
+    """netconvert: shift by (dx, dy) and drop the ``remove`` edges (dead ends get turnarounds again)."""
+    cmd = [
+        sumo_binary("netconvert"),
+        "-s",
+        str(raw),
+        "--offset.disable-normalization",
+        "--offset.x",
+        f"{dx:.3f}",
+        "--offset.y",
+        f"{dy:.3f}",
+        "-o",
+        str(out),
+    ]
+    if remove:
+        lst = out.parent / "remove-edges.txt"
+        lst.write_text("\n".join(remove) + "\n")
+        cmd += ["--remove-edges.input-file", str(lst), *TURNAROUND_ARGS]
+    _run(cmd, out.parent, what)
+
+
+@dataclass(frozen=True)
+class RawNetwork:
+    """The netgenerate attempt ``choose_network`` kept (not yet placed in the map extent)."""
+
+    path: Path
+    net_seed: int
+    attempts: int  # netgenerate attempts run
+    bounds: tuple[float, float, float, float]
+    connectivity: Connectivity
+
+
+def _fit(spec: CitySpec, preset: WorldPreset) -> tuple[float, float, float, float]:
+    """(size, max width, max height, margin) of ``spec``'s network for ``preset``."""
+    extent_w, extent_h = MAP_EXTENTS[spec.location]
+    margin = 100.0
+    max_w, max_h = extent_w - 2 * margin - 25.0, extent_h - 2 * margin - 25.0  # room for the jitter
+    return min(preset.city_size, max_w, max_h), max_w, max_h, margin
+
+
+def choose_network(spec: CitySpec, preset: WorldPreset, seed: int, workdir: Path) -> RawNetwork:
+    """The network stage before placement: netgenerate attempts until one is usable.
+
+    Attempt ``k`` runs netgenerate with ``network_seed(seed, location, k)`` (and its own shape draws);
+    the first attempt whose largest strongly connected vehicle part is usable (``Connectivity.usable``)
+    is kept, else, after ``NET_ATTEMPTS``, the attempt with the largest core. Deterministic in
+    (spec, preset, seed). ``SumoError`` (one line) when no attempt fits the map extent.
+    """
+    import sumolib
+
+    size, max_w, max_h, margin = _fit(spec, preset)
+    best: RawNetwork | None = None
+    for attempt in range(NET_ATTEMPTS):
+        net_seed = network_seed(seed, spec.location, attempt)
+        raw = workdir / f"raw-{attempt}.net.xml"
+        bounds = _netgenerate(spec, size, (max_w, max_h), net_seed, attempt, seed, raw)
+        if bounds is None:
+            continue
+        conn = vehicle_connectivity(sumolib.net.readNet(str(raw)))
+        if best is None or conn.usable or conn.core_lanes > best.connectivity.core_lanes:
+            best = RawNetwork(raw, net_seed, attempt + 1, bounds, conn)
+        if conn.usable:
+            break
+    if best is None:
+        extent_w, extent_h = MAP_EXTENTS[spec.location]
         raise SumoError(
-            f"the {spec.location} network ({w:.0f} x {h:.0f} m) does not fit the map extent "
-            f"({extent_w} x {extent_h} m); lower the preset's city_size"
+            f"no {spec.kind} network of the {preset.name!r} preset (city_size {preset.city_size:.0f} m) "
+            f"fits the {spec.location} map extent ({extent_w} x {extent_h} m with a {margin:.0f} m "
+            "margin); lower the preset's city_size"
         )
+    return RawNetwork(best.path, best.net_seed, attempt + 1, best.bounds, best.connectivity)
+
+
+def generate_network(spec: CitySpec, preset: WorldPreset, seed: int, workdir: Path) -> CityNetwork:
+    """A usable network for ``spec``: ``choose_network``, pruned to its connected core when no attempt
+    was usable, then shifted into the map extent by a non-round offset. Deterministic in (spec, preset,
+    seed).
+    """
+    import sumolib
+
+    rng = random.Random(f"{seed}/{spec.location}/net")
+    raw = choose_network(spec, preset, seed, workdir)
+    _size, _w, _h, margin = _fit(spec, preset)
+    b = raw.bounds
     # A non-round offset: axis-aligned roads must never sit on round coordinates (see the devkit notes).
     dx = margin + rng.uniform(0.0, 20.0) + 0.37 - b[0]
     dy = margin + rng.uniform(0.0, 20.0) + 0.61 - b[1]
+    offset = (dx, dy)
     net_file = workdir / "city.net.xml"
-    _run(
-        [
-            sumo_binary("netconvert"),
-            "-s",
-            str(raw),
-            "--offset.disable-normalization",
-            "--offset.x",
-            f"{dx:.3f}",
-            "--offset.y",
-            f"{dy:.3f}",
-            "-o",
-            str(net_file),
-        ],
-        workdir,
-        f"netconvert (offset) for {spec.location}",
+    source, conn, pruned = raw.path, raw.connectivity, 0
+    for _round in range(3):  # pruning can leave new dead ends; each round keeps the core of the last
+        remove = [] if conn.usable else sorted(set(conn.edges) - conn.core)
+        _place(source, net_file, dx, dy, remove, f"netconvert (offset) for {spec.location}")
+        pruned += len(remove)
+        net = sumolib.net.readNet(str(net_file))
+        conn = vehicle_connectivity(net)
+        if conn.usable or not remove or len(conn.core) < 2:
+            break
+        source = workdir / "pruned.net.xml"
+        net_file.rename(source)
+        dx = dy = 0.0  # already placed
+    if len(conn.core) < 2:
+        raise SumoError(
+            f"the {spec.location} network has no two connected roads after {NET_ATTEMPTS} netgenerate "
+            f"attempts (largest connected part: {len(conn.core)} edges); raise the preset's city_size"
+        )
+    for stale in [*workdir.glob("raw-*.net.xml"), workdir / "pruned.net.xml"]:
+        stale.unlink(missing_ok=True)
+    nb = net.getBoundary()
+    return CityNetwork(
+        spec,
+        net_file,
+        offset,
+        (nb[0], nb[1], nb[2], nb[3]),
+        net_seed=raw.net_seed,
+        attempts=raw.attempts,
+        pruned_edges=pruned,
+        connectivity=conn,
     )
-    nb = sumolib.net.readNet(str(net_file)).getBoundary()
-    return CityNetwork(spec, net_file, (dx, dy), (nb[0], nb[1], nb[2], nb[3]))
 
 
 def _largest_scc(nodes: list[str], succ: dict[str, list[str]]) -> set[str]:
@@ -374,25 +604,8 @@ def write_demand(
 
     net = sumolib.net.readNet(str(city.net_file))
     rng = random.Random(f"{seed}/{city.spec.location}/demand")
-    veh_edges = sorted(
-        (
-            e
-            for e in net.getEdges()
-            if e.getFunction() == "" and any(lane.allows("passenger") for lane in e.getLanes())
-        ),
-        key=lambda e: e.getID(),
-    )
-    ids = [e.getID() for e in veh_edges]
-    succ = {
-        e.getID(): sorted(
-            t.getID()
-            for t in e.getOutgoing()
-            if any(c.getFromLane().allows("passenger") for c in e.getOutgoing()[t])
-        )
-        for e in veh_edges
-    }
-    core = _largest_scc(ids, succ)
-    trip_edges = [e for e in veh_edges if e.getID() in core]
+    core = vehicle_connectivity(net).core
+    trip_edges = [e for e in vehicle_edges(net) if e.getID() in core]
     ped_edges = sorted(
         (
             e
@@ -402,8 +615,6 @@ def write_demand(
         ),
         key=lambda e: e.getID(),
     )
-    if len(trip_edges) < 4:
-        raise SumoError(f"the {city.spec.location} network has too few connected roads ({len(trip_edges)})")
     bays = plan_parking(
         net, trip_edges, city.spec.lefthand, random.Random(f"{seed}/{city.spec.location}/bays")
     )
@@ -534,6 +745,7 @@ def run_sumo(
             "striping",
             "--threads",
             "1",
+            *LANE_CHANGE_ARGS,
             "--fcd-output",
             str(fcd),
             "--fcd-output.attributes",
