@@ -166,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
     if not console.is_terminal:
         console = Console(width=132)  # logs and pipes: keep the tables' numbers whole
     if args.sweep is not None:
-        return _run_sweep(args, console)
+        return _run_sweep(args, console if console.is_terminal else Console(width=170))
     if args.check is not None:
         from .check import check_world, print_report
 

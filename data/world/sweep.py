@@ -113,6 +113,7 @@ def _build_and_check(cfg: SweepConfig, seed: int, work: Path, say: Callable[[str
             "eval_agents": per.get("agents", 0),
             "gt_offroad": per["ground_truth"]["OffRoadRate"] if per else None,
             "oracle_mr1": per["PhysicsOracle"]["MissRateTopK_2_1"] if per else None,
+            "build_s": round(info["_timings_s"].get(f"city:{loc}", 0.0), 1),
         }
     base = report.baselines
     return {
@@ -231,16 +232,17 @@ def print_sweep(records: list[dict[str, Any]], console: Any, net_only: bool) -> 
     t = Table(title="per seed and city")
     cols = ["seed", "city", "kind", "vehicle edges", "connected", "attempts", "pruned"]
     if not net_only:
-        cols += ["repairs", "challenge agents", "eval agents", "GT off-road", "oracle MR1"]
+        cols += ["repairs", "challenge agents", "eval agents", "GT off-road", "oracle MR1", "build s"]
     else:
         cols += ["layout"]
     for col in cols:
         t.add_column(col, justify="left" if col in ("city", "kind", "layout") else "right")
     for r in records:
         for loc, c in r.get("cities", {}).items():
+            short = loc.removeprefix("singapore-").removesuffix("-seaport")
             row = [
                 str(r["seed"]),
-                loc,
+                short,
                 c["kind"],
                 str(c["vehicle_edges"]),
                 f"{c['connected_share']:.1%}",
@@ -254,6 +256,7 @@ def print_sweep(records: list[dict[str, Any]], console: Any, net_only: bool) -> 
                     str(c["eval_agents"]),
                     _f(c["gt_offroad"], ".3f"),
                     _f(c["oracle_mr1"], ".3f"),
+                    _f(c.get("build_s"), ".0f"),
                 ]
             else:
                 row += [c["layout"][:12]]
