@@ -34,7 +34,8 @@ from data.world.sumo_city import (
 from data.world.tokens import TokenFactory
 
 # Seeds nobody chose: 30 draws from [0, 2**40), fixed so the test is deterministic.
-SEEDS = [random.Random("test_world_seeds").randrange(2**40) for _ in range(30)]
+_DRAW = random.Random("test_world_seeds")
+SEEDS = [_DRAW.randrange(2**40) for _ in range(30)]
 
 
 def _network_stage(seed: int, root: Path) -> dict[str, sumo_city.RawNetwork]:
@@ -62,7 +63,7 @@ def test_network_stage_connected_and_distinct_over_30_seeds(tmp_path: Path) -> N
         a, b = nets["singapore-onenorth"], nets["singapore-queenstown"]
         assert a.net_seed != b.net_seed
         assert layout_fingerprint(a.path) != layout_fingerprint(b.path), seed
-    assert len(shares) == 30 * len(LOCATIONS)
+    assert len(set(SEEDS)) == 30 and len(shares) == 30 * len(LOCATIONS)
 
 
 def test_unusable_networks_are_pruned_to_their_connected_core(

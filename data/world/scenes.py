@@ -26,6 +26,7 @@ SAMPLE_US = 500_000
 PAST, FUTURE = 4, 12
 CHALLENGE_TYPES = ("car", "car2", "truck", "bus")
 EGO_TYPES = ("car", "car2")
+MOVING_MPS = 3.0  # a vehicle faster than this counts as moving traffic when scenes are chosen
 MIN_CHALLENGE_PATH_M = 2.0  # an agent that moves less over its 8 s window is stationary
 BASE_TIMESTAMP_US = 1_533_000_000_000_000
 
@@ -102,8 +103,9 @@ def select_egos(
     ]
     rng.shuffle(candidates)
     vehicle = np.asarray([t in CHALLENGE_TYPES for t in tracks.agent_types], bool)
-    # Draw a window per candidate, then prefer the busiest ones (most vehicles around the ego at the
-    # middle of the window): a prediction benchmark wants traffic in view, as nuScenes' scenes have.
+    # Draw a window per candidate, then prefer the busiest ones (most moving vehicles around the ego at
+    # the middle of the window): a prediction benchmark wants traffic in view, as nuScenes' scenes
+    # have, and flowing traffic rather than the queue at a red light.
     scored = []
     # Score a sample of the candidates (enough for any preset); all of them if the spacing rule below
     # cannot be met from the sample.
@@ -118,7 +120,8 @@ def select_egos(
         m0, m1 = int(slices[mid]), int(slices[mid + 1])
         mrow = m0 + int(np.searchsorted(tracks.agent[m0:m1], a))
         d = np.hypot(tracks.x[m0:m1] - tracks.x[mrow], tracks.y[m0:m1] - tracks.y[mrow])
-        busy = int(((d <= radius) & vehicle[tracks.agent[m0:m1]]).sum())
+        moving = tracks.speed[m0:m1] > MOVING_MPS
+        busy = int(((d <= radius) & vehicle[tracks.agent[m0:m1]] & moving).sum())
         scored.append((-busy, order, a, start, float(tracks.x[row]), float(tracks.y[row])))
     # Scenes overlapping in time start 2 * radius apart; where a sparse city cannot give that many,
     # the spacing is relaxed step by step (deterministically) before giving up.

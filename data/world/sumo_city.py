@@ -68,6 +68,7 @@ def longest_vehicles() -> dict[str, float]:
 
 # A lane change takes this long (SUMO's default 0 is instantaneous: a 3 m sideways jump in one step).
 LANE_CHANGE_ARGS: tuple[str, ...] = ("--lanechange.duration", "3")
+DEPART_ATTRS = 'departLane="best" departSpeed="random" departPos="random"'
 PARKING_FRACTION = 0.06  # vehicles that park on their destination edge for a while
 
 
@@ -237,7 +238,7 @@ def layout_fingerprint(net_file: Path) -> str:
 def _netgenerate_args(spec: CitySpec, size: float, rng: random.Random, shrink: float) -> list[str]:
     s = size * shrink
     if spec.kind == "grid":
-        length = rng.uniform(95.0, 125.0)
+        length = rng.uniform(142.0, 188.0)
         n = max(3, int(s / length) + 1)
         return [
             "--grid",
@@ -249,7 +250,7 @@ def _netgenerate_args(spec: CitySpec, size: float, rng: random.Random, shrink: f
             "0",
         ]
     if spec.kind == "spider":
-        radius = rng.uniform(80.0, 100.0)
+        radius = rng.uniform(112.0, 140.0)
         circles = max(2, int(s / (2.0 * radius)))
         return [
             "--spider",
@@ -262,17 +263,17 @@ def _netgenerate_args(spec: CitySpec, size: float, rng: random.Random, shrink: f
             "--spider.omit-center",
         ]
     if spec.kind == "rand":
-        # A random net grows like a random tree, so its extent grows faster than sqrt(nodes): 14 nodes
-        # span about 520 m, 29 about 800 m, 75 about 1400 m (measured over 20 seeds each).
-        iterations = max(8, round(14 * (s / 520.0) ** 1.7))
+        # A random net grows like a random tree, so its extent grows faster than sqrt(nodes): with
+        # roads of 112-266 m, 8 nodes span about 520 m, 17 about 800 m, 43 about 1400 m.
+        iterations = max(8, round(8 * (s / 520.0) ** 1.7))
         return [
             "--rand",
             "--rand.iterations",
             str(iterations),
             "--rand.min-distance",
-            "80",
+            "112",
             "--rand.max-distance",
-            "190",
+            "266",
             "--rand.min-angle",
             "55",
             "--random-lanenumber",
@@ -654,7 +655,7 @@ def write_demand(
             parking.add(f"v{i}")
         body = (
             f'<trip id="v{i}" type="{kind}" depart="{t:.1f}" from="{a.getID()}" to="{z.getID()}" '
-            f'departLane="best" departSpeed="random" departPos="random"{arrival}'
+            f"{DEPART_ATTRS}{arrival}"
         )
         events.append((t, 0, body + (f">{stop}</trip>" if stop else "/>")))
         i += 1
