@@ -34,10 +34,10 @@ class CitySpec:
 
 
 CITIES: dict[str, CitySpec] = {
-    "boston-seaport": CitySpec("boston-seaport", "grid", 2, False, 13.89),
-    "singapore-onenorth": CitySpec("singapore-onenorth", "rand", 3, True, 13.89),
-    "singapore-hollandvillage": CitySpec("singapore-hollandvillage", "spider", 2, True, 13.89),
-    "singapore-queenstown": CitySpec("singapore-queenstown", "rand", 2, True, 16.67),
+    "boston-seaport": CitySpec("boston-seaport", "grid", 2, False, 11.18),  # 25 mph
+    "singapore-onenorth": CitySpec("singapore-onenorth", "rand", 3, True, 11.11),  # 40 km/h
+    "singapore-hollandvillage": CitySpec("singapore-hollandvillage", "spider", 2, True, 11.11),
+    "singapore-queenstown": CitySpec("singapore-queenstown", "rand", 2, True, 11.11),
 }
 
 
@@ -54,7 +54,7 @@ class WorldPreset:
     scenes: dict[str, int] = field(default_factory=dict)
     city_size: float = 600.0  # side of the square a city's network is sized to, metres
     warmup_s: float = 90.0  # simulated seconds before the first scene may start
-    vehicles_per_s_per_lane_km: float = 0.1  # departures per second per km of vehicle lane
+    vehicles_per_s_per_lane_km: float = 0.15  # departures per second per km of vehicle lane
     pedestrians_per_s_per_km: float = 0.08  # person departures per second per km of sidewalk
     min_sim_s: float = 240.0  # simulated seconds per city at least (after warm-up)
 

@@ -88,7 +88,8 @@ def select_egos(
 
     Two scenes overlapping in time start at least ``2 * radius`` apart, so they see different traffic;
     a city too sparse for that gets ``radius``, then no spacing (distinct egos still). ``RuntimeError``
-    only when there are fewer ego cars than scenes.
+    only when there are fewer ego cars than scenes. The pairs come in a seeded random order, so no
+    split is given the busiest or the emptiest windows.
     """
     first, last = agent_spans(tracks)
     slices = tracks.step_slices()
@@ -103,9 +104,9 @@ def select_egos(
     ]
     rng.shuffle(candidates)
     vehicle = np.asarray([t in CHALLENGE_TYPES for t in tracks.agent_types], bool)
-    # Draw a window per candidate, then prefer the busiest ones (most moving vehicles around the ego at
-    # the middle of the window): a prediction benchmark wants traffic in view, as nuScenes' scenes
-    # have, and flowing traffic rather than the queue at a red light.
+    # Draw a window per candidate, then prefer the busiest ones: the most distinct vehicles seen moving
+    # within the radius at the window's possible challenge samples. A prediction benchmark wants
+    # traffic in view, as nuScenes' scenes have, and many different vehicles rather than one queue.
     scored = []
     # Score a sample of the candidates (enough for any preset); all of them if the spacing rule below
     # cannot be met from the sample.
@@ -114,20 +115,23 @@ def select_egos(
             break
         lo, hi = max(int(first[a]), warmup_step), int(last[a]) - SAMPLES_PER_SCENE + 1
         start = rng.randint(lo, hi)
-        mid = start + SAMPLES_PER_SCENE // 2
         r0, r1 = int(slices[start]), int(slices[start + 1])
         row = r0 + int(np.searchsorted(tracks.agent[r0:r1], a))
-        m0, m1 = int(slices[mid]), int(slices[mid + 1])
-        mrow = m0 + int(np.searchsorted(tracks.agent[m0:m1], a))
-        d = np.hypot(tracks.x[m0:m1] - tracks.x[mrow], tracks.y[m0:m1] - tracks.y[mrow])
-        moving = tracks.speed[m0:m1] > MOVING_MPS
-        busy = int(((d <= radius) & vehicle[tracks.agent[m0:m1]] & moving).sum())
-        scored.append((-busy, order, a, start, float(tracks.x[row]), float(tracks.y[row])))
+        seen: set[int] = set()
+        for step in range(start + PAST, start + SAMPLES_PER_SCENE - FUTURE, 4):
+            m0, m1 = int(slices[step]), int(slices[step + 1])
+            mrow = m0 + int(np.searchsorted(tracks.agent[m0:m1], a))
+            d = np.hypot(tracks.x[m0:m1] - tracks.x[mrow], tracks.y[m0:m1] - tracks.y[mrow])
+            near = (d <= radius) & vehicle[tracks.agent[m0:m1]] & (tracks.speed[m0:m1] > MOVING_MPS)
+            seen.update(tracks.agent[m0:m1][near].tolist())
+        seen.discard(a)
+        scored.append((-len(seen), order, a, start, float(tracks.x[row]), float(tracks.y[row])))
     # Scenes overlapping in time start 2 * radius apart; where a sparse city cannot give that many,
     # the spacing is relaxed step by step (deterministically) before giving up.
     for spacing in (2 * radius, radius, 0.0):
         chosen = _pick(scored, count, spacing)
         if chosen is not None:
+            rng.shuffle(chosen)  # busiest first otherwise: the last split (val) would get the emptiest
             return chosen
     raise RuntimeError(
         f"{location}: only {len(scored)} of {count} ego windows found; the simulation is too "

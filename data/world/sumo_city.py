@@ -124,6 +124,8 @@ NET_ATTEMPTS = 6
 # Turnarounds only where a road ends: every dead end can be left again, and no U-turn is offered at
 # ordinary junctions (plain --no-turnarounds makes each dead end a trap).
 TURNAROUND_ARGS = ("--no-turnarounds.except-deadend",)
+# Traffic-light programs by city kind (netgenerate's --tls.default-type).
+TLS_TYPE: dict[str, str] = {"grid": "static", "spider": "static", "rand": "static"}
 # A network may span up to this many times the preset's city_size a side (random nets are elongated);
 # a larger one is generated again with fewer nodes.
 FIT_SLACK = 1.5
@@ -321,8 +323,7 @@ def _netgenerate(
         ]
         if spec.lefthand:
             common.append("--lefthand")
-        if spec.kind == "grid":
-            common += ["--tls.default-type", "static"]
+        common += ["--tls.default-type", TLS_TYPE[spec.kind]]
         _run([sumo_binary("netgenerate"), *args, *common], raw.parent, f"netgenerate for {spec.location}")
         b = sumolib.net.readNet(str(raw)).getBoundary()
         cap = size * FIT_SLACK

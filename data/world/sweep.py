@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from .presets import CITIES, LOCATIONS, get_preset
+from .sumo_city import MIN_CONNECTED_SHARE
 
 
 @dataclass(frozen=True)
@@ -80,7 +81,7 @@ def ground_truth_offroad(helper: Any, tokens: list[str]) -> float:
     return off / len(tokens)
 
 
-def _build_and_check(cfg: SweepConfig, seed: int, work: Path, say: Callable[[str], None]) -> dict[str, Any]:
+def _build_and_check(cfg: SweepConfig, seed: int, work: Path) -> dict[str, Any]:
     from data.nuscenes_io import default_splits, open_nuscenes, split_tokens
 
     from .build import build_world
@@ -94,9 +95,8 @@ def _build_and_check(cfg: SweepConfig, seed: int, work: Path, say: Callable[[str
         t0 = time.perf_counter()
         report = check_world(out, version=info["version"])
         check_s = time.perf_counter() - t0
-        splits = [s for s in info["splits"]]
         _, helper = open_nuscenes(out, info["version"])
-        all_tokens = [t for s in splits for t in split_tokens(s, out)]
+        all_tokens = [t for split in info["splits"] for t in split_tokens(split, out)]
         gt_all = ground_truth_offroad(helper, all_tokens)
     finally:
         if not cfg.keep:
@@ -131,7 +131,7 @@ def _build_and_check(cfg: SweepConfig, seed: int, work: Path, say: Callable[[str
     }
 
 
-def sweep_seed(cfg: SweepConfig, seed: int, work: Path, say: Callable[[str], None]) -> dict[str, Any]:
+def sweep_seed(cfg: SweepConfig, seed: int, work: Path) -> dict[str, Any]:
     """One seed's record: build + check (or the network stage only); a failure is recorded, not raised."""
     from .build import WorldExistsError
     from .sumo_city import SumoError
@@ -143,9 +143,11 @@ def sweep_seed(cfg: SweepConfig, seed: int, work: Path, say: Callable[[str], Non
             wdir = work / f"net-{cfg.preset}-seed{seed}"
             cities = network_stage(cfg.preset, seed, wdir)
             shutil.rmtree(wdir, ignore_errors=True)
-            record.update(ok=all(c["connected_share"] >= 0.9 for c in cities.values()), cities=cities)
+            record.update(
+                ok=all(c["connected_share"] >= MIN_CONNECTED_SHARE for c in cities.values()), cities=cities
+            )
         else:
-            record.update(_build_and_check(cfg, seed, work, say))
+            record.update(_build_and_check(cfg, seed, work))
     except (SumoError, RuntimeError, ValueError, WorldExistsError, OSError) as err:
         record.update(ok=False, error=f"{type(err).__name__}: {str(err).splitlines()[0]}")
     record["seconds"] = round(time.perf_counter() - t0, 1)
@@ -180,7 +182,7 @@ def run_sweep(cfg: SweepConfig, say: Callable[[str], None]) -> list[dict[str, An
             if seed in done:
                 continue
             say(f"seed {seed}: {'network stage' if cfg.net_only else 'build and check'}")
-            rec = sweep_seed(cfg, seed, work, say)
+            rec = sweep_seed(cfg, seed, work)
             done[seed] = rec
             say(
                 f"seed {seed}: {'ok' if rec['ok'] else 'FAILED'} in {rec['seconds']:.0f} s"
