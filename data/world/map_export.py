@@ -188,7 +188,7 @@ def connection_paths(
             ids, via = [lid], conn.getViaLaneID()
             while via and via in lanes:
                 ids.append(via)
-                nxt = [c for c in net.getLane(via).getOutgoing()]
+                nxt = list(net.getLane(via).getOutgoing())
                 via = nxt[0].getViaLaneID() if len(nxt) == 1 else ""
                 if not via and len(nxt) == 1:
                     ids.append(nxt[0].getToLane().getID())
@@ -196,10 +196,8 @@ def connection_paths(
                 ids.append(conn.getToLane().getID())
             if ids[-1] not in lanes or net.getLane(ids[-1]).getEdge().getFunction() == "internal":
                 continue
-            first, last = (
-                LineString(_dedupe(net.getLane(ids[0]).getShape())),
-                LineString(_dedupe(net.getLane(ids[-1]).getShape())),
-            )
+            first = LineString(_dedupe(net.getLane(ids[0]).getShape()))
+            last = LineString(_dedupe(net.getLane(ids[-1]).getShape()))
             pts = list(substring(first, max(0.0, first.length - reach), first.length).coords)
             for mid_id in ids[1:-1]:
                 pts += [tuple(p) for p in net.getLane(mid_id).getShape()]

@@ -55,7 +55,7 @@ class WorldPreset:
     city_size: float = 600.0  # side of the square a city's network is sized to, metres
     warmup_s: float = 90.0  # simulated seconds before the first scene may start
     vehicles_per_s_per_lane_km: float = 0.15  # departures per second per km of vehicle lane
-    pedestrians_per_s_per_km: float = 0.08  # person departures per second per km of sidewalk
+    pedestrians_per_s_per_km: float = 0.03  # person departures per second per km of sidewalk
     min_sim_s: float = 240.0  # simulated seconds per city at least (after warm-up)
 
 

@@ -32,7 +32,7 @@ VTYPES: dict[str, tuple[str, str, float, float, float, str, str]] = {
         1.9,
         1.6,
         "normc(1.0,0.18,0.55,1.6)",
-        'sigma="0.6" lcSpeedGain="2.0" lcCooperative="0.8"',
+        'sigma="0.6"',
     ),
     "car2": (
         "vehicle.car",
@@ -41,7 +41,7 @@ VTYPES: dict[str, tuple[str, str, float, float, float, str, str]] = {
         1.8,
         1.5,
         "normc(1.05,0.2,0.55,1.7)",
-        'sigma="0.4" lcSpeedGain="3.0" lcAssertive="1.5" accel="3.0" decel="5.0"',
+        'sigma="0.4" accel="3.0" decel="5.0"',
     ),
     "truck": ("vehicle.truck", "truck", 8.5, 2.5, 3.4, "normc(0.9,0.1,0.6,1.2)", 'accel="1.2"'),
     "bus": ("vehicle.bus.rigid", "bus", 11.5, 2.55, 3.2, "normc(0.85,0.1,0.6,1.1)", 'accel="1.0"'),
@@ -423,13 +423,14 @@ def generate_network(spec: CitySpec, preset: WorldPreset, seed: int, workdir: Pa
     offset = (dx, dy)
     net_file = workdir / "city.net.xml"
     source, conn, pruned = raw.path, raw.connectivity, 0
+    remove = [] if conn.usable else sorted(set(conn.edges) - conn.core)
     for _round in range(3):  # pruning can leave new dead ends; each round keeps the core of the last
-        remove = [] if conn.usable else sorted(set(conn.edges) - conn.core)
         _place(source, net_file, dx, dy, remove, f"netconvert (offset) for {spec.location}")
         pruned += len(remove)
         net = sumolib.net.readNet(str(net_file))
         conn = vehicle_connectivity(net)
-        if conn.usable or not remove or len(conn.core) < 2:
+        remove = [] if conn.usable else sorted(set(conn.edges) - conn.core)
+        if not remove:
             break
         source = workdir / "pruned.net.xml"
         net_file.rename(source)
