@@ -23,7 +23,7 @@ from data.nuscenes_io import MAP_EXTENTS, DatarootError, default_splits, open_nu
 from data.world import presets
 from data.world.build import WorldExistsError, build_world
 from data.world.check import check_world
-from data.world.sumo_city import SumoError
+from data.world.network import SumoError
 
 VERSION = "v1.0-mini"
 

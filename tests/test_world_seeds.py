@@ -18,12 +18,11 @@ import pytest
 import shapely
 from shapely.geometry import LineString, Polygon, box
 
-from data.world import sumo_city
+from data.world import network
 from data.world.build import build_world
 from data.world.check import check_world
 from data.world.map_export import GeometryRepairs, export_map, swept_centres
-from data.world.presets import CITIES, LOCATIONS, get_preset
-from data.world.sumo_city import (
+from data.world.network import (
     MIN_CONNECTED_SHARE,
     choose_network,
     generate_network,
@@ -31,6 +30,7 @@ from data.world.sumo_city import (
     sumo_binary,
     vehicle_connectivity,
 )
+from data.world.presets import CITIES, LOCATIONS, get_preset
 from data.world.tokens import TokenFactory
 
 # Seeds nobody chose: 30 draws from [0, 2**40), fixed so the test is deterministic.
@@ -38,7 +38,7 @@ _DRAW = random.Random("test_world_seeds")
 SEEDS = [_DRAW.randrange(2**40) for _ in range(30)]
 
 
-def _network_stage(seed: int, root: Path) -> dict[str, sumo_city.RawNetwork]:
+def _network_stage(seed: int, root: Path) -> dict[str, network.RawNetwork]:
     out = {}
     for location in LOCATIONS:
         wdir = root / str(seed) / location
@@ -71,8 +71,8 @@ def test_unusable_networks_are_pruned_to_their_connected_core(
 ) -> None:
     # Without turnarounds every dead end of a random net is a trap: the connected core is a fraction of
     # the roads (the failure of issue 13). No attempt is usable, so the best one is pruned to its core.
-    monkeypatch.setattr(sumo_city, "TURNAROUND_ARGS", ("--no-turnarounds",))
-    monkeypatch.setattr(sumo_city, "NET_ATTEMPTS", 2)
+    monkeypatch.setattr(network, "TURNAROUND_ARGS", ("--no-turnarounds",))
+    monkeypatch.setattr(network, "NET_ATTEMPTS", 2)
     spec, preset = CITIES["singapore-onenorth"], get_preset("mini")
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()

@@ -28,17 +28,10 @@ import shapely
 from shapely.ops import unary_union
 
 from .map_export import export_map, render_prior
+from .network import generate_network, sumo_binary, sumo_version
 from .presets import CITIES, LOCATIONS, MAP_EXTENTS, MAP_TOKENS, WorldPreset, get_preset
 from .scenes import SAMPLES_PER_SCENE, SceneSpec, Tables, add_scene, select_egos
-from .sumo_city import (
-    STEP_S,
-    generate_network,
-    longest_vehicles,
-    run_sumo,
-    sumo_binary,
-    sumo_version,
-    write_demand,
-)
+from .sumo_city import STEP_S, longest_vehicles, run_sumo, write_demand
 from .tokens import TokenFactory
 
 WORLD_FORMAT = "parallelnet-world/1"

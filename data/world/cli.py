@@ -144,7 +144,7 @@ def _run_sweep(args: argparse.Namespace, console: Console) -> int:
             f"[red]error:[/red] unknown world preset {args.preset!r}; choose one of: {', '.join(PRESETS)}"
         )
         return 2
-    from .sumo_city import SumoError, sumo_binary
+    from .network import SumoError, sumo_binary
 
     try:
         for binary in ("netgenerate", "netconvert", "sumo"):
@@ -179,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
         return 0 if report.ok else 1
 
     from .build import WorldExistsError, build_world
-    from .sumo_city import SumoError
+    from .network import SumoError
 
     t0 = time.perf_counter()
     try:

@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from .network import MIN_CONNECTED_SHARE
 from .presets import CITIES, LOCATIONS, get_preset
-from .sumo_city import MIN_CONNECTED_SHARE
 
 
 @dataclass(frozen=True)
@@ -45,7 +45,7 @@ class SweepConfig:
 
 def network_stage(preset: str, seed: int, workdir: Path) -> dict[str, dict[str, Any]]:
     """The network stage of a build for every city: ``CityNetwork.summary()`` plus its layout fingerprint."""
-    from .sumo_city import generate_network, layout_fingerprint
+    from .network import generate_network, layout_fingerprint
 
     cfg = get_preset(preset)
     out = {}
@@ -134,7 +134,7 @@ def _build_and_check(cfg: SweepConfig, seed: int, work: Path) -> dict[str, Any]:
 def sweep_seed(cfg: SweepConfig, seed: int, work: Path) -> dict[str, Any]:
     """One seed's record: build + check (or the network stage only); a failure is recorded, not raised."""
     from .build import WorldExistsError
-    from .sumo_city import SumoError
+    from .network import SumoError
 
     record: dict[str, Any] = {"seed": seed, "preset": cfg.preset, "net_only": cfg.net_only}
     t0 = time.perf_counter()
