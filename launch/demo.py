@@ -96,19 +96,8 @@ def build_stages(p: DemoPlan) -> list[Stage]:
         ),
         Stage(
             "train ParallelNet",
-            _cli(
-                "train",
-                "--config",
-                "quick",
-                "--nproc",
-                str(p.nproc),
-                *common,
-                "--out",
-                str(pn),
-                "--seed",
-                str(p.seed),
-                *p.train_args,
-            ),
+            _cli("train", "--config", "quick", "--nproc", str(p.nproc), *common, "--out", str(pn),
+                 "--seed", str(p.seed), *p.train_args),
             pn / "best.pt",
         ),
         Stage(
@@ -222,6 +211,11 @@ def build_stages(p: DemoPlan) -> list[Stage]:
             ),
         ),
         Stage(
+            "pictures: fusion",
+            _cli("visualize", "fusion", "--run", str(pn), "--split", p.split, "--out",
+                 str(figs / "fusion.png")),
+        ),
+        Stage(
             "pictures: layers",
             _cli(
                 "visualize", "layers", "--run", str(pn), "--split", p.split, "--out", str(figs / "layers.png")
@@ -318,6 +312,57 @@ def goal_check(pn: dict[str, float] | None, cv: dict[str, float] | None) -> tupl
     return a and b, text
 
 
+def prediction_shape(run_dir: Path, split: str, k: int = 5) -> dict[str, float] | None:
+    """Mode spread (``data.metrics.mode_spread`` of the ``k`` most probable modes, m) and roughness (mean
+    norm of the second difference of each mode's 12 points, m) of a run's submission; both are unchanged
+    by the global frame the submission is written in. None without a submission."""
+    import numpy as np
+
+    from data.metrics import mode_spread
+
+    path = run_dir / "eval" / split / "submission.json"
+    if not path.is_file():
+        return None
+    sub = json.loads(path.read_text())
+    traj = np.asarray([x["prediction"] for x in sub], dtype=np.float64)  # [B, K, 12, 2]
+    probs = np.asarray([x["probabilities"] for x in sub], dtype=np.float64)  # [B, K]
+    second = traj[..., 2:, :] - 2 * traj[..., 1:-1, :] + traj[..., :-2, :]
+    rough = float(np.linalg.norm(second, axis=-1).mean())
+    return {"spread": mode_spread(traj, probs, k), "roughness": rough}
+
+
+def _steps(p: DemoPlan) -> int | None:
+    """Training steps of the demo's ParallelNet run (its metrics log), None when there is none."""
+    log = p.runs / "parallelnet" / "metrics.jsonl"
+    if not log.is_file():
+        return None
+    steps = [json.loads(x).get("step", 0) for x in log.read_text().splitlines() if x.strip()]
+    return max(steps, default=0) or None
+
+
+def versus_mtp(pn: dict[str, float] | None, mtp: dict[str, float] | None,
+               shapes: dict[str, dict[str, float] | None], steps: int | None) -> str:
+    """One paragraph: ParallelNet against MTP at the demo's budget, as ratios (the paper's are 0.81x
+    minADE5 and 0.74x MissRateTop5 on nuScenes), with both models' mode spread and roughness."""
+    if pn is None or mtp is None:
+        return "ParallelNet vs MTP: not available (a stage failed)."
+    budget = f"{steps} training steps each" if steps else "the demo's budget"
+    parts = []
+    columns = (("MinADEK_5", "minADE5"), ("MissRateTopK_2_5", "MissRateTop5"), ("MinFDEK_1", "minFDE1"),
+               ("OffRoadRate", "OffRoadRate"))
+    for key, name in columns:
+        a, b = pn[key], mtp[key]
+        parts.append(f"{name} {a:.3f} vs {b:.3f} ({a / b:.2f}x)" if b else f"{name} {a:.3f} vs {b:.3f}")
+    text = f"**ParallelNet vs MTP at {budget}**: " + ", ".join(parts) + " (lower is better)."
+    sp, sm = shapes.get("ParallelNet (quick)"), shapes.get("MTP (quick)")
+    if sp and sm:
+        text += (f" Mode spread (mean pairwise distance of the 5 most probable modes' end points): "
+                 f"{sp['spread']:.1f} m vs {sm['spread']:.1f} m; roughness (mean norm of a mode's second "
+                 f"difference; a zig-zag reads high) {sp['roughness']:.2f} m vs {sm['roughness']:.2f} m.")
+    return text + (" The paper's ParallelNet reaches 0.81x MTP's minADE5 and 0.74x its MissRateTop5 on "
+                   "nuScenes after full training; at this budget the comparison says little about that.")
+
+
 def write_report(p: DemoPlan, stages: list[Stage], total_s: float) -> Path:
     """``report/REPORT.md``: what ran, the table, the goal, the pictures, what the numbers mean."""
     split = p.split
@@ -374,6 +419,8 @@ def write_report(p: DemoPlan, stages: list[Stage], total_s: float) -> Path:
         f"{'met' if ok else ('NOT met' if ok is False else 'unknown')}: {goal_text}.",
         "",
     ]
+    shapes = {k: prediction_shape(runs[k], split) for k in ("ParallelNet (quick)", "MTP (quick)")}
+    lines += [versus_mtp(metrics["ParallelNet (quick)"], metrics["MTP (quick)"], shapes, _steps(p)), ""]
     lines += [
         "For scale only, the paper's numbers on real nuScenes val (its Table 3, challenge leaderboard):",
         "",
@@ -422,6 +469,11 @@ def write_report(p: DemoPlan, stages: list[Stage], total_s: float) -> Path:
             "panels are the most-turning agents",
         ),
         ("predictions_mtp.png", "MTP baseline on the same samples"),
+        (
+            "fusion.png",
+            "What the fusion does: per row one agent, the fused modes (left) beside each branch's own "
+            "top-5 hypotheses over that branch's input, each panel with its minADE5",
+        ),
         (
             "layers.png",
             "Layer inputs of one sample: the five base layers and the four branch inputs (figure 3)",

@@ -431,3 +431,39 @@ def test_demo_stages_are_valid_commands(tmp_path):
     report = demo.write_report(plan, stages, 1.0)
     text = report.read_text()
     assert "not nuScenes results" in text and "Demo goal" in text
+
+
+def test_demo_prediction_shape_is_frame_free_and_sees_collapse(tmp_path):
+    """The demo's spread/roughness come from the global-frame submission: a rigid motion of the frame
+    changes neither, collapsed modes read 0 spread and a zig-zag reads rougher than a straight line."""
+    from launch import demo
+
+    rng = np.random.default_rng(0)
+    t = np.arange(1, 13, dtype=np.float64)
+    straight = np.stack([np.zeros(12), 2.0 * t], -1)  # [12, 2]
+    fans = np.stack([straight + np.stack([k * 0.1 * t**1.5, np.zeros(12)], -1) for k in range(-2, 3)])
+    zig = fans + np.stack([np.zeros(12), 0.8 * (-1.0) ** t], -1)[None]
+
+    def write(run, modes):
+        out = run / "eval" / "val"
+        out.mkdir(parents=True)
+        sub = [{"instance": f"i{i}", "sample": f"s{i}", "prediction": m.tolist(),
+                "probabilities": rng.dirichlet(np.ones(5)).tolist()} for i, m in enumerate(modes)]
+        (out / "submission.json").write_text(json.dumps(sub))
+
+    c, s_ = np.cos(0.7), np.sin(0.7)
+    rot = np.array([[c, -s_], [s_, c]])
+    write(tmp_path / "a", [fans, fans])
+    write(tmp_path / "b", [fans @ rot.T + [300.0, -40.0], fans @ rot.T + [12.0, 900.0]])
+    write(tmp_path / "c", [np.repeat(straight[None], 5, 0)] * 2)
+    write(tmp_path / "d", [zig, zig])
+    a, b, c_, d = (demo.prediction_shape(tmp_path / x, "val") for x in "abcd")
+    assert a["spread"] > 5 and a["spread"] == pytest.approx(b["spread"])
+    assert a["roughness"] == pytest.approx(b["roughness"])
+    assert c_["spread"] == 0 and c_["roughness"] == pytest.approx(0, abs=1e-9)
+    assert d["roughness"] > 5 * a["roughness"]
+    text = demo.versus_mtp({"MinADEK_5": 2.0, "MissRateTopK_2_5": 0.6, "MinFDEK_1": 9.0, "OffRoadRate": 0.1},
+                           {"MinADEK_5": 2.5, "MissRateTopK_2_5": 0.8, "MinFDEK_1": 9.0, "OffRoadRate": 0.2},
+                           {"ParallelNet (quick)": a, "MTP (quick)": c_}, 550)
+    assert "550 training steps" in text and "minADE5 2.000 vs 2.500 (0.80x)" in text
+    assert "MissRateTop5 0.600 vs 0.800 (0.75x)" in text
