@@ -4,6 +4,7 @@
     parallelnet bench infer [--quick]
     parallelnet bench raster --dataroot worlds/mini
     parallelnet bench loss
+    parallelnet bench memory-format       # what gpu.channels_last=auto measures, per image size
     parallelnet bench all --dataroot worlds/mini --quick   # every benchmark, a step or two of each
 
 Each benchmark prints a table and writes JSON (and a PNG plot) under ``--out``. Timings on a shared
@@ -38,6 +39,11 @@ BENCHMARKS: dict[str, tuple[str, str, str]] = {
     ),
     "raster": ("launch.benchmarks.raster", "run_raster_command", "our rasterizer vs the devkit's"),
     "loss": ("launch.benchmarks.loss", "run_loss_benchmark", "the vectorised loss vs the devkit's"),
+    "memory-format": (
+        "launch.benchmarks.memory_format",
+        "run_memory_format_benchmark",
+        "channels_last vs contiguous per image size (what gpu.channels_last=auto measures)",
+    ),
 }
 
 

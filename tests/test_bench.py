@@ -90,3 +90,16 @@ def test_raster_benchmark_dispatch(tmp_path: Path, mini_world: Path) -> None:
         assert 1 <= m["devkit_samples_timed"] == m["devkit_samples"] - len(m["devkit_failures"])
         assert _finite_positive(m["devkit_samples_per_cpu_s"]) and _finite_positive(m["speedup_cpu"])
     assert all(_finite_positive(r["steady_samples_per_s"]) for r in result["loader"])
+
+
+@pytest.mark.timeout(240)
+def test_memory_format_benchmark_measures_every_size(tmp_path: Path) -> None:
+    assert cli_main(["bench", "memory-format", "--quick", "--sizes", "64,96", "--batch", "2",
+                     "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "memory_format.json").read_text())
+    assert [r["image_size"] for r in result["rows"]] == [64, 96]
+    for r in result["rows"]:
+        assert _finite_positive(r["speedup"])
+        assert r["auto"] == ("on" if r["speedup"] >= result["min_speedup"] else "off")
+    assert cli_main(["bench", "memory-format", "--quick", "--sizes", "8", "--out", str(tmp_path / "x")]) == 1
+    assert not (tmp_path / "x" / "memory_format.json").exists()
