@@ -492,6 +492,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="--plan study: folder of the per-run result files and tables (default: docs/results/study)",
     )
     parser.add_argument(
+        "--tables", default=None,
+        help="--plan study: only these tables' jobs, comma-separated (baselines,layers,loss; default all)",
+    )
+    parser.add_argument(
         "--allow-selection-on-reported-split", action="store_true",
         help="tabulate rows whose checkpoint was chosen on the split they are scored on (a leak)",
     )

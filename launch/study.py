@@ -208,6 +208,15 @@ def run_study(args: Any, console: Any, err_console: Any, run_cli: Any) -> int:
     results = Path(args.results or Path("docs") / "results" / "study")
     split = args.split or "val"
     jobs = study_jobs(config, Path(args.root), results)
+    if args.tables:
+        wanted = [t.strip() for t in str(args.tables).split(",") if t.strip()]
+        known = [name for name, _ in STUDY_TABLES]
+        unknown = [t for t in wanted if t not in known]
+        if unknown or not wanted:
+            err_console.print(f"[bold red]compare:[/] --tables {args.tables!r}: unknown table(s) "
+                              f"{', '.join(unknown) or '(none given)'}; choose from {', '.join(known)}")
+            return 2
+        jobs = [j for j in jobs if j.table in wanted]
     pending = [j for j in jobs if not j.result.is_file()]
     console.print(f"study: {len(jobs) - len(pending)} of {len(jobs)} jobs recorded in {results}")
     for job in pending:
@@ -230,8 +239,9 @@ def run_study(args: Any, console: Any, err_console: Any, run_cli: Any) -> int:
             )
             return 2
         write_study_tables(config, results)
-    for _, table in write_study_tables(config, results):
-        console.print(table)
+    if any(j.result.is_file() for j in jobs):  # a listing of a study not begun writes nothing
+        for _, table in write_study_tables(config, results):
+            console.print(table)
     if pending and not args.execute:
         console.print(f"[yellow]{len(pending)} jobs still to run[/] (pass --execute)")
     return 0

@@ -150,3 +150,20 @@ def test_evaluate_records_the_selection_and_compare_refuses_a_leak(
     assert not (out / "compare.md").exists()
     assert main(["compare", str(run), "--split", "mini_val", "--out", str(out),
                  "--allow-selection-on-reported-split"]) == 0
+
+
+def test_study_tables_option_runs_only_the_named_tables(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from launch.cli import main
+
+    base = ["compare", "--plan", "study", "--root", str(tmp_path / "runs"),
+            "--results", str(tmp_path / "res")]
+    assert main([*base, "--tables", "baselines"]) == 0
+    out = capsys.readouterr().out
+    assert "parallelnet-pma-s2" in out and "mtp-s0" in out
+    assert "layers-" not in out and "loss-" not in out
+    assert not (tmp_path / "res").exists()  # a listing writes nothing
+    assert main([*base, "--tables", "baselines,nope"]) == 2
+    assert "nope" in capsys.readouterr().err
+    assert not (tmp_path / "res").exists()
