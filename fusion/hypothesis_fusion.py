@@ -16,6 +16,12 @@ K modes are read out is the ``decoder``:
 - ``mixture``: the same K mode embeddings; each mode's trajectory is an attention-weighted mean of the
   hypotheses' trajectories (its own attention over the set) plus an offset decoded from the embedding
   (zero at initialisation, so a mode starts as a convex combination of hypotheses).
+- ``select``: no trajectory is decoded; each hypothesis gets a fused score (its branch's log-probability
+  plus a correction decoded from its encoded element, zero at initialisation) and the K best-scored
+  hypotheses are the modes. In training mode the module returns all N x K_b hypotheses with their scores
+  (trajectories [B, M, T, 2], logits [B, M]), so the fused MTP loss's classification term learns to rank
+  the hypothesis closest to the ground truth first among all of them; in eval mode, the top K. The modes
+  keep the branches' spread by construction, and at initialisation they are the union's top K.
 - ``refine``: the K most probable hypotheses of the union (by their branch's own log-probability) seed
   the K modes: each seed's encoded element queries the whole set (MAB), the modes see each other (SAB),
   and each mode is its seed trajectory plus a decoded offset (zero at initialisation), with the seed's
@@ -37,7 +43,7 @@ from torch import nn
 
 from fusion.set_transformer import ISAB, MAB, PMA, SAB
 
-FUSION_DECODERS = ("pma", "mixture", "refine")
+FUSION_DECODERS = ("pma", "mixture", "refine", "select")
 
 
 class Hypotheses(Protocol):
@@ -63,8 +69,8 @@ class HypothesisFusion(nn.Module):
         if decoder not in FUSION_DECODERS:
             raise ValueError(f"fusion decoder {decoder!r} is not valid; choose one of "
                              f"{list(FUSION_DECODERS)}")
-        if decoder == "refine" and 0 < num_branch_modes * num_branches < num_modes:
-            raise ValueError(f"the refine decoder seeds {num_modes} modes from the {num_branches} x "
+        if decoder in ("refine", "select") and 0 < num_branch_modes * num_branches < num_modes:
+            raise ValueError(f"the {decoder} decoder takes {num_modes} modes from the {num_branches} x "
                              f"{num_branch_modes} hypotheses; give at least as many hypotheses as modes")
         self.num_branches = num_branches
         self.num_modes = num_modes
@@ -78,6 +84,11 @@ class HypothesisFusion(nn.Module):
         self.encoder = nn.Sequential(*(
             ISAB(dim, dim, heads, inducing, layer_norm) if inducing > 0 else SAB(dim, dim, heads, layer_norm)
             for _ in range(layers)))
+        if decoder == "select":  # a score a hypothesis, nothing decoded: no unused parameters
+            self.score_head = nn.Linear(dim, 1)
+            nn.init.zeros_(self.score_head.weight)  # scores start as the branches' own log-probabilities
+            nn.init.zeros_(self.score_head.bias)
+            return
         if decoder == "refine":
             self.pool: nn.Module = MAB(dim, dim, dim, heads, layer_norm)
         else:
@@ -113,6 +124,13 @@ class HypothesisFusion(nn.Module):
         enc = self.encoder(torch.cat(elements, dim=1))  # [B, M, dim], M = N * K_b
         traj_all = torch.cat(trajs, dim=1)  # [B, M, 2T]
         bsz = enc.shape[0]
+        if self.decoder_kind == "select":
+            scores = torch.cat(logps, dim=1) + self.score_head(enc).squeeze(-1)  # [B, M]
+            if self.training:  # every hypothesis: the loss ranks the closest one first among all M
+                return traj_all.reshape(bsz, -1, self.horizon, 2), scores
+            logits, top = scores.topk(self.num_modes, dim=1)  # [B, K], most probable first
+            traj = traj_all.gather(1, top.unsqueeze(-1).expand(-1, -1, traj_all.shape[-1]))
+            return traj.reshape(bsz, self.num_modes, self.horizon, 2), logits
         if self.decoder_kind == "refine":
             logp_all = torch.cat(logps, dim=1)  # [B, M]
             prior, top = logp_all.topk(self.num_modes, dim=1)  # [B, K], most probable first

@@ -3,7 +3,7 @@
     parallelnet compare --plan study --config study --dataroot worlds/small --version v1.0-trainval \\
         --root runs/study --results docs/results/study --train-arg=--nproc=2 --execute
 
-Tables (the ``study`` plan): ``baselines`` (ParallelNet with the chosen fusion, ParallelNet with the
+Tables (the ``study`` plan): ``baselines`` (ParallelNet with the config's fusion, ParallelNet with the
 original PMA fusion, MTP, CoverNet: seeds 0, 1, 2; the devkit's physics oracle and constant velocity once),
 ``layers`` (the branch sets {2,3,4}, {1,2,4}, {1,2,3}, {1,2,3,4}: seeds 0, 1) and ``loss`` (angle-scaled vs
 MTP loss at 12 and 3 modes: seeds 0, 1). Every run is selected on ``train_val`` (the ``study`` preset's
@@ -59,7 +59,9 @@ def study_plans(config: str) -> list[tuple[Any, tuple[int, ...]]]:
         if name == "baselines":
             learned = [r for r in plan.rows if not r.baseline and r.name != "parallelnet"]
             chosen = next(r for r in plan.rows if r.name == "parallelnet")
-            chosen.label = "ParallelNet (refine fusion)"
+            from launch.config import load_config
+
+            chosen.label = f"ParallelNet ({load_config(config).model.fusion_decoder} fusion)"
             original = PlanRow("ParallelNet (original PMA fusion)", "parallelnet-pma", config,
                                list(ORIGINAL_FUSION))
             plan.rows = [chosen, original, *learned, *(r for r in plan.rows if r.baseline)]

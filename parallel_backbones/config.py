@@ -37,7 +37,7 @@ class ModelConfig:
     fusion_inducing: int = 0  # >0: ISAB with this many inducing points instead of SAB
     fusion_use_feature: bool = True  # append each branch's pooled image feature to its hypotheses
     fusion_layer_norm: bool = False
-    fusion_decoder: str = "pma"  # pma | mixture | refine: how the K modes are read out (fusion/)
+    fusion_decoder: str = "pma"  # pma | mixture | refine | select: how the K modes are read out (fusion/)
     covernet_eps: float = 4.0  # metres; greedy epsilon cover of the training futures
     covernet_max_candidates: int = 6000  # training futures considered for the cover (random subset)
 
@@ -83,9 +83,11 @@ class ModelConfig:
             raise ValueError(f"model.fusion_decoder={self.fusion_decoder!r} is not valid; choose one of "
                              f"{list(FUSION_DECODERS)}")
         hypotheses = len(self.branch_layers) * self.num_branch_modes
-        if self.arch == "parallelnet" and self.fusion_decoder == "refine" and hypotheses < self.num_modes:
+        if (self.arch == "parallelnet" and self.fusion_decoder in ("refine", "select")
+                and hypotheses < self.num_modes):
             raise ValueError(
-                f"model.fusion_decoder='refine' seeds each of the {self.num_modes} modes with one of the "
+                f"model.fusion_decoder={self.fusion_decoder!r} takes each of the {self.num_modes} modes from "
+                "one of the "
                 f"{len(self.branch_layers)} x {self.num_branch_modes} = {hypotheses} branch hypotheses; "
                 f"raise model.num_branch_modes to at least {-(-self.num_modes // len(self.branch_layers))} "
                 "or lower model.num_modes"

@@ -20,9 +20,10 @@ def _hyps(seed: int = 0) -> list[BranchOutput]:
 def _fusion(decoder: str, perturb: bool = False) -> HypothesisFusion:
     torch.manual_seed(0)
     f = HypothesisFusion(N, K, D, dim=32, heads=4, layers=1, decoder=decoder, num_branch_modes=KB).eval()
-    if perturb:  # the zero-initialised heads of mixture/refine, as after some training
+    if perturb:  # the zero-initialised heads of mixture/refine/select, as after some training
+        heads = (f.score_head,) if decoder == "select" else (f.traj_head, f.logit_head)
         with torch.no_grad():
-            for p in (*f.traj_head.parameters(), *f.logit_head.parameters()):
+            for p in (p for h in heads for p in h.parameters()):
                 p.normal_(std=0.1)
     return f
 
@@ -35,6 +36,40 @@ def test_refine_starts_as_the_unions_most_probable_hypotheses() -> None:
     lp, top = union_lp.topk(K, dim=1)
     assert torch.equal(traj, union_t[torch.arange(B)[:, None], top])
     assert torch.allclose(logits, lp)
+
+
+def test_select_starts_as_the_unions_top_k_and_trains_over_every_hypothesis() -> None:
+    hyps = _hyps(4)
+    f = _fusion("select")
+    union_t = torch.cat([h.trajectories for h in hyps], dim=1)
+    union_lp = torch.cat([torch.log_softmax(h.logits, -1) for h in hyps], dim=1)
+    traj, logits = f(hyps)
+    lp, top = union_lp.topk(K, dim=1)
+    assert torch.equal(traj, union_t[torch.arange(B)[:, None], top]) and torch.allclose(logits, lp)
+    traj_all, scores = f.train()(hyps)  # training mode: all N x K_b, so the loss can rank any of them
+    assert torch.equal(traj_all, union_t) and torch.allclose(scores, union_lp)
+
+
+def test_select_learns_to_put_the_closest_hypothesis_first() -> None:
+    """Frozen hypotheses, the target one of each sample's *least* probable hypotheses: trained with the
+    fused MTP loss, the select decoder ranks it first (eval mode), so its minADE_1 becomes 0."""
+    from fusion.losses import mtp_loss
+
+    hyps = _hyps(5)
+    union_t = torch.cat([h.trajectories for h in hyps], dim=1)
+    union_lp = torch.cat([torch.log_softmax(h.logits, -1) for h in hyps], dim=1)
+    want = union_lp.argmin(1)  # [B]
+    target = union_t[torch.arange(B), want]  # [B, 12, 2]
+    f = _fusion("select").train()
+    opt = torch.optim.Adam(f.parameters(), lr=3e-3)
+    for _ in range(150):
+        opt.zero_grad()
+        traj, logits = f(hyps)
+        mtp_loss(traj, logits, target)[0].backward()
+        opt.step()
+    traj, logits = f.eval()(hyps)
+    assert traj.shape == (B, K, 12, 2)
+    assert torch.equal(traj[:, 0], target), "the hypothesis equal to the ground truth is ranked first"
 
 
 def test_mixture_starts_inside_the_hypotheses_hull() -> None:
@@ -59,8 +94,8 @@ def test_every_decoder_ignores_the_order_within_a_branch_but_not_the_branch(deco
     a, b = f(hyps), f(shuffled)
     assert a[0].shape == (B, K, 12, 2) and a[1].shape == (B, K)
     assert torch.allclose(a[0], b[0], atol=1e-4) and torch.allclose(a[1], b[1], atol=1e-5)
-    swapped = f([hyps[1], hyps[0], hyps[2]])
-    assert not torch.allclose(a[0], swapped[0], atol=1e-3)
+    swapped = f([hyps[1], hyps[0], hyps[2]])  # select may pick the same trajectories, scored otherwise
+    assert not torch.allclose(a[0], swapped[0], atol=1e-3) or not torch.allclose(a[1], swapped[1], atol=1e-4)
 
 
 @pytest.mark.parametrize("decoder", ("mixture", "refine"))
@@ -80,8 +115,9 @@ def test_zero_initialised_heads_still_learn(decoder: str) -> None:
 
 
 def test_refine_needs_enough_hypotheses_and_decoders_are_named() -> None:
-    with pytest.raises(ValueError, match="at least as many hypotheses as modes"):
-        HypothesisFusion(2, 9, D, decoder="refine", num_branch_modes=4)
+    for decoder in ("refine", "select"):
+        with pytest.raises(ValueError, match="at least as many hypotheses as modes"):
+            HypothesisFusion(2, 9, D, decoder=decoder, num_branch_modes=4)
     with pytest.raises(ValueError, match="pma"):
         HypothesisFusion(2, 3, D, decoder="attention")
 
