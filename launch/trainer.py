@@ -33,7 +33,6 @@ from data import dataset as D
 from launch.config import RunConfig, load_config, save_config
 from launch.fit import TrainError, TrainResult, check_run_dir, fit, make_optimizer, read_resume_checkpoint
 from launch.gpu import autocast_context, prepare_model, resolve_channels_last
-from parallel_backbones.baselines import greedy_epsilon_cover
 from parallel_backbones.checkpoint import check_arch, read_checkpoint
 from parallel_backbones.distributed import (
     env_world_size,
@@ -96,6 +95,8 @@ def model_for_data(cfg: RunConfig, train_set: Dataset | None) -> nn.Module:
     if cfg.model.arch == "covernet":
         if train_set is None:
             raise TrainError("CoverNet needs the training set to build its trajectory set")
+        from parallel_backbones.baselines import greedy_epsilon_cover  # the devkit's models: seconds
+
         futures = D.dataset_futures(train_set)
         m = cfg.model
         lattice = greedy_epsilon_cover(futures, m.covernet_eps, m.covernet_max_candidates, cfg.train.seed)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import sys
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any, NamedTuple, Protocol
 
@@ -24,7 +25,6 @@ import torch
 from torch import Tensor, nn
 
 from fusion.losses import LossConfig, total_loss
-from parallel_backbones.baselines import CoverNetAdapter
 from parallel_backbones.branch import BranchOutput
 from parallel_backbones.checkpoint import (
     CheckpointError,
@@ -50,12 +50,20 @@ class ModelOutput(NamedTuple):
     scores: Tensor | None = None
 
 
+def _is_covernet(model: nn.Module) -> bool:
+    """Whether ``model`` is the CoverNet adapter; ``parallel_backbones.baselines`` (which imports the
+    devkit's models and torchvision, seconds a process) is imported only by whoever builds a baseline, so a
+    model can be one only once that module is loaded."""
+    baselines = sys.modules.get("parallel_backbones.baselines")
+    return baselines is not None and isinstance(model, baselines.CoverNetAdapter)
+
+
 def model_output(model: nn.Module, images: Tensor, state: Tensor) -> ModelOutput:
     """Run any model of this project: images [B, N, 3, H, W] uint8|float, state [B, 3] -> ``ModelOutput``."""
     if isinstance(model, ParallelNet):
         traj, logits, hyps = model.forward_with_hypotheses(images, state)
         return ModelOutput(traj, logits, hyps)
-    if isinstance(model, CoverNetAdapter):
+    if _is_covernet(model):
         scores = model.lattice_logits(images, state)
         top, idx = scores.topk(model.num_modes, dim=1)
         return ModelOutput(model.lattice[idx], top, None, scores)
@@ -78,7 +86,7 @@ class ModelLoss:
     @classmethod
     def of(cls, model: nn.Module, cfg: LossConfig) -> ModelLoss:
         """The loss ``model`` trains with under ``cfg``."""
-        return cls(cfg, model.lattice_loss if isinstance(model, CoverNetAdapter) else None)
+        return cls(cfg, model.lattice_loss if _is_covernet(model) else None)
 
     @classmethod
     def for_validation(cls, model: nn.Module, cfg: LossConfig) -> ModelLoss:
