@@ -36,6 +36,12 @@ class DataConfig:
     max_train_samples: int = 0  # 0 = all
     max_val_samples: int = 0  # 0 = all
 
+    def validate(self) -> None:
+        """Check the counts (``ValueError`` naming the key and the fix)."""
+        for key in ("num_workers", "max_train_samples", "max_val_samples"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"data.{key}={getattr(self, key)} must be >= 0 (0 = "
+                                 + ("load in this process)" if key == "num_workers" else "all samples)"))
 
     def splits(self) -> tuple[str, str]:
         """(train split, validation split): ``train_split`` / ``val_split``, else the version's train split

@@ -61,7 +61,7 @@ class RunConfig:
                 f"model.image_size={self.model.image_size} differs from raster.image_size="
                 f"{self.raster.image_size}; set only raster.image_size"
             )
-        for section in (self.model, self.gpu, self.loss, self.optim, self.train, self.dist):
+        for section in (self.data, self.model, self.gpu, self.loss, self.optim, self.train, self.dist):
             try:
                 section.validate()
             except ValueError as e:

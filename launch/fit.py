@@ -79,6 +79,8 @@ if TYPE_CHECKING:  # pragma: no cover
 log = logging.getLogger("parallelnet.fit")
 SCHEDULES = ("constant", "cosine")
 SELECTIONS = ("auto", "best", "last")
+# what train.best_metric may name: validation values of every model where lower is better (fit's _Run)
+BEST_METRICS = ("val_loss", *(f"{m}_{k}" for m in ("minADE", "minFDE", "MissRate") for k in (1, 5, 10)))
 
 
 @dataclass
@@ -101,6 +103,13 @@ class OptimConfig:
             raise ValueError(f"optim.schedule={self.schedule!r}; choose one of {list(SCHEDULES)}")
         if self.warmup_steps < 0:
             raise ValueError(f"optim.warmup_steps={self.warmup_steps} must be >= 0")
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"optim.betas={self.betas} must be two numbers in [0, 1), e.g. [0.9, 0.999]")
+        if not self.lr > 0:
+            raise ValueError(f"optim.lr={self.lr} must be > 0")
+        for key in ("weight_decay", "momentum", "grad_clip"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"optim.{key}={getattr(self, key)} must be >= 0")
 
     def lr_at(self, step: int, total_steps: int) -> float:
         """The learning rate of optimizer step ``step`` (0-based) of a run of ``total_steps`` steps: a
@@ -137,6 +146,19 @@ class TrainConfig:
             raise ValueError(f"train.selection={self.selection!r}; choose one of {list(SELECTIONS)}")
         if self.patience < 0:
             raise ValueError(f"train.patience={self.patience} must be >= 0 (0 = no early stopping)")
+        if self.log_every < 1:
+            raise ValueError(f"train.log_every={self.log_every} must be >= 1 (steps between train records)")
+        if self.eval_batch_size < 0:
+            raise ValueError(
+                f"train.eval_batch_size={self.eval_batch_size} must be >= 1, or 0 for train.batch_size"
+            )
+        if self.threads < 0:
+            raise ValueError(f"train.threads={self.threads} must be >= 0 (0 = torch's default)")
+        if self.best_metric not in BEST_METRICS:
+            raise ValueError(
+                f"train.best_metric={self.best_metric!r} is not a validation value; choose one of "
+                f"{list(BEST_METRICS)} (lower is better)"
+            )
 
     def selects(self, data: DataConfig) -> bool:
         """Whether validation chooses ``best.pt`` (and may stop the run early): ``best`` always, ``auto``

@@ -66,6 +66,8 @@ class ModelConfig:
             raise ValueError(f"model.width_mult={self.width_mult} must be in (0, 4]")
         if self.hidden < 1 or self.fusion_dim < 1 or self.fusion_layers < 0 or self.fusion_inducing < 0:
             raise ValueError("model.hidden, fusion_dim must be >= 1 and fusion_layers, fusion_inducing >= 0")
+        if self.fusion_heads < 1:
+            raise ValueError(f"model.fusion_heads={self.fusion_heads} must be >= 1 (attention heads)")
         if self.fusion_dim % self.fusion_heads != 0:
             raise ValueError(
                 f"model.fusion_dim={self.fusion_dim} must be a multiple of "

@@ -9,7 +9,6 @@ parallelnet world --sweep 30 --preset mini --start 100 --results sweep.jsonl   #
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -17,6 +16,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from ..atomic import atomic_write_json, atomic_write_text
 from .presets import PRESETS
 
 
@@ -156,7 +156,7 @@ def _run_sweep(args: argparse.Namespace, console: Console) -> int:
     records = run_sweep(cfg, lambda m: console.log(m))
     print_sweep(records, console, args.net_only)
     if args.markdown is not None and not args.net_only:
-        args.markdown.write_text(markdown(records))
+        atomic_write_text(args.markdown, markdown(records))
     return 0 if all(r["ok"] for r in records) else 1
 
 
@@ -175,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
         )
         print_report(report, console)
         if args.json is not None:
-            args.json.write_text(json.dumps(report.to_dict(), indent=1))
+            atomic_write_json(args.json, report.to_dict(), indent=1)
         return 0 if report.ok else 1
 
     from .build import WorldExistsError, build_world
