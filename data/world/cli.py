@@ -16,7 +16,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from ..atomic import atomic_write_json, atomic_write_text
+from data.atomic import atomic_write_json, atomic_write_text
+
 from .presets import PRESETS
 
 
