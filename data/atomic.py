@@ -10,7 +10,8 @@
 A file is written under a temporary name in its own folder, flushed to disk (``fsync``) and renamed onto
 ``path`` only when complete (``os.replace``, atomic on POSIX), so a crash or an error never leaves a
 half-written file under the final name; on an error the temporary file is removed. ``atomic_dir`` does the
-same for a folder of files that must appear together.
+same for a folder of files that must appear together; ``append_jsonl`` / ``read_jsonl`` keep an append-only
+log whose last line, cut short by a kill, is never read as a record.
 """
 
 from __future__ import annotations
@@ -95,3 +96,36 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+# --------------------------------------------------------------------------------- append-only logs
+def append_jsonl(path: str | Path, record: dict[str, Any]) -> None:
+    """Append ``record`` to the JSON-lines log ``path`` as one line, in one ``write`` (``O_APPEND``).
+
+    A log cannot be rewritten for every record, so a kill may cut the last write short; such a line lacks
+    its ``\\n`` and :func:`read_jsonl` never returns it as a record."""
+    data = (json.dumps(record) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        written = os.write(fd, data)
+        while written < len(data):
+            written += os.write(fd, data[written:])
+    finally:
+        os.close(fd)
+
+
+def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
+    """The records of a JSON-lines log written by :func:`append_jsonl`: every complete line (ending in
+    ``\\n``); a last line without one is a write cut short (a killed or still running writer) and is left
+    out. A complete line that is not JSON is damage, not a cut write: ``ValueError`` naming the line."""
+    text = Path(path).read_text()
+    lines = text.split("\n")[:-1]  # the part after the last "\n" is incomplete (or empty)
+    records = []
+    for no, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path}:{no} is not a JSON record ({err.msg}); the log is damaged") from None
+    return records

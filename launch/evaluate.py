@@ -40,7 +40,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from data.atomic import atomic_dir, atomic_path
+from data.atomic import atomic_dir, atomic_path, read_jsonl
 from data.nuscenes_io import default_splits
 from data.physics_baselines import BASELINES, physics_predictions
 from data.submission import SubmissionError, to_global_predictions, validate_submission
@@ -239,7 +239,7 @@ def checkpoint_provenance(run_dir: Path, which: str, cfg: Any) -> dict[str, Any]
     wall = None
     log = run_dir / "metrics.jsonl"
     if log.is_file():
-        times = [r["elapsed_s"] for r in map(json.loads, filter(None, log.read_text().splitlines()))
+        times = [r["elapsed_s"] for r in read_jsonl(log)
                  if r.get("kind") in ("val", "stop") and "elapsed_s" in r]
         wall = max(times) if times else None
     return {"selected_on": selected, "best_metric": extra.get("best_metric", cfg.train.best_metric),
@@ -518,9 +518,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-timing", action="store_true", help="skip the batch-100 inference timing")
 
 
+def _fail(err: BaseException) -> int:
+    from rich.markup import escape
+
+    err_console.print(f"[bold red]evaluate:[/] {escape(' '.join(str(err).split()))}", highlight=False)
+    return 2
+
+
 def run(args: argparse.Namespace) -> int:
-    """Entry of ``parallelnet evaluate``."""
+    """Entry of ``parallelnet evaluate``: 0 when scored, 2 with a one-line error (on stderr)."""
+    from parallel_backbones.distributed import DistributedRunError
+
     try:
+        for flag, value, low in (("--batch-size", args.batch_size, 1), ("--workers", args.workers, 0),
+                                 ("--nproc", args.nproc, 1)):
+            if value < low:
+                raise EvaluationError(f"{flag} must be >= {low}; got {value}")
         if args.baseline:
             if not (args.dataroot and args.version):
                 raise EvaluationError(
@@ -529,8 +542,6 @@ def run(args: argparse.Namespace) -> int:
             result = evaluate_baseline(args.baseline, args.dataroot, args.version, args.split, args.out)
             label = args.baseline
         else:
-            if args.nproc < 1:
-                raise EvaluationError(f"--nproc must be >= 1; got {args.nproc}")
             result = evaluate_run(
                 args.run,
                 args.split,
@@ -544,9 +555,11 @@ def run(args: argparse.Namespace) -> int:
                 timing=not args.no_timing,
             )
             label = str(args.run)
-    except (EvaluationError, SubmissionError) as err:
-        err_console.print(f"[bold red]evaluate:[/] {err}")
-        return 2
+    except DistributedRunError as err:  # a rank's error with its fix, as one process would print it
+        cause = err.cause if isinstance(err.cause, (ValueError, LookupError, FileNotFoundError)) else err
+        return _fail(cause)
+    except (EvaluationError, SubmissionError, ValueError, LookupError, FileNotFoundError) as err:
+        return _fail(err)  # CacheError, DatarootError, CheckpointError and friends carry the fix
     s = result.summary
     title = f"{s['split']} of {s['dataroot']} ({s['version']}), {s['num_predictions']} agents"
     console.print(metrics_table({label: result.metrics}, title))

@@ -60,7 +60,7 @@ from rich.progress import (
 from torch import nn
 from torch.utils.data import Dataset
 
-from data.atomic import atomic_write_text
+from data.atomic import append_jsonl, atomic_write_text, read_jsonl
 from data.dataset import DataConfig, epoch_batches, make_loader
 from launch.predict import validate
 from parallel_backbones.checkpoint import (
@@ -192,16 +192,22 @@ def make_optimizer(
 
 
 def check_run_dir(out: Path, resume: bool) -> None:
-    """A new run needs a folder without a run in it; ``resume`` needs its ``last.pt`` (``TrainError``)."""
+    """A new run needs a folder without a checkpointed run in it (no ``last.pt``; what a run that stopped
+    before its first checkpoint left is replaced); ``resume`` needs its ``last.pt`` (``TrainError``)."""
     if resume:
         if not (out / "last.pt").is_file():
+            early = (out / "metrics.jsonl").exists()
+            stopped = " (the run stopped before its first checkpoint)" if early else ""
             raise TrainError(
-                f"cannot resume: {out / 'last.pt'} does not exist; start a new run without --resume"
+                f"cannot resume: {out / 'last.pt'} does not exist{stopped}; start the run again without "
+                "--resume (a folder without last.pt is reused)"
             )
-    elif (out / "last.pt").exists() or (out / "metrics.jsonl").exists():
+    elif (out / "last.pt").exists():
         raise TrainError(
             f"run folder {out} already holds a run; pass --resume to continue it or choose another --out"
         )
+    # a folder without last.pt holds no run that can continue (one that stopped before its first
+    # checkpoint): a new run replaces its metrics.jsonl and best.pt
 
 
 def read_resume_checkpoint(out: Path, arch: dict[str, Any]) -> dict[str, Any]:
@@ -217,20 +223,19 @@ class RunLog:
 
     def __init__(self, path: Path, resume_step: int | None) -> None:
         self.path = path
-        if resume_step is not None and path.exists():
-            keep = [
-                ln
-                for ln in path.read_text().splitlines()
-                if ln.strip() and json.loads(ln).get("step", 0) <= resume_step
-            ]
-            atomic_write_text(path, "".join(ln + "\n" for ln in keep))
+        if resume_step is not None and path.exists():  # (a line cut short by a kill is dropped too)
+            keep = [r for r in read_jsonl(path) if r.get("step", 0) <= resume_step]
+            atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in keep))
         elif resume_step is None:
-            path.write_text("")
+            atomic_write_text(path, "")
 
     def write(self, record: dict[str, Any]) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record) + "\n")
-            f.flush()
+        append_jsonl(self.path, record)
+
+    @staticmethod
+    def read(path: Path) -> list[dict[str, Any]]:
+        """The records of a run's ``metrics.jsonl`` (``data.atomic.read_jsonl``)."""
+        return read_jsonl(path)
 
 
 @dataclass

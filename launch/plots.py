@@ -3,7 +3,6 @@ curves, the world map with tracks (matplotlib, Agg backend; ``save_figure`` writ
 
 from __future__ import annotations
 
-import json
 import math
 from collections import defaultdict
 from collections.abc import Sequence
@@ -17,7 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from data.atomic import atomic_path  # noqa: E402
+from data.atomic import atomic_path, read_jsonl  # noqa: E402
 
 PAPER_BRANCHES = ("drivable+lane", "lane+agents", "drivable", "agents")
 MODE_COLOR = "#e6550d"  # predicted modes (alpha by probability)
@@ -263,17 +262,7 @@ def plot_layers(
 
 def read_metrics_jsonl(path: Path) -> list[dict[str, Any]]:
     """Rows of a run's ``metrics.jsonl`` (a partial last line from a live run is skipped)."""
-    rows = []
-    with open(path) as f:
-        for line in f:
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-    return rows
+    return read_jsonl(path)
 
 
 _VAL_KEYS = ("minADE_5", "minADE_10", "MissRate_5", "MissRate_10", "minFDE_1")

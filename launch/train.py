@@ -73,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def resolve_config(args: argparse.Namespace):  # -> RunConfig
     """The run config from the flags (``--config`` or, with --resume, the run folder's config.toml)."""
-    from launch.config import load_config
+    from launch.config import ConfigError, load_config
 
     overrides = list(args.overrides)
     if args.dataroot is not None:
@@ -89,10 +89,10 @@ def resolve_config(args: argparse.Namespace):  # -> RunConfig
     source = args.config
     if args.resume:
         if args.out is None:
-            raise SystemExit("--resume needs --out RUN_FOLDER (the run to continue)")
+            raise ConfigError("--resume needs --out RUN_FOLDER (the run to continue)")
         source = str(Path(args.out) / "config.toml")
         if not Path(source).is_file():
-            raise SystemExit(f"cannot resume: {source} does not exist; start the run without --resume")
+            raise ConfigError(f"cannot resume: {source} does not exist; start the run without --resume")
     return load_config(source, overrides)
 
 
@@ -101,29 +101,52 @@ def _quote(s: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Entry of ``parallelnet train``: 0 when the run trained, 2 with a one-line error (on stderr) when it
+    cannot start or continue, 130 when interrupted."""
+    import os
+
     from rich.console import Console
     from rich.markup import escape
 
     from launch.config import ConfigError, to_toml
     from launch.trainer import TrainError, train
-    from parallel_backbones.checkpoint import CheckpointError
     from parallel_backbones.distributed import DistributedRunError
+    from parallel_backbones.placement import PlacementError
 
     console = Console(stderr=True, soft_wrap=True)  # an error is one unbroken line
+    # under torchrun every rank runs this; what the command line decides (config, layout) fails the same
+    # on every rank of a node and is printed by its first rank only
+    quiet_copy = int(os.environ.get("WORLD_SIZE", "1")) > 1 and int(os.environ.get("LOCAL_RANK", "0")) > 0
+
+    def fail(label: str, err: BaseException, same_on_every_rank: bool = False) -> int:
+        if not (quiet_copy and same_on_every_rank):
+            console.print(f"[red]{label}:[/red] {escape(' '.join(str(err).split()))}", highlight=False)
+        return 2
+
     try:
         cfg = resolve_config(args)
     except ConfigError as e:
-        console.print(f"[red]config error:[/red] {escape(str(e))}", highlight=False)
-        return 2
+        return fail("config error", e, same_on_every_rank=True)
     if args.print_config:
         print(to_toml(cfg))
         return 0
     out = args.out or Path("runs") / f"{Path(args.config).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
         result = train(cfg, out, resume=args.resume, nproc=args.nproc, console=console)
-    except (TrainError, CheckpointError, DistributedRunError, FileNotFoundError, ValueError) as e:
-        console.print(f"[red]error:[/red] {escape(str(e))}", highlight=False)
-        return 1
+    except (ConfigError, PlacementError) as e:
+        return fail("error", e, same_on_every_rank=True)
+    except DistributedRunError as e:
+        if isinstance(e.cause, (TrainError, ValueError, LookupError, FileNotFoundError)):
+            return fail("error", e.cause)  # an error with its fix: the line one process prints
+        fail("error", e)
+        console.print(f"[dim]the rank's traceback:\n{escape(e.details)}[/dim]", highlight=False)
+        return 2
+    except (TrainError, FileNotFoundError, ValueError) as e:
+        return fail("error", e)
+    except KeyboardInterrupt:
+        console.print(f"interrupted; continue with `parallelnet train --out {out} --resume` (from its last "
+                      "last.pt), or start again without --resume if it has none", highlight=False)
+        return 130
     if result is not None:
         v = result.last_val
         console.print(

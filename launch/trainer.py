@@ -16,7 +16,6 @@ script torchrun starts); a restart by ``torchrun --max-restarts`` resumes from `
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import random
 from pathlib import Path
@@ -31,7 +30,15 @@ from torch.utils.data import Dataset
 
 from data import dataset as D
 from launch.config import RunConfig, load_config, save_config
-from launch.fit import TrainError, TrainResult, check_run_dir, fit, make_optimizer, read_resume_checkpoint
+from launch.fit import (
+    RunLog,
+    TrainError,
+    TrainResult,
+    check_run_dir,
+    fit,
+    make_optimizer,
+    read_resume_checkpoint,
+)
 from launch.gpu import autocast_context, prepare_model, resolve_channels_last
 from parallel_backbones.checkpoint import check_arch, read_checkpoint
 from parallel_backbones.distributed import (
@@ -151,6 +158,8 @@ def train(
     cfg.validate()
     if env_world_size() > 1:
         return run_rank(cfg, out, train_set, val_set, resume)
+    if nproc < 1:
+        raise TrainError(f"--nproc {nproc}: give 1 (this process) or more ranks")
     if nproc > 1:
         if cfg.model.arch != "parallelnet":
             raise TrainError(
@@ -159,6 +168,10 @@ def train(
             )
         cfg.dist.placement_for(len(cfg.model.branch_layers), nproc)  # a bad layout: refused here
     check_run_dir(out, resume)
+    if resume:
+        changes = check_resume_config(cfg, out)
+        if changes and console is not None:
+            console.print(f"resuming {out} with changed settings: {'; '.join(changes)}", highlight=False)
     # a damaged or foreign last.pt: the same error in every layout, before any rank starts
     checkpoint = read_resume_checkpoint(out, dataclasses.asdict(cfg.model)) if resume else None
     if nproc == 1:
@@ -172,6 +185,11 @@ def train(
         return _fit(
             local_engine(cfg, model, device), model, cfg, out, train_set, val_set, checkpoint, console
         )
+    # what every rank would refuse, refused here once (the ranks check it again)
+    if cfg.dist.backend != "gloo" and cfg.train.device != "auto":
+        resolve_device(cfg.train.device)
+    if train_set is None or val_set is None:
+        check_data(cfg)
     if cfg.gpu.channels_last == "auto":  # measured once here, so that every rank uses the same format
         cuda = cfg.dist.backend != "gloo" and torch.cuda.is_available()
         resolve_channels_last(cfg.gpu, build_model(cfg.model), torch.device("cuda" if cuda else "cpu"),
@@ -231,6 +249,53 @@ def run_rank(
         shutdown_distributed()
 
 
+def check_data(cfg: RunConfig) -> None:
+    """Refuse, before any work, a dataroot without the devkit's files or a raster cache that is missing or
+    holds other data (``DatarootError``, ``CacheError``: the message names the fix); cheap checks only
+    (files and the cache's manifest), the splits' samples are read by whoever builds the datasets."""
+    from data.cache import open_cache
+    from data.nuscenes_io import validate_dataroot
+
+    d = cfg.data
+    validate_dataroot(d.dataroot, d.version)
+    if d.cache:
+        raster = cfg.raster.to_raster_config()
+        for split in dict.fromkeys(d.splits()):
+            open_cache(Path(d.cache) / split, config=raster, dataroot=d.dataroot, version=d.version,
+                       split=split, verify="size")
+
+
+# changing these on --resume changes which samples the remaining steps see (or what they look like), so
+# the resumed run would not be the run that was started: refused
+RESUME_FIXED = (
+    "train.batch_size", "train.seed", "data.version", "data.train_split", "data.val_split",
+    "data.max_train_samples", "data.max_val_samples", "raster",
+)
+
+
+def check_resume_config(cfg: RunConfig, out: Path) -> list[str]:
+    """Compare ``cfg`` with the config ``out`` was trained with (its ``config.toml``): a change of a
+    ``RESUME_FIXED`` key is refused (``TrainError`` naming it); -> the other changed keys (``key: old ->
+    new``), which the resumed run uses from its next step on."""
+    saved = load_config(str(out / "config.toml")).to_dict()
+    now = cfg.to_dict()
+    changed = [
+        (f"{section}.{key}", old, now[section][key])
+        for section, values in saved.items()
+        for key, old in values.items()
+        if now[section][key] != old and not (section == "gpu" and key == "channels_last" and
+                                             now[section][key] == "auto")  # resolved when the run started
+    ]
+    fixed = [(k, a, b) for k, a, b in changed if k in RESUME_FIXED or k.split(".")[0] in RESUME_FIXED]
+    if fixed:
+        what = ", ".join(f"{k} {a!r} -> {b!r}" for k, a, b in fixed)
+        raise TrainError(
+            f"cannot resume {out} with {what}: the remaining steps would see other samples than the run "
+            "started with; keep the run's value, or start a new run with another --out"
+        )
+    return [f"{k}: {a!r} -> {b!r}" for k, a, b in changed]
+
+
 def _datasets(
     cfg: RunConfig, train_set: Dataset | None, val_set: Dataset | None, layers: list[str]
 ) -> tuple[Dataset, Dataset]:
@@ -257,6 +322,8 @@ def _fit(
     optimizer = make_optimizer(engine.named_parameters(), cfg.optim)
     if engine.is_writer:  # after the checkpoint check: a refused resume leaves config.toml as it was
         out.mkdir(parents=True, exist_ok=True)
+        if checkpoint is None:  # a new run into a folder that a run left before its first last.pt
+            (out / "best.pt").unlink(missing_ok=True)
         save_config(cfg, out / "config.toml")
     val_loss = ModelLoss.for_validation(model, cfg.loss)
     return fit(engine, optimizer, cfg, out, train_set, val_set, val_loss, checkpoint, console)
@@ -269,8 +336,7 @@ def _rank_entry(cfg: RunConfig, out: str, train_set: Any, val_set: Any, resume: 
 def _result_from_run(out: Path) -> TrainResult:
     ckpt = read_checkpoint(out / "last.pt")
     last_val: dict[str, float] = {}
-    for line in (out / "metrics.jsonl").read_text().splitlines():
-        rec = json.loads(line) if line.strip() else {}
+    for rec in RunLog.read(out / "metrics.jsonl"):
         if rec.get("kind") == "val":
             last_val = {k: v for k, v in rec.items() if k not in ("kind", "step", "epoch", "partial_epoch")}
     best = float(ckpt["extra"].get("best_value", float("inf")))
@@ -278,9 +344,12 @@ def _result_from_run(out: Path) -> TrainResult:
 
 
 __all__ = [
+    "RESUME_FIXED",
     "TrainError",
     "TrainResult",
     "build_dataset",
+    "check_data",
+    "check_resume_config",
     "default_datasets",
     "load_run_model",
     "local_engine",

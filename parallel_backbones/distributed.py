@@ -30,7 +30,7 @@ from typing import Any
 
 import torch
 
-from data.atomic import atomic_write_json
+from data.atomic import atomic_open, atomic_write_json
 
 FILE_INIT_ENV = "PARALLELNET_INIT_FILE"
 THREADS_ENV = "PARALLELNET_CORES"
@@ -39,7 +39,20 @@ log = logging.getLogger("parallelnet.dist")
 
 
 class DistributedRunError(RuntimeError):
-    """A rank of a spawned job failed; the message holds that rank's error."""
+    """A rank of a spawned job failed. The message is one line (the rank and its error's last line);
+    ``cause`` is the rank's exception itself where it could be carried back (``None`` when the rank died
+    without one), ``details`` its traceback."""
+
+    def __init__(self, message: str, cause: BaseException | None = None, details: str = "") -> None:
+        super().__init__(message)
+        self.cause = cause
+        self.details = details
+
+
+def _one_line(err: BaseException) -> str:
+    """``Type: message`` of an exception on one line."""
+    text = " ".join(str(err).split())
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
 
 
 @dataclass(frozen=True)
@@ -240,22 +253,38 @@ def _spawned(
     os.environ.setdefault("OMP_NUM_THREADS", str(threads_per_rank(nproc, cores)))
     try:
         fn(*args)
-    except BaseException:
+    except BaseException as err:
         if error_dir is None:
             raise
         # Record when this rank failed: peers of a failed rank fail too (connection closed, timeouts),
         # and the launcher reports the earliest failure, the cause, not whichever exit it saw first.
+        import pickle
         import time
         import traceback
 
-        record = {"time": time.time(), "rank": local_rank, "traceback": traceback.format_exc()}
+        try:  # the exception itself, so that the launcher can report it as one process would
+            with atomic_open(Path(error_dir) / f"rank{local_rank}.pickle", "wb") as f:
+                pickle.dump(err, f)
+        except Exception:  # noqa: BLE001 - an exception that does not pickle: the text below suffices
+            pass
+        record = {"time": time.time(), "rank": local_rank, "traceback": traceback.format_exc(),
+                  "error": _one_line(err)}
         atomic_write_json(Path(error_dir) / f"rank{local_rank}.json", record)
         raise
 
 
-def _first_failure(error_dir: str) -> tuple[int, str] | None:
-    """The (rank, traceback) of the earliest failure recorded by :func:`_spawned`, if any."""
+@dataclass(frozen=True)
+class _Failure:
+    rank: int
+    error: str  # one line
+    traceback: str
+    exception: BaseException | None
+
+
+def _first_failure(error_dir: str) -> _Failure | None:
+    """The earliest failure recorded by :func:`_spawned`, if any."""
     import json
+    import pickle
 
     records = []
     for f in Path(error_dir).glob("rank*.json"):
@@ -266,7 +295,13 @@ def _first_failure(error_dir: str) -> tuple[int, str] | None:
     if not records:
         return None
     first = min(records, key=lambda r: r["time"])
-    return int(first["rank"]), str(first["traceback"])
+    rank = int(first["rank"])
+    try:
+        with open(Path(error_dir) / f"rank{rank}.pickle", "rb") as fh:
+            exception = pickle.load(fh)  # written by this job's own ranks, in this job's temporary folder
+    except Exception:  # noqa: BLE001 - not written or not readable: the text still says what happened
+        exception = None
+    return _Failure(rank, str(first.get("error", "")), str(first["traceback"]), exception)
 
 
 def launch(
@@ -289,7 +324,8 @@ def launch(
         join_timeout_s: outer guard: terminate everything if the job runs longer than this.
 
     Raises:
-        DistributedRunError: a rank raised or died; the message names the rank and shows its error.
+        DistributedRunError: a rank raised or died; the one-line message names the rank and its error,
+            ``cause`` is that exception (as the rank raised it) and ``details`` its traceback.
     """
     import torch.multiprocessing as mp
 
@@ -297,6 +333,8 @@ def launch(
         raise ValueError(f"nproc must be >= 1, got {nproc}")
     if init not in ("tcp", "file"):
         raise ValueError(f"init must be 'tcp' or 'file', got {init!r}")
+    # torch warns for each peer it terminates after a rank failed; the DistributedRunError says what failed
+    logging.getLogger("torch.multiprocessing.spawn").setLevel(logging.ERROR)
     tmp = tempfile.TemporaryDirectory(prefix="parallelnet-launch-")
     error_dir = str(Path(tmp.name) / "errors")
     os.makedirs(error_dir)
@@ -324,14 +362,21 @@ def launch(
         except mp.ProcessRaisedException as e:
             first = _first_failure(error_dir)
             if first is not None:
-                raise DistributedRunError(f"rank {first[0]} of {nproc} failed first:\n{first[1]}") from None
-            raise DistributedRunError(f"rank {e.error_index} of {nproc} failed:\n{e}") from None
+                raise DistributedRunError(
+                    f"rank {first.rank} of {nproc} failed first: {first.error}",
+                    first.exception,
+                    first.traceback,
+                ) from None
+            last = (str(e).strip().splitlines() or [""])[-1]
+            raise DistributedRunError(
+                f"rank {e.error_index} of {nproc} failed: {last}", None, str(e)
+            ) from None
         except mp.ProcessExitedException as e:
             first = _first_failure(error_dir)
-            if first is not None and first[0] != e.error_index:
+            if first is not None and first.rank != e.error_index:
                 raise DistributedRunError(
                     f"rank {e.error_index} of {nproc} exited with code {e.exit_code}; the first error was "
-                    f"on rank {first[0]}:\n{first[1]}"
+                    f"on rank {first.rank}: {first.error}", first.exception, first.traceback
                 ) from None
             raise DistributedRunError(
                 f"rank {e.error_index} of {nproc} exited with code {e.exit_code}"
