@@ -12,7 +12,6 @@ from typing import NamedTuple
 
 import torch
 from torch import nn
-from torchvision.models import mobilenet_v2
 
 STATE_DIM = 3  # velocity, acceleration, heading change rate
 HORIZON = 12  # 6 s at 2 Hz
@@ -43,6 +42,8 @@ class MobileNetFeatures(nn.Module):
 
     def __init__(self, width_mult: float = 1.0) -> None:
         super().__init__()
+        from torchvision.models import mobilenet_v2  # here: torchvision takes seconds to import
+
         net = mobilenet_v2(weights=None, width_mult=width_mult)
         self.features = net.features
         self.out_dim = int(net.last_channel)

@@ -103,7 +103,7 @@ def test_a_damaged_checkpoint_gives_the_same_one_line_error_under_nproc_1_and_2(
     errors = []
     for nproc in (1, 2):
         capsys.readouterr()
-        assert main(_argv(mini_world, run, nproc, "--resume")) == 1
+        assert main(_argv(mini_world, run, nproc, "--resume")) == 2
         errors.append(capsys.readouterr().err.strip())
     assert errors[0] == errors[1], f"--nproc 1:\n{errors[0]}\n--nproc 2:\n{errors[1]}"
     assert len(errors[0].splitlines()) == 1, errors[0]

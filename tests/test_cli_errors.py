@@ -1,0 +1,249 @@
+"""Bad input to the commands a user runs: each case is a real ``python -m launch.cli ...`` subprocess that
+must exit with code 2, print exactly one line on stderr (the problem and its fix) and nothing on stdout,
+and leave no output behind: the ``--out`` it names is not created, and a run folder it was pointed at is
+byte for byte as it was.
+
+The only other stderr lines allowed are a spawned rank's start line (``HH:MM:SS rank r/n [...] INFO ...``,
+``parallel_backbones.distributed.setup_rank_logging``) in the case whose error a rank raises; under
+torchrun, torchrun's own failure report follows the error, which must appear once, not once per rank.
+
+The cases run concurrently (two at a time, one torch thread each) in one module fixture; each test checks
+one case's result.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+import torch
+
+from tests.settings import TINY_TRAINING
+
+REPO = Path(__file__).resolve().parent.parent
+RANK_START_LINE = re.compile(r"^\d\d:\d\d:\d\d rank \d+/\d+ \[[^\]]*\] INFO ")
+CASE_TIMEOUT_S = 300
+
+
+@dataclass
+class Case:
+    """One bad command line: ``expect`` must be in its one stderr line; ``out`` must not exist afterwards
+    and each folder of ``unchanged`` must be as before."""
+
+    argv: list[str]
+    expect: str
+    out: Path | None = None
+    unchanged: list[Path] = field(default_factory=list)
+    torchrun: bool = False
+
+
+@dataclass
+class Result:
+    rc: int
+    stdout: str
+    stderr: str
+    before: dict[str, dict[str, str]]
+    after: dict[str, dict[str, str]]
+
+
+def _snapshot(folder: Path) -> dict[str, str]:
+    """{relative path: sha256} of every file under ``folder`` (temporary files included)."""
+    if not folder.exists():
+        return {}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.update({"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                "PARALLELNET_CORES": "1", "COLUMNS": "80", "TERM": "dumb"})
+    return env
+
+
+def _run(case: Case, cwd: Path) -> Result:
+    before = {str(f): _snapshot(f) for f in case.unchanged}
+    if case.torchrun:
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", *case.argv]
+    else:
+        cmd = [sys.executable, "-m", "launch.cli", *case.argv]
+    proc = subprocess.run(cmd, cwd=cwd, env=_env(), capture_output=True, text=True, timeout=CASE_TIMEOUT_S)
+    after = {str(f): _snapshot(f) for f in case.unchanged}
+    return Result(proc.returncode, proc.stdout, proc.stderr, before, after)
+
+
+def _tiny(world: Path, *extra: str) -> list[str]:
+    """``train`` flags: the mini world, the tiny model of tests/settings.py, then ``extra``."""
+    flags = ["--config", "quick", "--dataroot", str(world), "--version", "v1.0-mini"]
+    for item in (*TINY_TRAINING, *extra):
+        flags += ["--set", item]
+    return flags
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory, mini_world: Path, quick_cache: Path) -> Path:
+    """A run folder of one training step (config.toml, metrics.jsonl, best.pt, last.pt), from the cache."""
+    from launch.config import load_config
+    from launch.trainer import train
+
+    out = tmp_path_factory.mktemp("tiny-run") / "run"
+    overrides = [f"data.dataroot={json.dumps(str(mini_world))}", "data.version=v1.0-mini", *TINY_TRAINING,
+                 f"data.cache={json.dumps(str(quick_cache))}", "train.max_steps=1"]
+    train(load_config("quick", overrides), out)
+    assert (out / "last.pt").is_file()
+    return out
+
+
+def _cases(tmp: Path, world: Path, cache: Path, run: Path) -> dict[str, Case]:
+    def copy(name: str, *drop: str) -> Path:
+        folder = tmp / "runs" / name
+        shutil.copytree(run, folder)
+        for f in drop:
+            (folder / f).unlink()
+        return folder
+
+    def new(name: str) -> Path:
+        return tmp / "out" / name
+
+    cache_flag = f"data.cache={json.dumps(str(cache))}"
+    damaged = copy("damaged")
+    (damaged / "last.pt").write_bytes(b"not a checkpoint")
+    early = copy("early", "last.pt", "best.pt")  # a run that stopped before its first checkpoint
+    cacheless = copy("cacheless")  # its config names a cache that is gone
+    toml = (cacheless / "config.toml").read_text()
+    gone = json.dumps(str(tmp / "gone"))
+    (cacheless / "config.toml").write_text(toml.replace(json.dumps(str(cache)), gone))
+    cases = {
+        # config values, refused before any work
+        "fusion_heads=0": Case(["train", "--set", "model.fusion_heads=0", "--out", str(new("a"))],
+                               "model.fusion_heads=0 must be >= 1", new("a")),
+        "fusion_heads<0": Case(["train", "--set", "model.fusion_heads=-2", "--out", str(new("b"))],
+                               "model.fusion_heads=-2 must be >= 1", new("b")),
+        "best_metric typo": Case(["train", "--set", "train.best_metric=minADE5", "--out", str(new("c"))],
+                                 "train.best_metric='minADE5' is not a validation value", new("c")),
+        "log_every=0": Case(["train", "--set", "train.log_every=0", "--out", str(new("d"))],
+                            "train.log_every=0 must be >= 1", new("d")),
+        "betas of one": Case(["train", "--set", "optim.betas=[0.9]", "--out", str(new("e"))],
+                             "optim.betas=[0.9] must be two numbers", new("e")),
+        "eval_batch_size<0": Case(["train", "--set", "train.eval_batch_size=-1", "--out", str(new("f"))],
+                                  "train.eval_batch_size=-1 must be >= 1", new("f")),
+        "nproc 0": Case(["train", *_tiny(world), "--nproc", "0", "--out", str(new("g"))], "--nproc 0",
+                        new("g")),
+        "nproc -3": Case(["train", *_tiny(world), "--nproc", "-3", "--out", str(new("h"))], "--nproc -3",
+                         new("h")),
+        "resume without --out": Case(["train", "--resume"], "--resume needs --out"),
+        # the data: a missing cache, a cache made with other raster settings, a bad dataroot under --nproc 2
+        "cache missing": Case(["train", *_tiny(world, f"data.cache={json.dumps(str(tmp / 'nocache'))}"),
+                               "--out", str(new("i"))], "no raster cache at", new("i")),
+        "cache of another config": Case(
+            ["train", *_tiny(world, cache_flag, "raster.seconds_of_history=2.5"), "--out", str(new("j"))],
+            "was made with other settings", new("j")),
+        "bad dataroot, 2 ranks": Case(
+            ["train", *_tiny(tmp / "nowhere"), "--nproc", "2", "--out", str(new("k"))],
+            "does not exist; build an embedded world", new("k")),
+        "cuda without a GPU, 2 ranks": Case(
+            ["train", *_tiny(world, "train.device=cuda"), "--nproc", "2", "--out", str(new("l"))],
+            "no CUDA device is available; use train.device=cpu", new("l")),
+        "a rank's own error": Case(  # the split is read by the ranks: a rank raises, its line is printed
+            ["train", *_tiny(world, "data.train_split=nope"), "--nproc", "2", "--out", str(new("m"))],
+            "unknown split 'nope'", new("m")),
+        "layout that does not fit": Case(
+            ["train", *_tiny(world, "dist.placement=dp=2"), "--nproc", "3", "--out", str(new("n"))],
+            "cannot place 4 branches on 3 ranks", new("n")),
+        "layout that does not fit, torchrun": Case(
+            ["--nproc-per-node", "3", str(REPO / "launch" / "train.py"), *_tiny(world, "dist.placement=dp=2"),
+             "--out", str(new("o"))], "cannot place 4 branches on 3 ranks", new("o"), torchrun=True),
+        # run folders: what --resume refuses leaves them as they were
+        "damaged last.pt, 2 ranks": Case(["train", "--out", str(damaged), "--resume", "--nproc", "2"],
+                                         "last.pt is not a readable checkpoint", None, [damaged]),
+        "resume another batch size": Case(
+            ["train", "--out", str(run), "--resume", "--set", "train.batch_size=4"],
+            "train.batch_size 8 -> 4", None, [run]),
+        "resume another seed": Case(["train", "--out", str(run), "--resume", "--seed", "5"],
+                                    "train.seed 0 -> 5", None, [run]),
+        "resume other samples": Case(
+            ["train", "--out", str(run), "--resume", "--set", "data.max_train_samples=8"],
+            "data.max_train_samples 16 -> 8", None, [run]),
+        "resume before the first checkpoint": Case(
+            ["train", "--out", str(early), "--resume"], "stopped before its first checkpoint", None, [early]),
+        # evaluate
+        "evaluate --batch-size 0": Case(["evaluate", "--run", str(run), "--batch-size", "0"],
+                                        "--batch-size must be >= 1", None, [run]),
+        "evaluate --workers -1": Case(["evaluate", "--run", str(run), "--workers", "-1"],
+                                      "--workers must be >= 0", None, [run]),
+        "evaluate, cache missing": Case(["evaluate", "--run", str(cacheless), "--no-timing"],
+                                        "no raster cache at", None, [cacheless]),
+    }
+    if torch.cuda.is_available():
+        del cases["cuda without a GPU, 2 ranks"]
+    return cases
+
+
+@pytest.fixture(scope="module")
+def results(
+    tmp_path_factory: pytest.TempPathFactory, mini_world: Path, quick_cache: Path, tiny_run: Path
+) -> tuple[dict[str, Case], dict[str, Result]]:
+    tmp = tmp_path_factory.mktemp("cli-errors")
+    cases = _cases(tmp, mini_world, quick_cache, tiny_run)
+    cwd = tmp / "cwd"  # a command that wrongly wrote runs/... would write here
+    cwd.mkdir()
+    # the slowest (ranks) first, so that two at a time finish together
+    order = sorted(cases, key=lambda k: "rank" not in k and not cases[k].torchrun)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        futures = {k: pool.submit(_run, cases[k], cwd) for k in order}
+        out = {k: f.result() for k, f in futures.items()}
+    assert not any(cwd.iterdir()), f"a command wrote into its working folder: {list(cwd.iterdir())}"
+    return cases, out
+
+
+CASE_IDS = [
+    "fusion_heads=0", "fusion_heads<0", "best_metric typo", "log_every=0", "betas of one",
+    "eval_batch_size<0", "nproc 0", "nproc -3", "resume without --out", "cache missing",
+    "cache of another config",
+    "bad dataroot, 2 ranks", "cuda without a GPU, 2 ranks", "a rank's own error", "layout that does not fit",
+    "layout that does not fit, torchrun", "damaged last.pt, 2 ranks", "resume another batch size",
+    "resume another seed", "resume other samples", "resume before the first checkpoint",
+    "evaluate --batch-size 0", "evaluate --workers -1", "evaluate, cache missing",
+]
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("name", CASE_IDS)
+def test_bad_input_is_one_line_exit_2_and_leaves_nothing(
+    name: str, results: tuple[dict[str, Case], dict[str, Result]]
+) -> None:
+    cases, out = results
+    if name not in cases:
+        pytest.skip("a CUDA device is visible: the case does not apply")
+    case, res = cases[name], out[name]
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    if case.torchrun:
+        # each of the 3 ranks failed with exit code 2; the error is printed by the node's first rank only
+        assert res.rc != 0, res.stderr
+        assert sum(case.expect in ln for ln in lines) == 1, res.stderr
+        assert re.search(r"exitcode\s*:\s*2", res.stderr), res.stderr
+    else:
+        assert res.rc == 2, f"exit code {res.rc}\nstderr:\n{res.stderr}"
+        errors = [ln for ln in lines if not RANK_START_LINE.match(ln)]
+        assert len(errors) == 1, f"expected one stderr line, got:\n{res.stderr}"
+        assert case.expect in errors[0], errors[0]
+        assert "Traceback" not in res.stderr
+        assert res.stdout == "", res.stdout
+        if not name.endswith("rank's own error"):  # only there do ranks start (and log)
+            assert len(lines) == 1, res.stderr
+    if case.out is not None:
+        assert not case.out.exists(), f"{case.out} was left behind: {list(case.out.rglob('*'))}"
+    for folder in case.unchanged:
+        assert res.after[str(folder)] == res.before[str(folder)], f"{folder} changed"
