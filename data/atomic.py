@@ -129,3 +129,15 @@ def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
         except json.JSONDecodeError as err:
             raise ValueError(f"{path}:{no} is not a JSON record ({err.msg}); the log is damaged") from None
     return records
+
+
+def remove_temporaries(folder: str | Path, names: list[str]) -> list[Path]:
+    """Remove the temporary files :func:`atomic_path` left in ``folder`` for the files ``names`` (a process
+    killed while writing cannot remove its own); call it only where no other process writes those files
+    (a run folder, by its one writer when the run starts). -> the files removed."""
+    removed = []
+    for name in names:
+        for tmp in Path(folder).glob(f".{name}.*.tmp"):
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed

@@ -29,6 +29,7 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from data import dataset as D
+from data.atomic import remove_temporaries
 from launch.config import RunConfig, load_config, save_config
 from launch.fit import (
     RunLog,
@@ -51,6 +52,9 @@ from parallel_backbones.distributed import (
 from parallel_backbones.engine import Engine, LocalEngine, ModelLoss, load_model_state
 from parallel_backbones.model import build_model
 from parallel_backbones.runner import FanInEngine
+
+# the files a run folder holds (launch.fit's docstring)
+RUN_FILES = ("config.toml", "metrics.jsonl", "best.pt", "last.pt")
 
 
 # ------------------------------------------------------------------------------------------- building
@@ -322,6 +326,7 @@ def _fit(
     optimizer = make_optimizer(engine.named_parameters(), cfg.optim)
     if engine.is_writer:  # after the checkpoint check: a refused resume leaves config.toml as it was
         out.mkdir(parents=True, exist_ok=True)
+        remove_temporaries(out, list(RUN_FILES))  # what a killed writer of this folder left
         if checkpoint is None:  # a new run into a folder that a run left before its first last.pt
             (out / "best.pt").unlink(missing_ok=True)
         save_config(cfg, out / "config.toml")

@@ -157,14 +157,15 @@ def _cases(tmp: Path, world: Path, cache: Path, run: Path) -> dict[str, Case]:
             ["train", *_tiny(world, "train.device=cuda"), "--nproc", "2", "--out", str(new("l"))],
             "no CUDA device is available; use train.device=cpu", new("l")),
         "a rank's own error": Case(  # the split is read by the ranks: a rank raises, its line is printed
-            ["train", *_tiny(world, "data.train_split=nope"), "--nproc", "2", "--out", str(new("m"))],
+            ["train", *_tiny(world, "data.train_split=nope", "gpu.channels_last=off"), "--nproc", "2",
+             "--out", str(new("m"))],
             "unknown split 'nope'", new("m")),
         "layout that does not fit": Case(
             ["train", *_tiny(world, "dist.placement=dp=2"), "--nproc", "3", "--out", str(new("n"))],
             "cannot place 4 branches on 3 ranks", new("n")),
         "layout that does not fit, torchrun": Case(
-            ["--nproc-per-node", "3", str(REPO / "launch" / "train.py"), *_tiny(world, "dist.placement=dp=2"),
-             "--out", str(new("o"))], "cannot place 4 branches on 3 ranks", new("o"), torchrun=True),
+            ["--nproc-per-node", "2", str(REPO / "launch" / "train.py"), *_tiny(world, "dist.placement=dp=3"),
+             "--out", str(new("o"))], "cannot place 4 branches on 2 ranks", new("o"), torchrun=True),
         # run folders: what --resume refuses leaves them as they were
         "damaged last.pt, 2 ranks": Case(["train", "--out", str(damaged), "--resume", "--nproc", "2"],
                                          "last.pt is not a readable checkpoint", None, [damaged]),
@@ -230,7 +231,7 @@ def test_bad_input_is_one_line_exit_2_and_leaves_nothing(
     case, res = cases[name], out[name]
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     if case.torchrun:
-        # each of the 3 ranks failed with exit code 2; the error is printed by the node's first rank only
+        # both ranks failed with exit code 2; the error is printed by the node's first rank only
         assert res.rc != 0, res.stderr
         assert sum(case.expect in ln for ln in lines) == 1, res.stderr
         assert re.search(r"exitcode\s*:\s*2", res.stderr), res.stderr
