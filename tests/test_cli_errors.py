@@ -248,3 +248,67 @@ def test_bad_input_is_one_line_exit_2_and_leaves_nothing(
         assert not case.out.exists(), f"{case.out} was left behind: {list(case.out.rglob('*'))}"
     for folder in case.unchanged:
         assert res.after[str(folder)] == res.before[str(folder)], f"{folder} changed"
+
+
+# ------------------------------------------------------------------------ run folders a failure left
+def _train_records(folder: Path) -> list[tuple[str, int, float]]:
+    from data.atomic import read_jsonl
+
+    records = read_jsonl(folder / "metrics.jsonl")
+    return [(r["kind"], r["step"], r.get("loss", r.get("val_loss"))) for r in records]
+
+
+@pytest.mark.timeout(300)
+def test_a_folder_a_run_left_before_its_first_checkpoint_is_reused_by_a_new_run(
+    tiny_run: Path, tmp_path: Path
+) -> None:
+    """A failure or Ctrl-C in the first epoch leaves config.toml, metrics.jsonl (maybe best.pt) and no
+    last.pt: --resume says to start again, and a new run into the same folder replaces what it left."""
+    from launch.config import load_config
+    from launch.fit import TrainError, check_run_dir
+    from launch.trainer import train
+
+    folder = tmp_path / "run"
+    shutil.copytree(tiny_run, folder)
+    (folder / "last.pt").unlink()
+    (folder / "best.pt").write_bytes(b"stale")
+    with open(folder / "metrics.jsonl", "a") as f:
+        f.write('{"kind": "train", "step": 7, "lo')  # a line cut short by the kill
+    (folder / ".last.pt.x1y2.tmp").write_bytes(b"half a checkpoint")  # the killed writer's temporary file
+    with pytest.raises(TrainError, match="stopped before its first checkpoint"):
+        check_run_dir(folder, resume=True)
+    result = train(load_config(str(folder / "config.toml")), folder)
+    assert result is not None and result.step == 1
+    assert _train_records(folder) == _train_records(tiny_run)  # the same run, from the start, once
+    assert torch.load(folder / "best.pt", weights_only=True)["step"] == 1
+    assert not list(folder.glob(".*.tmp"))
+    with pytest.raises(TrainError, match="already holds a run; pass --resume"):
+        check_run_dir(folder, resume=False)  # now it holds a checkpointed run
+
+
+@pytest.mark.timeout(300)
+def test_resume_drops_a_line_cut_short_and_says_what_changed(tiny_run: Path, tmp_path: Path) -> None:
+    import io
+
+    from rich.console import Console
+
+    from data.atomic import read_jsonl
+    from launch.config import load_config
+    from launch.trainer import train
+
+    folder = tmp_path / "run"
+    shutil.copytree(tiny_run, folder)
+    with open(folder / "metrics.jsonl", "a") as f:
+        f.write('{"kind": "train", "step": 9, "loss": 1')  # no newline: cut short, never a record
+    assert [r["step"] for r in read_jsonl(folder / "metrics.jsonl")] == [1, 1]
+    text = io.StringIO()
+    cfg = load_config(str(folder / "config.toml"), ["train.max_steps=2"])
+    result = train(cfg, folder, resume=True, console=Console(file=text, width=200))
+    assert result is not None and result.step == 2
+    assert [(r["kind"], r["step"]) for r in read_jsonl(folder / "metrics.jsonl")] == [
+        ("train", 1), ("val", 1), ("train", 2), ("val", 2)
+    ]
+    assert "with changed settings: train.max_steps: 1 -> 2" in text.getvalue()
+    (folder / "metrics.jsonl").write_text('{"step": 1}\n{"step": 2, oops}\n{"step": 3}\n')
+    with pytest.raises(ValueError, match=r"metrics.jsonl:2 is not a JSON record"):
+        read_jsonl(folder / "metrics.jsonl")  # damage inside the log is not a cut write: named
