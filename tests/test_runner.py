@@ -364,7 +364,6 @@ def test_killed_rank_fails_the_job_and_a_restart_resumes_to_the_same_parameters(
     with pytest.raises(DistributedRunError, match="rank 1 of 2 exited"):
         train(tiny_config(), out, data, val, nproc=2)
     assert (tmp_path / "killed").exists()
-    assert not list(out.glob("*.tmp")), "a temporary file was left behind"
     assert read_checkpoint(out / "last.pt")["step"] == 3  # the end-of-epoch-1 checkpoint survived
     result = train(tiny_config(), out, data, val, resume=True, nproc=2)
     assert result.step == 6
@@ -377,6 +376,87 @@ def test_killed_rank_fails_the_job_and_a_restart_resumes_to_the_same_parameters(
         if json.loads(x)["kind"] == "train"
     ]
     assert steps == [1, 2, 3, 4, 5, 6], "metrics.jsonl must hold each step once after the restart"
+
+
+# the job whose writer is killed while it writes last.pt: 4 MobileNetV2 branches at width 1 (a checkpoint of
+# about 100 MB with the optimizer's state, so the write lasts long enough to be caught)
+_WRITER_JOB = """
+import sys
+from pathlib import Path
+from tests.test_runner import SyntheticScenes, big_config
+from launch.trainer import train
+train(big_config(), Path(sys.argv[1]), SyntheticScenes(24, 4), SyntheticScenes(8, 4, seed=1), nproc=2)
+"""
+
+
+def big_config() -> RunConfig:
+    cfg = tiny_config()
+    cfg.model.width_mult = 1.0
+    cfg.train.epochs = 1
+    return cfg.validate()
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        kids += [int(x) for x in (task / "children").read_text().split()]
+    return kids
+
+
+def _writer_of(pids: list[int], name: str) -> tuple[int, Path] | None:
+    """(pid, path) of a process among ``pids`` with a file called ``name`` open."""
+    for pid in pids:
+        try:
+            for fd in Path(f"/proc/{pid}/fd").iterdir():
+                target = Path(os.readlink(fd))
+                if target.name.startswith(name):
+                    return pid, target
+        except OSError:  # exited meanwhile
+            continue
+    return None
+
+
+@pytest.mark.timeout(400)
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_a_rank_killed_while_it_writes_last_pt_leaves_only_complete_files(tmp_path: Path) -> None:
+    """SIGKILL the rank that has last.pt's temporary file open (the writer, mid-write): the job fails, every
+    file under its final name is complete, and the next run into the folder (resumed if last.pt made it,
+    else new) removes the temporary file and trains to the end."""
+    import subprocess
+    import sys
+    import time
+
+    from data.atomic import read_jsonl
+
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER_JOB, str(out)], env=env, stderr=subprocess.PIPE,
+                            text=True)
+    killed = None
+    while proc.poll() is None and killed is None:
+        found = _writer_of(_children(proc.pid), ".last.pt.")
+        if found is not None:
+            os.kill(found[0], signal.SIGKILL)
+            killed = found
+        time.sleep(0.001)
+    _, stderr = proc.communicate(timeout=120)
+    assert killed is not None, f"the job ended before last.pt was written:\n{stderr}"
+    assert proc.returncode != 0 and "exited with code -9 (signal SIGKILL)" in stderr, stderr
+    # under its final name every file is whole: the kill left at most the temporary file
+    load_config(str(out / "config.toml"))
+    assert [r["kind"] for r in read_jsonl(out / "metrics.jsonl")][-1] == "val"
+    assert read_checkpoint(out / "best.pt")["step"] == 3
+    resume = (out / "last.pt").exists()
+    if resume:  # the rename won the race against the signal
+        assert read_checkpoint(out / "last.pt")["step"] == 3
+    else:
+        assert killed[1].exists(), "neither last.pt nor its temporary file"
+    cfg = big_config()
+    cfg.train.epochs = 2
+    result = train(cfg, out, SyntheticScenes(24, 4), SyntheticScenes(8, 4, seed=1), resume=resume)
+    assert result is not None and result.step == 6
+    assert not list(out.glob(".*.tmp")), "the temporary file of the killed writer was left behind"
+    assert read_checkpoint(out / "last.pt")["step"] == 6
 
 
 def _survivor_worker(out_dir: str) -> None:
