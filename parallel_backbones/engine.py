@@ -58,6 +58,28 @@ def _is_covernet(model: nn.Module) -> bool:
     return baselines is not None and isinstance(model, baselines.CoverNetAdapter)
 
 
+def clip_grads(
+    grads: Sequence[Tensor],
+    max_norm: float,
+    device: torch.device,
+    all_reduce: Callable[[Tensor], Any] | None = None,
+    count: bool = True,
+) -> None:
+    """Scale ``grads`` in place so that the L2 norm of all of them is at most ``max_norm``: the rule of
+    ``torch.nn.utils.clip_grad_norm_`` (coefficient ``max_norm / (norm + 1e-6)`` when below 1), with the
+    squares summed in float64 so that a sum split over processes (``all_reduce`` of each one's share; a
+    process with ``count=False`` holds replicas counted elsewhere) gives one process's coefficient."""
+    sq = torch.zeros(1, device=device, dtype=torch.float64)
+    if count and grads:
+        sq += sum(g.detach().double().pow(2).sum() for g in grads)
+    if all_reduce is not None:
+        all_reduce(sq)
+    coef = max_norm / (float(sq.sqrt()) + 1e-6)
+    if coef < 1:
+        for g in grads:
+            g.mul_(coef)
+
+
 def model_output(model: nn.Module, images: Tensor, state: Tensor) -> ModelOutput:
     """Run any model of this project: images [B, N, 3, H, W] uint8|float, state [B, 3] -> ``ModelOutput``."""
     if isinstance(model, ParallelNet):
@@ -244,7 +266,8 @@ class LocalEngine:
         return {k: float(v) for k, v in terms.items()}
 
     def clip_grad_norm(self, max_norm: float) -> None:
-        nn.utils.clip_grad_norm_(self.model.parameters(), max_norm)
+        grads = [p.grad for p in self.model.parameters() if p.grad is not None]
+        clip_grads(grads, max_norm, self.device)
 
     @torch.no_grad()
     def predict(self, images: Tensor, state: Tensor) -> ModelOutput:

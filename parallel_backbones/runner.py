@@ -30,7 +30,7 @@ import torch.distributed as dist
 from torch import Tensor, nn
 
 from parallel_backbones.checkpoint import optimizer_state_by_name
-from parallel_backbones.engine import ModelOutput, load_engine_state
+from parallel_backbones.engine import ModelOutput, clip_grads, load_engine_state
 from parallel_backbones.placement import Placement, RankRole
 
 log = logging.getLogger("parallelnet.runner")
@@ -446,14 +446,7 @@ class FanInEngine:
     def clip_grad_norm(self, max_norm: float) -> None:
         """``clip_grad_norm_`` over the whole model: every parameter counted once (dp column 0)."""
         grads = [p.grad for p in self.parameters() if p.grad is not None]
-        sq = torch.zeros(1, device=self.device, dtype=torch.float64)
-        if self.role.dp_coord == 0 and grads:
-            sq += sum(g.detach().double().pow(2).sum() for g in grads)
-        dist.all_reduce(sq)
-        coef = max_norm / (float(sq.sqrt()) + 1e-6)
-        if coef < 1:
-            for g in grads:
-                g.mul_(coef)
+        clip_grads(grads, max_norm, self.device, dist.all_reduce, count=self.role.dp_coord == 0)
 
     def gather(self, obj: Any) -> list[Any] | None:
         """Every rank's ``obj`` on global rank 0 (the writer), ``None`` elsewhere (collective)."""

@@ -20,6 +20,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from data.atomic import read_jsonl
 from launch.config import RunConfig, load_config
 from launch.trainer import load_run_model, train
 from parallel_backbones.checkpoint import read_checkpoint
@@ -292,7 +293,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
         }
 
 
-def tiny_config(**dist: object) -> RunConfig:
+def tiny_config(*extra: str, **dist: object) -> RunConfig:
     overrides = [
         "raster.image_size=32",
         "model.width_mult=0.25",
@@ -311,8 +312,9 @@ def tiny_config(**dist: object) -> RunConfig:
         "train.device=cpu",
         "optim.lr=1e-3",
         f"dist.timeout_s={PG_TIMEOUT_S}",
+        "gpu.channels_last=off",  # not measured: a run timed differently must not compute differently
     ]
-    overrides += [f"dist.{k}={v}" for k, v in dist.items()]
+    overrides += [*extra, *(f"dist.{k}={v}" for k, v in dist.items())]
     return load_config("quick", overrides)
 
 
@@ -376,6 +378,69 @@ def test_killed_rank_fails_the_job_and_a_restart_resumes_to_the_same_parameters(
         if json.loads(x)["kind"] == "train"
     ]
     assert steps == [1, 2, 3, 4, 5, 6], "metrics.jsonl must hold each step once after the restart"
+
+
+# ----------------------------------------------- the real ParallelNet in every kind of layout, clipped
+SGD_CLIPPED = ("optim.name=sgd", "optim.lr=0.01", "optim.momentum=0.9", "optim.grad_clip=0.5")
+
+
+def _one_rank_run(cfg: RunConfig, out: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """``run_rank`` as the only rank of a job, in this process: the runner's engine at W = 1, which cuts a
+    batch into ``dist.micro_batches`` pieces as the multi-rank layouts do (the reference they equal)."""
+    from launch.trainer import run_rank
+    from parallel_backbones.distributed import free_port
+
+    with monkeypatch.context() as m:
+        for key, value in (("RANK", "0"), ("LOCAL_RANK", "0"), ("WORLD_SIZE", "1"), ("LOCAL_WORLD_SIZE", "1"),
+                           ("MASTER_ADDR", "127.0.0.1"), ("MASTER_PORT", str(free_port()))):
+            m.setenv(key, value)
+        run_rank(cfg, out, SyntheticScenes(24, 4), SyntheticScenes(8, 4, seed=1))
+    torch.set_num_threads(1)
+    return out
+
+
+def _losses(run: Path) -> list[tuple[int, float]]:
+    """(step, training loss or validation loss) of each record of a run's metrics.jsonl."""
+    return [(r["step"], r.get("loss", r.get("val_loss"))) for r in read_jsonl(run / "metrics.jsonl")]
+
+
+@pytest.mark.timeout(900)
+def test_the_real_parallelnet_trains_what_one_process_trains_in_every_layout(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """W = 2 and 4, dp = 2, a dedicated fusion rank and GPipe micro-batches, each with gradient clipping
+    (SGD, where clipping changes every step): the parameters after 2 epochs equal one process's, which cuts
+    the batch the same way (W = 1 with dp x m micro-batches; BatchNorm sees each piece alone). Outside
+    data parallelism the whole state (BatchNorm's running statistics too) and the losses are equal; with
+    dp = 2 each replica keeps its own running statistics, so the parameters are compared."""
+    data, val = SyntheticScenes(24, 4), SyntheticScenes(8, 4, seed=1)
+    one = tmp_path / "one"
+    train(tiny_config(*SGD_CLIPPED), one, data, val)
+    unclipped = tmp_path / "unclipped"
+    train(tiny_config(*SGD_CLIPPED[:-1]), unclipped, data, val)
+    ref, free = _final_params(one), _final_params(unclipped)
+    assert max((ref[k].float() - free[k].float()).abs().max().item() for k in ref) > 1e-3, "no clipping"
+    m2 = _one_rank_run(tiny_config(*SGD_CLIPPED, micro_batches=2), tmp_path / "m2", monkeypatch)
+    params = {name for name, _ in load_run_model(one, "last")[0].named_parameters()}
+    layouts = [  # (label, ranks, dist placement, reference run, whole state)
+        ("W=2, 2 micro-batches", 2, "micro_batches=2", m2, True),
+        ("W=4, one branch a rank", 4, "auto", one, True),
+        ("W=3, a dedicated fusion rank", 3, "dedicated_fusion", one, True),
+        ("W=4, 2 branch rows x dp 2", 4, "dp=2", m2, False),
+    ]
+    for i, (label, nproc, placement, reference, whole) in enumerate(layouts):
+        out = tmp_path / f"layout{i}"
+        train(tiny_config(*SGD_CLIPPED, placement=json.dumps(placement)), out, data, val, nproc=nproc)
+        want, got = _final_params(reference), _final_params(out)
+        names = set(want) if whole else params
+        assert names <= set(got), label
+        for name in sorted(names):
+            torch.testing.assert_close(got[name], want[name], rtol=0, atol=1e-5, msg=f"{name} ({label})")
+        if whole:
+            losses, ref_losses = _losses(out), _losses(reference)
+            assert [s for s, _ in losses] == [s for s, _ in ref_losses], label
+            for (_, a), (_, b) in zip(losses, ref_losses, strict=True):
+                assert a == pytest.approx(b, abs=1e-4), label
 
 
 # the job whose writer is killed while it writes last.pt: 4 MobileNetV2 branches at width 1 (a checkpoint of
