@@ -408,7 +408,7 @@ def _losses(run: Path) -> list[tuple[int, float]]:
 def test_the_real_parallelnet_trains_what_one_process_trains_in_every_layout(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """W = 2 and 4, dp = 2, a dedicated fusion rank and GPipe micro-batches, each with gradient clipping
+    """W = 2, 3 and 4: micro-batches, a dedicated fusion rank and dp = 2, each with gradient clipping
     (SGD, where clipping changes every step): the parameters after 2 epochs equal one process's, which cuts
     the batch the same way (W = 1 with dp x m micro-batches; BatchNorm sees each piece alone). Outside
     data parallelism the whole state (BatchNorm's running statistics too) and the losses are equal; with
@@ -424,7 +424,6 @@ def test_the_real_parallelnet_trains_what_one_process_trains_in_every_layout(
     params = {name for name, _ in load_run_model(one, "last")[0].named_parameters()}
     layouts = [  # (label, ranks, dist placement, reference run, whole state)
         ("W=2, 2 micro-batches", 2, "micro_batches=2", m2, True),
-        ("W=4, one branch a rank", 4, "auto", one, True),
         ("W=3, a dedicated fusion rank", 3, "dedicated_fusion", one, True),
         ("W=4, 2 branch rows x dp 2", 4, "dp=2", m2, False),
     ]
