@@ -312,3 +312,28 @@ def test_resume_drops_a_line_cut_short_and_says_what_changed(tiny_run: Path, tmp
     (folder / "metrics.jsonl").write_text('{"step": 1}\n{"step": 2, oops}\n{"step": 3}\n')
     with pytest.raises(ValueError, match=r"metrics.jsonl:2 is not a JSON record"):
         read_jsonl(folder / "metrics.jsonl")  # damage inside the log is not a cut write: named
+
+
+# ------------------------------------------------------------------ a rank's error, carried back whole
+def _rank_raises_a_cache_error() -> None:
+    from data.cache import CacheError
+
+    if os.environ["RANK"] == "1":
+        raise CacheError("no raster cache at /x/mini_val;\ncreate it with `parallelnet ...`")
+
+
+@pytest.mark.timeout(120)
+def test_a_ranks_error_comes_back_as_the_exception_it_raised() -> None:
+    """What ``train --nproc N`` and ``evaluate --nproc N`` print when a rank fails: the launcher's error is
+    one line, and its ``cause`` is the rank's own exception (type and message), so the command prints
+    the line one process would; the traceback stays available in ``details``."""
+    from data.cache import CacheError
+    from parallel_backbones.distributed import DistributedRunError, launch
+
+    with pytest.raises(DistributedRunError) as info:
+        launch(_rank_raises_a_cache_error, 2, join_timeout_s=100)
+    err = info.value
+    assert "\n" not in str(err)
+    assert str(err).startswith("rank 1 of 2 failed first: CacheError: no raster cache at /x/mini_val; create")
+    assert isinstance(err.cause, CacheError) and "parallelnet ..." in str(err.cause)
+    assert "Traceback" in err.details and "_rank_raises_a_cache_error" in err.details
