@@ -105,9 +105,7 @@ class OptimConfig:
             raise ValueError(f"optim.warmup_steps={self.warmup_steps} must be >= 0")
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"optim.betas={self.betas} must be two numbers in [0, 1), e.g. [0.9, 0.999]")
-        if not self.lr > 0:
-            raise ValueError(f"optim.lr={self.lr} must be > 0")
-        for key in ("weight_decay", "momentum", "grad_clip"):
+        for key in ("lr", "weight_decay", "momentum", "grad_clip"):
             if getattr(self, key) < 0:
                 raise ValueError(f"optim.{key}={getattr(self, key)} must be >= 0")
 
