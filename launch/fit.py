@@ -60,7 +60,7 @@ from rich.progress import (
 from torch import nn
 from torch.utils.data import Dataset
 
-from data.atomic import atomic_write_text
+from data.atomic import append_jsonl, atomic_write_text, read_jsonl
 from data.dataset import DataConfig, epoch_batches, make_loader
 from launch.predict import validate
 from parallel_backbones.checkpoint import (
@@ -79,6 +79,8 @@ if TYPE_CHECKING:  # pragma: no cover
 log = logging.getLogger("parallelnet.fit")
 SCHEDULES = ("constant", "cosine")
 SELECTIONS = ("auto", "best", "last")
+# what train.best_metric may name: validation values of every model where lower is better (fit's _Run)
+BEST_METRICS = ("val_loss", *(f"{m}_{k}" for m in ("minADE", "minFDE", "MissRate") for k in (1, 5, 10)))
 
 
 @dataclass
@@ -101,6 +103,11 @@ class OptimConfig:
             raise ValueError(f"optim.schedule={self.schedule!r}; choose one of {list(SCHEDULES)}")
         if self.warmup_steps < 0:
             raise ValueError(f"optim.warmup_steps={self.warmup_steps} must be >= 0")
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"optim.betas={self.betas} must be two numbers in [0, 1), e.g. [0.9, 0.999]")
+        for key in ("lr", "weight_decay", "momentum", "grad_clip"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"optim.{key}={getattr(self, key)} must be >= 0")
 
     def lr_at(self, step: int, total_steps: int) -> float:
         """The learning rate of optimizer step ``step`` (0-based) of a run of ``total_steps`` steps: a
@@ -137,6 +144,19 @@ class TrainConfig:
             raise ValueError(f"train.selection={self.selection!r}; choose one of {list(SELECTIONS)}")
         if self.patience < 0:
             raise ValueError(f"train.patience={self.patience} must be >= 0 (0 = no early stopping)")
+        if self.log_every < 1:
+            raise ValueError(f"train.log_every={self.log_every} must be >= 1 (steps between train records)")
+        if self.eval_batch_size < 0:
+            raise ValueError(
+                f"train.eval_batch_size={self.eval_batch_size} must be >= 1, or 0 for train.batch_size"
+            )
+        if self.threads < 0:
+            raise ValueError(f"train.threads={self.threads} must be >= 0 (0 = torch's default)")
+        if self.best_metric not in BEST_METRICS:
+            raise ValueError(
+                f"train.best_metric={self.best_metric!r} is not a validation value; choose one of "
+                f"{list(BEST_METRICS)} (lower is better)"
+            )
 
     def selects(self, data: DataConfig) -> bool:
         """Whether validation chooses ``best.pt`` (and may stop the run early): ``best`` always, ``auto``
@@ -170,16 +190,22 @@ def make_optimizer(
 
 
 def check_run_dir(out: Path, resume: bool) -> None:
-    """A new run needs a folder without a run in it; ``resume`` needs its ``last.pt`` (``TrainError``)."""
+    """A new run needs a folder without a checkpointed run in it (no ``last.pt``; what a run that stopped
+    before its first checkpoint left is replaced); ``resume`` needs its ``last.pt`` (``TrainError``)."""
     if resume:
         if not (out / "last.pt").is_file():
+            early = (out / "metrics.jsonl").exists()
+            stopped = " (the run stopped before its first checkpoint)" if early else ""
             raise TrainError(
-                f"cannot resume: {out / 'last.pt'} does not exist; start a new run without --resume"
+                f"cannot resume: {out / 'last.pt'} does not exist{stopped}; start the run again without "
+                "--resume (a folder without last.pt is reused)"
             )
-    elif (out / "last.pt").exists() or (out / "metrics.jsonl").exists():
+    elif (out / "last.pt").exists():
         raise TrainError(
             f"run folder {out} already holds a run; pass --resume to continue it or choose another --out"
         )
+    # a folder without last.pt holds no run that can continue (one that stopped before its first
+    # checkpoint): a new run replaces its metrics.jsonl and best.pt
 
 
 def read_resume_checkpoint(out: Path, arch: dict[str, Any]) -> dict[str, Any]:
@@ -195,20 +221,19 @@ class RunLog:
 
     def __init__(self, path: Path, resume_step: int | None) -> None:
         self.path = path
-        if resume_step is not None and path.exists():
-            keep = [
-                ln
-                for ln in path.read_text().splitlines()
-                if ln.strip() and json.loads(ln).get("step", 0) <= resume_step
-            ]
-            atomic_write_text(path, "".join(ln + "\n" for ln in keep))
+        if resume_step is not None and path.exists():  # (a line cut short by a kill is dropped too)
+            keep = [r for r in read_jsonl(path) if r.get("step", 0) <= resume_step]
+            atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in keep))
         elif resume_step is None:
-            path.write_text("")
+            atomic_write_text(path, "")
 
     def write(self, record: dict[str, Any]) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record) + "\n")
-            f.flush()
+        append_jsonl(self.path, record)
+
+    @staticmethod
+    def read(path: Path) -> list[dict[str, Any]]:
+        """The records of a run's ``metrics.jsonl`` (``data.atomic.read_jsonl``)."""
+        return read_jsonl(path)
 
 
 @dataclass
