@@ -31,7 +31,7 @@ from typing import Any
 
 from rich.table import Table
 
-from data.atomic import atomic_write_json, atomic_write_text
+from data.atomic import atomic_write_json, atomic_write_text, read_jsonl
 from launch.compare import PlanRow, builtin_plan, find_summary, plan_evaluate_command, train_command
 from launch.evaluate import PAPER_COLUMNS, scalar_metrics
 
@@ -119,7 +119,7 @@ def _finished(run_dir: Path) -> bool:
     log = run_dir / "metrics.jsonl"
     if not log.is_file() or not (run_dir / "config.toml").is_file():
         return False
-    records = [json.loads(x) for x in log.read_text().splitlines() if x.strip()]
+    records = read_jsonl(log)  # a last line cut short by a kill is not a record
     epochs = load_config(str(run_dir / "config.toml")).train.epochs
     last_epoch = [r for r in records if r.get("kind") == "val" and not r.get("partial_epoch")
                   and r.get("epoch") == epochs - 1]
