@@ -64,7 +64,7 @@ def study_plans(config: str) -> list[tuple[Any, tuple[int, ...]]]:
             chosen.label = f"ParallelNet ({load_config(config).model.fusion_decoder} fusion)"
             original = PlanRow("ParallelNet (original PMA fusion)", "parallelnet-pma", config,
                                list(ORIGINAL_FUSION))
-            plan.rows = [chosen, original, *learned, *(r for r in plan.rows if r.baseline)]
+            plan.rows = [chosen, *learned, original, *(r for r in plan.rows if r.baseline)]
         out.append((plan, seeds))
     return out
 
