@@ -83,12 +83,15 @@ def mode_spread(traj: np.ndarray | torch.Tensor, probs: np.ndarray | torch.Tenso
     return float(dist.sum(axis=(1, 2)).mean() / (k * (k - 1)))
 
 
-def roughness(traj: np.ndarray | torch.Tensor) -> float:
+def roughness(traj: np.ndarray | torch.Tensor, from_origin: bool = True) -> float:
     """Smoothness figure: the mean norm (m) of the second difference of the points ``[0, p_1, ..., p_T]``
     (the agent starts at the origin of its frame), over every trajectory of ``traj`` [..., T, 2]. For
-    2 Hz ground truth it is the change of displacement per step; a zig-zag prediction reads much higher."""
+    2 Hz ground truth it is the change of displacement per step; a zig-zag prediction reads much higher.
+    ``from_origin=False`` leaves the origin out (``[p_1, ..., p_T]``): for trajectories in a global frame,
+    where it is unchanged by the frame."""
     t = _np(traj)
-    t = np.concatenate([np.zeros_like(t[..., :1, :]), t], axis=-2)
+    if from_origin:
+        t = np.concatenate([np.zeros_like(t[..., :1, :]), t], axis=-2)
     return float(np.linalg.norm(t[..., 2:, :] - 2 * t[..., 1:-1, :] + t[..., :-2, :], axis=-1).mean())
 
 

@@ -318,7 +318,7 @@ def prediction_shape(run_dir: Path, split: str, k: int = 5) -> dict[str, float] 
     by the global frame the submission is written in. None without a submission."""
     import numpy as np
 
-    from data.metrics import mode_spread
+    from data.metrics import mode_spread, roughness
 
     path = run_dir / "eval" / split / "submission.json"
     if not path.is_file():
@@ -326,9 +326,7 @@ def prediction_shape(run_dir: Path, split: str, k: int = 5) -> dict[str, float] 
     sub = json.loads(path.read_text())
     traj = np.asarray([x["prediction"] for x in sub], dtype=np.float64)  # [B, K, 12, 2]
     probs = np.asarray([x["probabilities"] for x in sub], dtype=np.float64)  # [B, K]
-    second = traj[..., 2:, :] - 2 * traj[..., 1:-1, :] + traj[..., :-2, :]
-    rough = float(np.linalg.norm(second, axis=-1).mean())
-    return {"spread": mode_spread(traj, probs, k), "roughness": rough}
+    return {"spread": mode_spread(traj, probs, k), "roughness": roughness(traj, from_origin=False)}
 
 
 def _steps(p: DemoPlan) -> int | None:
