@@ -496,6 +496,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="--plan study: only these tables' jobs, comma-separated (baselines,layers,loss; default all)",
     )
     parser.add_argument(
+        "--rows", default=None,
+        help="--plan study: only these rows' jobs, comma-separated row names (e.g. parallelnet,mtp,covernet)",
+    )
+    parser.add_argument(
         "--allow-selection-on-reported-split", action="store_true",
         help="tabulate rows whose checkpoint was chosen on the split they are scored on (a leak)",
     )

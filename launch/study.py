@@ -219,6 +219,15 @@ def run_study(args: Any, console: Any, err_console: Any, run_cli: Any) -> int:
                               f"{', '.join(unknown) or '(none given)'}; choose from {', '.join(known)}")
             return 2
         jobs = [j for j in jobs if j.table in wanted]
+    if args.rows:
+        wanted = [r.strip() for r in str(args.rows).split(",") if r.strip()]
+        known = sorted({j.row.name for j in jobs})
+        unknown = [r for r in wanted if r not in known]
+        if unknown or not wanted:
+            err_console.print(f"[bold red]compare:[/] --rows {args.rows!r}: unknown row(s) "
+                              f"{', '.join(unknown) or '(none given)'}; choose from {', '.join(known)}")
+            return 2
+        jobs = [j for j in jobs if j.row.name in wanted]
     pending = [j for j in jobs if not j.result.is_file()]
     console.print(f"study: {len(jobs) - len(pending)} of {len(jobs)} jobs recorded in {results}")
     for job in pending:

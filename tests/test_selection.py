@@ -167,3 +167,20 @@ def test_study_tables_option_runs_only_the_named_tables(
     assert main([*base, "--tables", "baselines,nope"]) == 2
     assert "nope" in capsys.readouterr().err
     assert not (tmp_path / "res").exists()
+
+
+def test_study_rows_option_runs_only_the_named_rows(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from launch.cli import main
+
+    base = ["compare", "--plan", "study", "--root", str(tmp_path / "runs"),
+            "--results", str(tmp_path / "res"), "--tables", "baselines"]
+    assert main([*base, "--rows", "parallelnet,mtp"]) == 0
+    out = capsys.readouterr().out
+    assert "parallelnet-s2" in out and "mtp-s1" in out
+    assert "parallelnet-pma" not in out and "covernet" not in out and "physics_oracle" not in out
+    assert main([*base, "--rows", "mtp,nope"]) == 2
+    err = capsys.readouterr().err
+    assert "nope" in err and "covernet" in err  # names the bad row and the choices
+    assert not (tmp_path / "res").exists()
