@@ -21,7 +21,9 @@ K modes are read out is the ``decoder``:
   hypotheses are the modes. In training mode the module returns all N x K_b hypotheses with their scores
   (trajectories [B, M, T, 2], logits [B, M]), so the fused MTP loss's classification term learns to rank
   the hypothesis closest to the ground truth first among all of them; in eval mode, the top K. The modes
-  keep the branches' spread by construction, and at initialisation they are the union's top K.
+  keep the branches' spread by construction, and at initialisation they are the union's top K. The
+  eval-mode pick is the ``readout``: ``top`` (the K best scores), ``nms`` or ``coverage`` (greedy, so
+  that hypotheses several branches agree on do not take several modes; :func:`greedy_readout`).
 - ``refine``: the K most probable hypotheses of the union (by their branch's own log-probability) seed
   the K modes: each seed's encoded element queries the whole set (MAB), the modes see each other (SAB),
   and each mode is its seed trajectory plus a decoded offset (zero at initialisation), with the seed's
@@ -44,6 +46,7 @@ from torch import nn
 from fusion.set_transformer import ISAB, MAB, PMA, SAB
 
 FUSION_DECODERS = ("pma", "mixture", "refine", "select")
+FUSION_READOUTS = ("top", "nms", "coverage")  # select decoder, eval mode: how K of the M are picked
 
 
 class Hypotheses(Protocol):
@@ -64,7 +67,7 @@ class HypothesisFusion(nn.Module):
     def __init__(self, num_branches: int, num_modes: int, feature_dim: int, dim: int = 128, heads: int = 4,
                  layers: int = 2, inducing: int = 0, use_feature: bool = True, layer_norm: bool = False,
                  horizon: int = 12, traj_scale: float = 10.0, decoder: str = "pma",
-                 num_branch_modes: int = 0) -> None:
+                 num_branch_modes: int = 0, readout: str = "top", radius: float = 2.0) -> None:
         super().__init__()
         if decoder not in FUSION_DECODERS:
             raise ValueError(f"fusion decoder {decoder!r} is not valid; choose one of "
@@ -77,6 +80,10 @@ class HypothesisFusion(nn.Module):
         self.horizon = horizon
         self.decoder_kind = decoder
         self.traj_scale = float(traj_scale)
+        if readout not in FUSION_READOUTS or radius <= 0:
+            raise ValueError(f"fusion readout {readout!r} / radius {radius}: choose a readout of "
+                             f"{list(FUSION_READOUTS)} and a radius > 0 (metres)")
+        self.readout, self.radius = readout, float(radius)
         self.embed = nn.Linear(horizon * 2 + 1, dim)
         self.branch_embedding = nn.Parameter(torch.zeros(num_branches, dim))
         nn.init.normal_(self.branch_embedding, std=0.02)
@@ -128,7 +135,9 @@ class HypothesisFusion(nn.Module):
             scores = torch.cat(logps, dim=1) + self.score_head(enc).squeeze(-1)  # [B, M]
             if self.training:  # every hypothesis: the loss ranks the closest one first among all M
                 return traj_all.reshape(bsz, -1, self.horizon, 2), scores
-            logits, top = scores.topk(self.num_modes, dim=1)  # [B, K], most probable first
+            logits, top = (scores.topk(self.num_modes, dim=1) if self.readout == "top"
+                           else greedy_readout(traj_all.reshape(bsz, -1, self.horizon, 2), scores,
+                                               self.num_modes, self.readout, self.radius))  # [B, K]
             traj = traj_all.gather(1, top.unsqueeze(-1).expand(-1, -1, traj_all.shape[-1]))
             return traj.reshape(bsz, self.num_modes, self.horizon, 2), logits
         if self.decoder_kind == "refine":
@@ -147,3 +156,56 @@ class HypothesisFusion(nn.Module):
                 traj = traj + torch.softmax(scores, dim=-1) @ traj_all  # [B, K, 2T]
             logits = self.logit_head(z).squeeze(-1)
         return traj.reshape(bsz, self.num_modes, self.horizon, 2), logits
+
+
+def greedy_readout(traj: torch.Tensor, scores: torch.Tensor, k: int, readout: str, radius: float
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """K of M hypotheses picked greedily (eval-mode readout of the ``select`` decoder).
+
+    traj [B, M, T, 2], scores [B, M] -> (logits [B, K], indices [B, K]).
+
+    - ``nms``: by score, skipping hypotheses whose mean pointwise distance to a pick is under ``radius``;
+    - ``coverage``: the hypothesis that covers the most not yet covered probability mass, where
+      ``softmax(scores)`` is the fused distribution over the M hypotheses and a pick covers every
+      hypothesis within ``radius`` of it at every time step (the miss-rate criterion at 2 m): the
+      greedy maximiser of the expected hit rate of the K picks under the model's own distribution
+      (equal gains go to the more probable hypothesis).
+
+    When nothing left gains (nms: every hypothesis is near a pick), the best-scored unpicked ones fill
+    the remaining places. The logits are the picks' own scores made non-increasing in pick order (a
+    later pick keeps at most the score of the one before it, minus 1e-4 a place), so sorting by them
+    reproduces the order.
+    """
+    bsz, m = scores.shape
+    if k > m:
+        raise ValueError(f"cannot pick {k} of {m} hypotheses")
+    if readout not in ("nms", "coverage"):
+        raise ValueError(f"unknown readout {readout!r}; choose nms or coverage")
+    diff = (traj.unsqueeze(2) - traj.unsqueeze(1)).norm(dim=-1)  # [B, M, M, T]
+    near = (diff.mean(dim=-1) if readout == "nms" else diff.amax(dim=-1)) < radius  # [B, M, M]
+    rows = torch.arange(bsz, device=scores.device)
+    neg = torch.finfo(scores.dtype).min
+    prob = torch.softmax(scores, dim=1)
+    free = torch.ones(bsz, m, dtype=torch.bool, device=scores.device)  # nms: not near a pick
+    uncovered = torch.ones(bsz, m, dtype=scores.dtype, device=scores.device)  # coverage: mass left
+    taken = torch.zeros(bsz, m, dtype=torch.bool, device=scores.device)
+    picks = []
+    for _ in range(k):
+        fill = torch.where(taken, neg, scores).argmax(dim=1)  # the best-scored hypothesis not taken
+        if readout == "nms":
+            idx = torch.where(free.any(dim=1), torch.where(free, scores, neg).argmax(dim=1), fill)
+        else:
+            gain = (near.to(scores.dtype) @ (prob * uncovered).unsqueeze(-1)).squeeze(-1)  # [B, M]
+            gain = torch.where(taken, -1.0, gain + 1e-6 * prob)  # equal gains: the more probable
+            best = gain.argmax(dim=1)
+            idx = torch.where(gain[rows, best] > 1e-9, best, fill)
+        picks.append(idx)
+        taken[rows, idx] = True
+        hit = near[rows, idx]  # [B, M]: hypotheses near the pick
+        free = free & ~hit & ~taken
+        uncovered = uncovered * (~hit).to(scores.dtype)
+    top = torch.stack(picks, dim=1)  # [B, K]
+    own = scores.gather(1, top)
+    step = 1e-4 * torch.arange(k, device=scores.device, dtype=scores.dtype)
+    logits = torch.cummin(own + step, dim=1).values - step  # non-increasing, = own where already so
+    return logits, top

@@ -47,7 +47,7 @@ from data.submission import SubmissionError, to_global_predictions, validate_sub
 from launch.predict import ModelOutputs, predict_dataset
 from launch.timing import time_inference
 from launch.trainer import build_dataset, load_run_model
-from parallel_backbones.checkpoint import read_checkpoint
+from parallel_backbones.checkpoint import INFERENCE_FIELDS, read_checkpoint
 from parallel_backbones.distributed import env_world_size, init_distributed, launch, shutdown_distributed
 from parallel_backbones.engine import LocalEngine, ModelLoss
 from parallel_backbones.runner import FanInEngine
@@ -126,9 +126,28 @@ def write_evaluation(
     return Path(out_dir)
 
 
-def eval_dir(run_dir: Path, split: str) -> Path:
-    """Where ``evaluate`` writes a run's results for a split."""
-    return Path(run_dir) / "eval" / split
+def eval_dir(run_dir: Path, split: str, overrides: list[str] | None = None) -> Path:
+    """Where ``evaluate`` writes a run's results for a split (``RUN/eval/SPLIT``; with inference
+    overrides ``RUN/eval/SPLIT+key=value+...``, so the plain evaluation is never overwritten)."""
+    name = "+".join([split, *(o.split(".", 1)[-1].replace(" ", "") for o in overrides or [])])
+    return Path(run_dir) / "eval" / name
+
+
+# model settings an evaluation may change: how the trained weights are read out, not the weights
+# (parallel_backbones.checkpoint.INFERENCE_FIELDS)
+INFERENCE_OVERRIDES = tuple(f"model.{k}" for k in INFERENCE_FIELDS)
+
+
+def check_inference_overrides(overrides: list[str]) -> None:
+    """Refuse an ``evaluate --set`` that would change the trained model rather than its readout."""
+    for o in overrides:
+        key = o.split("=", 1)[0].strip()
+        if "=" not in o or key not in INFERENCE_OVERRIDES:
+            raise EvaluationError(
+                f"--set {o!r}: evaluation can change only the readout settings "
+                f"{', '.join(INFERENCE_OVERRIDES)} (as KEY=VALUE); other settings change the trained "
+                "model: train a run with them"
+            )
 
 # --------------------------------------------------------------------------------------------------
 # Wiring
@@ -176,6 +195,7 @@ def evaluate_command(
     out: Path | None = None,
     which: str = "best",
     nproc: int = 1,
+    overrides: list[str] | None = None,
 ) -> str:
     """The ``parallelnet evaluate`` command line that reproduces an evaluation."""
     parts = ["parallelnet", "evaluate"]
@@ -190,6 +210,8 @@ def evaluate_command(
         parts += ["--checkpoint", which]
     if nproc != 1:
         parts += ["--nproc", str(nproc)]
+    for o in overrides or []:
+        parts += ["--set", o]
     if out is not None:
         parts += ["--out", str(out)]
     return " ".join(shlex.quote(p) for p in parts)
@@ -256,14 +278,15 @@ def build_eval_dataset(
 
 def predict_distributed(
     run_dir: Path, which: str, nproc: int, dataroot: str | Path, version: str, split: str, batch_size: int,
-    cores: int | None = None,
+    cores: int | None = None, overrides: list[str] | None = None,
 ) -> tuple[ModelOutputs, dict[str, Any] | None]:
     """Branch-parallel inference of a run over ``nproc`` spawned ranks (the runner's placement, each rank
     rasterizing only the layers of its own branches; :func:`_infer_rank`). -> the outputs in dataset order
     and the branch-parallel batch-100 timing measured over the ranks."""
     with tempfile.TemporaryDirectory(prefix="parallelnet-infer-") as tmp:
         out_file = Path(tmp) / "outputs.npz"
-        args = (str(run_dir), which, str(dataroot), version, split, batch_size, str(out_file))
+        args = (str(run_dir), which, str(dataroot), version, split, batch_size, str(out_file),
+                list(overrides or []))
         launch(_infer_rank, nproc, args, cores=cores)
         with np.load(out_file, allow_pickle=False) as z:
             outputs = ModelOutputs(
@@ -279,12 +302,13 @@ def predict_distributed(
 
 
 def _infer_rank(
-    run_dir: str, which: str, dataroot: str, version: str, split: str, batch_size: int, out_file: str
+    run_dir: str, which: str, dataroot: str, version: str, split: str, batch_size: int, out_file: str,
+    overrides: list[str] | None = None,
 ) -> None:
     """One rank of branch-parallel inference: this rank's branches, the fusion on the fusion ranks,
     the predictions (``launch.predict.predict_dataset``) and the timing gathered on rank 0 and written to
     ``out_file``."""
-    model, cfg = load_run_model(run_dir, which=which)
+    model, cfg = load_run_model(run_dir, which=which, overrides=overrides)
     d = cfg.dist
     placement = d.placement_for(len(cfg.model.branch_layers), env_world_size())
     env = init_distributed(d.timeout_s, device="cpu" if d.backend == "gloo" else None, cores=d.cores or None)
@@ -338,13 +362,17 @@ def evaluate_run(
     timing: bool = True,
     command: str | None = None,
     progress: bool = True,
+    overrides: list[str] | None = None,
 ) -> EvaluationResult:
     """Predict a split with a trained run (in this process, or branch-parallel over ``nproc`` ranks), write
-    the submission, score it with the devkit."""
+    the submission, score it with the devkit. ``overrides``: readout settings (``INFERENCE_OVERRIDES``,
+    ``key=value``) to score the same weights with; their results go to ``RUN/eval/SPLIT+...``."""
     run_dir = Path(run_dir)
+    overrides = list(overrides or [])
+    check_inference_overrides(overrides)
     check_run_dir(run_dir, which)
     try:
-        model, cfg = load_run_model(run_dir, which=which)
+        model, cfg = load_run_model(run_dir, which=which, overrides=overrides)
     except (FileNotFoundError, ValueError) as err:  # CheckpointError and friends carry the fix
         raise EvaluationError(f"cannot load {run_dir}: {err}") from err
     if (dataroot and str(dataroot) != str(cfg.data.dataroot)) or (version and version != cfg.data.version):
@@ -352,7 +380,7 @@ def evaluate_run(
     dataroot = dataroot or cfg.data.dataroot
     version = version or cfg.data.version
     split = split or _default_split(version)
-    out_dir = Path(out_dir) if out_dir is not None else eval_dir(run_dir, split)
+    out_dir = Path(out_dir) if out_dir is not None else eval_dir(run_dir, split, overrides)
     _nusc, helper = _open(dataroot, version)
     tokens = _split_tokens(split, dataroot, version)
     dataset = build_eval_dataset(cfg, dataroot, version, split)
@@ -370,7 +398,7 @@ def evaluate_run(
         except ValueError as err:
             raise EvaluationError(f"--nproc {nproc}: {err}") from err
         outputs, parallel_timing = predict_distributed(
-            run_dir, which, nproc, dataroot, version, split, batch_size, cfg.dist.cores or None
+            run_dir, which, nproc, dataroot, version, split, batch_size, cfg.dist.cores or None, overrides
         )
     else:
         found = predict_dataset(engine, dataset, batch_size, num_workers, progress=progress)
@@ -400,6 +428,8 @@ def evaluate_run(
         "arch": cfg.model.arch,
         "branch_layers": list(cfg.model.branch_layers),
         "num_modes": int(outputs.trajectories.shape[1]),
+        "overrides": overrides,
+        "readout": {k: getattr(cfg.model, k) for k in INFERENCE_FIELDS},
         "dataroot": str(dataroot),
         "version": version,
         "split": split,
@@ -419,7 +449,8 @@ def evaluate_run(
             version=version,
             which=which,
             nproc=nproc,
-            out=None if out_dir == eval_dir(run_dir, split) else out_dir,
+            out=None if out_dir == eval_dir(run_dir, split, overrides) else out_dir,
+            overrides=overrides,
         ),
         "devkit_command": (
             "python -m nuscenes.eval.prediction.compute_metrics "
@@ -516,6 +547,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default: RUN/eval/SPLIT; for --baseline: runs/BASELINE/eval/SPLIT)",
     )
     parser.add_argument("--no-timing", action="store_true", help="skip the batch-100 inference timing")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="score the run's weights with another readout (repeat): only "
+        + ", ".join(INFERENCE_OVERRIDES) + "; results go to RUN/eval/SPLIT+KEY=VALUE unless --out",
+    )
 
 
 def _fail(err: BaseException) -> int:
@@ -553,6 +589,7 @@ def run(args: argparse.Namespace) -> int:
                 num_workers=args.workers,
                 out_dir=args.out,
                 timing=not args.no_timing,
+                overrides=args.set,
             )
             label = str(args.run)
     except DistributedRunError as err:  # a rank's error with its fix, as one process would print it

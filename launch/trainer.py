@@ -123,16 +123,18 @@ def local_engine(cfg: RunConfig, model: nn.Module, device: torch.device) -> Loca
 
 
 def load_run_model(
-    run_dir: str | Path, which: str = "best", device: str | torch.device = "cpu"
+    run_dir: str | Path, which: str = "best", device: str | torch.device = "cpu",
+    overrides: list[str] | None = None,
 ) -> tuple[nn.Module, RunConfig]:
     """The trained model of a run folder (``which``: ``best``, ``last`` or a checkpoint file name), in
-    eval mode, and the run's config."""
+    eval mode, and the run's config (with ``overrides``, ``key=value`` strings, applied: settings such as
+    ``model.fusion_readout`` that change how the weights are read out, not the weights)."""
     run_dir = Path(run_dir)
     if not (run_dir / "config.toml").is_file():
         raise FileNotFoundError(
             f"{run_dir} has no config.toml; it is not a run folder written by `parallelnet train`"
         )
-    cfg = load_config(str(run_dir / "config.toml"))
+    cfg = load_config(str(run_dir / "config.toml"), overrides)
     path = run_dir / (which if which.endswith(".pt") else f"{which}.pt")
     ckpt = read_checkpoint(path)
     check_arch(ckpt["arch"], dataclasses.asdict(cfg.model), path)

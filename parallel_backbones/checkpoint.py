@@ -33,6 +33,9 @@ CHECKPOINT_FORMAT = "parallelnet-checkpoint/1"
 # model-config fields that checkpoints of older versions carry in ``arch`` and that are no architecture
 # (``branch_executor`` is the ``[gpu]`` table's now): dropped on read, so those checkpoints load unchanged
 LEGACY_ARCH_FIELDS = ("branch_executor",)
+# model settings that change how the trained weights are read out at inference, not the weights: a
+# checkpoint loads whatever they are (and whether it recorded them)
+INFERENCE_FIELDS = ("fusion_readout", "fusion_radius")
 
 
 class CheckpointError(ValueError):
@@ -171,8 +174,8 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
 
 def check_arch(saved: Mapping[str, Any], expected: Mapping[str, Any],
                path: str | Path = "checkpoint") -> None:
-    """Raise ``CheckpointError`` naming every architecture field that differs."""
-    keys = sorted(set(saved) | set(expected))
+    """Raise ``CheckpointError`` naming every architecture field that differs (``INFERENCE_FIELDS`` aside)."""
+    keys = sorted((set(saved) | set(expected)) - set(INFERENCE_FIELDS))
     diff = [f"{k}: checkpoint {saved.get(k, '<missing>')!r} vs model {expected.get(k, '<missing>')!r}"
             for k in keys if saved.get(k) != expected.get(k)]
     if diff:

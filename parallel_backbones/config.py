@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from data.raster import parse_layer_name
-from fusion.hypothesis_fusion import FUSION_DECODERS
+from fusion.hypothesis_fusion import FUSION_DECODERS, FUSION_READOUTS
 
 MAX_SUBMISSION_MODES = 25  # the nuScenes prediction challenge accepts at most 25 modes per agent
 ARCHS = ("parallelnet", "mtp", "covernet")
@@ -38,6 +38,8 @@ class ModelConfig:
     fusion_use_feature: bool = True  # append each branch's pooled image feature to its hypotheses
     fusion_layer_norm: bool = False
     fusion_decoder: str = "pma"  # pma | mixture | refine | select: how the K modes are read out (fusion/)
+    fusion_readout: str = "top"  # select decoder, eval mode: top | nms | coverage (fusion/)
+    fusion_radius: float = 2.0  # metres: the nms / coverage distance
     covernet_eps: float = 4.0  # metres; greedy epsilon cover of the training futures
     covernet_max_candidates: int = 6000  # training futures considered for the cover (random subset)
 
@@ -84,6 +86,14 @@ class ModelConfig:
         if self.fusion_decoder not in FUSION_DECODERS:
             raise ValueError(f"model.fusion_decoder={self.fusion_decoder!r} is not valid; choose one of "
                              f"{list(FUSION_DECODERS)}")
+        if self.fusion_readout not in FUSION_READOUTS:
+            raise ValueError(f"model.fusion_readout={self.fusion_readout!r} is not valid; choose one of "
+                             f"{list(FUSION_READOUTS)}")
+        if self.fusion_radius <= 0:
+            raise ValueError(f"model.fusion_radius={self.fusion_radius} must be > 0 (metres)")
+        if self.fusion_readout != "top" and self.fusion_decoder != "select":
+            raise ValueError(f"model.fusion_readout={self.fusion_readout!r} reads out the select decoder "
+                             f"only; set model.fusion_decoder=\"select\" or model.fusion_readout=\"top\"")
         hypotheses = len(self.branch_layers) * self.num_branch_modes
         if (self.arch == "parallelnet" and self.fusion_decoder in ("refine", "select")
                 and hypotheses < self.num_modes):

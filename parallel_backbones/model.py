@@ -50,7 +50,8 @@ class ParallelNet(nn.Module):
                                        cfg.fusion_dim, cfg.fusion_heads, cfg.fusion_layers,
                                        cfg.fusion_inducing, cfg.fusion_use_feature, cfg.fusion_layer_norm,
                                        traj_scale=cfg.traj_scale, decoder=cfg.fusion_decoder,
-                                       num_branch_modes=cfg.num_branch_modes)
+                                       num_branch_modes=cfg.num_branch_modes, readout=cfg.fusion_readout,
+                                       radius=cfg.fusion_radius)
 
     def _check(self, images: torch.Tensor, state: torch.Tensor) -> None:
         if images.ndim != 5 or images.shape[2] != 3:

@@ -186,6 +186,9 @@ def _cases(tmp: Path, world: Path, cache: Path, run: Path) -> dict[str, Case]:
                                       "--workers must be >= 0", None, [run]),
         "evaluate, cache missing": Case(["evaluate", "--run", str(cacheless), "--no-timing"],
                                         "no raster cache at", None, [cacheless]),
+        "evaluate --set a weight setting": Case(
+            ["evaluate", "--run", str(run), "--set", "model.hidden=3"], "only the readout settings", None,
+            [run]),
     }
     if torch.cuda.is_available():
         del cases["cuda without a GPU, 2 ranks"]
@@ -217,6 +220,7 @@ CASE_IDS = [
     "layout that does not fit, torchrun", "damaged last.pt, 2 ranks", "resume another batch size",
     "resume another seed", "resume other samples", "resume before the first checkpoint",
     "evaluate --batch-size 0", "evaluate --workers -1", "evaluate, cache missing",
+    "evaluate --set a weight setting",
 ]
 
 

@@ -412,6 +412,34 @@ def test_branch_parallel_inference_gives_the_same_submission(trained_run, tmp_pa
     assert not (tmp_path / "six").exists()
 
 
+@pytest.mark.timeout(300)
+def test_a_readout_override_scores_the_same_weights_in_both_layouts(trained_run, tmp_path):
+    """``evaluate --set model.fusion_readout=...``: the override reaches the ranks of branch-parallel
+    inference, the result goes to its own folder and records the readout; a weight setting is refused."""
+    def subs(result):
+        entries = json.loads((result.out_dir / "submission.json").read_text())
+        return np.array([p["prediction"] for p in entries])
+
+    top = subs(evaluate.evaluate_run(trained_run, SPLIT, batch_size=50, out_dir=tmp_path / "top",
+                                     timing=False, progress=False))
+    # at 0.3 m some of this two-step model's hypotheses (all within a metre or so) are skipped
+    sets = ["model.fusion_readout=nms", "model.fusion_radius=0.3"]
+    one = evaluate.evaluate_run(trained_run, SPLIT, batch_size=50, timing=False, progress=False,
+                                overrides=sets)
+    assert one.out_dir == trained_run / "eval" / f"{SPLIT}+fusion_readout=nms+fusion_radius=0.3"
+    assert one.summary["readout"] == {"fusion_readout": "nms", "fusion_radius": 0.3}
+    assert "--set model.fusion_readout=nms" in one.summary["command"]
+    a = subs(one)
+    assert a.shape == top.shape and not np.allclose(a, top)
+    two = evaluate.evaluate_run(trained_run, SPLIT, batch_size=50, nproc=2, out_dir=tmp_path / "two",
+                                timing=False, overrides=sets)
+    np.testing.assert_allclose(subs(two), a, atol=1e-4)  # the ranks read out the same way
+    with pytest.raises(EvaluationError, match="only the readout settings"):
+        evaluate.evaluate_run(trained_run, SPLIT, out_dir=tmp_path / "bad", timing=False,
+                              overrides=["model.num_modes=5"])
+    assert not (tmp_path / "bad").exists()
+
+
 def test_demo_stages_are_valid_commands(tmp_path):
     """Every stage of `parallelnet demo` parses with the real CLI (a renamed flag fails here first)."""
     from launch import demo

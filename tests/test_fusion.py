@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -133,3 +135,67 @@ def test_scaled_head_init_divides_the_initial_trajectories_only() -> None:
     assert torch.equal(out["scaled"].logits, out["default"].logits)
     with pytest.raises(ValueError, match="head_init"):
         Branch(3, 0.25, 32, head_init="zeros")
+
+
+def _line(end_x: float, n: int = 12) -> torch.Tensor:
+    """A straight trajectory [T, 2] from the origin to (end_x, 30)."""
+    t = torch.linspace(1 / n, 1, n)[:, None]
+    return t * torch.tensor([end_x, 30.0])
+
+
+def _clusters() -> tuple[torch.Tensor, torch.Tensor]:
+    """Three hypotheses within 0.3 m of straight (scores 1.0, 0.95, 0.9), one left (1.5), one right (0.5)."""
+    traj = torch.stack([_line(0.0), _line(0.2), _line(-0.2), _line(-20.0), _line(20.0)])[None]
+    return traj, torch.tensor([[1.0, 0.95, 0.9, 1.5, 0.5]])
+
+
+def test_coverage_readout_takes_the_mass_the_branches_agree_on_first() -> None:
+    from fusion.hypothesis_fusion import greedy_readout
+
+    traj, scores = _clusters()
+    assert scores.topk(3).indices[0, 0] == 3  # by score alone: the single 'left' one first
+    logits, idx = greedy_readout(traj, scores, 3, "coverage", 2.0)
+    # the straight cluster holds about 3 e^1 of the mass against e^1.5: one pick for it, then the others
+    assert idx[0, 0] in (0, 1, 2) and idx[0, 1:].tolist() == [3, 4]
+    assert bool((logits[:, :-1] >= logits[:, 1:]).all())  # sorting by probability keeps the pick order
+    _, idx = greedy_readout(traj, scores, 3, "nms", 2.0)
+    assert idx[0].tolist() == [3, 0, 4]  # by score, skipping the straight duplicates
+    _, top = greedy_readout(traj, scores, 3, "coverage", 1e-3)  # nothing near another: the top K
+    assert top[0].tolist() == scores.topk(3).indices[0].tolist()
+    logits, idx = greedy_readout(traj, scores, 5, "nms", 100.0)  # all near: the rest fill in by score
+    assert idx[0].tolist() == [3, 0, 1, 2, 4] and bool((logits[:, :-1] > logits[:, 1:]).all())
+
+
+@pytest.mark.parametrize("readout", ("nms", "coverage"))
+def test_select_readouts_pick_distinct_hypotheses_of_the_union(readout: str) -> None:
+    hyps = _hyps(6)
+    f = _fusion("select", perturb=True)
+    f.readout, f.radius = readout, 8.0
+    traj, logits = f(hyps)
+    union_t = torch.cat([h.trajectories for h in hyps], dim=1)  # [B, M, 12, 2]
+    match = (traj[:, :, None] - union_t[:, None]).abs().amax(dim=(-1, -2)) == 0  # [B, K, M]
+    assert bool(match.any(-1).all())  # every mode is one of the hypotheses
+    first = match.float().argmax(-1)
+    assert all(len(set(r.tolist())) == K for r in first)  # K different ones
+    assert bool((logits[:, :-1] >= logits[:, 1:]).all())
+    assert f.train()(hyps)[0].shape[1] == N * KB  # training: every hypothesis, whatever the readout
+    with pytest.raises(ValueError, match="readout"):
+        HypothesisFusion(N, K, D, decoder="select", num_branch_modes=KB, readout="vote")
+
+
+def test_readout_settings_are_checked_and_do_not_bind_a_checkpoint() -> None:
+    from launch.config import load_config
+    from parallel_backbones.checkpoint import CheckpointError, check_arch
+
+    cfg = load_config("study", ["model.fusion_readout=coverage", "model.fusion_radius=1.5"])
+    assert cfg.model.fusion_readout == "coverage"
+    for bad, match in ((["model.fusion_readout=vote"], "fusion_readout"),
+                       (["model.fusion_radius=0"], "fusion_radius"),
+                       (["model.fusion_decoder=pma", "model.fusion_readout=nms"], "select decoder only")):
+        with pytest.raises(ValueError, match=match):
+            load_config("study", bad)
+    saved = dataclasses.asdict(load_config("study").model)
+    saved.pop("fusion_readout")  # a checkpoint written before the readout existed
+    check_arch(saved, dataclasses.asdict(cfg.model))  # loads with any readout
+    with pytest.raises(CheckpointError, match="fusion_dim"):
+        check_arch({**saved, "fusion_dim": 7}, dataclasses.asdict(cfg.model))
