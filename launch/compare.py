@@ -32,7 +32,7 @@ from rich.table import Table
 
 from data.atomic import atomic_write_json, atomic_write_text
 from data.physics_baselines import BASELINES
-from launch.evaluate import PAPER_COLUMNS, evaluate_command, scalar_metrics
+from launch.evaluate import PAPER_COLUMNS, eval_dir, evaluate_command, scalar_metrics
 
 console = Console()
 err_console = Console(stderr=True, soft_wrap=True)  # errors: one unbroken line, on stderr
@@ -45,13 +45,16 @@ FULL_RASTER_OVERRIDE = f'model.branch_layers=["{FULL_RASTER}"]'
 @dataclass
 class PlanRow:
     """One row of a plan: a training config (preset or TOML path + ``--set`` overrides) or a physics
-    baseline; ``name`` is its run folder under the plan's root."""
+    baseline; ``name`` is its run folder under the plan's root. ``readout``: ``evaluate --set`` overrides
+    (readout settings, e.g. ``model.fusion_readout=coverage``) that score the trained weights another way
+    (``RUN/eval/SPLIT+...``); rows that differ only in them share one training."""
 
     label: str
     name: str
     config: str | None = None
     overrides: list[str] = field(default_factory=list)
     baseline: str | None = None
+    readout: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -179,13 +182,14 @@ class Row:
     selected_on: str | None = None  # the split that chose the checkpoint (None: the latest weights)
 
 
-def find_summary(path: Path, split: str | None) -> Path | None:
-    """``summary.json`` of an evaluation folder, or of ``RUN/eval/<split>/`` (any split if None and one)."""
+def find_summary(path: Path, split: str | None, readout: list[str] | None = None) -> Path | None:
+    """``summary.json`` of an evaluation folder, or of ``RUN/eval/<split>/`` (any split if None and one;
+    with ``readout`` overrides, of ``RUN/eval/<split>+...``: ``launch.evaluate.eval_dir``)."""
     path = Path(path)
     if (path / "summary.json").is_file():
         return path / "summary.json"
     if split is not None:
-        p = path / "eval" / split / "summary.json"
+        p = eval_dir(path, split, readout) / "summary.json"
         return p if p.is_file() else None
     found = sorted((path / "eval").glob("*/summary.json"))
     return found[0] if len(found) == 1 else None
@@ -218,6 +222,7 @@ def plan_evaluate_command(
     baseline: str | None = None,
     dataroot: str | None = None,
     version: str | None = None,
+    readout: list[str] | None = None,
 ) -> str:
     """The ``parallelnet evaluate`` command line of a plan row (a run folder or a physics baseline)."""
     if baseline:
@@ -228,7 +233,8 @@ def plan_evaluate_command(
             version=version,
             out=Path(run_dir) / "eval" / str(split),
         )
-    return evaluate_command(run=Path(run_dir), split=split, dataroot=dataroot, version=version)
+    return evaluate_command(run=Path(run_dir), split=split, dataroot=dataroot, version=version,
+                            overrides=readout)
 
 
 def row_from_folder(path: Path, split: str | None, label: str | None = None) -> Row:

@@ -4,7 +4,9 @@
         --root runs/study --results docs/results/study --train-arg=--nproc=2 --execute
 
 Tables (the ``study`` plan): ``baselines`` (ParallelNet with the config's fusion, ParallelNet with the
-original PMA fusion, MTP, CoverNet: seeds 0, 1, 2; the devkit's physics oracle and constant velocity once),
+original PMA fusion, MTP, CoverNet: seeds 0, 1, 2; the config's ParallelNet runs scored again with the
+``coverage`` readout chosen on ``train_val``, ``CHOSEN_READOUT``, no training of their own; the devkit's
+physics oracle and constant velocity once),
 ``layers`` (the branch sets {2,3,4}, {1,2,4}, {1,2,3}, {1,2,3,4}: seeds 0, 1) and ``loss`` (angle-scaled vs
 MTP loss at 12 and 3 modes: seeds 0, 1). Every run is selected on ``train_val`` (the ``study`` preset's
 ``data.val_split``) and reported on ``val``; a row whose checkpoint was chosen on the reported split is
@@ -38,6 +40,9 @@ from launch.evaluate import PAPER_COLUMNS, scalar_metrics
 STUDY_TABLES = (("baselines", (0, 1, 2)), ("layers", (0, 1)), ("loss", (0, 1)))
 # the original fusion (PMA seeds decoded afresh, default head initialisation) as one named variant
 ORIGINAL_FUSION = ["model.fusion_decoder=pma", "model.head_init=default"]
+# the readout chosen on train_val over seeds 0 and 1 (docs/model.md, "What the fusion does", point 7):
+# the chosen row's own runs scored again with it, no training of their own
+CHOSEN_READOUT = ["model.fusion_readout=coverage", "model.fusion_radius=1"]
 
 
 @dataclass
@@ -64,13 +69,16 @@ def study_plans(config: str) -> list[tuple[Any, tuple[int, ...]]]:
             chosen.label = f"ParallelNet ({load_config(config).model.fusion_decoder} fusion)"
             original = PlanRow("ParallelNet (original PMA fusion)", "parallelnet-pma", config,
                                list(ORIGINAL_FUSION))
-            plan.rows = [chosen, *learned, original, *(r for r in plan.rows if r.baseline)]
+            readout = PlanRow(chosen.label[:-1] + ", coverage readout 1 m)", "parallelnet-coverage", config,
+                              list(chosen.overrides), readout=list(CHOSEN_READOUT))
+            plan.rows = [chosen, *learned, original, readout, *(r for r in plan.rows if r.baseline)]
         out.append((plan, seeds))
     return out
 
 
 def _run_key(row: PlanRow) -> str:
-    """Rows that train the same thing share a run: the resolved config of the row (seed aside)."""
+    """Rows that train the same thing share a run: the resolved config of the row (seed and readout
+    aside)."""
     from launch.config import load_config
 
     return json.dumps(load_config(str(row.config), row.overrides).to_dict(), sort_keys=True)
@@ -97,7 +105,8 @@ def study_jobs(config: str, root: Path, results: Path) -> list[Job]:
 def job_commands(job: Job, split: str, dataroot: str | None, version: str | None,
                  train_args: list[str]) -> list[list[str]]:
     """The commands still needed for ``job`` (argv lists): train (or resume), then evaluate."""
-    ev = shlex.split(plan_evaluate_command(job.run_dir, split, job.row.baseline, dataroot, version))
+    ev = shlex.split(plan_evaluate_command(job.run_dir, split, job.row.baseline, dataroot, version,
+                                           job.row.readout))
     if job.row.baseline:
         return [] if find_summary(job.run_dir, split) else [ev]
     cmds = []
@@ -107,7 +116,7 @@ def job_commands(job: Job, split: str, dataroot: str | None, version: str | None
         argv = shlex.split(train_command(job.run_dir, job.row.config, job.row.overrides, dataroot, version,
                                          [*train_args, "--seed", str(job.seed)]))
         cmds.append([*argv, "--resume"] if last.is_file() else argv)
-    if not finished or find_summary(job.run_dir, split) is None:
+    if not finished or find_summary(job.run_dir, split, job.row.readout) is None:
         cmds.append(ev)
     return cmds
 
@@ -128,7 +137,7 @@ def _finished(run_dir: Path) -> bool:
 
 def record_result(job: Job, split: str) -> dict[str, Any]:
     """Copy the job's evaluation summary (plus table, row, seed) to its result file (atomic)."""
-    path = find_summary(job.run_dir, split)
+    path = find_summary(job.run_dir, split, job.row.readout)
     if path is None:
         raise FileNotFoundError(f"{job.run_dir} has no evaluation on {split}")
     summary = json.loads(path.read_text())

@@ -118,6 +118,22 @@ def test_study_jobs_share_runs_order_seeds_and_resume(tmp_path: Path) -> None:
     assert full.run_dir == chosen.run_dir and full.result != chosen.result  # one run, two result files
     pma = next(j for j in by_table["baselines"] if j.row.name == "parallelnet-pma")
     assert "model.fusion_decoder=pma" in pma.row.overrides
+    # the chosen readout: the chosen row's own run, evaluated with --set into its own folder
+    cov = next(j for j in by_table["baselines"] if j.row.name == "parallelnet-coverage" and j.seed == 0)
+    assert cov.run_dir == chosen.run_dir and cov.result != chosen.result
+    ev = job_commands(cov, "val", "W", "v1.0-trainval", [])[-1]
+    assert ev[:2] == ["parallelnet", "evaluate"] and "model.fusion_readout=coverage" in ev
+    from launch.compare import find_summary
+
+    plain = chosen.run_dir / "eval" / "val"
+    plain.mkdir(parents=True)
+    (plain / "summary.json").write_text("{}")
+    assert find_summary(cov.run_dir, "val", cov.row.readout) is None  # the plain evaluation is not it
+    assert find_summary(chosen.run_dir, "val") == plain / "summary.json"
+    (plain / "summary.json").unlink()
+    plain.rmdir()
+    (chosen.run_dir / "eval").rmdir()
+    chosen.run_dir.rmdir()
     # a run with a last.pt but no finished epoch list resumes; an untouched one starts
     cmds = job_commands(chosen, "val", "W", "v1.0-trainval", [])
     assert cmds[0][:2] == ["parallelnet", "train"] and "--resume" not in cmds[0] and "--seed" in cmds[0]
