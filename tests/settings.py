@@ -20,4 +20,7 @@ TINY_TRAINING = [
     "train.log_every=1",
     "train.progress=false",
     "train.device=cpu",
+    # not measured: channels_last=auto times the backbone, so under load two runs that must compute the
+    # same could pick different memory formats (and differ in float reduction order)
+    "gpu.channels_last=off",
 ]
