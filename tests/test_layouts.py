@@ -39,6 +39,7 @@ def _argv(mini_world: Path, out: Path, nproc: int, *extra: str) -> list[str]:
         "train.threads=1",
         "train.progress=false",
         "train.device=cpu",
+        "gpu.channels_last=off",  # auto is timed: runs compared for equality must not measure
         f"dist.timeout_s={PG_TIMEOUT_S}",
     ]
     argv = ["train", "--config", "quick", "--dataroot", str(mini_world), "--version", "v1.0-mini"]

@@ -51,7 +51,8 @@ def _tiny(*extra: str) -> RunConfig:
                                  "model.num_modes=3", "model.num_branch_modes=2", "model.hidden=32",
                                  "model.fusion_dim=16", "model.fusion_layers=1", "train.batch_size=8",
                                  "train.epochs=2", "train.log_every=1", "train.progress=false",
-                                 "loss.aux_weight=0.5", "loss.fallback=random", *extra])
+                                 "loss.aux_weight=0.5", "loss.fallback=random",
+                                 "gpu.channels_last=off", *extra])  # auto is timed: not for equality
 
 
 def _lines(run: Path, kind: str) -> list[dict]:
