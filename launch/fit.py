@@ -467,7 +467,9 @@ def fit(
             st.batch = 0
             run.validate(st.epoch, partial=False)
             st.epoch += 1
-            st.stopped_early = run.patience_spent(st.epoch - 1)
+            # only the writer holds the validation: every process takes its decision, or the others
+            # would wait for a step that never comes
+            st.stopped_early = bool(engine.share(run.patience_spent(st.epoch - 1)))
             run.save_last(st.epoch, 0)
             progress.update(task, info=f"val minADE_5 {st.last_val.get('minADE_5', float('nan')):.3f}")
             if st.stopped_early:

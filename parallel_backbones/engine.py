@@ -172,6 +172,11 @@ class Engine(Protocol):
         """Collect one picklable object of every process on the writer (``None`` elsewhere)."""
         ...
 
+    def share(self, obj: Any) -> Any:
+        """The writer's picklable ``obj`` on every process (collective): a decision only the writer can
+        make (early stopping reads the validation, which only the writer holds) taken by all."""
+        ...
+
     def checkpoint_state(
         self, optimizer: torch.optim.Optimizer | None
     ) -> tuple[dict[str, Tensor], dict[str, Any] | None] | None:
@@ -275,6 +280,9 @@ class LocalEngine:
 
     def gather(self, obj: Any) -> list[Any]:
         return [obj]
+
+    def share(self, obj: Any) -> Any:
+        return obj
 
     def checkpoint_state(
         self, optimizer: torch.optim.Optimizer | None

@@ -454,6 +454,12 @@ class FanInEngine:
         dist.gather_object(obj, parts, dst=0)
         return parts
 
+    def share(self, obj: Any) -> Any:
+        """Global rank 0's (the writer's) ``obj`` on every rank (collective)."""
+        box = [obj if dist.get_rank() == 0 else None]
+        dist.broadcast_object_list(box, src=0)
+        return box[0]
+
     def checkpoint_state(
         self, optimizer: torch.optim.Optimizer | None
     ) -> tuple[dict[str, Tensor], dict[str, Any] | None] | None:

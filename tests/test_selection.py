@@ -72,6 +72,9 @@ def test_no_selection_on_the_reported_split_and_patience(tmp_path: Path) -> None
     assert sel["extra"]["selected_on"] == "train_val" and sel["epoch"] == 0
     again = train(flat, tmp_path / "pat", train_set, val_set, resume=True)
     assert again.step == res.step, "a run that patience stopped stays stopped"
+    # branch-parallel (2 gloo ranks): only the writer validates, every rank stops with it
+    two = train(flat, tmp_path / "pat2", train_set, val_set, nproc=2)
+    assert two is not None and two.epoch == 2 and len(_lines(tmp_path / "pat2", "stop")) == 1
     # patience is off without selection
     train(_tiny("optim.lr=0", "train.epochs=3", "train.patience=1", "data.val_split=val",
                 "gpu.channels_last=off"), tmp_path / "nopat", train_set, val_set)
