@@ -22,8 +22,9 @@ K modes are read out is the ``decoder``:
   (trajectories [B, M, T, 2], logits [B, M]), so the fused MTP loss's classification term learns to rank
   the hypothesis closest to the ground truth first among all of them; in eval mode, the top K. The modes
   keep the branches' spread by construction, and at initialisation they are the union's top K. The
-  eval-mode pick is the ``readout``: ``top`` (the K best scores), ``nms`` or ``coverage`` (greedy, so
-  that hypotheses several branches agree on do not take several modes; :func:`greedy_readout`).
+  eval-mode pick is the ``readout``: ``top`` (the K best scores), ``nms``, ``coverage`` or ``minade``
+  (greedy, so that hypotheses several branches agree on do not take several modes;
+  :func:`greedy_readout`).
 - ``refine``: the K most probable hypotheses of the union (by their branch's own log-probability) seed
   the K modes: each seed's encoded element queries the whole set (MAB), the modes see each other (SAB),
   and each mode is its seed trajectory plus a decoded offset (zero at initialisation), with the seed's
@@ -46,7 +47,7 @@ from torch import nn
 from fusion.set_transformer import ISAB, MAB, PMA, SAB
 
 FUSION_DECODERS = ("pma", "mixture", "refine", "select")
-FUSION_READOUTS = ("top", "nms", "coverage")  # select decoder, eval mode: how K of the M are picked
+FUSION_READOUTS = ("top", "nms", "coverage", "minade")  # select decoder, eval mode: how K of the M are picked
 
 
 class Hypotheses(Protocol):
@@ -169,7 +170,10 @@ def greedy_readout(traj: torch.Tensor, scores: torch.Tensor, k: int, readout: st
       ``softmax(scores)`` is the fused distribution over the M hypotheses and a pick covers every
       hypothesis within ``radius`` of it at every time step (the miss-rate criterion at 2 m): the
       greedy maximiser of the expected hit rate of the K picks under the model's own distribution
-      (equal gains go to the more probable hypothesis).
+      (equal gains go to the more probable hypothesis);
+    - ``minade``: the hypothesis that lowers most the expected minADE of the picks under the same
+      distribution, ``sum_j softmax(scores)_j * min_(i picked) ADE(i, j)`` (hypothesis j standing for
+      the ground truth): greedy weighted k-medoids, no radius; the first pick is the weighted medoid.
 
     When nothing left gains (nms: every hypothesis is near a pick), the best-scored unpicked ones fill
     the remaining places. The logits are the picks' own scores made non-increasing in pick order (a
@@ -179,21 +183,27 @@ def greedy_readout(traj: torch.Tensor, scores: torch.Tensor, k: int, readout: st
     bsz, m = scores.shape
     if k > m:
         raise ValueError(f"cannot pick {k} of {m} hypotheses")
-    if readout not in ("nms", "coverage"):
-        raise ValueError(f"unknown readout {readout!r}; choose nms or coverage")
+    if readout not in ("nms", "coverage", "minade"):
+        raise ValueError(f"unknown readout {readout!r}; choose nms, coverage or minade")
     diff = (traj.unsqueeze(2) - traj.unsqueeze(1)).norm(dim=-1)  # [B, M, M, T]
-    near = (diff.mean(dim=-1) if readout == "nms" else diff.amax(dim=-1)) < radius  # [B, M, M]
+    ade = diff.mean(dim=-1)  # [B, M, M]
+    near = (ade if readout == "nms" else diff.amax(dim=-1)) < radius  # [B, M, M]
     rows = torch.arange(bsz, device=scores.device)
     neg = torch.finfo(scores.dtype).min
     prob = torch.softmax(scores, dim=1)
     free = torch.ones(bsz, m, dtype=torch.bool, device=scores.device)  # nms: not near a pick
     uncovered = torch.ones(bsz, m, dtype=scores.dtype, device=scores.device)  # coverage: mass left
+    nearest = torch.full((bsz, m), float(ade.max()) + 1.0, dtype=scores.dtype, device=scores.device)  # minade
     taken = torch.zeros(bsz, m, dtype=torch.bool, device=scores.device)
     picks = []
     for _ in range(k):
         fill = torch.where(taken, neg, scores).argmax(dim=1)  # the best-scored hypothesis not taken
         if readout == "nms":
             idx = torch.where(free.any(dim=1), torch.where(free, scores, neg).argmax(dim=1), fill)
+        elif readout == "minade":  # expected min-ADE if candidate c were added: sum_j p_j min(m_j, ADE(c, j))
+            cost = (torch.minimum(nearest.unsqueeze(1), ade) * prob.unsqueeze(1)).sum(dim=-1)  # [B, M]
+            cost = torch.where(taken, torch.finfo(scores.dtype).max, cost - 1e-6 * prob)
+            idx = cost.argmin(dim=1)
         else:
             gain = (near.to(scores.dtype) @ (prob * uncovered).unsqueeze(-1)).squeeze(-1)  # [B, M]
             gain = torch.where(taken, -1.0, gain + 1e-6 * prob)  # equal gains: the more probable
@@ -204,6 +214,7 @@ def greedy_readout(traj: torch.Tensor, scores: torch.Tensor, k: int, readout: st
         hit = near[rows, idx]  # [B, M]: hypotheses near the pick
         free = free & ~hit & ~taken
         uncovered = uncovered * (~hit).to(scores.dtype)
+        nearest = torch.minimum(nearest, ade[rows, idx])
     top = torch.stack(picks, dim=1)  # [B, K]
     own = scores.gather(1, top)
     step = 1e-4 * torch.arange(k, device=scores.device, dtype=scores.dtype)

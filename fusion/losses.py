@@ -30,7 +30,17 @@ a weight that grows with the ground-truth steering angle.
   only ranges over [0.951, 1.051] (kept for reproducing the paper literally; 0/0 gives weight 1).
 - ``angle_scaling="none"`` (default of ``mtp_loss``): weight 1, the devkit loss.
 
-``total_loss`` adds optional auxiliary MTP losses on each branch's own hypotheses.
+``total_loss`` adds optional auxiliary MTP losses on each branch's own hypotheses, and can give the fused
+term another classification target (``fused_target``):
+
+- ``"best"`` (default): the best mode above, as the devkit.
+- ``"hit"``: among the modes that *hit* the ground truth (every point within ``hit_radius`` metres, the
+  devkit's miss criterion at 2 m), the one the model already scores highest; the best mode when none
+  hits. The regression term still pulls the best mode. Cross entropy against the best mode makes the
+  probabilities P(mode i is the closest), which near-duplicate modes (the ``select`` fusion's 20
+  hypotheses, four branches proposing the same fan) share, so the K most probable are copies of one
+  future; against the highest-scored hit, only one copy of each future is rewarded, the others are
+  pushed down, and the K most probable are K different futures (docs/model.md, point 10).
 """
 
 from __future__ import annotations
@@ -45,6 +55,7 @@ from torch.nn import functional as F
 
 REGRESSIONS = ("smooth_l1", "l2", "mse")
 FALLBACKS = ("closest", "random")
+FUSED_TARGETS = ("best", "hit")
 ANGLE_SCALINGS = ("none", "described", "literal")
 _EPS_DEVKIT = 1e-5
 
@@ -62,17 +73,22 @@ class LossConfig:
     angle_max_weight: float = 90.0
     angle_min_displacement: float = 1.0
     aux_weight: float = 0.0  # weight of the mean per-branch MTP loss; 0 disables it
+    fused_target: str = "best"  # classification target of the fused term: best (devkit) | hit
+    hit_radius: float = 2.0  # metres, every point: a mode within it "hits" (fused_target = "hit")
 
     def validate(self) -> None:
         for name, value, allowed in (("regression", self.regression, REGRESSIONS),
                                      ("fallback", self.fallback, FALLBACKS),
-                                     ("angle_scaling", self.angle_scaling, ANGLE_SCALINGS)):
+                                     ("angle_scaling", self.angle_scaling, ANGLE_SCALINGS),
+                                     ("fused_target", self.fused_target, FUSED_TARGETS)):
             if value not in allowed:
                 raise ValueError(f"loss.{name}={value!r} is not valid; choose one of {list(allowed)}")
         if self.angle_temperature_deg <= 0:
             raise ValueError("loss.angle_temperature_deg must be > 0")
         if self.aux_weight < 0 or self.regression_weight < 0:
             raise ValueError("loss.aux_weight and loss.regression_weight must be >= 0")
+        if not self.hit_radius > 0:
+            raise ValueError(f"loss.hit_radius={self.hit_radius} must be > 0 (metres)")
 
 
 class _Hypothesis(Protocol):
@@ -138,6 +154,22 @@ def angle_weights(target: torch.Tensor, mode: str = "described", temperature_deg
     raise ValueError(f"angle_scaling={mode!r} is not valid; choose one of {list(ANGLE_SCALINGS)}")
 
 
+@torch.no_grad()
+def hit_targets(trajectories: torch.Tensor, logits: torch.Tensor, target: torch.Tensor, best: torch.Tensor,
+                radius: float = 2.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Classification target ``fused_target="hit"``: the highest-logit mode among those that hit.
+
+    A mode hits when every one of its points is within ``radius`` metres of the ground truth (the devkit's
+    miss criterion). trajectories [B, K, T, 2], logits [B, K], target [B, T, 2], best [B] (the fallback:
+    the best mode) -> (targets [B] int64, hit [B] bool: some mode hit).
+    """
+    dist = torch.linalg.vector_norm(trajectories - target.unsqueeze(1), dim=-1).amax(dim=-1)  # [B, K]
+    hits = dist < radius
+    scored = torch.where(hits, logits, torch.full_like(logits, -math.inf))
+    hit = hits.any(dim=1)
+    return torch.where(hit, scored.argmax(dim=1), best), hit
+
+
 def _regression(best_traj: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
     if kind == "smooth_l1":
         return F.smooth_l1_loss(best_traj, target, reduction="none").mean(dim=(1, 2))
@@ -152,12 +184,13 @@ def mtp_loss_terms(trajectories: torch.Tensor, logits: torch.Tensor, target: tor
                    regression: str = "smooth_l1", regression_weight: float = 1.0,
                    angle_threshold_deg: float = 5.0, fallback: str = "closest", angle_scaling: str = "none",
                    angle_temperature_deg: float = 20.0, angle_max_weight: float = 90.0,
-                   angle_min_displacement: float = 1.0, generator: torch.Generator | None = None
-                   ) -> dict[str, torch.Tensor]:
+                   angle_min_displacement: float = 1.0, generator: torch.Generator | None = None,
+                   class_target: str = "best", hit_radius: float = 2.0) -> dict[str, torch.Tensor]:
     """Per-sample terms of the MTP loss.
 
     trajectories [B, K, T, 2], logits [B, K], target [B, T, 2] -> dict of [B] tensors ``loss`` (weighted
-    total), ``classification``, ``regression``, ``weight`` and ``best_mode`` (int64).
+    total), ``classification``, ``regression``, ``weight``, ``best_mode`` and ``class_target`` (int64; the
+    best mode unless ``class_target="hit"``, see :func:`hit_targets`).
     """
     if trajectories.ndim != 4 or trajectories.shape[-1] != 2:
         raise ValueError(f"trajectories must be [B, K, T, 2], got {tuple(trajectories.shape)}")
@@ -171,12 +204,18 @@ def mtp_loss_terms(trajectories: torch.Tensor, logits: torch.Tensor, target: tor
                          f"got {tuple(target.shape)}")
     best, _ = best_modes(trajectories.detach(), target, angle_threshold_deg, fallback, generator)
     best_traj = trajectories[torch.arange(trajectories.shape[0], device=best.device), best]
-    cls = F.cross_entropy(logits, best, reduction="none")
+    if class_target == "hit":
+        cls_target = hit_targets(trajectories.detach(), logits.detach(), target, best, hit_radius)[0]
+    elif class_target == "best":
+        cls_target = best
+    else:
+        raise ValueError(f"class_target={class_target!r} is not valid; choose one of {list(FUSED_TARGETS)}")
+    cls = F.cross_entropy(logits, cls_target, reduction="none")
     reg = _regression(best_traj, target, regression)
     weight = angle_weights(target, angle_scaling, angle_temperature_deg, angle_max_weight,
                            angle_min_displacement).to(cls.dtype)
     return {"loss": weight * (cls + regression_weight * reg), "classification": cls, "regression": reg,
-            "weight": weight, "best_mode": best}
+            "weight": weight, "best_mode": best, "class_target": cls_target}
 
 
 def mtp_loss(trajectories: torch.Tensor, logits: torch.Tensor, target: torch.Tensor, *,
@@ -209,12 +248,14 @@ def total_loss(fused: tuple[torch.Tensor, torch.Tensor], hypotheses: Sequence[_H
 
     fused: (trajectories [B, K, T, 2], logits [B, K]) - the model's output; hypotheses: each branch's
     ``BranchOutput`` (trajectories [B, K_b, T, 2], logits [B, K_b]) or None; target [B, T, 2].
-    loss = MTP(fused) + aux_weight * mean_b MTP(branch b). Returns (scalar loss, terms) where terms holds
-    detached scalars ``loss``, ``fused``, ``fused_cls``, ``fused_reg`` and, with auxiliary losses, ``aux``
-    and ``branch_{i}``.
+    loss = MTP(fused) + aux_weight * mean_b MTP(branch b); the fused term's classification target is
+    ``cfg.fused_target`` (the branches' terms always use the best mode). Returns (scalar loss, terms)
+    where terms holds detached scalars ``loss``, ``fused``, ``fused_cls``, ``fused_reg`` and, with
+    auxiliary losses, ``aux`` and ``branch_{i}``.
     """
     kw = _cfg_kwargs(cfg)
-    t = mtp_loss_terms(fused[0], fused[1], target, **kw)
+    t = mtp_loss_terms(fused[0], fused[1], target, **kw, class_target=cfg.fused_target,
+                       hit_radius=cfg.hit_radius)
     fused_loss = t["loss"].mean()
     terms = {"fused": fused_loss.detach(), "fused_cls": t["classification"].mean().detach(),
              "fused_reg": t["regression"].mean().detach()}

@@ -5,8 +5,9 @@
 
 Tables (the ``study`` plan): ``baselines`` (ParallelNet with the config's fusion, ParallelNet with the
 original PMA fusion, MTP, CoverNet: seeds 0, 1, 2; the config's ParallelNet runs scored again with the
-``coverage`` readout chosen on ``train_val``, ``CHOSEN_READOUT``, no training of their own; the devkit's
-physics oracle and constant velocity once),
+``coverage`` and ``minade`` readouts chosen on ``train_val``, ``CHOSEN_READOUT`` / ``MINADE_READOUT``, and
+MTP's runs with ``minade``, no training of their own; the devkit's physics oracle and constant velocity
+once),
 ``layers`` (the branch sets {2,3,4}, {1,2,4}, {1,2,3}, {1,2,3,4}: seeds 0, 1) and ``loss`` (angle-scaled vs
 MTP loss at 12 and 3 modes: seeds 0, 1). Every run is selected on ``train_val`` (the ``study`` preset's
 ``data.val_split``) and reported on ``val``; a row whose checkpoint was chosen on the reported split is
@@ -40,9 +41,11 @@ from launch.evaluate import PAPER_COLUMNS, scalar_metrics
 STUDY_TABLES = (("baselines", (0, 1, 2)), ("layers", (0, 1)), ("loss", (0, 1)))
 # the original fusion (PMA seeds decoded afresh, default head initialisation) as one named variant
 ORIGINAL_FUSION = ["model.fusion_decoder=pma", "model.head_init=default"]
-# the readout chosen on train_val over seeds 0 and 1 (docs/model.md, "What the fusion does", point 7):
-# the chosen row's own runs scored again with it, no training of their own
+# readouts chosen on train_val over seeds 0 and 1 (docs/model.md, "What the fusion does", points 7 and
+# 11): the chosen row's own runs scored again with them, no training of their own. ``minade`` is also
+# applied to MTP's runs (its 10 modes reordered), so what the readout alone gains is in the table too.
 CHOSEN_READOUT = ["model.fusion_readout=coverage", "model.fusion_radius=1"]
+MINADE_READOUT = ["model.fusion_readout=minade"]
 
 
 @dataclass
@@ -71,7 +74,13 @@ def study_plans(config: str) -> list[tuple[Any, tuple[int, ...]]]:
                                list(ORIGINAL_FUSION))
             readout = PlanRow(chosen.label[:-1] + ", coverage readout 1 m)", "parallelnet-coverage", config,
                               list(chosen.overrides), readout=list(CHOSEN_READOUT))
-            plan.rows = [chosen, *learned, original, readout, *(r for r in plan.rows if r.baseline)]
+            minade = PlanRow(chosen.label[:-1] + ", minADE readout)", "parallelnet-minade", config,
+                             list(chosen.overrides), readout=list(MINADE_READOUT))
+            mtp = next(r for r in learned if r.name == "mtp")
+            mtp_minade = PlanRow("MTP (minADE readout)", "mtp-minade", config, list(mtp.overrides),
+                                 readout=list(MINADE_READOUT))
+            plan.rows = [chosen, *learned, original, readout, minade, mtp_minade,
+                         *(r for r in plan.rows if r.baseline)]
         out.append((plan, seeds))
     return out
 

@@ -26,6 +26,7 @@ from nuscenes.prediction.models.mtp import MTP
 from torch import nn
 from torch.nn import functional as F
 
+from fusion.hypothesis_fusion import greedy_readout
 from parallel_backbones.branch import HORIZON, MobileNetFeatures, images_to_float
 from parallel_backbones.config import ModelConfig
 
@@ -53,7 +54,9 @@ def _single_image(images: torch.Tensor, name: str) -> torch.Tensor:
 class MTPAdapter(nn.Module):
     """The devkit MTP.
 
-    forward(images [B, 1, 3, H, W], state [B, 3]) -> (traj [B, K, 12, 2], logits [B, K]).
+    forward(images [B, 1, 3, H, W], state [B, 3]) -> (traj [B, K, 12, 2], logits [B, K]). In eval mode
+    ``model.fusion_readout`` other than ``top`` reorders the K modes (``fusion.hypothesis_fusion.
+    greedy_readout``: the same modes, another top 5), so a readout can be compared on MTP too.
     """
 
     def __init__(self, cfg: ModelConfig) -> None:
@@ -71,7 +74,14 @@ class MTPAdapter(nn.Module):
         scores = out[:, -k:]
         if not self.training:  # the devkit returns softmax probabilities in eval mode
             scores = torch.log(scores.clamp_min(torch.finfo(scores.dtype).tiny))
+            if self.config.fusion_readout != "top":  # the same modes, reordered by the readout
+                scores, order = greedy_readout(traj, scores, k, self.config.fusion_readout,
+                                               self.config.fusion_radius)
+                traj = traj.gather(1, order[:, :, None, None].expand_as(traj))
         return traj, scores
+
+
+READOUT_CANDIDATES = 8  # CoverNet: a readout other than top picks K of the 8 K most likely set members
 
 
 class CoverNetAdapter(nn.Module):
@@ -105,10 +115,23 @@ class CoverNetAdapter(nn.Module):
         label = d.argmin(dim=1)
         return F.cross_entropy(logits, label), label
 
+    def read_out(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The K modes of the set's logits [B, M] -> (trajectories [B, K, 12, 2], logits [B, K]).
+
+        The K most likely members; in eval mode with ``model.fusion_readout`` other than ``top``, the
+        readout's K of the ``READOUT_CANDIDATES`` x K most likely (``greedy_readout``).
+        """
+        k = self.num_modes
+        if self.training or self.config.fusion_readout == "top":
+            top, idx = logits.topk(k, dim=1)
+            return self.lattice[idx], top
+        cand, idx = logits.topk(min(logits.shape[1], READOUT_CANDIDATES * k), dim=1)
+        top, pick = greedy_readout(self.lattice[idx], cand, k, self.config.fusion_readout,
+                                   self.config.fusion_radius)
+        return self.lattice[idx.gather(1, pick)], top
+
     def forward(self, images: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        logits = self.lattice_logits(images, state)
-        top, idx = logits.topk(self.num_modes, dim=1)
-        return self.lattice[idx], top
+        return self.read_out(self.lattice_logits(images, state))
 
 
 def trajectory_distance_max(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -38,7 +38,7 @@ class ModelConfig:
     fusion_use_feature: bool = True  # append each branch's pooled image feature to its hypotheses
     fusion_layer_norm: bool = False
     fusion_decoder: str = "pma"  # pma | mixture | refine | select: how the K modes are read out (fusion/)
-    fusion_readout: str = "top"  # select decoder, eval mode: top | nms | coverage (fusion/)
+    fusion_readout: str = "top"  # select decoder, eval mode: top | nms | coverage | minade (fusion/)
     fusion_radius: float = 2.0  # metres: the nms / coverage distance
     covernet_eps: float = 4.0  # metres; greedy epsilon cover of the training futures
     covernet_max_candidates: int = 6000  # training futures considered for the cover (random subset)
@@ -91,9 +91,10 @@ class ModelConfig:
                              f"{list(FUSION_READOUTS)}")
         if self.fusion_radius <= 0:
             raise ValueError(f"model.fusion_radius={self.fusion_radius} must be > 0 (metres)")
-        if self.fusion_readout != "top" and self.fusion_decoder != "select":
-            raise ValueError(f"model.fusion_readout={self.fusion_readout!r} reads out the select decoder "
-                             f"only; set model.fusion_decoder=\"select\" or model.fusion_readout=\"top\"")
+        if self.fusion_readout != "top" and self.arch == "parallelnet" and self.fusion_decoder != "select":
+            raise ValueError(f"model.fusion_readout={self.fusion_readout!r} reads out ParallelNet's select "
+                             f"decoder (or MTP's and CoverNet's modes) only; set model.fusion_decoder="
+                             f"\"select\" or model.fusion_readout=\"top\"")
         hypotheses = len(self.branch_layers) * self.num_branch_modes
         if (self.arch == "parallelnet" and self.fusion_decoder in ("refine", "select")
                 and hypotheses < self.num_modes):

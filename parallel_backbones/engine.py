@@ -87,8 +87,8 @@ def model_output(model: nn.Module, images: Tensor, state: Tensor) -> ModelOutput
         return ModelOutput(traj, logits, hyps)
     if _is_covernet(model):
         scores = model.lattice_logits(images, state)
-        top, idx = scores.topk(model.num_modes, dim=1)
-        return ModelOutput(model.lattice[idx], top, None, scores)
+        traj, top = model.read_out(scores)
+        return ModelOutput(traj, top, None, scores)
     traj, logits = model(images, state)
     return ModelOutput(traj, logits)
 

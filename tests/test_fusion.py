@@ -166,6 +166,32 @@ def test_coverage_readout_takes_the_mass_the_branches_agree_on_first() -> None:
     assert idx[0].tolist() == [3, 0, 1, 2, 4] and bool((logits[:, :-1] > logits[:, 1:]).all())
 
 
+def test_minade_readout_is_greedy_expected_min_ade_under_the_fused_distribution() -> None:
+    from fusion.hypothesis_fusion import greedy_readout
+
+    traj, scores = _clusters()
+    logits, idx = greedy_readout(traj, scores, 3, "minade", 1.0)
+    assert idx[0].tolist() == [0, 3, 4]  # the straight cluster's medoid (most mass), then left, right
+    assert bool((logits[:, :-1] >= logits[:, 1:]).all())
+    g = torch.Generator().manual_seed(3)
+    traj = torch.randn(4, 9, 12, 2, generator=g).cumsum(2) * 2
+    scores = torch.randn(4, 9, generator=g)
+    prob = torch.softmax(scores, dim=1)
+    ade = (traj[:, :, None] - traj[:, None]).norm(dim=-1).mean(-1)  # [B, M, M]
+
+    def expected(picks: torch.Tensor) -> torch.Tensor:  # sum_j p_j min_(i in picks) ADE(i, j): [B]
+        return (ade.gather(1, picks[:, :, None].expand(-1, -1, 9)).amin(1) * prob).sum(1)
+
+    _, idx = greedy_readout(traj, scores, 9, "minade", 1.0)
+    assert all(sorted(r.tolist()) == list(range(9)) for r in idx)  # K = M: every hypothesis once
+    for b in range(4):  # each pick is the best addition to the picks before it (brute force)
+        for k in range(1, 5):
+            costs = [float(expected(torch.tensor([[*idx[b, :k - 1].tolist(), c]]).expand(4, -1))[b])
+                     for c in range(9) if c not in idx[b, :k - 1].tolist()]
+            picked = float(expected(idx[:, :k])[b])
+            assert picked == pytest.approx(min(costs), rel=1e-5)
+
+
 @pytest.mark.parametrize("readout", ("nms", "coverage"))
 def test_select_readouts_pick_distinct_hypotheses_of_the_union(readout: str) -> None:
     hyps = _hyps(6)
@@ -191,7 +217,7 @@ def test_readout_settings_are_checked_and_do_not_bind_a_checkpoint() -> None:
     assert cfg.model.fusion_readout == "coverage"
     for bad, match in ((["model.fusion_readout=vote"], "fusion_readout"),
                        (["model.fusion_radius=0"], "fusion_radius"),
-                       (["model.fusion_decoder=pma", "model.fusion_readout=nms"], "select decoder only")):
+                       (["model.fusion_decoder=pma", "model.fusion_readout=nms"], "select decoder")):
         with pytest.raises(ValueError, match=match):
             load_config("study", bad)
     saved = dataclasses.asdict(load_config("study").model)

@@ -14,6 +14,7 @@ from fusion.losses import (
     angle_weights,
     best_modes,
     end_point_angles,
+    hit_targets,
     mtp_loss,
     mtp_loss_terms,
     total_loss,
@@ -190,6 +191,55 @@ def test_total_loss_with_auxiliary_branch_losses() -> None:
     assert float(terms["branch_1"]) == pytest.approx(branch[1], rel=1e-6)
 
 
+def test_hit_target_is_the_highest_scored_mode_that_hits() -> None:
+    steps = torch.arange(1, T + 1, dtype=torch.float32)
+    target = torch.stack([torch.zeros(T), steps], -1).expand(3, T, 2)  # straight ahead, 1 m a step
+    modes = target.unsqueeze(1).repeat(1, 4, 1, 1)
+    modes[:, 0, :, 0] += 0.1  # hits, closest
+    modes[:, 1, :, 0] += 1.5  # hits (1.5 m < 2 m at every point)
+    modes[:, 2, -1, 0] += 2.5  # one point 2.5 m off: misses
+    modes[:, 3, :, 0] += 4.0  # misses
+    modes[2] += torch.tensor([10.0, 0.0])  # sample 2: nothing hits
+    logits = torch.tensor([[0.0, 1.0, 5.0, 9.0], [2.0, 1.0, 5.0, 9.0], [0.0, 1.0, 5.0, 9.0]])
+    best = best_modes(modes, target)[0]
+    assert best.tolist() == [0, 0, 0]
+    picked, hit = hit_targets(modes, logits, target, best)
+    assert picked.tolist() == [1, 0, 0] and hit.tolist() == [True, True, False]
+    assert hit_targets(modes, logits, target, best, radius=1.0)[0].tolist() == [0, 0, 0]
+    terms = mtp_loss_terms(modes, logits, target, class_target="hit")
+    assert terms["class_target"].tolist() == [1, 0, 0]
+    assert torch.equal(terms["regression"], mtp_loss_terms(modes, logits, target)["regression"])  # best mode
+
+
+@pytest.mark.parametrize("fused_target", ["best", "hit"])
+def test_hit_target_keeps_one_copy_of_each_future_in_the_top_k(fused_target: str) -> None:
+    """Two near-identical hypotheses A, A' of the likely future (80 %) and one B of the other (20 %), the
+    ground truth between A and A': trained against the best mode, A and A' share the 80 % and are the top
+    2, so B's samples are missed; against the highest-scored hit, one copy takes the 80 % and the top 2
+    are A and B (the duplicate problem of the select fusion, docs/model.md point 10)."""
+    g = torch.Generator().manual_seed(0)
+    steps = torch.arange(1, T + 1, dtype=torch.float32)
+    straight = torch.stack([torch.zeros(T), steps], -1)
+    left = torch.stack([-0.05 * steps**2, steps], -1)
+    hyps = torch.stack([straight + torch.tensor([0.2, 0.0]), straight - torch.tensor([0.2, 0.0]), left])
+    scores = torch.zeros(1, 3, requires_grad=True)
+    opt = torch.optim.SGD([scores], lr=0.5)
+    cfg = LossConfig(fused_target=fused_target)
+    for _ in range(300):
+        which = torch.rand(64, generator=g) < 0.8
+        target = torch.where(which[:, None, None], straight, left) + 0.1 * torch.randn(64, T, 2, generator=g)
+        loss, _ = total_loss((hyps.expand(64, 3, T, 2), scores.expand(64, 3)), None, target, cfg)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    top2 = set(scores.detach()[0].topk(2).indices.tolist())
+    if fused_target == "best":
+        assert top2 == {0, 1}
+    else:
+        assert 2 in top2 and len(top2 & {0, 1}) == 1
+        assert float(torch.softmax(scores.detach()[0], 0)[2]) == pytest.approx(0.2, abs=0.05)
+
+
 def test_bad_input_is_named() -> None:
     modes, logits, target = _batch(4, 3, 15)
     with pytest.raises(ValueError, match="logits must be"):
@@ -202,3 +252,9 @@ def test_bad_input_is_named() -> None:
         mtp_loss(modes, logits, target, fallback="first")
     with pytest.raises(ValueError, match="angle_scaling"):
         LossConfig(angle_scaling="tanh").validate()
+    with pytest.raises(ValueError, match="fused_target"):
+        LossConfig(fused_target="closest").validate()
+    with pytest.raises(ValueError, match="hit_radius"):
+        LossConfig(hit_radius=0).validate()
+    with pytest.raises(ValueError, match="class_target"):
+        mtp_loss_terms(modes, logits, target, class_target="closest")

@@ -10,6 +10,7 @@ import pytest
 import torch
 from nuscenes.prediction.models.covernet import ConstantLatticeLoss
 
+from fusion.hypothesis_fusion import greedy_readout
 from fusion.set_transformer import ISAB, MAB, PMA, SAB
 from launch.config import ConfigError, load_config
 from parallel_backbones.baselines import (
@@ -148,6 +149,14 @@ def test_mtp_adapter_is_the_devkit_model() -> None:
     assert torch.allclose(logits.softmax(-1), raw[:, -4:], atol=1e-6)
     with pytest.raises(ValueError, match="one image"):
         model(_inputs(3, 2)[0], state)
+    # another readout reorders the same modes (the devkit scores the top 5 of the new order)
+    model.config = dataclasses.replace(cfg, fusion_readout="minade")
+    traj2, logits2 = model(img, state)
+    same = (traj2[:, :, None] - traj[:, None]).abs().amax(dim=(-1, -2)) == 0  # [B, K, K]
+    assert bool(same.any(-1).all()) and bool(same.any(-2).all())  # a permutation of the modes
+    assert bool((logits2[:, :-1] >= logits2[:, 1:]).all())
+    ref, order = greedy_readout(traj, logits, 4, "minade", cfg.fusion_radius)
+    assert torch.equal(traj2, traj[torch.arange(3)[:, None], order]) and torch.allclose(logits2, ref)
 
 
 def test_greedy_epsilon_cover() -> None:
@@ -187,6 +196,12 @@ def test_covernet_adapter_and_lattice_loss_match_the_devkit() -> None:
     all_logits = model.lattice_logits(img, state)
     assert traj.shape == (5, 6, 12, 2) and top.shape == (5, 6)
     assert torch.allclose(top, all_logits.topk(6, dim=1).values)
+    # another readout: K of the 8 K most likely members, as greedy_readout picks them
+    model.config = dataclasses.replace(cfg, fusion_readout="minade")
+    traj2, top2 = model(img, state)
+    cand, idx = all_logits.topk(min(len(lattice), 48), dim=1)
+    ref, pick = greedy_readout(lattice[idx], cand, 6, "minade", cfg.fusion_radius)
+    assert torch.equal(traj2, lattice[idx.gather(1, pick)]) and torch.allclose(top2, ref)
     with pytest.raises(ValueError, match="trajectory set"):
         build_model(cfg)
 
