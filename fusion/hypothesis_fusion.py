@@ -47,7 +47,7 @@ from torch import nn
 from fusion.set_transformer import ISAB, MAB, PMA, SAB
 
 FUSION_DECODERS = ("pma", "mixture", "refine", "select")
-FUSION_READOUTS = ("top", "nms", "coverage", "minade")  # select decoder, eval mode: how K of the M are picked
+FUSION_READOUTS = ("top", "nms", "coverage", "minade")  # eval mode: how K of M candidate modes are picked
 
 
 class Hypotheses(Protocol):
@@ -136,11 +136,8 @@ class HypothesisFusion(nn.Module):
             scores = torch.cat(logps, dim=1) + self.score_head(enc).squeeze(-1)  # [B, M]
             if self.training:  # every hypothesis: the loss ranks the closest one first among all M
                 return traj_all.reshape(bsz, -1, self.horizon, 2), scores
-            logits, top = (scores.topk(self.num_modes, dim=1) if self.readout == "top"
-                           else greedy_readout(traj_all.reshape(bsz, -1, self.horizon, 2), scores,
-                                               self.num_modes, self.readout, self.radius))  # [B, K]
-            traj = traj_all.gather(1, top.unsqueeze(-1).expand(-1, -1, traj_all.shape[-1]))
-            return traj.reshape(bsz, self.num_modes, self.horizon, 2), logits
+            return pick_modes(traj_all.reshape(bsz, -1, self.horizon, 2), scores, self.num_modes,
+                              self.readout, self.radius)
         if self.decoder_kind == "refine":
             logp_all = torch.cat(logps, dim=1)  # [B, M]
             prior, top = logp_all.topk(self.num_modes, dim=1)  # [B, K], most probable first
@@ -157,6 +154,18 @@ class HypothesisFusion(nn.Module):
                 traj = traj + torch.softmax(scores, dim=-1) @ traj_all  # [B, K, 2T]
             logits = self.logit_head(z).squeeze(-1)
         return traj.reshape(bsz, self.num_modes, self.horizon, 2), logits
+
+
+def pick_modes(traj: torch.Tensor, scores: torch.Tensor, k: int, readout: str = "top", radius: float = 2.0
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """K of M candidate modes by ``readout`` (``top``: the K best scores; else :func:`greedy_readout`).
+
+    traj [B, M, T, 2], scores [B, M] -> (traj [B, K, T, 2], logits [B, K]), in pick order. The eval-mode
+    readout of the ``select`` decoder, of MTP's modes and of CoverNet's most likely set members.
+    """
+    logits, idx = (scores.topk(k, dim=1) if readout == "top"
+                   else greedy_readout(traj, scores, k, readout, radius))  # [B, K]
+    return traj.gather(1, idx[:, :, None, None].expand(-1, -1, *traj.shape[2:])), logits
 
 
 def greedy_readout(traj: torch.Tensor, scores: torch.Tensor, k: int, readout: str, radius: float
@@ -193,7 +202,7 @@ def greedy_readout(traj: torch.Tensor, scores: torch.Tensor, k: int, readout: st
     prob = torch.softmax(scores, dim=1)
     free = torch.ones(bsz, m, dtype=torch.bool, device=scores.device)  # nms: not near a pick
     uncovered = torch.ones(bsz, m, dtype=scores.dtype, device=scores.device)  # coverage: mass left
-    nearest = torch.full((bsz, m), float(ade.max()) + 1.0, dtype=scores.dtype, device=scores.device)  # minade
+    nearest = torch.full((bsz, m), math.inf, dtype=scores.dtype, device=scores.device)  # minade: to a pick
     taken = torch.zeros(bsz, m, dtype=torch.bool, device=scores.device)
     picks = []
     for _ in range(k):

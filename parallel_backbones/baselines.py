@@ -26,7 +26,7 @@ from nuscenes.prediction.models.mtp import MTP
 from torch import nn
 from torch.nn import functional as F
 
-from fusion.hypothesis_fusion import greedy_readout
+from fusion.hypothesis_fusion import pick_modes
 from parallel_backbones.branch import HORIZON, MobileNetFeatures, images_to_float
 from parallel_backbones.config import ModelConfig
 
@@ -56,7 +56,7 @@ class MTPAdapter(nn.Module):
 
     forward(images [B, 1, 3, H, W], state [B, 3]) -> (traj [B, K, 12, 2], logits [B, K]). In eval mode
     ``model.fusion_readout`` other than ``top`` reorders the K modes (``fusion.hypothesis_fusion.
-    greedy_readout``: the same modes, another top 5), so a readout can be compared on MTP too.
+    pick_modes``: the same modes, another top 5), so a readout can be compared on MTP too.
     """
 
     def __init__(self, cfg: ModelConfig) -> None:
@@ -75,9 +75,8 @@ class MTPAdapter(nn.Module):
         if not self.training:  # the devkit returns softmax probabilities in eval mode
             scores = torch.log(scores.clamp_min(torch.finfo(scores.dtype).tiny))
             if self.config.fusion_readout != "top":  # the same modes, reordered by the readout
-                scores, order = greedy_readout(traj, scores, k, self.config.fusion_readout,
-                                               self.config.fusion_radius)
-                traj = traj.gather(1, order[:, :, None, None].expand_as(traj))
+                traj, scores = pick_modes(traj, scores, k, self.config.fusion_readout,
+                                          self.config.fusion_radius)
         return traj, scores
 
 
@@ -119,16 +118,12 @@ class CoverNetAdapter(nn.Module):
         """The K modes of the set's logits [B, M] -> (trajectories [B, K, 12, 2], logits [B, K]).
 
         The K most likely members; in eval mode with ``model.fusion_readout`` other than ``top``, the
-        readout's K of the ``READOUT_CANDIDATES`` x K most likely (``greedy_readout``).
+        readout's K of the ``READOUT_CANDIDATES`` x K most likely (``pick_modes``).
         """
-        k = self.num_modes
-        if self.training or self.config.fusion_readout == "top":
-            top, idx = logits.topk(k, dim=1)
-            return self.lattice[idx], top
-        cand, idx = logits.topk(min(logits.shape[1], READOUT_CANDIDATES * k), dim=1)
-        top, pick = greedy_readout(self.lattice[idx], cand, k, self.config.fusion_readout,
-                                   self.config.fusion_radius)
-        return self.lattice[idx.gather(1, pick)], top
+        k, readout = self.num_modes, "top" if self.training else self.config.fusion_readout
+        n = k if readout == "top" else min(logits.shape[1], READOUT_CANDIDATES * k)  # candidates
+        cand, idx = logits.topk(n, dim=1)
+        return pick_modes(self.lattice[idx], cand, k, readout, self.config.fusion_radius)
 
     def forward(self, images: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.read_out(self.lattice_logits(images, state))

@@ -38,7 +38,7 @@ class ModelConfig:
     fusion_use_feature: bool = True  # append each branch's pooled image feature to its hypotheses
     fusion_layer_norm: bool = False
     fusion_decoder: str = "pma"  # pma | mixture | refine | select: how the K modes are read out (fusion/)
-    fusion_readout: str = "top"  # select decoder, eval mode: top | nms | coverage | minade (fusion/)
+    fusion_readout: str = "top"  # eval mode, K of the candidate modes: top | nms | coverage | minade
     fusion_radius: float = 2.0  # metres: the nms / coverage distance
     covernet_eps: float = 4.0  # metres; greedy epsilon cover of the training futures
     covernet_max_candidates: int = 6000  # training futures considered for the cover (random subset)

@@ -126,8 +126,8 @@ def test_study_jobs_share_runs_order_seeds_and_resume(tmp_path: Path) -> None:
     assert cov.run_dir == chosen.run_dir and cov.result != chosen.result
     ev = job_commands(cov, "val", "W", "v1.0-trainval", [])[-1]
     assert ev[:2] == ["parallelnet", "evaluate"] and "model.fusion_readout=coverage" in ev
-    mtp = next(j for j in by_table["baselines"] if j.row.name == "mtp" and j.seed == 1)
-    for name, run in (("parallelnet-minade", chosen.run_dir), ("mtp-minade", mtp.run_dir.parent / "mtp-s0")):
+    mtp = next(j for j in by_table["baselines"] if j.row.name == "mtp" and j.seed == 0)
+    for name, run in (("parallelnet-minade", chosen.run_dir), ("mtp-minade", mtp.run_dir)):
         j = next(j for j in by_table["baselines"] if j.row.name == name and j.seed == 0)
         assert j.run_dir == run and "model.fusion_readout=minade" in job_commands(j, "val", "W", "v", [])[-1]
     from launch.compare import find_summary
