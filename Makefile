@@ -18,7 +18,7 @@ demo: setup
 	$(BIN)/parallelnet demo
 
 test: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=30
 
 lint: setup
 	$(BIN)/ruff check .
