@@ -23,6 +23,9 @@ import sys
 import time
 from pathlib import Path
 
+# seconds a rank that does not print a command-line error waits before it exits (see ``run``)
+QUIET_COPY_WAIT_S = 30.0
+
 if __package__ in (None, ""):  # run as a script: `python launch/train.py` / `torchrun launch/train.py`
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -115,12 +118,17 @@ def run(args: argparse.Namespace) -> int:
 
     console = Console(stderr=True, soft_wrap=True)  # an error is one unbroken line
     # under torchrun every rank runs this; what the command line decides (config, layout) fails the same
-    # on every rank of a node and is printed by its first rank only
+    # on every rank of a node and is printed by its first rank only. The other ranks must not exit first:
+    # torchrun stops the whole group at the first exit, and a first rank stopped before it printed would
+    # leave the user with no message at all. So they wait (torchrun stops them once the first rank has
+    # exited; under a launcher that does not, they exit after the wait).
     quiet_copy = int(os.environ.get("WORLD_SIZE", "1")) > 1 and int(os.environ.get("LOCAL_RANK", "0")) > 0
 
     def fail(label: str, err: BaseException, same_on_every_rank: bool = False) -> int:
         if not (quiet_copy and same_on_every_rank):
             console.print(f"[red]{label}:[/red] {escape(' '.join(str(err).split()))}", highlight=False)
+        else:
+            time.sleep(QUIET_COPY_WAIT_S)
         return 2
 
     try:
