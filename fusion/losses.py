@@ -41,6 +41,12 @@ term another classification target (``fused_target``):
   hypotheses, four branches proposing the same fan) share, so the K most probable are copies of one
   future; against the highest-scored hit, only one copy of each future is rewarded, the others are
   pushed down, and the K most probable are K different futures (docs/model.md, point 10).
+- ``"soft"``: a distribution, not one mode: ``q_i`` proportional to ``exp(-ADE_i / soft_temperature)``
+  (ADE_i = mode i's mean L2 distance to the ground truth, metres), cross entropy ``-sum_i q_i log p_i``.
+  Near-duplicates of the future that happened share the target instead of one of them taking it at
+  random, so the fused probabilities become a smoothed density over the hypotheses - what the
+  ``minade`` readout, which treats them as the model's belief about the future, assumes
+  (docs/model.md, point 13). The regression term still pulls the best mode.
 """
 
 from __future__ import annotations
@@ -55,7 +61,7 @@ from torch.nn import functional as F
 
 REGRESSIONS = ("smooth_l1", "l2", "mse")
 FALLBACKS = ("closest", "random")
-FUSED_TARGETS = ("best", "hit")
+FUSED_TARGETS = ("best", "hit", "soft")
 ANGLE_SCALINGS = ("none", "described", "literal")
 _EPS_DEVKIT = 1e-5
 
@@ -73,8 +79,9 @@ class LossConfig:
     angle_max_weight: float = 90.0
     angle_min_displacement: float = 1.0
     aux_weight: float = 0.0  # weight of the mean per-branch MTP loss; 0 disables it
-    fused_target: str = "best"  # classification target of the fused term: best (devkit) | hit
+    fused_target: str = "best"  # classification target of the fused term: best (devkit) | hit | soft
     hit_radius: float = 2.0  # metres, every point: a mode within it "hits" (fused_target = "hit")
+    soft_temperature: float = 1.0  # metres of ADE per e-fold of the target (fused_target = "soft")
 
     def validate(self) -> None:
         for name, value, allowed in (("regression", self.regression, REGRESSIONS),
@@ -89,6 +96,8 @@ class LossConfig:
             raise ValueError("loss.aux_weight and loss.regression_weight must be >= 0")
         if not self.hit_radius > 0:
             raise ValueError(f"loss.hit_radius={self.hit_radius} must be > 0 (metres)")
+        if not self.soft_temperature > 0:
+            raise ValueError(f"loss.soft_temperature={self.soft_temperature} must be > 0 (metres)")
 
 
 class _Hypothesis(Protocol):
@@ -170,6 +179,16 @@ def hit_targets(trajectories: torch.Tensor, logits: torch.Tensor, target: torch.
     return torch.where(hit, scored.argmax(dim=1), best), hit
 
 
+@torch.no_grad()
+def soft_targets(trajectories: torch.Tensor, target: torch.Tensor, temperature: float = 1.0) -> torch.Tensor:
+    """Classification target ``fused_target="soft"``: ``softmax(-ADE / temperature)`` over the modes.
+
+    trajectories [B, K, T, 2], target [B, T, 2] -> probabilities [B, K] (rows sum to 1; ADE in metres).
+    """
+    ade = torch.linalg.vector_norm(trajectories - target.unsqueeze(1), dim=-1).mean(dim=-1)  # [B, K]
+    return torch.softmax(-ade / temperature, dim=1)
+
+
 def _regression(best_traj: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
     if kind == "smooth_l1":
         return F.smooth_l1_loss(best_traj, target, reduction="none").mean(dim=(1, 2))
@@ -185,12 +204,14 @@ def mtp_loss_terms(trajectories: torch.Tensor, logits: torch.Tensor, target: tor
                    angle_threshold_deg: float = 5.0, fallback: str = "closest", angle_scaling: str = "none",
                    angle_temperature_deg: float = 20.0, angle_max_weight: float = 90.0,
                    angle_min_displacement: float = 1.0, generator: torch.Generator | None = None,
-                   class_target: str = "best", hit_radius: float = 2.0) -> dict[str, torch.Tensor]:
+                   class_target: str = "best", hit_radius: float = 2.0,
+                   soft_temperature: float = 1.0) -> dict[str, torch.Tensor]:
     """Per-sample terms of the MTP loss.
 
     trajectories [B, K, T, 2], logits [B, K], target [B, T, 2] -> dict of [B] tensors ``loss`` (weighted
     total), ``classification``, ``regression``, ``weight``, ``best_mode`` and ``class_target`` (int64; the
-    best mode unless ``class_target="hit"``, see :func:`hit_targets`).
+    best mode unless ``class_target="hit"``, see :func:`hit_targets`; with ``"soft"`` the probabilities
+    [B, K] of :func:`soft_targets`).
     """
     if trajectories.ndim != 4 or trajectories.shape[-1] != 2:
         raise ValueError(f"trajectories must be [B, K, T, 2], got {tuple(trajectories.shape)}")
@@ -206,6 +227,8 @@ def mtp_loss_terms(trajectories: torch.Tensor, logits: torch.Tensor, target: tor
     best_traj = trajectories[torch.arange(trajectories.shape[0], device=best.device), best]
     if class_target == "hit":
         cls_target = hit_targets(trajectories.detach(), logits.detach(), target, best, hit_radius)[0]
+    elif class_target == "soft":
+        cls_target = soft_targets(trajectories.detach(), target, soft_temperature).to(logits.dtype)
     elif class_target == "best":
         cls_target = best
     else:
@@ -255,7 +278,7 @@ def total_loss(fused: tuple[torch.Tensor, torch.Tensor], hypotheses: Sequence[_H
     """
     kw = _cfg_kwargs(cfg)
     t = mtp_loss_terms(fused[0], fused[1], target, **kw, class_target=cfg.fused_target,
-                       hit_radius=cfg.hit_radius)
+                       hit_radius=cfg.hit_radius, soft_temperature=cfg.soft_temperature)
     fused_loss = t["loss"].mean()
     terms = {"fused": fused_loss.detach(), "fused_cls": t["classification"].mean().detach(),
              "fused_reg": t["regression"].mean().detach()}

@@ -18,7 +18,9 @@ Jobs run seed by seed (every row's seed 0 first), each a ``parallelnet train`` (
 summary, with the checkpoint's provenance and the training wall time, is then written to
 ``<results>/<table>/<run>.json``. Those small files are the study's record (commit them): a job whose
 file exists is done, even on a machine without its run folder, so a study continues later elsewhere.
-Rows with the same training config share one run (``{1,2,3,4}`` is the chosen ParallelNet). Each table is
+Rows with the same training config share one run (``{1,2,3,4}`` is the chosen ParallelNet); a job whose
+run is already recorded by another row with the same readout copies that row's result (``copied_from``)
+instead of training the run again where its folder is gone. Each table is
 written as ``<results>/<table>.md`` / ``.json``: per column the mean over the seeds and its range.
 """
 
@@ -144,6 +146,30 @@ def _finished(run_dir: Path) -> bool:
     return bool(last_epoch) or any(r.get("kind") == "stop" for r in records)
 
 
+def shared_result(job: Job, jobs: list[Job], split: str) -> Path | None:
+    """The result file of another job that trained the same run and scored it the same way (same readout,
+    on ``split``), if one is recorded: ``layers-1234-sS`` is ``parallelnet-sS``'s run, so on a machine
+    without the run folder its result is copied, not trained again."""
+    for other in jobs:
+        if (other is not job and other.run_dir == job.run_dir and other.row.readout == job.row.readout
+                and other.result.is_file()):
+            try:
+                if json.loads(other.result.read_text()).get("split") == split:
+                    return other.result
+            except (OSError, ValueError):
+                continue  # a damaged result file is no source; the job runs instead
+    return None
+
+
+def copy_result(job: Job, source: Path) -> dict[str, Any]:
+    """Record ``job`` from another job's result file of the same run and evaluation (atomic)."""
+    record = json.loads(source.read_text())
+    record.update({"table": job.table, "label": job.row.label, "row": job.row.name, "seed": job.seed,
+                   "config": job.row.config, "overrides": job.row.overrides, "copied_from": source.name})
+    atomic_write_json(job.result, record, indent=2)
+    return record
+
+
 def record_result(job: Job, split: str) -> dict[str, Any]:
     """Copy the job's evaluation summary (plus table, row, seed) to its result file (atomic)."""
     path = find_summary(job.run_dir, split, job.row.readout)
@@ -228,6 +254,7 @@ def run_study(args: Any, console: Any, err_console: Any, run_cli: Any) -> int:
     results = Path(args.results or Path("docs") / "results" / "study")
     split = args.split or "val"
     jobs = study_jobs(config, Path(args.root), results)
+    every_job = list(jobs)
     if args.tables:
         wanted = [t.strip() for t in str(args.tables).split(",") if t.strip()]
         known = [name for name, _ in STUDY_TABLES]
@@ -248,7 +275,17 @@ def run_study(args: Any, console: Any, err_console: Any, run_cli: Any) -> int:
         jobs = [j for j in jobs if j.row.name in wanted]
     pending = [j for j in jobs if not j.result.is_file()]
     console.print(f"study: {len(jobs) - len(pending)} of {len(jobs)} jobs recorded in {results}")
+    copies = 0
     for job in pending:
+        source = shared_result(job, every_job, split)
+        if source is not None:  # the same run, scored the same way, is recorded under another row
+            if args.execute:
+                copy_result(job, source)
+            console.print(f"  {job.result.name}: the same run and evaluation as {source.parent.name}/"
+                          f"{source.name}" + (" (copied)" if args.execute else " (will be copied)"),
+                          soft_wrap=True)
+            copies += 1
+            continue
         cmds = job_commands(job, split, args.dataroot, args.version, _row_train_args(job.row, args.train_arg))
         if not args.execute:
             for argv in cmds:
@@ -272,5 +309,6 @@ def run_study(args: Any, console: Any, err_console: Any, run_cli: Any) -> int:
         for _, table in write_study_tables(config, results):
             console.print(table)
     if pending and not args.execute:
-        console.print(f"[yellow]{len(pending)} jobs still to run[/] (pass --execute)")
+        console.print(f"[yellow]{len(pending) - copies} jobs still to run[/]"
+                      + (f", {copies} to copy" if copies else "") + " (pass --execute)")
     return 0

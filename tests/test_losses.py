@@ -17,6 +17,7 @@ from fusion.losses import (
     hit_targets,
     mtp_loss,
     mtp_loss_terms,
+    soft_targets,
     total_loss,
 )
 
@@ -240,6 +241,55 @@ def test_hit_target_keeps_one_copy_of_each_future_in_the_top_k(fused_target: str
         assert float(torch.softmax(scores.detach()[0], 0)[2]) == pytest.approx(0.2, abs=0.05)
 
 
+def test_soft_target_is_a_distribution_over_modes_by_ade() -> None:
+    steps = torch.arange(1, T + 1, dtype=torch.float32)
+    target = torch.stack([torch.zeros(T), steps], -1).expand(2, T, 2)
+    modes = target.unsqueeze(1).repeat(1, 3, 1, 1)
+    modes[:, 0, :, 0] += 0.5  # ADE 0.5 m
+    modes[:, 1, :, 0] -= 0.5  # ADE 0.5 m: a near-duplicate of mode 0 on the other side
+    modes[:, 2, :, 0] += 3.0  # ADE 3 m
+    q = soft_targets(modes, target, temperature=1.0)
+    assert torch.allclose(q.sum(1), torch.ones(2))
+    assert float(q[0, 0]) == pytest.approx(float(q[0, 1]))
+    assert float(q[0, 2] / q[0, 0]) == pytest.approx(math.exp(-2.5))
+    assert float(soft_targets(modes, target, temperature=0.05)[0, 2]) < 1e-20  # cold: only the closest
+    logits = torch.tensor([[0.0, 1.0, 2.0], [2.0, 0.0, 0.0]], requires_grad=True)
+    terms = mtp_loss_terms(modes, logits, target, class_target="soft")
+    expect = -(q * torch.log_softmax(logits, 1)).sum(1)
+    assert torch.allclose(terms["classification"], expect, atol=1e-6)
+    assert torch.equal(terms["regression"], mtp_loss_terms(modes, logits, target)["regression"])  # best mode
+    terms["loss"].sum().backward()
+    assert logits.grad is not None and float(logits.grad[0, 2]) > 0  # the far mode is pushed down
+
+
+@pytest.mark.parametrize("fused_target", ["best", "soft"])
+def test_soft_target_keeps_duplicates_together_and_the_other_future_its_mass(fused_target: str) -> None:
+    """Against the best mode, which of two near-duplicates wins depends on the ground truth's noise, so
+    their split of the 80 % follows the noise; the soft target gives each of them half of it on every
+    sample, and the other future keeps its 20 % either way."""
+    g = torch.Generator().manual_seed(0)
+    steps = torch.arange(1, T + 1, dtype=torch.float32)
+    straight = torch.stack([torch.zeros(T), steps], -1)
+    left = torch.stack([-0.05 * steps**2, steps], -1)
+    hyps = torch.stack([straight + torch.tensor([0.3, 0.0]), straight - torch.tensor([0.1, 0.0]), left])
+    scores = torch.zeros(1, 3, requires_grad=True)
+    opt = torch.optim.SGD([scores], lr=0.5)
+    cfg = LossConfig(fused_target=fused_target)
+    for _ in range(300):
+        which = torch.rand(64, generator=g) < 0.8
+        target = torch.where(which[:, None, None], straight, left) + 0.1 * torch.randn(64, T, 2, generator=g)
+        loss, _ = total_loss((hyps.expand(64, 3, T, 2), scores.expand(64, 3)), None, target, cfg)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    p = torch.softmax(scores.detach()[0], 0)
+    assert float(p[2]) == pytest.approx(0.2, abs=0.05)
+    if fused_target == "best":  # the copy 0.1 m off the mean future takes nearly all of the 80 %
+        assert float(p[1]) > 0.7 and float(p[0]) < 0.1
+    else:  # ADE 0.3 vs 0.1 m at 1 m temperature: exp(0.2) = 1.22 times the weight, not all of it
+        assert float(p[1] / p[0]) == pytest.approx(math.exp(0.2), rel=0.1)
+
+
 def test_bad_input_is_named() -> None:
     modes, logits, target = _batch(4, 3, 15)
     with pytest.raises(ValueError, match="logits must be"):
@@ -256,5 +306,7 @@ def test_bad_input_is_named() -> None:
         LossConfig(fused_target="closest").validate()
     with pytest.raises(ValueError, match="hit_radius"):
         LossConfig(hit_radius=0).validate()
+    with pytest.raises(ValueError, match="soft_temperature"):
+        LossConfig(fused_target="soft", soft_temperature=0.0).validate()
     with pytest.raises(ValueError, match="class_target"):
         mtp_loss_terms(modes, logits, target, class_target="closest")

@@ -207,3 +207,39 @@ def test_study_rows_option_runs_only_the_named_rows(
     err = capsys.readouterr().err
     assert "nope" in err and "covernet" in err  # names the bad row and the choices
     assert not (tmp_path / "res").exists()
+
+
+def test_study_copies_a_shared_runs_result_instead_of_training_it_again(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """`layers-1234-sS` is `parallelnet-sS`'s run: on a machine without the run folder, its recorded
+    result is copied (no training: there is no dataroot here, so a training would fail the command)."""
+    from launch.cli import main
+
+    res = tmp_path / "res"
+    (res / "baselines").mkdir(parents=True)
+    metrics = {"MinADEK_5": 2.25, "MissRateTopK_2_5": 0.5}
+    for s in (0, 1):
+        (res / "baselines" / f"parallelnet-s{s}.json").write_text(json.dumps(
+            {"table": "baselines", "row": "parallelnet", "seed": s, "split": "val", "metrics": metrics,
+             "selected_on": "train_val", "train_wall_s": 600.0}))
+    base = ["compare", "--plan", "study", "--root", str(tmp_path / "runs"), "--results", str(res),
+            "--tables", "layers", "--rows", "layers-1234,layers-123"]
+    assert main(base) == 0
+    out = capsys.readouterr().out
+    assert "layers-1234-s0.json: the same run and evaluation as baselines/parallelnet-s0.json" in out
+    assert "will be copied" in out and "parallelnet train" in out  # layers-123 still has to train
+    assert not (res / "layers").exists()  # a listing writes nothing
+    assert main([*base[:-1], "layers-1234", "--execute"]) == 0
+    for s in (0, 1):
+        rec = json.loads((res / "layers" / f"layers-1234-s{s}.json").read_text())
+        assert rec["table"] == "layers" and rec["row"] == "layers-1234" and rec["seed"] == s
+        assert rec["copied_from"] == f"parallelnet-s{s}.json" and rec["metrics"] == metrics
+    table = json.loads((res / "layers.json").read_text())["rows"]
+    full = next(r for r in table if r["row"] == "layers-1234")
+    assert full["n"] == 2 and full["MinADEK_5"]["mean"] == pytest.approx(2.25)
+    # a result scored on another split is no source: the job would train and evaluate instead
+    (res / "baselines" / "parallelnet-s0.json").write_text(json.dumps({"split": "train_val", "metrics": {}}))
+    (res / "layers" / "layers-1234-s0.json").unlink()
+    assert main(base[:-2] + ["--rows", "layers-1234"]) == 0
+    assert "parallelnet train" in capsys.readouterr().out
