@@ -6,8 +6,9 @@
 Tables (the ``study`` plan): ``baselines`` (ParallelNet with the config's fusion, ParallelNet with the
 original PMA fusion, MTP, CoverNet: seeds 0, 1, 2; the config's ParallelNet runs scored again with the
 ``coverage`` and ``minade`` readouts chosen on ``train_val``, ``CHOSEN_READOUT`` / ``MINADE_READOUT``, and
-MTP's runs with ``minade``, no training of their own; the devkit's physics oracle and constant velocity
-once),
+MTP's runs with ``minade``, no training of their own; the config's ParallelNet with the soft fused
+classification target, ``SOFT_TARGET``, with both readouts; the devkit's physics oracle and constant
+velocity once),
 ``layers`` (the branch sets {2,3,4}, {1,2,4}, {1,2,3}, {1,2,3,4}: seeds 0, 1) and ``loss`` (angle-scaled vs
 MTP loss at 12 and 3 modes: seeds 0, 1). Every run is selected on ``train_val`` (the ``study`` preset's
 ``data.val_split``) and reported on ``val``; a row whose checkpoint was chosen on the reported split is
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shlex
 import statistics
 from dataclasses import dataclass
@@ -48,6 +50,9 @@ ORIGINAL_FUSION = ["model.fusion_decoder=pma", "model.head_init=default"]
 # applied to MTP's runs (its 10 modes reordered), so what the readout alone gains is in the table too.
 CHOSEN_READOUT = ["model.fusion_readout=coverage", "model.fusion_radius=1"]
 MINADE_READOUT = ["model.fusion_readout=minade"]
+# a fusion variant that passed the 2-epoch screen on train_val (docs/model.md point 13), trained as its
+# own row at the study's budget before any preset takes it
+SOFT_TARGET = ["loss.fused_target=soft"]
 
 
 @dataclass
@@ -81,7 +86,12 @@ def study_plans(config: str) -> list[tuple[Any, tuple[int, ...]]]:
             mtp = next(r for r in learned if r.name == "mtp")
             mtp_minade = PlanRow("MTP (minADE readout)", "mtp-minade", config, list(mtp.overrides),
                                  readout=list(MINADE_READOUT))
-            plan.rows = [chosen, *learned, original, readout, minade, mtp_minade,
+            soft = PlanRow(chosen.label[:-1] + ", soft target)", "parallelnet-soft", config,
+                           [*chosen.overrides, *SOFT_TARGET])
+            soft_minade = PlanRow(chosen.label[:-1] + ", soft target, minADE readout)",
+                                  "parallelnet-soft-minade", config, [*chosen.overrides, *SOFT_TARGET],
+                                  readout=list(MINADE_READOUT))
+            plan.rows = [chosen, *learned, original, readout, minade, mtp_minade, soft, soft_minade,
                          *(r for r in plan.rows if r.baseline)]
         out.append((plan, seeds))
     return out
@@ -209,8 +219,10 @@ def study_table(plan: Any, results: Path) -> tuple[list[dict[str, Any]], str]:
     """A table's rows (aggregated over the result files present) and its markdown."""
     rows = []
     for pr in plan.rows:
-        pattern = f"{pr.name}.json" if pr.baseline else f"{pr.name}-s*.json"
-        files = sorted((results / plan.name).glob(pattern))
+        # exactly <row>-s<seed>.json: a glob <row>-s*.json would also take another row's files
+        # (parallelnet-s* matches parallelnet-soft-s0.json)
+        pattern = re.compile(re.escape(pr.name) + (r"\.json" if pr.baseline else r"-s\d+\.json"))
+        files = sorted(f for f in (results / plan.name).glob(f"{pr.name}*.json") if pattern.fullmatch(f.name))
         recs = [json.loads(f.read_text()) for f in files]
         rows.append({"label": pr.label, "row": pr.name, "overrides": pr.overrides, **aggregate(recs)})
     head = "| Method | seeds | " + " | ".join(h for h, _ in PAPER_COLUMNS) + " | train min |"

@@ -130,6 +130,11 @@ def test_study_jobs_share_runs_order_seeds_and_resume(tmp_path: Path) -> None:
     for name, run in (("parallelnet-minade", chosen.run_dir), ("mtp-minade", mtp.run_dir)):
         j = next(j for j in by_table["baselines"] if j.row.name == name and j.seed == 0)
         assert j.run_dir == run and "model.fusion_readout=minade" in job_commands(j, "val", "W", "v", [])[-1]
+    soft = next(j for j in by_table["baselines"] if j.row.name == "parallelnet-soft" and j.seed == 0)
+    soft_minade = next(j for j in by_table["baselines"] if j.row.name == "parallelnet-soft-minade"
+                       and j.seed == 0)
+    assert soft.run_dir != chosen.run_dir and soft_minade.run_dir == soft.run_dir  # its own run, 2 readouts
+    assert "loss.fused_target=soft" in job_commands(soft, "val", "W", "v", [])[0]
     from launch.compare import find_summary
 
     plain = chosen.run_dir / "eval" / "val"
@@ -243,3 +248,21 @@ def test_study_copies_a_shared_runs_result_instead_of_training_it_again(
     (res / "layers" / "layers-1234-s0.json").unlink()
     assert main(base[:-2] + ["--rows", "layers-1234"]) == 0
     assert "parallelnet train" in capsys.readouterr().out
+
+
+def test_a_study_row_takes_only_its_own_seed_files(tmp_path: Path) -> None:
+    """`parallelnet-s*.json` would also match `parallelnet-soft-s0.json`: each row aggregates exactly
+    `<row>-s<seed>.json` (the soft-target row once leaked into the main row's mean this way)."""
+    from launch.study import study_plans, study_table
+
+    res = tmp_path / "res"
+    (res / "baselines").mkdir(parents=True)
+    for name, value in (("parallelnet-s0", 2.0), ("parallelnet-s1", 3.0), ("parallelnet-soft-s0", 9.0),
+                        ("parallelnet-soft-minade-s0", 7.0)):
+        (res / "baselines" / f"{name}.json").write_text(json.dumps(
+            {"seed": 0, "metrics": {"MinADEK_5": value}, "selected_on": "train_val"}))
+    plan = next(p for p, _ in study_plans("study") if p.name == "baselines")
+    rows = {r["row"]: r for r in study_table(plan, res)[0]}
+    assert rows["parallelnet"]["n"] == 2 and rows["parallelnet"]["MinADEK_5"]["mean"] == pytest.approx(2.5)
+    assert rows["parallelnet-soft"]["n"] == 1 and rows["parallelnet-soft"]["MinADEK_5"]["mean"] == 9.0
+    assert rows["parallelnet-soft-minade"]["MinADEK_5"]["mean"] == 7.0 and rows["mtp"]["n"] == 0
