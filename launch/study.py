@@ -171,25 +171,21 @@ def shared_result(job: Job, jobs: list[Job], split: str) -> Path | None:
     return None
 
 
-def copy_result(job: Job, source: Path) -> dict[str, Any]:
-    """Record ``job`` from another job's result file of the same run and evaluation (atomic)."""
-    record = json.loads(source.read_text())
-    record.update({"table": job.table, "label": job.row.label, "row": job.row.name, "seed": job.seed,
-                   "config": job.row.config, "overrides": job.row.overrides, "copied_from": source.name})
-    atomic_write_json(job.result, record, indent=2)
-    return record
-
-
-def record_result(job: Job, split: str) -> dict[str, Any]:
-    """Copy the job's evaluation summary (plus table, row, seed) to its result file (atomic)."""
-    path = find_summary(job.run_dir, split, job.row.readout)
-    if path is None:
-        raise FileNotFoundError(f"{job.run_dir} has no evaluation on {split}")
-    summary = json.loads(path.read_text())
-    record = {"table": job.table, "label": job.row.label, "row": job.row.name, "seed": job.seed,
-              "config": job.row.config, "overrides": job.row.overrides, **summary}
+def job_record(job: Job, split: str, source: Path | None = None) -> dict[str, Any]:
+    """The job's result record: its run's evaluation summary on ``split`` or, with ``source``, another
+    job's result file of the same run and evaluation (``copied_from``), under this job's table, row and
+    seed. Nothing is written: :func:`run_study` checks the record first."""
+    if source is None:
+        path = find_summary(job.run_dir, split, job.row.readout)
+        if path is None:
+            raise FileNotFoundError(f"{job.run_dir} has no evaluation on {split}")
+        summary = json.loads(path.read_text())
+    else:
+        summary = {**json.loads(source.read_text()), "copied_from": source.name}
+    fields = {"table": job.table, "label": job.row.label, "row": job.row.name, "seed": job.seed,
+              "config": job.row.config, "overrides": job.row.overrides}
+    record = {**fields, **{k: v for k, v in summary.items() if k not in fields}}
     record.pop("timing_branch_parallel", None)
-    atomic_write_json(job.result, record, indent=2)
     return record
 
 
@@ -291,31 +287,30 @@ def run_study(args: Any, console: Any, err_console: Any, run_cli: Any) -> int:
     for job in pending:
         source = shared_result(job, every_job, split)
         if source is not None:  # the same run, scored the same way, is recorded under another row
-            if args.execute:
-                copy_result(job, source)
             console.print(f"  {job.result.name}: the same run and evaluation as {source.parent.name}/"
                           f"{source.name}" + (" (copied)" if args.execute else " (will be copied)"),
                           soft_wrap=True)
             copies += 1
-            continue
-        cmds = job_commands(job, split, args.dataroot, args.version, _row_train_args(job.row, args.train_arg))
-        if not args.execute:
+        else:
+            cmds = job_commands(job, split, args.dataroot, args.version,
+                                _row_train_args(job.row, args.train_arg))
             for argv in cmds:
-                console.print("  " + " ".join(shlex.quote(a) for a in argv), soft_wrap=True)
+                if not args.execute:
+                    console.print("  " + " ".join(shlex.quote(a) for a in argv), soft_wrap=True)
+                elif (rc := run_cli(argv)) != 0:
+                    err_console.print(f"[bold red]compare:[/] stage failed (exit {rc}): {' '.join(argv)}")
+                    return rc
+        if not args.execute:
             continue
-        for argv in cmds:
-            rc = run_cli(argv)
-            if rc != 0:
-                err_console.print(f"[bold red]compare:[/] stage failed (exit {rc}): {' '.join(argv)}")
-                return rc
-        record = record_result(job, split)
+        record = job_record(job, split, source)
         if record.get("selected_on") == split and not args.allow_selection_on_reported_split:
             err_console.print(
                 f"[bold red]compare:[/] {job.run_dir} was selected on {split!r}, the split it is scored on; "
                 "set data.val_split=train_val (the study preset does) or pass "
                 "--allow-selection-on-reported-split"
             )
-            return 2
+            return 2  # nothing recorded: the job stays pending
+        atomic_write_json(job.result, record, indent=2)
         write_study_tables(config, results)
     if any(j.result.is_file() for j in jobs):  # a listing of a study not begun writes nothing
         for _, table in write_study_tables(config, results):

@@ -212,17 +212,15 @@ def test_hit_target_is_the_highest_scored_mode_that_hits() -> None:
     assert torch.equal(terms["regression"], mtp_loss_terms(modes, logits, target)["regression"])  # best mode
 
 
-@pytest.mark.parametrize("fused_target", ["best", "hit"])
-def test_hit_target_keeps_one_copy_of_each_future_in_the_top_k(fused_target: str) -> None:
-    """Two near-identical hypotheses A, A' of the likely future (80 %) and one B of the other (20 %), the
-    ground truth between A and A': trained against the best mode, A and A' share the 80 % and are the top
-    2, so B's samples are missed; against the highest-scored hit, one copy takes the 80 % and the top 2
-    are A and B (the duplicate problem of the select fusion, docs/model.md point 10)."""
+def _fit_scores(offsets: tuple[float, float], fused_target: str) -> torch.Tensor:
+    """Three fixed hypotheses - two copies of going straight, shifted sideways by ``offsets`` metres, and
+    one left turn - and the ground truth straight (80 %) or left (20 %) with 0.1 m noise: 300 SGD steps
+    of the fused loss on the three scores alone. Returns their softmax [3]."""
     g = torch.Generator().manual_seed(0)
     steps = torch.arange(1, T + 1, dtype=torch.float32)
     straight = torch.stack([torch.zeros(T), steps], -1)
     left = torch.stack([-0.05 * steps**2, steps], -1)
-    hyps = torch.stack([straight + torch.tensor([0.2, 0.0]), straight - torch.tensor([0.2, 0.0]), left])
+    hyps = torch.stack([straight + torch.tensor([dx, 0.0]) for dx in offsets] + [left])
     scores = torch.zeros(1, 3, requires_grad=True)
     opt = torch.optim.SGD([scores], lr=0.5)
     cfg = LossConfig(fused_target=fused_target)
@@ -233,12 +231,22 @@ def test_hit_target_keeps_one_copy_of_each_future_in_the_top_k(fused_target: str
         opt.zero_grad()
         loss.backward()
         opt.step()
-    top2 = set(scores.detach()[0].topk(2).indices.tolist())
+    return torch.softmax(scores.detach()[0], 0)
+
+
+@pytest.mark.parametrize("fused_target", ["best", "hit"])
+def test_hit_target_keeps_one_copy_of_each_future_in_the_top_k(fused_target: str) -> None:
+    """Two near-identical hypotheses A, A' of the likely future (80 %) and one B of the other (20 %), the
+    ground truth between A and A': trained against the best mode, A and A' share the 80 % and are the top
+    2, so B's samples are missed; against the highest-scored hit, one copy takes the 80 % and the top 2
+    are A and B (the duplicate problem of the select fusion, docs/model.md point 10)."""
+    p = _fit_scores((0.2, -0.2), fused_target)
+    top2 = set(p.topk(2).indices.tolist())
     if fused_target == "best":
         assert top2 == {0, 1}
     else:
         assert 2 in top2 and len(top2 & {0, 1}) == 1
-        assert float(torch.softmax(scores.detach()[0], 0)[2]) == pytest.approx(0.2, abs=0.05)
+        assert float(p[2]) == pytest.approx(0.2, abs=0.05)
 
 
 def test_soft_target_is_a_distribution_over_modes_by_ade() -> None:
@@ -267,22 +275,7 @@ def test_soft_target_keeps_duplicates_together_and_the_other_future_its_mass(fus
     """Against the best mode, which of two near-duplicates wins depends on the ground truth's noise, so
     their split of the 80 % follows the noise; the soft target gives each of them half of it on every
     sample, and the other future keeps its 20 % either way."""
-    g = torch.Generator().manual_seed(0)
-    steps = torch.arange(1, T + 1, dtype=torch.float32)
-    straight = torch.stack([torch.zeros(T), steps], -1)
-    left = torch.stack([-0.05 * steps**2, steps], -1)
-    hyps = torch.stack([straight + torch.tensor([0.3, 0.0]), straight - torch.tensor([0.1, 0.0]), left])
-    scores = torch.zeros(1, 3, requires_grad=True)
-    opt = torch.optim.SGD([scores], lr=0.5)
-    cfg = LossConfig(fused_target=fused_target)
-    for _ in range(300):
-        which = torch.rand(64, generator=g) < 0.8
-        target = torch.where(which[:, None, None], straight, left) + 0.1 * torch.randn(64, T, 2, generator=g)
-        loss, _ = total_loss((hyps.expand(64, 3, T, 2), scores.expand(64, 3)), None, target, cfg)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    p = torch.softmax(scores.detach()[0], 0)
+    p = _fit_scores((0.3, -0.1), fused_target)
     assert float(p[2]) == pytest.approx(0.2, abs=0.05)
     if fused_target == "best":  # the copy 0.1 m off the mean future takes nearly all of the 80 %
         assert float(p[1]) > 0.7 and float(p[0]) < 0.1

@@ -243,6 +243,13 @@ def test_study_copies_a_shared_runs_result_instead_of_training_it_again(
     table = json.loads((res / "layers.json").read_text())["rows"]
     full = next(r for r in table if r["row"] == "layers-1234")
     assert full["n"] == 2 and full["MinADEK_5"]["mean"] == pytest.approx(2.25)
+    # a source chosen on the reported split is refused like a trained row: exit 2, nothing recorded
+    (res / "layers" / "layers-1234-s1.json").unlink()
+    (res / "baselines" / "parallelnet-s1.json").write_text(json.dumps(
+        {"split": "val", "metrics": metrics, "selected_on": "val"}))
+    assert main([*base[:-1], "layers-1234", "--execute"]) == 2
+    assert "selected on 'val'" in capsys.readouterr().err
+    assert not (res / "layers" / "layers-1234-s1.json").exists()
     # a result scored on another split is no source: the job would train and evaluate instead
     (res / "baselines" / "parallelnet-s0.json").write_text(json.dumps({"split": "train_val", "metrics": {}}))
     (res / "layers" / "layers-1234-s0.json").unlink()
