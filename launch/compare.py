@@ -76,8 +76,8 @@ def builtin_plan(name: str, config: str = "paper") -> Plan:
     """The paper's three tables as plans over ``config`` (``paper`` or ``quick``, or a TOML path).
 
     Override keys follow ``launch/config.py``: ``model.arch``, ``model.num_modes``,
-    ``model.branch_layers``, ``loss.angle_scaling``. MTP and CoverNet take one image, the full raster
-    (:data:`FULL_RASTER`), as the devkit's ``InputRepresentation`` draws it.
+    ``model.num_branch_modes``, ``model.branch_layers``, ``loss.angle_scaling``. MTP and CoverNet take one
+    image, the full raster (:data:`FULL_RASTER`), as the devkit's ``InputRepresentation`` draws it.
     """
     if name == "baselines":
         return Plan(
@@ -92,6 +92,10 @@ def builtin_plan(name: str, config: str = "paper") -> Plan:
             ],
         )
     if name == "loss":
+        # "K modes" is the whole model's mode count, as in the paper, where every branch is an MTP model
+        # of K modes: the branches' hypotheses (K_b) follow K, so the 3-mode rows are sparse models and
+        # the 12-mode rows dense ones, not one model read out at two lengths (with the ``select`` fusion,
+        # K alone only changes how many of the same hypotheses are returned)
         rows = []
         for modes in (12, 3):
             rows.append(
@@ -99,7 +103,8 @@ def builtin_plan(name: str, config: str = "paper") -> Plan:
                     f"Angle scaled loss {modes} modes",
                     f"loss-angle-{modes}",
                     config,
-                    [f"model.num_modes={modes}", "loss.angle_scaling=described"],
+                    [f"model.num_modes={modes}", f"model.num_branch_modes={modes}",
+                     "loss.angle_scaling=described"],
                 )
             )
             rows.append(
@@ -107,7 +112,8 @@ def builtin_plan(name: str, config: str = "paper") -> Plan:
                     f"MTP loss {modes} modes",
                     f"loss-mtp-{modes}",
                     config,
-                    [f"model.num_modes={modes}", "loss.angle_scaling=none"],
+                    [f"model.num_modes={modes}", f"model.num_branch_modes={modes}",
+                     "loss.angle_scaling=none"],
                 )
             )
         return Plan("loss", "Loss function ablation (paper Table 1 layout)", rows)

@@ -10,9 +10,9 @@ MTP's runs with ``minade``, no training of their own; the config's ParallelNet w
 classification target, ``SOFT_TARGET``, with both readouts; the devkit's physics oracle and constant
 velocity once),
 ``layers`` (the branch sets {2,3,4}, {1,2,4}, {1,2,3}, {1,2,3,4}: seeds 0, 1) and ``loss`` (angle-scaled vs
-MTP loss at 12 and 3 modes: seeds 0, 1). Every run is selected on ``train_val`` (the ``study`` preset's
-``data.val_split``) and reported on ``val``; a row whose checkpoint was chosen on the reported split is
-refused.
+MTP loss at 12 and 3 modes, K_b = K: seeds 0, 1). Every run is selected on ``train_val`` (the ``study``
+preset's ``data.val_split``) and reported on ``val``; a row whose checkpoint was chosen on the reported
+split is refused.
 
 Jobs run seed by seed (every row's seed 0 first), each a ``parallelnet train`` (``--resume`` when its
 ``last.pt`` exists: a killed run continues where it stopped) then ``parallelnet evaluate``; the evaluation
@@ -21,7 +21,9 @@ summary, with the checkpoint's provenance and the training wall time, is then wr
 file exists is done, even on a machine without its run folder, so a study continues later elsewhere.
 Rows with the same training config share one run (``{1,2,3,4}`` is the chosen ParallelNet); a job whose
 run is already recorded by another row with the same readout copies that row's result (``copied_from``)
-instead of training the run again where its folder is gone. Each table is
+instead of training the run again where its folder is gone. A result file or run folder made under an
+older definition of its row (other overrides) stops the command with exit 2 before anything runs, instead
+of being counted as the row's. Each table is
 written as ``<results>/<table>.md`` / ``.json``: per column the mean over the seeds and its range.
 """
 
@@ -156,6 +158,45 @@ def _finished(run_dir: Path) -> bool:
     return bool(last_epoch) or any(r.get("kind") == "stop" for r in records)
 
 
+def _setting(cfg: Any, key: str) -> Any:
+    for part in key.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def stale_reason(job: Job) -> str | None:
+    """Why what exists for ``job`` no longer matches its row (a row's definition changed after the job
+    was recorded or trained), or None. A result file must carry the row's overrides and readout; a run
+    folder's ``config.toml`` must hold the row's value for every key the row overrides (other keys, such
+    as the dataroot, the cache or the seed, come from the command line and may differ)."""
+    from launch.config import load_config
+
+    if job.result.is_file():
+        try:
+            record = json.loads(job.result.read_text())
+        except (OSError, ValueError):
+            return f"{job.result} is not a readable result file; delete it and the job runs again"
+        # files recorded before the row's definition was stored in them (no "row_overrides") are taken
+        # as they are: their "overrides" may be the evaluation's
+        for key, now in (("row_overrides", job.row.overrides), ("row_readout", job.row.readout)):
+            if key in record and list(record[key] or []) != list(now or []):
+                return (f"{job.result} was recorded with {key} {record[key]}, but row {job.row.name!r} now "
+                        f"has {now}; move the file (and the run folder {job.run_dir}, if any) aside to run "
+                        "the row as it is defined now")
+        return None
+    config_file = job.run_dir / "config.toml"
+    if job.row.baseline or not config_file.is_file():
+        return None
+    have, want = load_config(str(config_file)), load_config(str(job.row.config), job.row.overrides)
+    keys = [o.split("=", 1)[0].strip() for o in job.row.overrides]
+    changed = [f"{k} {_setting(have, k)!r} -> {_setting(want, k)!r}" for k in keys
+               if _setting(have, k) != _setting(want, k)]
+    if changed:
+        return (f"{job.run_dir} was trained with other settings than row {job.row.name!r} asks for "
+                f"({'; '.join(changed)}); move the folder aside to train the row as it is defined now")
+    return None
+
+
 def shared_result(job: Job, jobs: list[Job], split: str) -> Path | None:
     """The result file of another job that trained the same run and scored it the same way (same readout,
     on ``split``), if one is recorded: ``layers-1234-sS`` is ``parallelnet-sS``'s run, so on a machine
@@ -164,7 +205,7 @@ def shared_result(job: Job, jobs: list[Job], split: str) -> Path | None:
         if (other is not job and other.run_dir == job.run_dir and other.row.readout == job.row.readout
                 and other.result.is_file()):
             try:
-                if json.loads(other.result.read_text()).get("split") == split:
+                if json.loads(other.result.read_text()).get("split") == split and stale_reason(other) is None:
                     return other.result
             except (OSError, ValueError):
                 continue  # a damaged result file is no source; the job runs instead
@@ -183,7 +224,8 @@ def job_record(job: Job, split: str, source: Path | None = None) -> dict[str, An
     else:
         summary = {**json.loads(source.read_text()), "copied_from": source.name}
     fields = {"table": job.table, "label": job.row.label, "row": job.row.name, "seed": job.seed,
-              "config": job.row.config, "overrides": job.row.overrides}
+              "config": job.row.config, "overrides": job.row.overrides,
+              "row_overrides": job.row.overrides, "row_readout": job.row.readout}
     record = {**fields, **{k: v for k, v in summary.items() if k not in fields}}
     record.pop("timing_branch_parallel", None)
     return record
@@ -281,6 +323,11 @@ def run_study(args: Any, console: Any, err_console: Any, run_cli: Any) -> int:
                               f"{', '.join(unknown) or '(none given)'}; choose from {', '.join(known)}")
             return 2
         jobs = [j for j in jobs if j.row.name in wanted]
+    stale = [reason for j in jobs if (reason := stale_reason(j)) is not None]
+    for reason in stale:
+        err_console.print(f"[bold red]compare:[/] {reason}", soft_wrap=True)
+    if stale:
+        return 2  # nothing run, nothing written: the record and the plan disagree
     pending = [j for j in jobs if not j.result.is_file()]
     console.print(f"study: {len(jobs) - len(pending)} of {len(jobs)} jobs recorded in {results}")
     copies = 0

@@ -135,6 +135,15 @@ def test_study_jobs_share_runs_order_seeds_and_resume(tmp_path: Path) -> None:
                        and j.seed == 0)
     assert soft.run_dir != chosen.run_dir and soft_minade.run_dir == soft.run_dir  # its own run, 2 readouts
     assert "loss.fused_target=soft" in job_commands(soft, "val", "W", "v", [])[0]
+    # the loss table's rows are four models: K_b follows K (sparse 3-mode and dense 12-mode models, as
+    # the paper's), none of them the main row's run, and none sharing a run with another
+    from launch.config import load_config
+
+    loss = [j for j in by_table["loss"] if j.seed == 0]
+    assert len({j.run_dir for j in loss}) == 4 and chosen.run_dir not in {j.run_dir for j in loss}
+    for j in loss:
+        model = load_config(j.row.config, j.row.overrides).model
+        assert model.num_branch_modes == model.num_modes == int(j.row.name.rsplit("-", 1)[1])
     from launch.compare import find_summary
 
     plain = chosen.run_dir / "eval" / "val"
@@ -240,6 +249,7 @@ def test_study_copies_a_shared_runs_result_instead_of_training_it_again(
         rec = json.loads((res / "layers" / f"layers-1234-s{s}.json").read_text())
         assert rec["table"] == "layers" and rec["row"] == "layers-1234" and rec["seed"] == s
         assert rec["copied_from"] == f"parallelnet-s{s}.json" and rec["metrics"] == metrics
+        assert rec["row_overrides"] == rec["overrides"] and "model.branch_layers" in rec["row_overrides"][0]
     table = json.loads((res / "layers.json").read_text())["rows"]
     full = next(r for r in table if r["row"] == "layers-1234")
     assert full["n"] == 2 and full["MinADEK_5"]["mean"] == pytest.approx(2.25)
@@ -273,3 +283,38 @@ def test_a_study_row_takes_only_its_own_seed_files(tmp_path: Path) -> None:
     assert rows["parallelnet"]["n"] == 2 and rows["parallelnet"]["MinADEK_5"]["mean"] == pytest.approx(2.5)
     assert rows["parallelnet-soft"]["n"] == 1 and rows["parallelnet-soft"]["MinADEK_5"]["mean"] == 9.0
     assert rows["parallelnet-soft-minade"]["MinADEK_5"]["mean"] == 7.0 and rows["mtp"]["n"] == 0
+
+
+def test_study_stops_on_a_result_or_run_made_under_an_older_row_definition(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A row whose definition changed (the loss rows once left K_b at the preset's 5) must not count a
+    result file or a finished run folder made under the old one as its own: exit 2, the file or folder
+    named with what differs, nothing run or written."""
+    from launch.cli import main
+    from launch.config import load_config, save_config
+
+    res, runs = tmp_path / "res", tmp_path / "runs"
+    old = ["model.num_modes=12", "loss.angle_scaling=described"]
+    (res / "loss").mkdir(parents=True)
+    stale = res / "loss" / "loss-angle-12-s0.json"
+    stale.write_text(json.dumps({"table": "loss", "row": "loss-angle-12", "seed": 0, "row_overrides": old,
+                                 "row_readout": [], "split": "val", "metrics": {"MinADEK_5": 2.0},
+                                 "selected_on": "train_val"}))
+    base = ["compare", "--plan", "study", "--root", str(runs), "--results", str(res), "--tables", "loss"]
+    assert main(base) == 2
+    err = capsys.readouterr().err
+    assert "loss-angle-12-s0.json" in err and "model.num_branch_modes=12" in err and "aside" in err
+    assert not (res / "loss.md").exists()  # no table was written from the stale file
+    stale.unlink()
+    run = runs / "loss-angle-12-s0"  # a run folder trained before the row changed
+    run.mkdir(parents=True)
+    save_config(load_config("study", old), run / "config.toml")
+    assert main([*base, "--execute"]) == 2  # refused before any training (no dataroot here)
+    err = capsys.readouterr().err
+    assert str(run) in err and "model.num_branch_modes 5 -> 12" in err
+    assert not (res / "loss" / "loss-angle-12-s0.json").exists()
+    save_config(load_config("study", [*old, "model.num_branch_modes=12", "data.dataroot=elsewhere"]),
+                run / "config.toml")  # the row's settings; what the command line sets may differ
+    assert main(base) == 0
+    assert "--out " + str(run) in capsys.readouterr().out
