@@ -30,7 +30,8 @@ a weight that grows with the ground-truth steering angle.
   only ranges over [0.951, 1.051] (kept for reproducing the paper literally; 0/0 gives weight 1).
 - ``angle_scaling="none"`` (default of ``mtp_loss``): weight 1, the devkit loss.
 
-``total_loss`` adds optional auxiliary MTP losses on each branch's own hypotheses, and can give the fused
+``total_loss`` adds optional auxiliary MTP losses on each branch's own hypotheses (``aux_classification``
+false: their regression terms only), and can give the fused
 term another classification target (``fused_target``):
 
 - ``"best"`` (default): the best mode above, as the devkit.
@@ -79,6 +80,7 @@ class LossConfig:
     angle_max_weight: float = 90.0
     angle_min_displacement: float = 1.0
     aux_weight: float = 0.0  # weight of the mean per-branch MTP loss; 0 disables it
+    aux_classification: bool = True  # false: the per-branch losses keep only their regression term
     fused_target: str = "best"  # classification target of the fused term: best (devkit) | hit | soft
     hit_radius: float = 2.0  # metres, every point: a mode within it "hits" (fused_target = "hit")
     soft_temperature: float = 1.0  # metres of ADE per e-fold of the target (fused_target = "soft")
@@ -272,9 +274,13 @@ def total_loss(fused: tuple[torch.Tensor, torch.Tensor], hypotheses: Sequence[_H
     fused: (trajectories [B, K, T, 2], logits [B, K]) - the model's output; hypotheses: each branch's
     ``BranchOutput`` (trajectories [B, K_b, T, 2], logits [B, K_b]) or None; target [B, T, 2].
     loss = MTP(fused) + aux_weight * mean_b MTP(branch b); the fused term's classification target is
-    ``cfg.fused_target`` (the branches' terms always use the best mode). Returns (scalar loss, terms)
-    where terms holds detached scalars ``loss``, ``fused``, ``fused_cls``, ``fused_reg`` and, with
-    auxiliary losses, ``aux`` and ``branch_{i}``.
+    ``cfg.fused_target`` (the branches' terms always use the best mode). With ``aux_classification``
+    false a branch's term is its regression term only (as weighted in the MTP loss): the branch's own
+    best hypothesis is still pulled to the ground truth, but its logits are trained only through the
+    fused term (the ``select`` fusion scores each hypothesis by its branch's log-probability plus a
+    correction, so the fused cross entropy reaches them), not toward its own closest hypothesis.
+    Returns (scalar loss, terms) where terms holds detached scalars ``loss``, ``fused``, ``fused_cls``,
+    ``fused_reg`` and, with auxiliary losses, ``aux`` and ``branch_{i}``.
     """
     kw = _cfg_kwargs(cfg)
     t = mtp_loss_terms(fused[0], fused[1], target, **kw, class_target=cfg.fused_target,
@@ -284,7 +290,11 @@ def total_loss(fused: tuple[torch.Tensor, torch.Tensor], hypotheses: Sequence[_H
              "fused_reg": t["regression"].mean().detach()}
     loss = fused_loss
     if cfg.aux_weight > 0 and hypotheses:
-        branch_losses = [mtp_loss(h.trajectories, h.logits, target, **kw)[0] for h in hypotheses]
+        branch_losses = []
+        for h in hypotheses:
+            bt = mtp_loss_terms(h.trajectories, h.logits, target, **kw)
+            branch_losses.append((bt["loss"] if cfg.aux_classification
+                                  else bt["weight"] * cfg.regression_weight * bt["regression"]).mean())
         for i, bl in enumerate(branch_losses):
             terms[f"branch_{i}"] = bl.detach()
         aux = torch.stack(branch_losses).mean()

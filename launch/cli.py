@@ -21,6 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("launch.compare", "baseline comparison and ablation tables from evaluated runs"),
     "bench": ("launch.bench", "throughput-scaling, inference, raster and loss benchmarks"),
     "visualize": ("launch.visualize", "PNG pictures: predictions, layer inputs, training curves, world map"),
+    "probe": ("launch.probe", "retrain a ParallelNet run's fusion alone on its frozen branches (diagnosis)"),
     "demo": ("launch.demo", "the end-to-end demo: world, training, evaluation, report"),
 }
 

@@ -25,7 +25,7 @@ from parallel_backbones.branch import Branch, BranchOutput
 from parallel_backbones.config import ModelConfig
 from parallel_backbones.executors import run_branches
 
-__all__ = ["ModelConfig", "ParallelNet", "HypothesisFusion", "build_model"]
+__all__ = ["ModelConfig", "ParallelNet", "HypothesisFusion", "build_fusion", "build_model"]
 
 
 class ParallelNet(nn.Module):
@@ -46,12 +46,7 @@ class ParallelNet(nn.Module):
         self.branches = nn.ModuleList(
             Branch(cfg.num_branch_modes, cfg.width_mult, cfg.hidden, layer_name=name,
                    traj_scale=cfg.traj_scale, head_init=cfg.head_init) for name in cfg.branch_layers)
-        self.fusion = HypothesisFusion(len(self.branches), cfg.num_modes, self.branches[0].feature_dim,
-                                       cfg.fusion_dim, cfg.fusion_heads, cfg.fusion_layers,
-                                       cfg.fusion_inducing, cfg.fusion_use_feature, cfg.fusion_layer_norm,
-                                       traj_scale=cfg.traj_scale, decoder=cfg.fusion_decoder,
-                                       num_branch_modes=cfg.num_branch_modes, readout=cfg.fusion_readout,
-                                       radius=cfg.fusion_radius)
+        self.fusion = build_fusion(cfg, self.branches[0].feature_dim)
 
     def _check(self, images: torch.Tensor, state: torch.Tensor) -> None:
         if images.ndim != 5 or images.shape[2] != 3:
@@ -77,6 +72,16 @@ class ParallelNet(nn.Module):
     def forward(self, images: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         traj, logits, _ = self.forward_with_hypotheses(images, state)
         return traj, logits
+
+
+def build_fusion(cfg: ModelConfig, feature_dim: int) -> HypothesisFusion:
+    """ParallelNet's fusion for ``cfg`` (freshly initialised), over branches whose pooled features are
+    ``feature_dim`` wide; ``ParallelNet`` builds its own with it, ``launch.probe`` a fresh copy."""
+    return HypothesisFusion(len(cfg.branch_layers), cfg.num_modes, feature_dim, cfg.fusion_dim,
+                            cfg.fusion_heads, cfg.fusion_layers, cfg.fusion_inducing, cfg.fusion_use_feature,
+                            cfg.fusion_layer_norm, traj_scale=cfg.traj_scale, decoder=cfg.fusion_decoder,
+                            num_branch_modes=cfg.num_branch_modes, readout=cfg.fusion_readout,
+                            radius=cfg.fusion_radius)
 
 
 def build_model(cfg: ModelConfig, lattice: torch.Tensor | None = None) -> nn.Module:

@@ -192,6 +192,26 @@ def test_total_loss_with_auxiliary_branch_losses() -> None:
     assert float(terms["branch_1"]) == pytest.approx(branch[1], rel=1e-6)
 
 
+def test_auxiliary_regression_only_leaves_the_branch_logits_to_the_fused_term() -> None:
+    modes, logits, target = _batch(8, 6, 12)
+    hyps = [_Hyp(*_batch(8, 4, s)[:2], torch.zeros(8, 3)) for s in (13, 14)]
+    for h in hyps:
+        h.trajectories.requires_grad_()
+        h.logits.requires_grad_()
+    cfg = LossConfig(aux_weight=0.5, aux_classification=False, regression_weight=2.0)
+    loss, terms = total_loss((modes, logits), hyps, target, cfg)
+    reg = [float(mtp_loss_terms(h.trajectories, h.logits, target)["regression"].mean()) for h in hyps]
+    assert float(terms["aux"]) == pytest.approx(2.0 * sum(reg) / 2, rel=1e-6)
+    assert float(loss) == pytest.approx(float(terms["fused"]) + 0.5 * float(terms["aux"]), rel=1e-6)
+    loss.backward()  # the fused output here does not depend on the branches: their logits get nothing
+    assert all(h.logits.grad is None for h in hyps)
+    assert all(float(h.trajectories.grad.abs().max()) > 0 for h in hyps)
+    for h in hyps:
+        h.logits.grad = None
+    total_loss((modes, logits), hyps, target, LossConfig(aux_weight=0.5))[0].backward()
+    assert all(float(h.logits.grad.abs().max()) > 0 for h in hyps)  # with the default, their own CE
+
+
 def test_hit_target_is_the_highest_scored_mode_that_hits() -> None:
     steps = torch.arange(1, T + 1, dtype=torch.float32)
     target = torch.stack([torch.zeros(T), steps], -1).expand(3, T, 2)  # straight ahead, 1 m a step
