@@ -282,21 +282,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``parallelnet probe`` options."""
     parser.add_argument("--run", type=Path, required=True, help="a ParallelNet run folder (its best.pt)")
     parser.add_argument("--init", default="checkpoint", choices=INITS,
-                        help="start from the run's trained fusion or re-initialise it (default checkpoint)")
+                        help="start from the run's trained fusion or re-initialise it")
     parser.add_argument("--epochs", type=int, default=10,
                         help="passes over the training split (0: score the run as trained)")
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--lr", type=float, default=1e-3, help="Adam's learning rate (constant)")
+    parser.add_argument("--batch-size", type=int, default=32, help="training samples a step")
     parser.add_argument("--seed", type=int, action="append", default=None,
-                        help="data order (and fresh weights) seed; repeat for several (default 0)")
-    parser.add_argument("--train-split", default="", help="default: the run's data.train_split")
-    parser.add_argument("--split", default="", help="scored split; default: the run's data.val_split")
-    parser.add_argument("--max-train-samples", type=int, default=0)
-    parser.add_argument("--device", default="cpu")
+                        help="data order (and fresh weights) seed; repeat for several (none given: 0)")
+    parser.add_argument("--train-split", default="", help="\"\": the run's training split")
+    parser.add_argument("--split", default="",
+                        help="scored split; \"\": the run's selection split (data.val_split)")
+    parser.add_argument("--max-train-samples", type=int, default=0, help="> 0: the first rows only")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="a readout setting (model.fusion_readout, model.fusion_radius) or a "
-                        "loss.KEY the probe trains with (repeat)")
+                        help="a readout setting (model.fusion_readout, model.fusion_radius), a loss.KEY "
+                        "the probe trains with, or with --init fresh a model.fusion_* architecture "
+                        "setting (repeat)")
     parser.add_argument("--out", type=Path, default=None, help="write the records to this JSON file")
 
 
