@@ -9,14 +9,15 @@ training split (``--train-split``, default the run's ``data.train_split``) and t
 (``--split``, default the run's selection split ``data.val_split``); their hypotheses (trajectories
 [S, N, K_b, 12, 2], logits [S, N, K_b]) and pooled features [S, N, D] stay in memory. Then the run's fusion
 module, with its trained weights (``--init checkpoint``) or the same architecture re-initialised
-(``--init fresh``), is trained on them alone: ``--epochs`` passes over the training split in a data order
-seeded by ``--seed``, Adam at ``--lr``, batches of ``--batch-size``, the run's fused loss
-(``fusion.losses.total_loss`` with the run's ``[loss]`` and no hypotheses: the auxiliary term has nothing
-to train, the branches never change). After epoch 0 (no training: the run as trained, the same numbers
-``parallelnet evaluate`` computes in the agent frame) and after every epoch, the probe split is scored:
-the fused loss (``probe_loss``), minADE_5/10 and MissRate_5/10 of the fused output under the run's readout
-(``--set model.fusion_readout=R`` as for ``evaluate``), and the union oracle (best of the N x K_b
-hypotheses, fixed by the branches).
+(``--init fresh``; then ``--set model.fusion_dim=...`` and the other ``FRESH_FUSION_KEYS`` give it
+another architecture), is trained on them alone: ``--epochs`` passes over the training split in a data
+order seeded by ``--seed``, Adam at ``--lr``, batches of ``--batch-size``, the run's fused loss
+(``fusion.losses.total_loss`` with the run's ``[loss]``, or with ``--set loss.KEY=VALUE``, and no
+hypotheses: the auxiliary term has nothing to train, the branches never change). After epoch 0 (no
+training: the run as trained, the same numbers ``parallelnet evaluate`` computes in the agent frame) and
+after every epoch, the probe split is scored: the fused loss (``probe_loss``), minADE_5/10 and
+MissRate_5/10 of the fused output under the run's readout (``--set model.fusion_readout=R`` as for
+``evaluate``), and the union oracle (best of the N x K_b hypotheses, fixed by the branches).
 
 What it tells: if a fusion trained longer, or afresh, on the same frozen inputs scores no better than the
 jointly trained one, while its training loss keeps falling and its ``probe_loss`` rises, the fusion is not
