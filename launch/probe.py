@@ -150,9 +150,11 @@ def score_split(fusion: nn.Module, data: FrozenOutputs, loss_cfg: Any, device: t
 
 
 def union_oracle(data: FrozenOutputs) -> float:
-    """Mean over samples of the best ADE among all N x K_b hypotheses (what the inputs contain)."""
+    """The best of all N x K_b hypotheses, mean over samples: ``fusion_diagnostics``' union_oracle_minADE
+    (``prediction_metrics`` with k = N x K_b; what the inputs contain)."""
     flat = data.traj.flatten(1, 2)  # [S, M, T, 2]
-    return float((flat - data.target[:, None]).norm(dim=-1).mean(-1).min(1).values.mean())
+    m = flat.shape[1]
+    return prediction_metrics(flat, torch.zeros(flat.shape[:2]), data.target, (m,))[f"minADE_{m}"]
 
 
 def split_probe_overrides(overrides: list[str], init: str) -> tuple[list[str], list[str]]:
