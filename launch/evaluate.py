@@ -48,6 +48,7 @@ from launch.predict import ModelOutputs, predict_dataset
 from launch.timing import time_inference
 from launch.trainer import build_dataset, load_run_model
 from parallel_backbones.checkpoint import INFERENCE_FIELDS, read_checkpoint
+from parallel_backbones.cost import model_cost
 from parallel_backbones.distributed import env_world_size, init_distributed, launch, shutdown_distributed
 from parallel_backbones.engine import LocalEngine, ModelLoss
 from parallel_backbones.runner import FanInEngine
@@ -428,6 +429,7 @@ def evaluate_run(
         "arch": cfg.model.arch,
         "branch_layers": list(cfg.model.branch_layers),
         "num_modes": int(outputs.trajectories.shape[1]),
+        "cost": model_cost(model, cfg.raster.image_size).to_dict(),
         "overrides": overrides,
         "readout": {k: getattr(cfg.model, k) for k in INFERENCE_FIELDS},
         "dataroot": str(dataroot),

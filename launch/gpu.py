@@ -5,11 +5,12 @@ autocast, ``torch.compile``, event timing.
     with autocast_context(cfg.gpu, device):
         loss, terms = ModelLoss.of(model, cfg.loss)(model_output(model, images, state), target)
 
-``channels_last = "auto"`` is measured: ``resolve_channels_last`` times the model's MobileNetV2 backbone
-(forward + backward, at the run's image size) in both memory formats on the run's device and keeps
-channels_last when it is at least ``CHANNELS_LAST_MIN_SPEEDUP`` faster; the training command does it once
-per run and writes the answer (``on`` / ``off``) into the run's config, so every rank and every resume uses
-the same format. ``autocast = "off"`` and ``compile = false`` by default. See docs/gpu.md.
+``channels_last = "auto"`` is a rule, not a timing (``resolve_channels_last``): ``on``, the layout cuDNN and
+oneDNN run these MobileNetV2 backbones fastest in (measured on CPU by ``parallelnet bench memory-format``,
+which also says what a GPU gives); the training command resolves it once per run and writes the answer
+(``on`` / ``off``) into the run's config, so every rank, every resume and every rerun of the same command
+uses the same format and trains the same numbers. ``autocast = "off"`` and ``compile = false`` by default.
+See docs/gpu.md.
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ from parallel_backbones.model import ParallelNet
 
 __all__ = ["GpuConfig", "use_channels_last", "resolve_channels_last", "channels_last_speedup",
            "prepare_model", "autocast_context", "StepTimer"]
-CHANNELS_LAST_MIN_SPEEDUP = 1.05  # below this the default (contiguous) format stays: noise, not a gain
+CHANNELS_LAST_MIN_SPEEDUP = 1.05  # bench memory-format: a speed-up below this is noise, not a gain
+AUTO_CHANNELS_LAST = "on"  # what gpu.channels_last=auto means (docs/gpu.md: why a rule, not a timing)
 log = logging.getLogger("parallelnet.gpu")
 
 
@@ -42,7 +44,7 @@ class GpuConfig:
     record it); CPU runs ignore ``channels_last`` = auto and ``compile`` stays off unless asked for."""
 
     branch_executor: str = "auto"  # auto | sequential | streams | batched (parallel_backbones.executors)
-    channels_last: str = "auto"  # auto (measured once per run: see resolve_channels_last) | on | off
+    channels_last: str = "auto"  # auto (= on, by rule: see resolve_channels_last) | on | off
     autocast: str = "off"  # off | bf16 (torch.autocast with bfloat16 around forward + loss)
     compile: bool = False  # torch.compile the model's forward
     compile_mode: str = "default"  # default | reduce-overhead | max-autotune
@@ -100,14 +102,14 @@ def channels_last_speedup(model: nn.Module, device: torch.device, image_size: in
     return statistics.median(times["contiguous"]) / statistics.median(times["cl"])
 
 
-def resolve_channels_last(gpu: GpuConfig, model: nn.Module, device: torch.device, image_size: int) -> str:
-    """``gpu.channels_last`` as ``on`` / ``off``: an ``auto`` is measured (``channels_last_speedup``) and
-    replaced in ``gpu`` (so a saved config records it); ``on`` / ``off`` are kept."""
+def resolve_channels_last(gpu: GpuConfig) -> str:
+    """``gpu.channels_last`` as ``on`` / ``off``, written back into ``gpu`` (so a saved config records it):
+    ``auto`` is ``on`` by rule (``AUTO_CHANNELS_LAST``), never by a timing, so that two runs of one command
+    compute the same; ``on`` / ``off`` are kept."""
     if gpu.channels_last == "auto":
-        speedup = channels_last_speedup(model, device, image_size)
-        gpu.channels_last = "on" if speedup >= CHANNELS_LAST_MIN_SPEEDUP else "off"
-        log.info("gpu.channels_last=auto -> %s (channels_last %.2fx the contiguous format on %s at %d px)",
-                 gpu.channels_last, speedup, device.type, image_size)
+        gpu.channels_last = AUTO_CHANNELS_LAST
+        log.info("gpu.channels_last=auto -> %s (the rule; `parallelnet bench memory-format` measures it)",
+                 gpu.channels_last)
     return gpu.channels_last
 
 

@@ -88,15 +88,35 @@ def study_plans(config: str) -> list[tuple[Any, tuple[int, ...]]]:
             mtp = next(r for r in learned if r.name == "mtp")
             mtp_minade = PlanRow("MTP (minADE readout)", "mtp-minade", config, list(mtp.overrides),
                                  readout=list(MINADE_READOUT))
+            controls = equal_candidate_rows(config, learned)
             soft = PlanRow(chosen.label[:-1] + ", soft target)", "parallelnet-soft", config,
                            [*chosen.overrides, *SOFT_TARGET])
             soft_minade = PlanRow(chosen.label[:-1] + ", soft target, minADE readout)",
                                   "parallelnet-soft-minade", config, [*chosen.overrides, *SOFT_TARGET],
                                   readout=list(MINADE_READOUT))
             plan.rows = [chosen, *learned, original, readout, minade, mtp_minade, soft, soft_minade,
-                         *(r for r in plan.rows if r.baseline)]
+                         *controls, *(r for r in plan.rows if r.baseline)]
         out.append((plan, seeds))
     return out
+
+
+def equal_candidate_rows(config: str, learned: list[PlanRow]) -> list[PlanRow]:
+    """The controls of the readouts: MTP and CoverNet choosing their K modes from as many candidates as
+    ``config``'s ParallelNet union (N x K_b), each with the ``top`` and the ``minade`` readout. MTP trains
+    that many modes (winner-takes-all over all of them) and returns K; CoverNet's readout considers that
+    many of its most likely set members (its training is the same as the CoverNet row's)."""
+    from launch.config import load_config
+
+    m = load_config(config).model
+    union = len(m.branch_layers) * m.num_branch_modes
+    rows = []
+    for base in (r for r in learned if r.name in ("mtp", "covernet")):
+        overrides = [*base.overrides, f"model.num_candidates={union}"]
+        label = f"{base.label} ({union} candidates"
+        rows.append(PlanRow(label + ")", f"{base.name}-c{union}", config, overrides))
+        rows.append(PlanRow(label + ", minADE readout)", f"{base.name}-c{union}-minade", config,
+                            list(overrides), readout=list(MINADE_READOUT)))
+    return rows
 
 
 def _run_key(row: PlanRow) -> str:

@@ -162,6 +162,7 @@ def train(
     (``None`` on ranks other than the writer under torchrun)."""
     out = Path(out)
     cfg.validate()
+    resolve_channels_last(cfg.gpu)  # a rule: the same on every rank; recorded in config.toml
     if env_world_size() > 1:
         return run_rank(cfg, out, train_set, val_set, resume)
     if nproc < 1:
@@ -187,7 +188,6 @@ def train(
         train_set, val_set = _datasets(cfg, train_set, val_set, cfg.model.branch_layers)
         seed_everything(cfg.train.seed)
         model = model_for_data(cfg, train_set)
-        resolve_channels_last(cfg.gpu, model, device, cfg.raster.image_size)  # recorded in config.toml
         return _fit(
             local_engine(cfg, model, device), model, cfg, out, train_set, val_set, checkpoint, console
         )
@@ -196,10 +196,6 @@ def train(
         resolve_device(cfg.train.device)
     if train_set is None or val_set is None:
         check_data(cfg)
-    if cfg.gpu.channels_last == "auto":  # measured once here, so that every rank uses the same format
-        cuda = cfg.dist.backend != "gloo" and torch.cuda.is_available()
-        resolve_channels_last(cfg.gpu, build_model(cfg.model), torch.device("cuda" if cuda else "cpu"),
-                              cfg.raster.image_size)
     launch(_rank_entry, nproc, (cfg, str(out), train_set, val_set, resume), cores=cfg.dist.cores or None)
     return _result_from_run(out)
 
@@ -218,6 +214,7 @@ def run_rank(
     """
     out = Path(out)
     cfg.validate()
+    resolve_channels_last(cfg.gpu)
     if cfg.model.arch != "parallelnet":
         raise TrainError(f"the branch-parallel runner trains model.arch=parallelnet, not {cfg.model.arch!r}")
     d = cfg.dist
@@ -238,12 +235,6 @@ def run_rank(
         # each rank rasterizes only the layers of its own branches
         layers = [cfg.model.branch_layers[i] for i in role.branches] or [cfg.model.branch_layers[0]]
         train_set, val_set = _datasets(cfg, train_set, val_set, layers)
-        if cfg.gpu.channels_last == "auto":  # torchrun: rank 0 measures, every rank uses its answer
-            size = cfg.raster.image_size
-            answer = [resolve_channels_last(cfg.gpu, build_model(cfg.model), env.device, size)
-                      if dist.get_rank() == 0 else None]
-            dist.broadcast_object_list(answer, src=0)
-            cfg.gpu.channels_last = str(answer[0])
         seed_everything(cfg.train.seed)
         model = prepare_model(model_for_data(cfg, train_set).to(env.device), cfg.gpu, env.device)
         dp_group = mesh["dp"].get_group() if placement.dp > 1 else None

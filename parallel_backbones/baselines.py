@@ -52,35 +52,39 @@ def _single_image(images: torch.Tensor, name: str) -> torch.Tensor:
 
 
 class MTPAdapter(nn.Module):
-    """The devkit MTP.
+    """The devkit MTP with C = ``num_candidates`` (default K) modes.
 
-    forward(images [B, 1, 3, H, W], state [B, 3]) -> (traj [B, K, 12, 2], logits [B, K]). In eval mode
-    ``model.fusion_readout`` other than ``top`` reorders the K modes (``fusion.hypothesis_fusion.
-    pick_modes``: the same modes, another top 5), so a readout can be compared on MTP too.
+    forward(images [B, 1, 3, H, W], state [B, 3]) -> training mode: all C modes (traj [B, C, 12, 2],
+    logits [B, C]: the MTP loss picks its best mode among them); eval mode: K of them (traj [B, K, 12, 2],
+    logits [B, K]) by ``model.fusion_readout`` (``fusion.hypothesis_fusion.pick_modes``; ``top``: the K
+    most likely; with C = K another readout reorders the same modes), as ParallelNet's ``select`` fusion
+    returns K of its N x K_b hypotheses.
     """
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.config = cfg
         self.num_modes = cfg.num_modes
-        self.mtp = MTP(_backbone(cfg.width_mult), cfg.num_modes, n_hidden_layers=cfg.hidden,
+        self.num_candidates = cfg.num_candidates or cfg.num_modes
+        self.mtp = MTP(_backbone(cfg.width_mult), self.num_candidates, n_hidden_layers=cfg.hidden,
                        input_shape=(3, cfg.image_size, cfg.image_size))
         self.train()
 
     def forward(self, images: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.mtp(_single_image(images, "MTP"), state.float())
-        k = self.num_modes
-        traj = out[:, :-k].reshape(out.shape[0], k, HORIZON, 2)
-        scores = out[:, -k:]
-        if not self.training:  # the devkit returns softmax probabilities in eval mode
-            scores = torch.log(scores.clamp_min(torch.finfo(scores.dtype).tiny))
-            if self.config.fusion_readout != "top":  # the same modes, reordered by the readout
-                traj, scores = pick_modes(traj, scores, k, self.config.fusion_readout,
-                                          self.config.fusion_radius)
-        return traj, scores
+        c = self.num_candidates
+        traj = out[:, :-c].reshape(out.shape[0], c, HORIZON, 2)
+        scores = out[:, -c:]
+        if self.training:
+            return traj, scores
+        # the devkit returns softmax probabilities in eval mode: their log ranks the modes the same
+        scores = torch.log(scores.clamp_min(torch.finfo(scores.dtype).tiny))
+        if self.config.fusion_readout == "top" and c == self.num_modes:
+            return traj, scores  # the devkit's own order
+        return pick_modes(traj, scores, self.num_modes, self.config.fusion_readout, self.config.fusion_radius)
 
 
-READOUT_CANDIDATES = 8  # CoverNet: a readout other than top picks K of the 8 K most likely set members
+READOUT_CANDIDATES = 8  # CoverNet: by default a readout other than top picks K of the 8 K most likely
 
 
 class CoverNetAdapter(nn.Module):
@@ -118,10 +122,12 @@ class CoverNetAdapter(nn.Module):
         """The K modes of the set's logits [B, M] -> (trajectories [B, K, 12, 2], logits [B, K]).
 
         The K most likely members; in eval mode with ``model.fusion_readout`` other than ``top``, the
-        readout's K of the ``READOUT_CANDIDATES`` x K most likely (``pick_modes``).
+        readout's K of the ``model.num_candidates`` (default ``READOUT_CANDIDATES`` x K) most likely
+        (``pick_modes``).
         """
         k, readout = self.num_modes, "top" if self.training else self.config.fusion_readout
-        n = k if readout == "top" else min(logits.shape[1], READOUT_CANDIDATES * k)  # candidates
+        n = k if readout == "top" else self.config.num_candidates or READOUT_CANDIDATES * k
+        n = min(logits.shape[1], n)  # candidates
         cand, idx = logits.topk(n, dim=1)
         return pick_modes(self.lattice[idx], cand, k, readout, self.config.fusion_radius)
 

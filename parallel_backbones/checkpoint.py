@@ -33,6 +33,9 @@ CHECKPOINT_FORMAT = "parallelnet-checkpoint/1"
 # model-config fields that checkpoints of older versions carry in ``arch`` and that are no architecture
 # (``branch_executor`` is the ``[gpu]`` table's now): dropped on read, so those checkpoints load unchanged
 LEGACY_ARCH_FIELDS = ("branch_executor",)
+# model-config fields added after checkpoints were written, with the value every older checkpoint had:
+# filled in on read, so those checkpoints load unchanged
+ADDED_ARCH_FIELDS: dict[str, Any] = {"num_candidates": 0}
 # model settings that change how the trained weights are read out at inference, not the weights: a
 # checkpoint loads whatever they are (and whether it recorded them)
 INFERENCE_FIELDS = ("fusion_readout", "fusion_radius")
@@ -169,6 +172,8 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{path} has format {fmt!r}, expected {CHECKPOINT_FORMAT!r}")
     for key in LEGACY_ARCH_FIELDS:  # written by older versions; not architecture
         ckpt["arch"].pop(key, None)
+    for key, value in ADDED_ARCH_FIELDS.items():  # older versions did not write it: they had this value
+        ckpt["arch"].setdefault(key, value)
     return ckpt
 
 

@@ -40,6 +40,8 @@ class ModelConfig:
     fusion_decoder: str = "pma"  # pma | mixture | refine | select: how the K modes are read out (fusion/)
     fusion_readout: str = "top"  # eval mode, K of the candidate modes: top | nms | coverage | minade
     fusion_radius: float = 2.0  # metres: the nms / coverage distance
+    num_candidates: int = 0  # MTP: modes trained, of which the readout returns K (0 -> K); CoverNet: the
+    # most likely set members a readout other than top picks its K from (0 -> 8 K); ParallelNet: 0
     covernet_eps: float = 4.0  # metres; greedy epsilon cover of the training futures
     covernet_max_candidates: int = 6000  # training futures considered for the cover (random subset)
 
@@ -104,6 +106,16 @@ class ModelConfig:
                 f"{len(self.branch_layers)} x {self.num_branch_modes} = {hypotheses} branch hypotheses; "
                 f"raise model.num_branch_modes to at least {-(-self.num_modes // len(self.branch_layers))} "
                 "or lower model.num_modes"
+            )
+        if self.num_candidates and self.arch == "parallelnet":
+            raise ValueError(
+                "model.num_candidates is for MTP and CoverNet; ParallelNet's candidates are its "
+                "len(branch_layers) x num_branch_modes hypotheses: set model.num_branch_modes instead"
+            )
+        if self.num_candidates and not self.num_modes <= self.num_candidates <= 1000:
+            raise ValueError(
+                f"model.num_candidates={self.num_candidates}: the readout returns model.num_modes="
+                f"{self.num_modes} of them; give 0 (as many as modes) or {self.num_modes} to 1000"
             )
         if self.covernet_eps <= 0:
             raise ValueError("model.covernet_eps must be > 0 (metres)")

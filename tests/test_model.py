@@ -159,6 +159,49 @@ def test_mtp_adapter_is_the_devkit_model() -> None:
     assert torch.equal(traj2, traj[torch.arange(3)[:, None], order]) and torch.allclose(logits2, ref)
 
 
+def test_mtp_with_more_candidates_trains_them_all_and_reads_out_k() -> None:
+    torch.manual_seed(0)
+    cfg = _cfg(arch="mtp", branch_layers=[FULL], num_modes=3, num_candidates=8)
+    model = build_model(cfg)
+    img, state = _inputs(4, 1)
+    traj, logits = model(img, state)  # training mode: every candidate, for the winner-takes-all loss
+    assert traj.shape == (4, 8, 12, 2) and logits.shape == (4, 8)
+    model.eval()
+    raw = model.mtp(img[:, 0].float() / 255, state)
+    cand = raw[:, :-8].reshape(4, 8, 12, 2)
+    for readout in ("top", "minade"):
+        model.config = dataclasses.replace(cfg, fusion_readout=readout)
+        traj_k, logits_k = model(img, state)
+        assert traj_k.shape == (4, 3, 12, 2) and logits_k.shape == (4, 3)
+        ref_logits, pick = (raw[:, -8:].log().topk(3, dim=1) if readout == "top"
+                            else greedy_readout(cand, raw[:, -8:].log(), 3, readout, cfg.fusion_radius))
+        assert torch.equal(traj_k, cand[torch.arange(4)[:, None], pick])
+        assert torch.allclose(logits_k, ref_logits, atol=1e-5)
+    with pytest.raises(ValueError, match="num_candidates"):
+        _cfg(arch="mtp", branch_layers=[FULL], num_modes=3, num_candidates=2)
+    with pytest.raises(ValueError, match="num_branch_modes instead"):
+        _cfg(num_candidates=20)
+
+
+def test_model_cost_counts_parameters_flops_and_candidates() -> None:
+    from parallel_backbones.cost import config_cost, model_cost
+
+    torch.manual_seed(0)
+    pn = ParallelNet(_cfg(fusion_decoder="select"))
+    before = {k: v.clone() for k, v in pn.state_dict().items()}
+    pn.eval()
+    cost = model_cost(pn, S)
+    assert not pn.training and all(torch.equal(v, before[k]) for k, v in pn.state_dict().items())
+    assert all(p.grad is None for p in pn.parameters())
+    assert cost.parameters == sum(p.numel() for p in pn.parameters()) and cost.candidates == 3 * 4
+    mtp = config_cost(_cfg(arch="mtp", branch_layers=[FULL], num_candidates=12))
+    assert mtp.candidates == 12 and 0 < mtp.train_flops_per_sample < cost.train_flops_per_sample
+    cov = config_cost(_cfg(arch="covernet", branch_layers=[FULL], fusion_readout="minade",
+                           num_candidates=12), lattice_size=50)
+    assert (cov.candidates, cov.lattice_size) == (12, 50)
+    assert config_cost(_cfg(arch="covernet", branch_layers=[FULL]), lattice_size=50).candidates == 50
+
+
 def test_greedy_epsilon_cover() -> None:
     g = torch.Generator().manual_seed(0)
     steps = torch.arange(1, 13).float()
@@ -256,6 +299,11 @@ def test_checkpoint_errors(tmp_path: Path) -> None:
     bad.write_bytes(path.read_bytes()[:1000])
     with pytest.raises(CheckpointError, match="not a readable checkpoint"):
         load_checkpoint(bad)
+    # a checkpoint written before a model field existed loads as that field's value then
+    old = torch.load(path, weights_only=True)
+    del old["arch"]["num_candidates"]
+    torch.save(old, tmp_path / "old.pt")
+    load_checkpoint(tmp_path / "old.pt", ParallelNet(cfg), dataclasses.asdict(cfg))
     torch.save({"weights": np.zeros(1).tolist()}, tmp_path / "foreign.pt")
     with pytest.raises(CheckpointError, match="format"):
         load_checkpoint(tmp_path / "foreign.pt")

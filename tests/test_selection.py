@@ -12,7 +12,7 @@ import torch
 
 from data.dataset import DataConfig
 from launch.fit import OptimConfig
-from launch.gpu import GpuConfig, resolve_channels_last
+from launch.gpu import GpuConfig, channels_last_speedup, resolve_channels_last
 from launch.trainer import train
 from parallel_backbones.checkpoint import read_checkpoint
 from parallel_backbones.config import ModelConfig
@@ -91,19 +91,19 @@ def test_validation_logs_the_fusion_diagnostics(tmp_path: Path) -> None:
     assert val["union_oracle_minADE"] <= min(val["union_minADE_5"], val["branch0_minADE_5"])
 
 
-def test_channels_last_auto_is_measured_on_a_copy_and_recorded() -> None:
+def test_channels_last_auto_is_a_rule_and_the_benchmark_measures_on_a_copy() -> None:
+    gpu = GpuConfig()
+    assert resolve_channels_last(gpu) == "on" and gpu.channels_last == "on"  # recorded, never timed
+    assert resolve_channels_last(GpuConfig(channels_last="off")) == "off"
     torch.manual_seed(0)
     model = ParallelNet(ModelConfig(branch_layers=["drivable", "agents"], num_modes=3, num_branch_modes=2,
                                     image_size=32, width_mult=0.25, hidden=16, fusion_dim=16))
     before = {k: v.clone() for k, v in model.state_dict().items()}
     rng = torch.get_rng_state()
-    gpu = GpuConfig()
-    answer = resolve_channels_last(gpu, model, torch.device("cpu"), 32)
-    assert answer in ("on", "off") and gpu.channels_last == answer
+    assert channels_last_speedup(model, torch.device("cpu"), 32, repeats=1) > 0
     assert torch.equal(torch.get_rng_state(), rng)
     for k, v in model.state_dict().items():
         assert torch.equal(v, before[k]), k  # BatchNorm statistics untouched too
-    assert resolve_channels_last(GpuConfig(channels_last="off"), model, torch.device("cpu"), 32) == "off"
 
 
 def test_study_jobs_share_runs_order_seeds_and_resume(tmp_path: Path) -> None:
