@@ -27,7 +27,7 @@ from data.raster import (
     parity_report,
     parse_layer_name,
 )
-from data.raster.windows import _LANE_BLOCK, _WARP_CALL_PX, _block_windows, _cheaper_windows
+from data.raster.windows import LANE_BLOCK, WARP_CALL_PX, block_windows, cheaper_windows
 
 cv2.setNumThreads(1)
 
@@ -241,9 +241,9 @@ def test_canvas_engines_agree_with_direct(mini_world: Path, mini_version: str, t
             inter[name] += int((ma & mb).sum())
             union[name] += int((ma | mb).sum())
         both = ful["lane"].any(-1) & ref["lane"].any(-1)
-        from data.raster.parity import _hue_deg
+        from data.raster.parity import hue_deg
 
-        d = np.abs(_hue_deg(ful["lane"][both]) - _hue_deg(ref["lane"][both])) % 360
+        d = np.abs(hue_deg(ful["lane"][both]) - hue_deg(ref["lane"][both])) % 360
         assert np.minimum(d, 360 - d).mean() <= 5.0
     iou = {n: inter[n] / union[n] for n in BASE_LAYERS}
     assert iou["drivable"] >= 0.97 and iou["lane"] >= 0.88, iou
@@ -303,7 +303,7 @@ def test_lane_culling_changes_no_output_pixel(
             np.testing.assert_array_equal(r._warp(culled, rot), reference)
             # warping only the blocks the drawn segments reach: every drawn pixel is there; values differ
             # only by OpenCV's sub-pixel rounding of a window's coordinates (a few levels, on the fringe)
-            windows = _block_windows(runs.boxes, r._H, r._W, _LANE_BLOCK, which=runs.box_sample, count=1)[0]
+            windows = block_windows(runs.boxes, r._H, r._W, LANE_BLOCK, which=runs.box_sample, count=1)[0]
             blocks = np.empty((r._H, r._W, 3), np.uint8)
             r._warp_windows(culled, rot, windows, blocks)
             assert _iou(blocks, reference) > 0.998
@@ -337,7 +337,7 @@ def test_block_windows_cover_each_touched_block_once(block: int | tuple[int, int
     which = np.concatenate([which, [count - 2]])
     order = np.argsort(which, kind="stable")
     boxes, which = boxes[order], which[order]
-    windows = _block_windows(boxes, H, W, block, which=which, count=count)
+    windows = block_windows(boxes, H, W, block, which=which, count=count)
     for k in range(count):
         expect = np.zeros((H, W), np.int64)
         for c0, r0, c1, r1 in boxes[which == k]:
@@ -351,11 +351,11 @@ def test_block_windows_cover_each_touched_block_once(block: int | tuple[int, int
     assert windows[count - 1] == []
     assert windows[count - 2] == [(0, H, 3 * bw, 4 * bw)]
     # nearly everything touched: one full warp
-    assert _block_windows(np.array([[0.0, 0.0, W - 1.0, H - 1.0]]), H, W, block, which=[0], count=1) == [None]
+    assert block_windows(np.array([[0.0, 0.0, W - 1.0, H - 1.0]]), H, W, block, which=[0], count=1) == [None]
 
 
 def test_cheaper_windows_pick_boxes_only_when_cheaper() -> None:
-    """Per image, one window per box when that costs less (pixels plus _WARP_CALL_PX a window) than its
+    """Per image, one window per box when that costs less (pixels plus WARP_CALL_PX a window) than its
     block windows; every box stays covered either way."""
     H = W = 256
     small = np.array([[10, 14, 10, 14], [200, 205, 30, 36]])  # r0, r1, c0, c1
@@ -365,12 +365,12 @@ def test_cheaper_windows_pick_boxes_only_when_cheaper() -> None:
     first = np.array([0, len(small), len(boxes)])
     as_blocks = np.stack([boxes[:, 2], boxes[:, 0], boxes[:, 3] - 1, boxes[:, 1] - 1], -1)
     which = np.repeat([0, 1], np.diff(first))
-    blocks = _block_windows(as_blocks, H, W, 32, which=which, count=2)
-    chosen = _cheaper_windows(blocks, boxes, first)
+    blocks = block_windows(as_blocks, H, W, 32, which=which, count=2)
+    chosen = cheaper_windows(blocks, boxes, first)
     assert chosen[0] == [tuple(b) for b in small.tolist()]
     assert chosen[1] == blocks[1]
-    cost = lambda ws: sum((r1 - r0) * (c1 - c0) + _WARP_CALL_PX for r0, r1, c0, c1 in ws)  # noqa: E731
-    assert cost(chosen[0]) < cost(blocks[0]) and cost(chosen[1]) <= len(dense) * (36 + _WARP_CALL_PX)
+    cost = lambda ws: sum((r1 - r0) * (c1 - c0) + WARP_CALL_PX for r0, r1, c0, c1 in ws)  # noqa: E731
+    assert cost(chosen[0]) < cost(blocks[0]) and cost(chosen[1]) <= len(dense) * (36 + WARP_CALL_PX)
     for k, ws in enumerate(chosen):
         cover = _coverage(ws, H, W)
         for r0, r1, c0, c1 in boxes[first[k] : first[k + 1]]:
@@ -411,7 +411,7 @@ def test_world_tables_concatenate_the_maps(mini_world: Path, mini_version: str, 
     """The batch-wide tables (every prepared map concatenated) find, for a pose on map m, exactly the lane
     segments and static polygons that map's own tables do (indices shifted); they are rebuilt when a batch
     brings a new map and stay out of pickles."""
-    from data.raster.map_tables import _LaneLayer
+    from data.raster.map_tables import LaneLayer
 
     r = LayerRasterizer(mini_world, mini_version)
     t = r.annotations
@@ -438,6 +438,6 @@ def test_world_tables_concatenate_the_maps(mini_world: Path, mini_version: str, 
         offset += len(lanes.poses)
         mine = world.static_map == m
         np.testing.assert_array_equal(world.static.bbox[mine], r.map_tables(name).static.bbox)
-    alone = _LaneLayer.concat([r.map_tables(names[0]).lanes])
+    alone = LaneLayer.concat([r.map_tables(names[0]).lanes])
     np.testing.assert_array_equal(alone._cell_key, r.map_tables(names[0]).lanes._cell_key)
     assert pickle.loads(pickle.dumps(r))._world is None

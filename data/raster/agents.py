@@ -8,13 +8,13 @@ import cv2
 import numpy as np
 
 from data.raster.config import CATEGORY_COLORS, TARGET_COLOR
-from data.raster.geometry import _box_corners, _fade, _ranges
-from data.raster.windows import _AGENT_BLOCK, _block_windows, _cheaper_windows, _clear
+from data.raster.geometry import box_corners, fade, ranges
+from data.raster.windows import AGENT_BLOCK, block_windows, cheaper_windows, clear_box
 
 
-class _AgentLayers:
+class AgentLayers:
     """Agent boxes drawn per sample (mixed into ``LayerRasterizer``; reads ``annotations``, ``config``,
-    ``_P``, ``_H``, ``_W``, ``_scratch`` and the warps of ``_Warping``)."""
+    ``_P``, ``_H``, ``_W``, ``_scratch`` and the warps of ``Warping``)."""
 
     def _agent_layers(
         self, anns: np.ndarray, samples: np.ndarray, rots: np.ndarray, dst: list[np.ndarray]
@@ -36,7 +36,7 @@ class _AgentLayers:
         # every annotation of each sample, culled to those that can reach the canvas (half diagonal plus a
         # generous box and history margin)
         counts = t.count[samples]
-        cand = _ranges(t.start[samples], counts)
+        cand = ranges(t.start[samples], counts)
         which = np.repeat(np.arange(B), counts)
         reach = P * res / 2 * math.sqrt(2.0) + 20.0 + (seconds * 40.0)
         near = np.max(np.abs(t.xy[cand] - t.xy[anns[which]]), axis=1) <= reach
@@ -49,7 +49,7 @@ class _AgentLayers:
         center = t.xy[anns[which]]
         rows, cols = self._to_pixels(t.xy[cand], center[:, 0], center[:, 1], P / 2)
         wl = t.size_wl[cand] / res
-        corners = _box_corners(cols, rows, wl[:, 1], wl[:, 0], t.yaw[cand])
+        corners = box_corners(cols, rows, wl[:, 1], wl[:, 0], t.yaw[cand])
         corners = corners.astype(np.intp)  # np.intp(box): truncation toward zero
         # the output window of every box (its rotated corners, two pixels of bilinear margin)
         rot = rots[which]
@@ -83,21 +83,21 @@ class _AgentLayers:
             for num in track_len.tolist():
                 if num > 1:
                     for i in range(num):
-                        base[k + i] = _fade(tuple(base[k + i]), i, num - 1)
+                        base[k + i] = fade(tuple(base[k + i]), i, num - 1)
                 k += num
         colors = base.astype(np.int64)  # int(): truncation, as the devkit's tuple -> cv2 colour
         polys = corners.reshape(-1, 4, 1, 2)
         idx = np.flatnonzero(keep)
-        windows = _block_windows(
+        windows = block_windows(
             np.stack([c0[idx], r0[idx], c1[idx] - 1, r1[idx] - 1], -1),
             H,
             W,
-            _AGENT_BLOCK,
+            AGENT_BLOCK,
             which=which[idx],
             count=B,
         )
         first = np.searchsorted(which[idx], np.arange(B + 1))
-        windows = _cheaper_windows(windows, np.stack([r0[idx], r1[idx], c0[idx], c1[idx]], -1), first)
+        windows = cheaper_windows(windows, np.stack([r0[idx], r1[idx], c0[idx], c1[idx]], -1), first)
         for k in range(B):
             mine = idx[first[k] : first[k + 1]]
             if not len(mine):
@@ -111,4 +111,4 @@ class _AgentLayers:
             finally:
                 lo = corners[mine].min(axis=(0, 1))  # fillPoly sets pixels inside the corners' box only
                 hi = corners[mine].max(axis=(0, 1))
-                _clear(canvas, (int(lo[1]) - 1, int(hi[1]) + 2, int(lo[0]) - 1, int(hi[0]) + 2))
+                clear_box(canvas, (int(lo[1]) - 1, int(hi[1]) + 2, int(lo[0]) - 1, int(hi[0]) + 2))

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from data.raster.config import _BUFFER_S, UnknownTokenError
-from data.raster.geometry import _category_code, quaternion_yaw_wxyz
+from data.raster.config import BUFFER_S, UnknownTokenError
+from data.raster.geometry import category_code, quaternion_yaw_wxyz
 
 
 @dataclass
@@ -68,7 +68,7 @@ class AnnotationTable:
             xy=xy,
             yaw=quaternion_yaw_wxyz(rot) if n else np.zeros(0),
             size_wl=size,
-            category=np.array([_category_code(c) for c in cat_names], np.int8),
+            category=np.array([category_code(c) for c in cat_names], np.int8),
             category_names=cat_names,
             prev=np.array([new_index.get(r["prev"], -1) if r["prev"] else -1 for r in recs], np.int64),
             timestamp=np.asarray(stamps, np.int64),
@@ -101,7 +101,7 @@ class AnnotationTable:
         """``PredictHelper._iterate(ann, seconds, 'prev')``: older annotations, newest first."""
         if seconds == 0:
             return []
-        swb = seconds + _BUFFER_S
+        swb = seconds + BUFFER_S
         t0 = self.timestamp[ann]
         out: list[int] = []
         elapsed, cur, max_n = 0.0, ann, int(2 * seconds)

@@ -12,7 +12,7 @@ import numpy as np
 from data.raster.geometry import lane_colors
 from data.raster.map_tables import MapTables
 
-_STATIC_BITS: dict[str, int] = {"drivable": 1, "ped_crossing": 2, "walkway": 4}
+STATIC_BITS: dict[str, int] = {"drivable": 1, "ped_crossing": 2, "walkway": 4}
 _LANE_LEVELS = 255  # lane heading quantised to 255 levels (1.41 deg); code 0 = no lane
 _SUBPIXEL_BITS = 4  # OpenCV drawing with 1/16 pixel vertex precision
 
@@ -148,7 +148,7 @@ class MapCanvas:
                 holes = [h for h in rings[1:] if len(h) >= 3]
                 if holes:
                     cv2.fillPoly(canvas, holes, 0, shift=_SUBPIXEL_BITS)
-            static |= canvas & _STATIC_BITS[name]
+            static |= canvas & STATIC_BITS[name]
         lane = np.zeros((T + 2, T + 2), np.uint8)  # a margin for the fringe
         off = np.array([c0 - 1, r0 - 1], np.float64)
         for k in lane_cand.tolist():
@@ -200,7 +200,7 @@ class CanvasCache:
         return tile
 
 
-class _CanvasLayers:
+class CanvasLayers:
     """Map layers cropped from a ``MapCanvas`` (mixed into ``LayerRasterizer``; reads ``config``, ``_H``,
     ``_W``, ``_P``, ``_lock``, ``_canvas_cache``, ``_static_luts``, ``_out_to_patch``)."""
 

@@ -12,7 +12,7 @@ import numpy as np
 BASE_LAYERS: tuple[str, ...] = ("drivable", "lane", "ped_crossing", "walkway", "agents")
 """The base layer names, in the order the cache stores them."""
 RASTER_ENGINES: tuple[str, ...] = ("direct", "canvas", "canvas_all")
-_CANVAS_STATIC: dict[str, tuple[str, ...]] = {
+CANVAS_STATIC: dict[str, tuple[str, ...]] = {
     "direct": (),
     "canvas": ("drivable",),
     "canvas_all": ("drivable", "ped_crossing", "walkway"),
@@ -25,16 +25,16 @@ STATIC_COLORS: dict[str, tuple[int, int, int]] = {
     "ped_crossing": (119, 136, 153),
     "walkway": (0, 0, 255),
 }
-_MAP_LAYER_OF: dict[str, str] = {
+MAP_LAYER_OF: dict[str, str] = {
     "drivable": "drivable_area",
     "ped_crossing": "ped_crossing",
     "walkway": "walkway",
 }
 TARGET_COLOR = (255, 0, 0)
 CATEGORY_COLORS: tuple[tuple[int, int, int], ...] = ((255, 255, 0), (204, 0, 204), (255, 153, 51))
-_CAT_VEHICLE, _CAT_OBJECT, _CAT_HUMAN, _CAT_UNKNOWN = 0, 1, 2, -1
-_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
-_BUFFER_S = 0.15  # PredictHelper's time buffer
+CAT_VEHICLE, CAT_OBJECT, CAT_HUMAN, CAT_UNKNOWN = 0, 1, 2, -1
+LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+BUFFER_S = 0.15  # PredictHelper's time buffer
 
 
 class UnknownTokenError(LookupError):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from data.raster.config import _CAT_HUMAN, _CAT_OBJECT, _CAT_UNKNOWN, _CAT_VEHICLE
+from data.raster.config import CAT_HUMAN, CAT_OBJECT, CAT_UNKNOWN, CAT_VEHICLE
 
 
 def quaternion_yaw_wxyz(q: np.ndarray) -> np.ndarray:
@@ -39,7 +39,7 @@ def lane_colors(agent_yaw: float | np.ndarray, lane_yaw: np.ndarray) -> np.ndarr
     return (_HSV_A[i] + _HSV_B[i] * f[..., None]) * 255
 
 
-def _box_corners(
+def box_corners(
     cols: np.ndarray, rows: np.ndarray, lengths: np.ndarray, widths: np.ndarray, yaws: np.ndarray
 ) -> np.ndarray:
     """``cv2.boxPoints(((col, row), (length, width), -yaw deg))`` for many boxes, in float32 as OpenCV.
@@ -105,7 +105,7 @@ def clip_rings_to_square(pts: np.ndarray, lens: np.ndarray, half: float) -> tupl
     return pts, lens
 
 
-def _fade(color: tuple[float, float, float], step: int, total: int) -> tuple[float, float, float]:
+def fade(color: tuple[float, float, float], step: int, total: int) -> tuple[float, float, float]:
     """``agents.fade_color``."""
     import colorsys
 
@@ -116,17 +116,17 @@ def _fade(color: tuple[float, float, float], step: int, total: int) -> tuple[flo
     return colorsys.hsv_to_rgb(float(h), float(s), (0.4 + step * increment) * 255.0)
 
 
-def _category_code(name: str) -> int:
+def category_code(name: str) -> int:
     if "vehicle" in name:
-        return _CAT_VEHICLE
+        return CAT_VEHICLE
     if "object" in name:
-        return _CAT_OBJECT
+        return CAT_OBJECT
     if "human" in name or "animal" in name:
-        return _CAT_HUMAN
-    return _CAT_UNKNOWN
+        return CAT_HUMAN
+    return CAT_UNKNOWN
 
 
-def _ranges(first: np.ndarray, count: np.ndarray) -> np.ndarray:
+def ranges(first: np.ndarray, count: np.ndarray) -> np.ndarray:
     """Concatenation of ``arange(f, f + c)`` for each pair, without a Python loop."""
     total = int(count.sum())
     offs = np.cumsum(count) - count

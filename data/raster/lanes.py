@@ -8,9 +8,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from data.raster.geometry import _ranges, lane_colors
-from data.raster.map_tables import _LaneLayer
-from data.raster.windows import _LANE_BLOCK, _block_windows, _clear
+from data.raster.geometry import lane_colors, ranges
+from data.raster.map_tables import LaneLayer
+from data.raster.windows import LANE_BLOCK, block_windows, clear_box
 
 
 @dataclass
@@ -44,12 +44,12 @@ class _LaneRuns:
             cv2.polylines(canvas, [self.pts[p0:p1]], False, color, thickness=thickness)
 
 
-class _LaneLayers:
+class LaneLayers:
     """Lanes drawn per sample (mixed into ``LayerRasterizer``; reads ``config``, ``_P``, ``_H``, ``_W``,
-    ``_scratch`` and the warps of ``_Warping``)."""
+    ``_scratch`` and the warps of ``Warping``)."""
 
     def _lane_hits(
-        self, lanes: _LaneLayer, poses: np.ndarray, k: np.ndarray, lane: np.ndarray, pose: np.ndarray
+        self, lanes: LaneLayer, poses: np.ndarray, k: np.ndarray, lane: np.ndarray, pose: np.ndarray
     ) -> np.ndarray:
         """For pairs (pose ``k[i]``, lane ``lane[i]``): is the lane among those ``get_records_in_radius``
         returns (its polygon meets the ``lane_radius`` square), with at least one segment to draw?
@@ -75,7 +75,7 @@ class _LaneLayers:
 
     def _lane_layers(
         self,
-        lanes: _LaneLayer,
+        lanes: LaneLayer,
         poses: np.ndarray,
         rots: np.ndarray,
         dst: list[np.ndarray],
@@ -87,7 +87,7 @@ class _LaneLayers:
         """
         H, W = self._H, self._W
         runs = self._lane_runs(lanes, None, poses, rots, maps)
-        windows = _block_windows(runs.boxes, H, W, _LANE_BLOCK, which=runs.box_sample, count=len(poses))
+        windows = block_windows(runs.boxes, H, W, LANE_BLOCK, which=runs.box_sample, count=len(poses))
         for k in range(len(poses)):
             if runs.first[k] == runs.first[k + 1]:
                 dst[k].fill(0)
@@ -97,11 +97,11 @@ class _LaneLayers:
                 runs.draw(canvas, k, self.config.lane_thickness)
                 self._warp_windows(canvas, rots[k], windows[k], dst[k])
             finally:
-                _clear(canvas, runs.extent(k, self.config.lane_thickness + 2))
+                clear_box(canvas, runs.extent(k, self.config.lane_thickness + 2))
 
     def _lane_runs(
         self,
-        lanes: _LaneLayer,
+        lanes: LaneLayer,
         member: np.ndarray | None,
         poses: np.ndarray,
         rots: np.ndarray | None,
@@ -128,7 +128,7 @@ class _LaneLayers:
                 raise ValueError("_lane_runs without rotations needs the member lanes")
             k, lane = np.nonzero(member)
             lens = lanes.length[lane]
-            seg = _ranges(lanes.start[lane], np.maximum(lens - 1, 0))
+            seg = ranges(lanes.start[lane], np.maximum(lens - 1, 0))
             which = np.repeat(k, np.maximum(lens - 1, 0))
         else:
             # per pose, the segments near the crop (its corners, the cull margin and 2 px of truncation,

@@ -8,12 +8,12 @@ from typing import Any
 
 import numpy as np
 
-from data.raster.config import _MAP_LAYER_OF
-from data.raster.geometry import _ranges
+from data.raster.config import MAP_LAYER_OF
+from data.raster.geometry import ranges
 
 
 @dataclass
-class _PolygonLayer:
+class PolygonLayer:
     """Polygons of one map layer: rings as slices of one vertex array, plus per-polygon bounding boxes."""
 
     verts: np.ndarray  # [V, 2] float64 global
@@ -35,11 +35,11 @@ class _PolygonLayer:
         self.ring_poly = np.repeat(np.arange(len(pr)), self.poly_count)
 
 
-_STATIC_ORDER: tuple[str, ...] = ("drivable", "ped_crossing", "walkway")
+STATIC_ORDER: tuple[str, ...] = ("drivable", "ped_crossing", "walkway")
 _LANE_CELL_M = 8.0  # side of the grid cells lane segments are bucketed in (metres)
 
 
-def _fuse_layers(layers: list[_PolygonLayer]) -> tuple[_PolygonLayer, np.ndarray]:
+def _fuse_layers(layers: list[PolygonLayer]) -> tuple[PolygonLayer, np.ndarray]:
     """Several polygon layers as one (their polygons one after another, each layer in its record order),
     and the [P] index of the layer each polygon came from: one sample's culling, transform and clipping
     then run once for all static layers."""
@@ -54,7 +54,7 @@ def _fuse_layers(layers: list[_PolygonLayer]) -> tuple[_PolygonLayer, np.ndarray
         layer_of.append(np.full(len(layer.bbox), k, np.int64))
         n_verts += len(layer.verts)
         n_rings += len(layer.ring_start)
-    fused = _PolygonLayer(
+    fused = PolygonLayer(
         verts=np.concatenate(verts).reshape(-1, 2),
         ring_start=np.concatenate(ring_start).astype(np.int64),
         ring_len=np.concatenate(ring_len).astype(np.int64),
@@ -65,7 +65,7 @@ def _fuse_layers(layers: list[_PolygonLayer]) -> tuple[_PolygonLayer, np.ndarray
 
 
 @dataclass
-class _LaneLayer:
+class LaneLayer:
     """Lanes then lane connectors (devkit order): polygons for selection, discretised poses for drawing."""
 
     polygons: np.ndarray  # [L] shapely Polygons (object array)
@@ -77,7 +77,7 @@ class _LaneLayer:
     def __post_init__(self) -> None:
         # segments (every pose but a lane's last starts one), bucketed by the cell of their first pose
         drawn = self.length >= 2
-        seg = _ranges(self.start[drawn], self.length[drawn] - 1)
+        seg = ranges(self.start[drawn], self.length[drawn] - 1)
         self.pose_lane = np.repeat(np.arange(len(self.length)), self.length)
         # does each pose lie on its lane's polygon (boundary included)? Then a square holding the pose meets
         # the polygon, and the lane selection needs no GEOS call for it
@@ -103,7 +103,7 @@ class _LaneLayer:
         self._key_base = np.zeros(1, np.int64)
 
     @classmethod
-    def concat(cls, layers: list[_LaneLayer]) -> _LaneLayer:
+    def concat(cls, layers: list[LaneLayer]) -> LaneLayer:
         """The lanes of several maps as one layer (indices shifted, each map's grid kept: map ``m`` is
         ``layers[m]``, named by ``segments_near(maps=...)``), without recomputing anything."""
         out = cls.__new__(cls)
@@ -150,10 +150,10 @@ class _LaneLayer:
         lo, hi = np.maximum(lo, 0), np.minimum(hi, cells - 1)
         n_rows = np.where((hi >= lo).all(1), hi[:, 0] - lo[:, 0] + 1, 0)
         box_of_row = np.repeat(np.arange(B), n_rows)
-        rows = _ranges(lo[:, 0], n_rows) * cells[box_of_row, 1] + self._key_base[m][box_of_row]
+        rows = ranges(lo[:, 0], n_rows) * cells[box_of_row, 1] + self._key_base[m][box_of_row]
         first = np.searchsorted(self._cell_key, rows + lo[box_of_row, 1], side="left")
         last = np.searchsorted(self._cell_key, rows + hi[box_of_row, 1], side="right")
-        seg = self._seg_by_cell[_ranges(first, last - first)]
+        seg = self._seg_by_cell[ranges(first, last - first)]
         key = np.sort(np.repeat(box_of_row, last - first) * len(self.poses) + seg)
         return key % len(self.poses), key // len(self.poses)
 
@@ -163,11 +163,11 @@ class MapTables:
     """One map prepared for fast rasterization."""
 
     name: str
-    layers: dict[str, _PolygonLayer]
-    lanes: _LaneLayer
+    layers: dict[str, PolygonLayer]
+    lanes: LaneLayer
 
     def __post_init__(self) -> None:
-        self.static, self.static_layer = _fuse_layers([self.layers[n] for n in _STATIC_ORDER])
+        self.static, self.static_layer = _fuse_layers([self.layers[n] for n in STATIC_ORDER])
 
     @classmethod
     def from_map_api(cls, map_api: Any, discretization: float) -> MapTables:
@@ -176,7 +176,7 @@ class MapTables:
         import shapely
 
         layers = {}
-        for ours, theirs in _MAP_LAYER_OF.items():
+        for ours, theirs in MAP_LAYER_OF.items():
             verts, ring_start, ring_len, poly_rings, bbox = [], [], [], [], []
             n_verts = 0
             for rec in getattr(map_api, theirs):
@@ -195,7 +195,7 @@ class MapTables:
                         n_verts += len(r)
                         verts.append(r)
                     bbox.append(poly.bounds)
-            layers[ours] = _PolygonLayer(
+            layers[ours] = PolygonLayer(
                 verts=np.concatenate(verts) if verts else np.zeros((0, 2)),
                 ring_start=np.asarray(ring_start, np.int64),
                 ring_len=np.asarray(ring_len, np.int64),
@@ -213,27 +213,27 @@ class MapTables:
         length = np.array([len(p) for p in poses], np.int64)
         start = np.concatenate([[0], np.cumsum(length)[:-1]]).astype(np.int64) if len(poses) else length
         flat = np.concatenate(poses) if poses else np.zeros((0, 3))
-        return cls(name=map_api.map_name, layers=layers, lanes=_LaneLayer(parr, bbox, flat, start, length))
+        return cls(name=map_api.map_name, layers=layers, lanes=LaneLayer(parr, bbox, flat, start, length))
 
 
 @dataclass
-class _WorldTables:
+class WorldTables:
     """Several prepared maps' tables concatenated, so the array work of a batch spanning several maps is one
     pass (a shuffled batch of 16 spans 3-4 maps): lanes with each map's grid, static polygons with the map
     each came from."""
 
     names: tuple[str, ...]  # map m is names[m]
-    lanes: _LaneLayer
-    static: _PolygonLayer
-    static_layer: np.ndarray  # [P] index into _STATIC_ORDER
+    lanes: LaneLayer
+    static: PolygonLayer
+    static_layer: np.ndarray  # [P] index into STATIC_ORDER
     static_map: np.ndarray  # [P] map index
 
     @classmethod
-    def of(cls, tables: list[MapTables]) -> _WorldTables:
+    def of(cls, tables: list[MapTables]) -> WorldTables:
         static, static_map = _fuse_layers([t.static for t in tables])
         return cls(
             names=tuple(t.name for t in tables),
-            lanes=_LaneLayer.concat([t.lanes for t in tables]),
+            lanes=LaneLayer.concat([t.lanes for t in tables]),
             static=static,
             static_layer=np.concatenate([t.static_layer for t in tables]).astype(np.int64),
             static_map=static_map,

@@ -70,7 +70,7 @@ def devkit_base_layers(
     return {n: out[n] for n in BASE_LAYERS}
 
 
-def _hue_deg(rgb: np.ndarray) -> np.ndarray:
+def hue_deg(rgb: np.ndarray) -> np.ndarray:
     """Hue in degrees of [N, 3] RGB values (any scale)."""
     rgb = rgb.astype(np.float64)
     r, g, b = rgb[:, 0], rgb[:, 1], rgb[:, 2]
@@ -136,7 +136,7 @@ def parity_report(
             if name == "lane":
                 both = ma & mb
                 if both.any():
-                    d = np.abs(_hue_deg(a[both]) - _hue_deg(b[both])) % 360
+                    d = np.abs(hue_deg(a[both]) - hue_deg(b[both])) % 360
                     hue_sum += float(np.minimum(d, 360 - d).sum())
                     hue_n += int(both.sum())
         pixels += ours["drivable"].shape[0] * ours["drivable"].shape[1]

@@ -13,21 +13,21 @@ from typing import Any
 
 import numpy as np
 
-from data.raster.agents import _AgentLayers
+from data.raster.agents import AgentLayers
 from data.raster.annotations import AnnotationTable
-from data.raster.canvas import _STATIC_BITS, CanvasCache, MapCanvas, _CanvasLayers
+from data.raster.canvas import STATIC_BITS, CanvasCache, CanvasLayers, MapCanvas
 from data.raster.config import (
-    _CANVAS_STATIC,
-    _LOCATIONS,
     BASE_LAYERS,
+    CANVAS_STATIC,
+    LOCATIONS,
     STATIC_COLORS,
     RasterConfig,
     compose_branches,
 )
-from data.raster.lanes import _LaneLayers
-from data.raster.map_tables import _STATIC_ORDER, MapTables, _WorldTables
-from data.raster.static import _StaticLayers
-from data.raster.windows import _Warping
+from data.raster.lanes import LaneLayers
+from data.raster.map_tables import STATIC_ORDER, MapTables, WorldTables
+from data.raster.static import StaticLayers
+from data.raster.windows import Warping
 
 
 class _Scratch(threading.local):
@@ -49,7 +49,7 @@ class _Scratch(threading.local):
 # ----------------------------------------------------------------------------------------------------
 # the rasterizer
 # ----------------------------------------------------------------------------------------------------
-class LayerRasterizer(_StaticLayers, _LaneLayers, _AgentLayers, _CanvasLayers, _Warping):
+class LayerRasterizer(StaticLayers, LaneLayers, AgentLayers, CanvasLayers, Warping):
     """Renders the five base layers (and composites) for ``(instance, sample)`` pairs.
 
     :param dataroot: nuScenes dataroot (real nuScenes or an embedded world).
@@ -80,7 +80,7 @@ class LayerRasterizer(_StaticLayers, _LaneLayers, _AgentLayers, _CanvasLayers, _
             annotations = AnnotationTable.from_nuscenes(nusc)
         self.annotations = annotations
         self._maps: dict[str, MapTables] = {}
-        self._world: _WorldTables | None = None  # the prepared maps concatenated (rebuilt as maps are added)
+        self._world: WorldTables | None = None  # the prepared maps concatenated (rebuilt as maps are added)
         self.canvas_memory_mb = float(canvas_memory_mb)
         self._canvases: dict[str, MapCanvas] = {}
         self._canvas_cache = CanvasCache(int(self.canvas_memory_mb * 2**20))
@@ -114,7 +114,7 @@ class LayerRasterizer(_StaticLayers, _LaneLayers, _AgentLayers, _CanvasLayers, _
         self._mask_scale = self._P / c.side_meters  # devkit: canvas_size / patch size
         self._half = c.side_meters / 2.0
         self._static_luts = {}
-        for name, bit in _STATIC_BITS.items():
+        for name, bit in STATIC_BITS.items():
             lut = np.zeros((256, 1, 3), np.uint8)
             lut[(np.arange(256) & bit) > 0, 0] = STATIC_COLORS[name]
             self._static_luts[name] = lut
@@ -132,8 +132,8 @@ class LayerRasterizer(_StaticLayers, _LaneLayers, _AgentLayers, _CanvasLayers, _
             with self._lock:
                 tables = self._maps.get(map_name)
                 if tables is None:
-                    if map_name not in _LOCATIONS:
-                        raise ValueError(f"unknown map {map_name!r}; nuScenes maps are {_LOCATIONS}")
+                    if map_name not in LOCATIONS:
+                        raise ValueError(f"unknown map {map_name!r}; nuScenes maps are {LOCATIONS}")
                     from data.nuscenes_io import open_map  # the devkit, imported when a map is first drawn
 
                     tables = MapTables.from_map_api(
@@ -142,7 +142,7 @@ class LayerRasterizer(_StaticLayers, _LaneLayers, _AgentLayers, _CanvasLayers, _
                     self._maps[map_name] = tables
         return tables
 
-    def _world_tables(self, map_names: set[str]) -> _WorldTables:
+    def _world_tables(self, map_names: set[str]) -> WorldTables:
         """Every prepared map's tables concatenated, ``map_names`` among them (prepared on first use)."""
         for name in sorted(map_names):
             self.map_tables(name)
@@ -151,7 +151,7 @@ class LayerRasterizer(_StaticLayers, _LaneLayers, _AgentLayers, _CanvasLayers, _
             with self._lock:
                 world = self._world
                 if world is None or not map_names <= set(world.names):
-                    world = self._world = _WorldTables.of(list(self._maps.values()))
+                    world = self._world = WorldTables.of(list(self._maps.values()))
         return world
 
     def map_canvas(self, map_name: str) -> MapCanvas:
@@ -243,7 +243,7 @@ class LayerRasterizer(_StaticLayers, _LaneLayers, _AgentLayers, _CanvasLayers, _
     ) -> None:
         """Render every pair's five base layers into ``stacks[b]`` ([5, H, W, 3] uint8, C-contiguous; every
         pixel is written), the array work batched over the whole batch (``direct``: every map at once, through
-        ``_WorldTables``; the canvas engines: per map), the drawing per sample."""
+        ``WorldTables``; the canvas engines: per map), the drawing per sample."""
         clock = time.process_time if timings is not None else None
         t0 = clock() if clock else 0.0
 
@@ -267,8 +267,8 @@ class LayerRasterizer(_StaticLayers, _LaneLayers, _AgentLayers, _CanvasLayers, _
             return
         poses = np.concatenate([t.xy[anns], t.yaw[anns, None]], axis=1).reshape(-1, 3)  # [B, 3] x, y, yaw
         rots = np.stack([self._rotation(float(yaw)) for yaw in poses[:, 2]]).reshape(-1, 2, 3)
-        from_canvas = _CANVAS_STATIC[self.config.engine]
-        drawn = tuple(n for n in _STATIC_ORDER if n not in from_canvas)
+        from_canvas = CANVAS_STATIC[self.config.engine]
+        drawn = tuple(n for n in STATIC_ORDER if n not in from_canvas)
         if self.config.engine == "direct":  # one pass of array work over the batch, whatever its maps
             map_of = [t.sample_map[s] for s in samples.tolist()]
             world = self._world_tables(set(map_of))

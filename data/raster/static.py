@@ -8,17 +8,17 @@ import cv2
 import numpy as np
 
 from data.raster.config import STATIC_COLORS
-from data.raster.geometry import _ranges, clip_rings_to_square
-from data.raster.map_tables import _STATIC_ORDER, MapTables, _PolygonLayer, _WorldTables
+from data.raster.geometry import clip_rings_to_square, ranges
+from data.raster.map_tables import STATIC_ORDER, MapTables, PolygonLayer, WorldTables
 
 
-class _StaticLayers:
+class StaticLayers:
     """Static layers drawn per sample (mixed into ``LayerRasterizer``; reads ``_half``, ``_mask_scale``,
     ``_col0``, ``_mask_row0``, ``_H``)."""
 
     def _static_layers(
         self,
-        tables: MapTables | _WorldTables,
+        tables: MapTables | WorldTables,
         poses: np.ndarray,
         names: tuple[str, ...],
         dst: dict[str, list[np.ndarray]],
@@ -34,12 +34,12 @@ class _StaticLayers:
         :param maps: with world tables, the [B] map index of each pose.
         """
         B = len(poses)
-        images = [[dst[n][k] if n in names else None for n in _STATIC_ORDER] for k in range(B)]
+        images = [[dst[n][k] if n in names else None for n in STATIC_ORDER] for k in range(B)]
         self._fill_static(tables, poses, names, images, maps)
 
     def _fill_static(
         self,
-        tables: MapTables | _WorldTables,
+        tables: MapTables | WorldTables,
         poses: np.ndarray,
         names: tuple[str, ...],
         images: list[list[np.ndarray | None]],
@@ -60,9 +60,9 @@ class _StaticLayers:
                 & (bb[None, :, 1] <= y + reach)
                 & (bb[None, :, 3] >= y - reach)
             )
-            if len(names) < len(_STATIC_ORDER):
-                hit &= np.isin(tables.static_layer, [_STATIC_ORDER.index(n) for n in names])[None]
-            if maps is not None and isinstance(tables, _WorldTables):  # each pose's own map only
+            if len(names) < len(STATIC_ORDER):
+                hit &= np.isin(tables.static_layer, [STATIC_ORDER.index(n) for n in names])[None]
+            if maps is not None and isinstance(tables, WorldTables):  # each pose's own map only
                 hit &= tables.static_map[None, :] == np.asarray(maps)[:, None]
             which, cand = np.nonzero(hit)  # sample-major, record order within a sample
         if cand.size:
@@ -75,7 +75,7 @@ class _StaticLayers:
     def _fill_polygons(
         self,
         images: list[list[np.ndarray | None]],
-        layer: _PolygonLayer,
+        layer: PolygonLayer,
         layer_of: np.ndarray,
         which: np.ndarray,
         cand: np.ndarray,
@@ -97,7 +97,7 @@ class _StaticLayers:
             sinp = 0.0 if abs(sinp) < 2.5e-16 else sinp
             coef[k] = (cosp, sinp, x - x * cosp + y * sinp, y - x * sinp - y * cosp, x, y)
         counts = layer.poly_count[cand]
-        ring_ids = _ranges(layer.poly_first[cand], counts)
+        ring_ids = ranges(layer.poly_first[cand], counts)
         pair = np.repeat(np.arange(len(cand)), counts)  # the (sample, polygon) pair of every ring
         # holes whose box misses the patch's reach square clip away to nothing: skip them before the work
         reach = self._half * math.sqrt(2.0) + 1.0
@@ -113,7 +113,7 @@ class _StaticLayers:
         ring_ids, pair, c = ring_ids[near], pair[near], c[near]
         n_rings_of = np.bincount(pair, minlength=len(cand))
         lens = layer.ring_len[ring_ids]
-        idx = _ranges(layer.ring_start[ring_ids], lens)
+        idx = ranges(layer.ring_start[ring_ids], lens)
         v = layer.verts[idx]
         c = np.repeat(c, lens, axis=0)
         cosp, sinp = c[:, 0], c[:, 1]
@@ -133,7 +133,7 @@ class _StaticLayers:
         # tie-breaks, a few pixels in hundreds of samples by a one-off check on the embedded worlds)
         pts[:, 1] = (self._H - 1) - pts[:, 1]
         offs = np.concatenate([[0], np.cumsum(lens)]).tolist()
-        colors = [STATIC_COLORS[n] for n in _STATIC_ORDER]
+        colors = [STATIC_COLORS[n] for n in STATIC_ORDER]
         r, current = 0, -1
         for n_rings, k, lay in zip(n_rings_of.tolist(), which.tolist(), layer_of.tolist(), strict=True):
             if k != current:  # a new sample: zero its images before its first polygon

@@ -1,20 +1,20 @@
 """Windowed warps: the heading-up rotation of a drawn canvas computed only in the output blocks that
-something was drawn into (``_block_windows``), one window a box where that is cheaper."""
+something was drawn into (``block_windows``), one window a box where that is cheaper."""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-_LANE_BLOCK = (32, 16)  # output block (rows, columns) of the lane layer's windowed rotation
-_AGENT_BLOCK = 32  # the same for the agents layer
+LANE_BLOCK = (32, 16)  # output block (rows, columns) of the lane layer's windowed rotation
+AGENT_BLOCK = 32  # the same for the agents layer
 # the fixed cost of one windowed warpAffine call (Python and OpenCV set-up) in pixels of 3-channel bilinear
 # warping: what a window must save to be worth a call (by an ad-hoc timing on this project's 2-core VM,
 # ~4 us a call and ~5 ns a pixel)
-_WARP_CALL_PX = 800
+WARP_CALL_PX = 800
 
 
-def _block_windows(
+def block_windows(
     boxes: np.ndarray,
     H: int,
     W: int,
@@ -77,36 +77,36 @@ def _block_windows(
     return [None if full[k] else windows[bounds[k] : bounds[k + 1]] for k in range(count)]
 
 
-def _cheaper_windows(
+def cheaper_windows(
     blocks: list[list[tuple[int, int, int, int]] | None], boxes: np.ndarray, first: np.ndarray
 ) -> list[list[tuple[int, int, int, int]] | None]:
-    """Per image, the cheaper of two window sets for a windowed warp: its ``_block_windows`` (``None``:
+    """Per image, the cheaper of two window sets for a windowed warp: its ``block_windows`` (``None``:
     the full image) or one window per box (``boxes`` [N, 4] r0, r1, c0, c1, clipped to the image; image
     k's are ``first[k]:first[k + 1]``): small scattered boxes (agents) cover far fewer pixels one by one.
-    The cost of a set is its pixels plus ``_WARP_CALL_PX`` a window (a call's fixed cost)."""
+    The cost of a set is its pixels plus ``WARP_CALL_PX`` a window (a call's fixed cost)."""
     area = (boxes[:, 1] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 2])
     csum = np.concatenate([[0], np.cumsum(area)])
     n = np.diff(first)
-    box_cost = (csum[first[1:]] - csum[first[:-1]] + n * _WARP_CALL_PX).tolist()
+    box_cost = (csum[first[1:]] - csum[first[:-1]] + n * WARP_CALL_PX).tolist()
     out: list[list[tuple[int, int, int, int]] | None] = []
     for k, wins in enumerate(blocks):
         if wins is None:
             block_cost = float("inf")  # the full warp: H * W pixels, more than any box set worth using
         else:
-            block_cost = sum((r1 - r0) * (c1 - c0) + _WARP_CALL_PX for r0, r1, c0, c1 in wins)
+            block_cost = sum((r1 - r0) * (c1 - c0) + WARP_CALL_PX for r0, r1, c0, c1 in wins)
         if box_cost[k] < block_cost:
             wins = [tuple(b) for b in boxes[first[k] : first[k + 1]].tolist()]
         out.append(wins)
     return out
 
 
-def _clear(canvas: np.ndarray, box: tuple[int, int, int, int]) -> None:
+def clear_box(canvas: np.ndarray, box: tuple[int, int, int, int]) -> None:
     """Zero rows ``r0:r1`` and columns ``c0:c1`` of ``canvas`` (clipped to it)."""
     r0, r1, c0, c1 = box
     canvas[max(r0, 0) : max(r1, 0), max(c0, 0) : max(c1, 0)] = 0
 
 
-class _Warping:
+class Warping:
     """The rasterizer's rotations and warps (mixed into ``LayerRasterizer``; reads its geometry:
     ``config``, ``_P``, ``_H``, ``_W``, ``_row0``, ``_col0``)."""
 
@@ -150,7 +150,7 @@ class _Warping:
         dst: np.ndarray,
     ) -> None:
         """The bilinear rotation of ``canvas`` straight into ``dst`` (H, W, 3), computed only in ``windows``
-        (``_block_windows``; the rest reads only zeros and is set to 0), or everywhere if ``None``."""
+        (``block_windows``; the rest reads only zeros and is set to 0), or everywhere if ``None``."""
         if windows is None:
             self._warp(canvas, rot, dst)
             return

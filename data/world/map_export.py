@@ -15,16 +15,26 @@ devkit's ``discretize_lane`` reproduces exactly.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import shapely
-from shapely.geometry import LineString, MultiPolygon, Polygon
-from shapely.ops import unary_union
+from shapely.geometry import LineString, Polygon
 
+from .map_geometry import (
+    GeometryRepairs,
+    arcline_pieces,
+    connection_paths,
+    cross_line,
+    dedupe,
+    lane_strip,
+    largest_polygon,
+    round_mm,
+    swept_centres,
+    valid_polygons,
+)
 from .tokens import TokenFactory
 
 POLYGON_LAYERS = (
@@ -41,169 +51,6 @@ POLYGON_LAYERS = (
 LINE_LAYERS = ("road_divider", "lane_divider", "traffic_light")
 # Every key of a map-expansion JSON the devkit's NuScenesMap reads (lists, then the two dicts).
 MAP_KEYS = ("polygon", "line", "node", *POLYGON_LAYERS, *LINE_LAYERS, "arcline_path_3", "connectivity")
-GRID = 0.001  # coordinates are written in millimetres
-
-
-def _r(v: float) -> float:
-    return round(float(v), 3)
-
-
-def _polygons(geom: Any) -> list[Polygon]:
-    """Valid non-empty polygons of ``geom`` on the millimetre grid."""
-    if geom is None or geom.is_empty:
-        return []
-    if not geom.is_valid:
-        geom = shapely.make_valid(geom)
-    geom = shapely.set_precision(geom, GRID)
-    if isinstance(geom, Polygon):
-        parts = [geom]
-    elif hasattr(geom, "geoms"):
-        parts = [g for g in geom.geoms if isinstance(g, Polygon)]
-        parts += [p for g in geom.geoms if isinstance(g, MultiPolygon) for p in g.geoms]
-    else:
-        parts = []
-    return [p for p in parts if not p.is_empty and p.area > 0.01 and p.is_valid]
-
-
-@dataclass
-class GeometryRepairs:
-    """How often SUMO's shapes needed repairing before GEOS would take them (recorded in world.json)."""
-
-    invalid_polygons: int = 0  # shapes (junctions, walking areas, bays) that were invalid and made valid
-    topology_retries: int = 0  # set operations GEOS refused, redone on snapped, valid inputs
-
-    def valid(self, geom: Any) -> Any:
-        """``geom`` itself when valid, else ``shapely.make_valid(geom)`` (counted)."""
-        if geom.is_empty or geom.is_valid:
-            return geom
-        self.invalid_polygons += 1
-        return shapely.make_valid(geom)
-
-    def _retry(self, op: Callable[..., Any], *geoms: Any) -> Any:
-        try:
-            return op(*geoms)
-        except shapely.errors.GEOSException:
-            self.topology_retries += 1
-        fixed = [shapely.set_precision(shapely.make_valid(g), GRID) for g in geoms]
-        try:
-            return op(*fixed)
-        except shapely.errors.GEOSException:  # last resort: a zero buffer rebuilds every ring from scratch
-            return op(*(g.buffer(0) for g in fixed))
-
-    def difference(self, a: Any, b: Any) -> Any:
-        """``a - b``; never raises a GEOS topology error."""
-        return self._retry(lambda x, y: x.difference(y), a, b)
-
-    def union(self, geoms: list[Any]) -> Any:
-        """Union of ``geoms`` (empty polygon for none); never raises a GEOS topology error."""
-        if not geoms:
-            return Polygon()
-        return self._retry(lambda *gs: unary_union(list(gs)), *geoms)
-
-    def as_dict(self) -> dict[str, int]:
-        return {"invalid_polygons": self.invalid_polygons, "topology_retries": self.topology_retries}
-
-
-def _largest(geom: Any) -> Polygon | None:
-    parts = _polygons(geom)
-    return max(parts, key=lambda p: p.area) if parts else None
-
-
-def _strip(shape: list[tuple[float, float]], width: float) -> Polygon | None:
-    pts = _dedupe(shape)
-    if len(pts) < 2:
-        return None
-    return _largest(
-        LineString(pts).buffer(width / 2.0, cap_style="flat", join_style="mitre", mitre_limit=2.5)
-    )
-
-
-def _dedupe(shape: list[tuple[float, float]], tol: float = 0.01) -> list[tuple[float, float]]:
-    out: list[tuple[float, float]] = []
-    for x, y in shape:
-        if not out or math.hypot(x - out[-1][0], y - out[-1][1]) > tol:
-            out.append((float(x), float(y)))
-    return out
-
-
-def arcline_pieces(shape: list[tuple[float, float]]) -> list[dict[str, Any]]:
-    """A polyline as straight ``LSR`` arcline pieces (one per segment longer than 1 cm)."""
-    pieces = []
-    pts = _dedupe(shape)
-    for (x0, y0), (x1, y1) in zip(pts[:-1], pts[1:], strict=True):
-        length = math.hypot(x1 - x0, y1 - y0)
-        yaw = math.atan2(y1 - y0, x1 - x0)
-        pieces.append(
-            {
-                "start_pose": [_r(x0), _r(y0), round(yaw, 6)],
-                "end_pose": [_r(x1), _r(y1), round(yaw, 6)],
-                "shape": "LSR",
-                "radius": 999.999,
-                "segment_length": [0.0, _r(length), 0.0],
-            }
-        )
-    return pieces
-
-
-def swept_centres(path: list[tuple[float, float]], length: float, step: float = 0.5) -> list[Polygon]:
-    """Where the box centre of a vehicle up to ``length`` long can be while its front follows ``path``.
-
-    SUMO keeps a vehicle's front and back bumpers on its route (the back ``length`` behind along the
-    lanes) and reports the heading from back to front; ``sumo_city.run_sumo`` puts the box centre half a
-    length behind the front along that heading, i.e. halfway along the chord. In a turn that chord cuts
-    the corner: a bus's centre passes up to ~2.5 m inside its lane's centreline. The region returned lies
-    between the path and the locus of those chord midpoints, so it holds the centres of all shorter
-    vehicles too. Empty for a path shorter than ``length`` or one that never turns.
-    """
-    line = LineString(_dedupe(path))
-    total = line.length
-    if total <= length:
-        return []
-    s = np.append(np.arange(length, total, step), total)
-    front = shapely.get_coordinates(shapely.line_interpolate_point(line, s))
-    back = shapely.get_coordinates(shapely.line_interpolate_point(line, s - length))
-    mid = (front + back) / 2.0
-    if float(np.max(shapely.distance(shapely.points(mid), line))) < 0.05:
-        return []  # a straight path: every centre lies on the lane itself
-    ring = np.concatenate([front, mid[::-1]])
-    return _polygons(shapely.make_valid(Polygon(ring)))
-
-
-def connection_paths(
-    net: Any, lanes: set[str], reach: float
-) -> list[tuple[list[str], list[tuple[float, float]]]]:
-    """Every lane-to-lane route through a junction as (lane ids, polyline).
-
-    The polyline runs from ``reach`` metres before the end of the incoming lane through the internal
-    lanes to ``reach`` metres into the outgoing lane; only lanes in ``lanes`` are followed.
-    """
-    from shapely.ops import substring
-
-    out = []
-    for lid in sorted(lanes):
-        lane = net.getLane(lid)
-        if lane.getEdge().getFunction() == "internal":
-            continue
-        for conn in lane.getOutgoing():
-            ids, via = [lid], conn.getViaLaneID()
-            while via and via in lanes:
-                ids.append(via)
-                nxt = list(net.getLane(via).getOutgoing())
-                via = nxt[0].getViaLaneID() if len(nxt) == 1 else ""
-                if not via and len(nxt) == 1:
-                    ids.append(nxt[0].getToLane().getID())
-            if len(ids) == 1:
-                ids.append(conn.getToLane().getID())
-            if ids[-1] not in lanes or net.getLane(ids[-1]).getEdge().getFunction() == "internal":
-                continue
-            first = LineString(_dedupe(net.getLane(ids[0]).getShape()))
-            last = LineString(_dedupe(net.getLane(ids[-1]).getShape()))
-            pts = list(substring(first, max(0.0, first.length - reach), first.length).coords)
-            for mid_id in ids[1:-1]:
-                pts += [tuple(p) for p in net.getLane(mid_id).getShape()]
-            pts += list(substring(last, 0.0, min(reach, last.length)).coords)
-            out.append((ids, [(float(x), float(y)) for x, y in pts]))
-    return out
 
 
 @dataclass
@@ -231,7 +78,7 @@ class MapBuilder:
         out = []
         for x, y in pts:
             t = self._tok("node")
-            self.layers["node"].append({"token": t, "x": _r(x), "y": _r(y)})
+            self.layers["node"].append({"token": t, "x": round_mm(x), "y": round_mm(y)})
             out.append(t)
         return out
 
@@ -251,7 +98,7 @@ class MapBuilder:
         nodes = []
         for x, y in pts:
             n = self._tok("node")
-            self.layers["node"].append({"token": n, "x": _r(x), "y": _r(y)})
+            self.layers["node"].append({"token": n, "x": round_mm(x), "y": round_mm(y)})
             nodes.append(n)
         self.layers["line"].append({"token": t, "node_tokens": nodes})
         return t
@@ -262,15 +109,6 @@ class MapBuilder:
         out["arcline_path_3"] = self.arclines
         out["connectivity"] = self.connectivity
         return out
-
-
-def _cross_line(shape: list[tuple[float, float]], width: float, at_end: bool) -> list[tuple[float, float]]:
-    pts = _dedupe(shape)
-    (x0, y0), (x1, y1) = (pts[-2], pts[-1]) if at_end else (pts[0], pts[1])
-    px, py = (x1, y1) if at_end else (x0, y0)
-    d = math.hypot(x1 - x0, y1 - y0) or 1.0
-    nx, ny = -(y1 - y0) / d * width / 2.0, (x1 - x0) / d * width / 2.0
-    return [(px + nx, py + ny), (px - nx, py - ny)]
 
 
 def export_map(
@@ -314,7 +152,7 @@ def export_map(
         for lane in edge.getLanes():
             shape = [(float(x), float(y)) for x, y in lane.getShape()]
             if fn in ("", "internal") and is_vehicle_lane(lane):
-                poly = _strip(shape, lane.getWidth())
+                poly = lane_strip(shape, lane.getWidth())
                 if poly is None or len(arcline_pieces(shape)) == 0:
                     continue
                 lane_poly[lane.getID()] = poly
@@ -324,16 +162,17 @@ def export_map(
                 if fn == "internal":
                     internal.add(lane.getID())
             elif fn == "" and lane.allows("pedestrian"):
-                poly = _strip(shape, lane.getWidth())
+                poly = lane_strip(shape, lane.getWidth())
                 if poly is not None:
                     sidewalk_polys.append(poly)
             elif fn == "crossing":
-                poly = _strip(shape, lane.getWidth())
+                poly = lane_strip(shape, lane.getWidth())
                 if poly is not None:
                     crossing.append((edge.getID(), poly))
             elif fn == "walkingarea":
-                pts = _dedupe(shape)
-                poly = _largest(rep.valid(Polygon(pts))) if len(pts) >= 3 else _strip(shape, lane.getWidth())
+                pts = dedupe(shape)
+                poly = (largest_polygon(rep.valid(Polygon(pts))) if len(pts) >= 3
+                        else lane_strip(shape, lane.getWidth()))
                 if poly is not None:
                     walk_polys.append(poly)
 
@@ -355,22 +194,22 @@ def export_map(
     swept_union = rep.union(swept)
     junction_polys: dict[str, Polygon] = {}
     for node in sorted(net.getNodes(), key=lambda n: n.getID()):
-        shape = _dedupe([(float(x), float(y)) for x, y in node.getShape()])
+        shape = dedupe([(float(x), float(y)) for x, y in node.getShape()])
         touches_vehicles = any(
             is_vehicle_lane(ln) for e in node.getIncoming() + node.getOutgoing() for ln in e.getLanes()
         )
         if len(shape) < 3 or not touches_vehicles:
             continue
-        poly = _largest(rep.difference(rep.valid(Polygon(shape)), walk_union))
+        poly = largest_polygon(rep.difference(rep.valid(Polygon(shape)), walk_union))
         if poly is not None:
             junction_polys[node.getID()] = poly
 
-    bays = [p for b in (parking_bays or []) for p in _polygons(rep.valid(b))]
+    bays = [p for b in (parking_bays or []) for p in valid_polygons(rep.valid(b))]
     # Drivable area: lanes + connectors + junction interiors + parking bays, closed over sub-decimetre gaps,
     # with a 0.3 m gutter so long vehicles' box centres stay on it through tight turns.
     union = rep.union([*lane_poly.values(), *junction_polys.values(), *bays, *swept])
     union = union.buffer(0.45, join_style="mitre").buffer(-0.15, join_style="mitre").simplify(0.02)
-    drivable_parts = sorted(_polygons(union), key=lambda p: (-p.area, p.bounds))
+    drivable_parts = sorted(valid_polygons(union), key=lambda p: (-p.area, p.bounds))
     drivable_tokens: list[str] = []
     for poly in drivable_parts:
         t = mb._tok("drivable_area")
@@ -389,7 +228,7 @@ def export_map(
         if lid not in internal:
             by_edge.setdefault(lane_edge[lid], []).append(poly)
     for eid in sorted(by_edge):
-        poly = _largest(rep.union(by_edge[eid]).buffer(0.05, join_style="mitre"))
+        poly = largest_polygon(rep.union(by_edge[eid]).buffer(0.05, join_style="mitre"))
         if poly is None:
             continue
         t = mb._tok("road_segment")
@@ -431,15 +270,15 @@ def export_map(
                     "token": lane_token[lid],
                     "polygon_token": poly_t,
                     "lane_type": "CAR",
-                    "from_edge_line_token": mb.line(_cross_line(shape, w, at_end=False)),
-                    "to_edge_line_token": mb.line(_cross_line(shape, w, at_end=True)),
+                    "from_edge_line_token": mb.line(cross_line(shape, w, at_end=False)),
+                    "to_edge_line_token": mb.line(cross_line(shape, w, at_end=True)),
                     "left_lane_divider_segments": [],
                     "right_lane_divider_segments": [],
                 }
             )
             if lid in tls_lanes:
-                end = _cross_line(shape, w, at_end=True)
-                stop = _largest(LineString(end).buffer(0.3, cap_style="flat"))
+                end = cross_line(shape, w, at_end=True)
+                stop = largest_polygon(LineString(end).buffer(0.3, cap_style="flat"))
                 if stop is not None:
                     mb.layers["stop_line"].append(
                         {
@@ -492,7 +331,7 @@ def export_map(
     shapely.prepare(not_walkable)
     for poly in [*sidewalk_polys, *walk_polys]:
         cut = not not_walkable.is_empty and poly.intersects(not_walkable)
-        for part in _polygons(rep.difference(poly, not_walkable)) if cut else [poly]:
+        for part in valid_polygons(rep.difference(poly, not_walkable)) if cut else [poly]:
             mb.layers["walkway"].append({"token": mb._tok("walkway"), "polygon_token": mb.polygon(part)})
     for poly in bays:
         mb.layers["carpark_area"].append(
@@ -521,7 +360,7 @@ def render_prior(
     w = int(math.ceil(canvas_edge[0] / metres_per_pixel))
     h = int(math.ceil(canvas_edge[1] / metres_per_pixel))
     img = np.zeros((h, w), np.uint8)
-    for poly in _polygons(drivable):
+    for poly in valid_polygons(drivable):
         ext = np.asarray(poly.exterior.coords) / metres_per_pixel
         ext[:, 1] = h - ext[:, 1]
         cv2.fillPoly(img, [ext.round().astype(np.int32)], 255)
