@@ -257,12 +257,15 @@ class _ListBatchSampler(Sampler[list[int]]):
         return len(self.batches)
 
 
-def make_loader(dataset: Dataset, batches: list[list[int]], num_workers: int, seed: int) -> DataLoader:
-    """A ``DataLoader`` that yields exactly ``batches`` (lists of rows), collated by the default collate."""
+def make_loader(dataset: Dataset, batches: list[list[int]], num_workers: int, seed: int,
+                pin_memory: bool = False) -> DataLoader:
+    """A ``DataLoader`` that yields exactly ``batches`` (lists of rows), collated by the default collate;
+    ``pin_memory`` (for a CUDA consumer) puts each batch in page-locked memory, so that its copy to the
+    GPU (``.to(device, non_blocking=True)``) overlaps with the work already queued."""
     return DataLoader(
         dataset,
         batch_sampler=_ListBatchSampler(batches),
         num_workers=num_workers,
         generator=torch.Generator().manual_seed(seed),
-        pin_memory=False,
+        pin_memory=pin_memory,
     )

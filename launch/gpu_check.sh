@@ -1,137 +1,86 @@
 #!/usr/bin/env bash
-# The GPU check of issue 7: CUDA tests, then the `infer` and `train` benchmarks at the `paper` config on
-# the GPU, then one summary table. Installs nothing; each step has a time limit (490 s in all), so it
-# stays under 8 minutes on one H100.
+# The one-GPU check (docs/gpu.md): CUDA tests of the executors, the trainer and the branch-parallel runner
+# (2 and 4 ranks sharing the GPU, a 1-rank NCCL step, resume across device counts), then the `infer` and
+# `train` benchmarks at the `paper` config, then one summary table against the goals, also written as JSON.
 #
-#     bash launch/gpu_check.sh                 # results under report/gpu/<date>/
-#     OUT=/tmp/gpu bash launch/gpu_check.sh    # elsewhere
-#     GPU_CHECK_STRICT=1 bash launch/gpu_check.sh   # also exit 1 when a performance goal is missed
+#     bash launch/gpu_check.sh --dry-run      # the steps and their limits; runs nothing, needs no GPU
+#     bash launch/gpu_check.sh                # results under $OUT (default report/gpu/<date>)
 #
-# Uses the project's .venv if present, else `python3` (which must have the project's packages).
-# Exit status: 0 all ran (goals are reported), 1 a test or benchmark failed (or a goal, when strict),
-# 2 no CUDA device.
+# Environment: PYTHON (default .venv/bin/python, else python3), OUT, MINI_WORLD (a built mini world for the
+# tests that train on one; default worlds/mini, else the tests build one with SUMO), GPU_CHECK_STRICT=1
+# (exit 1 when a goal is missed). Every step runs under its own `timeout`, and its status is written before
+# the next one starts, so a step that fails or overruns never loses what the others measured.
+# Exit status: 0 every step ran (goals are reported), 1 a step failed (or a goal, when strict), 2 no GPU.
 set -u
 cd "$(dirname "$0")/.."
+
+# name, limit in seconds, what it runs (the limits add up to at most 7 minutes: a rerun fits a 15-minute slot)
+STEPS=(
+  "env|15|torch, CUDA and the GPU: env.json"
+  "tests|150|pytest tests/test_gpu.py: executors (fp32, bf16), the trainer, the runner on one GPU (2 and 4 ranks sharing it, 1-rank NCCL step with clipping and the checkpoint gather), resume across device counts"
+  "infer|75|bench infer --preset paper --batch 100: bf16 (with the executor comparison), then fp32"
+  "train|150|bench train --preset paper: bf16, single process (and DDP / branch-parallel when >= 2 GPUs), executors"
+  "summary|15|one table against the goals: summary.json"
+)
+total=0
+for s in "${STEPS[@]}"; do total=$((total + $(cut -d'|' -f2 <<<"$s"))); done
+
+if [ "${1:-}" = "--dry-run" ]; then
+  printf '%-8s %6s  %s\n' step limit what
+  for s in "${STEPS[@]}"; do IFS='|' read -r name limit what <<<"$s"; printf '%-8s %5ss  %s\n' "$name" "$limit" "$what"; done
+  printf 'total    %5ss  (at most 420 s; the machine start is not counted)\n' "$total"
+  exit 0
+elif [ -n "${1:-}" ]; then
+  echo "gpu_check: unknown argument $1; use --dry-run or nothing" >&2
+  exit 2
+fi
+
 PY=${PYTHON:-}
 if [ -z "$PY" ]; then
   if [ -x .venv/bin/python ]; then PY=.venv/bin/python; else PY=python3; fi
 fi
-OUT=${OUT:-report/gpu/$(date +%Y%m%d-%H%M%S)}
-mkdir -p "$OUT"
-export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
-
-if ! "$PY" - <<'EOF'
-import sys
-try:
-    import torch
-except ImportError as e:
-    print(f"gpu_check: cannot import torch with this python ({e}); create the project's .venv or set PYTHON=")
-    sys.exit(1)
-if not torch.cuda.is_available():
-    print(f"gpu_check: no CUDA device is visible to torch {torch.__version__} "
-          f"(built with CUDA {torch.version.cuda}); run this on a machine with an NVIDIA GPU and a CUDA build "
-          "of torch")
-    sys.exit(1)
-print(f"gpu_check: torch {torch.__version__}, CUDA {torch.version.cuda}, "
-      f"{torch.cuda.device_count()} x {torch.cuda.get_device_name(0)}")
-EOF
-then
+if ! "$PY" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)" 2>/dev/null; then
+  echo "gpu_check: no CUDA device is visible to $PY (or it has no torch); run this on a machine with an NVIDIA GPU (bash launch/gpu_check.sh --dry-run lists the steps)" >&2
   exit 2
 fi
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null | tee "$OUT/nvidia-smi.txt"
+OUT=${OUT:-report/gpu/$(date +%Y%m%d-%H%M%S)}
+mkdir -p "$OUT"
+export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
+if [ -n "${MINI_WORLD:-}" ]; then export PARALLELNET_MINI_WORLD="$MINI_WORLD"
+elif [ -d worlds/mini ]; then export PARALLELNET_MINI_WORLD="$PWD/worlds/mini"; fi
 
 status=0
-step() {  # step NAME TIMEOUT_S COMMAND...
-  local name=$1 limit=$2; shift 2
+: > "$OUT/steps.jsonl"
+limit_of() { for s in "${STEPS[@]}"; do IFS='|' read -r n l _ <<<"$s"; [ "$n" = "$1" ] && echo "$l"; done; }
+step() {  # step NAME COMMAND... : run under the step's limit, log, record its status at once
+  local name=$1; shift
+  local limit; limit=$(limit_of "$name")
   echo "=== $name (limit ${limit}s): $*"
   local t0=$SECONDS
-  timeout "$limit" "$@" 2>&1 | tee "$OUT/$name.log"
-  local rc=${PIPESTATUS[0]}
-  echo "$name $rc $((SECONDS - t0))" >> "$OUT/steps.txt"
-  if [ "$rc" -ne 0 ]; then echo "=== $name FAILED (exit $rc)"; status=1; fi
+  timeout --kill-after=5 "$limit" "$@" > "$OUT/$name.log" 2>&1
+  local rc=$?
+  tail -n "$([ "$name" = summary ] && echo 60 || echo 25)" "$OUT/$name.log"
+  printf '{"step": "%s", "rc": %d, "seconds": %d, "limit": %d}\n' "$name" "$rc" "$((SECONDS - t0))" "$limit" >> "$OUT/steps.jsonl"
+  if [ "$rc" -ne 0 ]; then echo "=== $name FAILED (exit $rc$([ "$rc" -eq 124 ] && echo ', time limit'))"; status=1; fi
 }
 
-: > "$OUT/steps.txt"
-NGPU=$("$PY" -c "import torch; print(torch.cuda.device_count())")
-MAXW=$(( NGPU < 2 ? 1 : 2 ))  # multi-GPU layouts (DDP, branch-parallel over NCCL) with 2 GPUs at most
-step tests 180 "$PY" -m pytest tests/test_gpu.py -q -rs -p no:cacheprovider
-COMMON=(--preset paper --device cuda --warmup 3 --steps 10 --repeats 3)
-step infer_bf16 100 "$PY" launch/bench.py infer "${COMMON[@]}" --batch 100 --max-world "$MAXW" \
-  --set gpu.autocast=bf16 --out "$OUT/infer_bf16"
-step infer_fp32 60 "$PY" launch/bench.py infer "${COMMON[@]}" --batch 100 --max-world 1 --skip-executors \
-  --out "$OUT/infer_fp32"
-step train_bf16 150 "$PY" launch/bench.py train "${COMMON[@]}" --max-world "$MAXW" --micro-batches 1,2 \
-  --set gpu.autocast=bf16 --out "$OUT/train_bf16"
-
-"$PY" - "$OUT" "${GPU_CHECK_STRICT:-0}" <<'EOF' || status=1
-import json
-import sys
-from pathlib import Path
-
-from rich.console import Console
-from rich.table import Table
-
-out, strict = Path(sys.argv[1]), sys.argv[2] == "1"
-console = Console(width=140)
-rows, missed = [], []
-
-
-def load(name):
-    p = out / name
-    return json.loads(p.read_text()) if p.exists() else None
-
-
-for line in (out / "steps.txt").read_text().splitlines():
-    name, rc, secs = line.split()
-    rows.append((f"step {name}", "passed" if rc == "0" else f"FAILED (exit {rc})", f"{secs} s", ""))
-for tag in ("infer_bf16", "infer_fp32"):
-    r = load(f"{tag}/infer.json")
-    if r is None:
-        continue
-    for row in r["rows"]:
-        goal = ""
-        if row["model"] == "ParallelNet" and row["layout"] == "single":
-            ok = row["ms_per_scene"] <= 1.0
-            goal = "<= 1 ms: " + ("met" if ok else "MISSED")
-            if tag == "infer_bf16" and not ok:
-                missed.append("inference")
-        rows.append((f"{tag}: {row['label']}", f"{row['ms_per_scene']:.3f} ms / scene",
-                     f"{row['ms_min']:.3f}..{row['ms_max']:.3f}", goal))
-    for e in (r.get("executors") or {}).get("rows", []):
-        rows.append((f"{tag}: executor {e['executor']}", f"{e['ms_per_scene']:.3f} ms / scene",
-                     f"{1000 / e['max']:.3f}..{1000 / e['min']:.3f}",
-                     "fastest" if e["executor"] == r["executors"]["fastest"] else ""))
-    if r.get("executors"):
-        rows.append((f"{tag}: auto picks", r["executors"]["auto"], "", ""))
-r = load("train_bf16/train.json")
-if r is not None:
-    for row in r["rows"]:
-        goal = ""
-        if row["layout"] == "single":
-            ok = row["samples_per_s"] >= 1000
-            goal = ">= 1000 samples/s: " + ("met" if ok else "MISSED")
-            if not ok:
-                missed.append("training")
-        rows.append((f"train_bf16: {row['label']}", f"{row['samples_per_s']:.0f} samples/s",
-                     f"{row['min']:.0f}..{row['max']:.0f}", goal))
-    for e in (r.get("executors") or {}).get("rows", []):
-        rows.append((f"train_bf16: executor {e['executor']}", f"{e['samples_per_s']:.0f} samples/s",
-                     f"{e['min']:.0f}..{e['max']:.0f}",
-                     "fastest" if e["executor"] == r["executors"]["fastest"] else ""))
-    rows.append(("train: T_b / T_f", f"{1000 * r['stages']['T_b']:.1f} / {1000 * r['stages']['T_f']:.1f} ms", "",
-                 ""))
-table = Table(title=f"gpu_check summary ({out})")
-for col in ("what", "result", "spread / time", "goal"):
-    table.add_column(col)
-for row in rows:
-    table.add_row(*row)
-console.print(table)
-machine = (load("train_bf16/train.json") or load("infer_bf16/infer.json") or {}).get("machine", {})
-console.print(f"machine: {machine.get('gpu', '?')} x{machine.get('gpus', '?')}, torch {machine.get('torch', '?')}, "
-              f"{machine.get('date', '?')}")
-if missed:
-    console.print(f"[yellow]goals missed: {', '.join(missed)}[/]")
-sys.exit(1 if (strict and missed) else 0)
+step env "$PY" - "$OUT/env.json" <<'EOF'
+import json, subprocess, sys, time
+import torch
+smi = subprocess.run(["nvidia-smi", "--query-gpu=name,memory.total,driver_version", "--format=csv,noheader"],
+                     capture_output=True, text=True).stdout.strip()
+info = {"date": time.strftime("%Y-%m-%d %H:%M"), "torch": torch.__version__, "cuda": torch.version.cuda,
+        "gpus": torch.cuda.device_count(), "gpu": torch.cuda.get_device_name(0), "nvidia_smi": smi,
+        "python": sys.version.split()[0]}
+json.dump(info, open(sys.argv[1], "w"), indent=2)
+print(info)
 EOF
+NGPU=$("$PY" -c "import torch; print(torch.cuda.device_count())")
+MAXW=$(( NGPU < 2 ? 1 : 2 ))  # layouts of several GPUs (DDP, branch-parallel over NCCL) with 2 GPUs at most
+step tests "$PY" -m pytest tests/test_gpu.py -q -rs -p no:cacheprovider --junitxml="$OUT/tests.xml"
+COMMON=(--preset paper --device cuda --warmup 3 --steps 10 --repeats 3)
+step infer bash -c "'$PY' launch/bench.py infer ${COMMON[*]} --batch 100 --max-world $MAXW --set gpu.autocast=bf16 --out '$OUT/infer_bf16' && '$PY' launch/bench.py infer ${COMMON[*]} --batch 100 --max-world 1 --skip-executors --out '$OUT/infer_fp32'"
+step train "$PY" launch/bench.py train "${COMMON[@]}" --max-world "$MAXW" --micro-batches 1 --set gpu.autocast=bf16 --out "$OUT/train_bf16"
+step summary "$PY" -m launch.benchmarks.gpu_summary "$OUT" "${GPU_CHECK_STRICT:-0}"
 echo "gpu_check: results in $OUT (exit $status)"
 exit $status

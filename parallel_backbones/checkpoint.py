@@ -8,7 +8,8 @@ A checkpoint is one ``torch.save`` file holding a dict:
 - ``optimizer``: ``{"state": {param_name: {...}}, "param_groups": [{..., "params": [param_name, ...]}]}``,
   keyed by parameter **name**, so a process holding any subset of the parameters (one branch, the fusion)
   can load its part, and a single-process run can load what a distributed run saved and vice versa;
-- ``step``, ``epoch``, ``rng`` (torch / CUDA / numpy / python states), ``sampler`` (data-order state),
+- ``step``, ``epoch``, ``rng`` (torch / numpy / python states and the CUDA state of the saving process's
+  device), ``sampler`` (data-order state),
   and ``extra`` (anything else the trainer keeps, e.g. the best validation value).
 
 Files are written to a temporary name in the same folder, flushed, and renamed, so a crash never leaves
@@ -104,7 +105,7 @@ def rng_state() -> dict[str, Any]:
         "python": {"version": py_version, "internal": list(py_internal), "gauss": py_gauss},
     }
     if torch.cuda.is_available() and torch.cuda.is_initialized():
-        out["cuda"] = torch.cuda.get_rng_state_all()
+        out["cuda"] = torch.cuda.get_rng_state()  # this process's device only: loads under any layout
     return out
 
 
@@ -116,7 +117,18 @@ def set_rng_state(state: Mapping[str, Any]) -> None:
     p = state["python"]
     random.setstate((p["version"], tuple(p["internal"]), p["gauss"]))
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state(cuda_rng_state_for_this_device(state["cuda"]))
+
+
+def cuda_rng_state_for_this_device(saved: Any) -> torch.Tensor:
+    """The saved CUDA generator state this process's current device takes: the one state a checkpoint
+    holds, or, from an older checkpoint that saved one state per visible device (``get_rng_state_all``),
+    the current device's entry (entry 0 when fewer devices were visible then), so that a checkpoint
+    written with 4 visible GPUs resumes with 1 or under another ``CUDA_VISIBLE_DEVICES``."""
+    if isinstance(saved, list | tuple):
+        index = torch.cuda.current_device()
+        return saved[index] if index < len(saved) else saved[0]
+    return saved
 
 
 # ---------------------------------------------------------------------------------------------- save/load

@@ -33,6 +33,7 @@ import torch
 from data.atomic import atomic_open, atomic_write_json
 
 FILE_INIT_ENV = "PARALLELNET_INIT_FILE"
+SPAWNED_ENV = "PARALLELNET_SPAWNED"  # set in the ranks :func:`launch` starts (they all see the same GPUs)
 THREADS_ENV = "PARALLELNET_CORES"
 
 log = logging.getLogger("parallelnet.dist")
@@ -114,36 +115,71 @@ def threads_per_rank(local_world_size: int, cores: int | None = None) -> int:
     return max(1, cores // max(1, local_world_size))
 
 
-def choose_backend(device: str | None = None) -> tuple[str, torch.device, int]:
-    """``(backend, device, local_rank)``: NCCL with one CUDA device a rank, else gloo on CPU."""
+def rank_device(device: str | None, backend: str = "auto") -> str:
+    """The device a rank of ``backend`` asks for when the run says ``device`` (``train.device``):
+    ``auto`` (or ``None``) is CUDA when available, except that ``backend="gloo"`` with ``auto`` means the
+    CPU (gloo on CUDA devices, several ranks sharing a GPU, is asked for by naming ``cuda``)."""
+    if device in (None, "auto"):
+        return "cpu" if backend == "gloo" or not torch.cuda.is_available() else "cuda"
+    return device
+
+
+def choose_backend(device: str | None = None, backend: str = "auto") -> tuple[str, torch.device, int]:
+    """``(backend, device, local_rank)`` for this rank (``device`` as :func:`rank_device` resolves it).
+
+    - CPU: gloo (``backend="nccl"`` is refused).
+    - CUDA: the device is ``cuda:N`` when ``device`` names N, else ``LOCAL_RANK % device_count``: the GPU
+      of its local rank under torchrun (every GPU visible), and the only visible one where a launcher
+      shows each process one GPU (SLURM ``--gpus-per-task=1``, a Kubernetes pod). ``backend="auto"`` is
+      NCCL, which needs a GPU a rank: more local ranks than visible GPUs are refused, naming the fix,
+      where the ranks of a node see the same GPUs (torchrun, :func:`launch`, or more than one GPU
+      visible). ``backend="gloo"`` with CUDA lets ranks share GPUs (the runner stages messages through
+      the CPU).
+    """
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    want = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    if want.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise RuntimeError("device 'cuda' requested but no CUDA device is visible; use --device cpu")
-        if local_rank >= torch.cuda.device_count():
-            raise RuntimeError(
-                f"LOCAL_RANK {local_rank} but only {torch.cuda.device_count()} CUDA device(s): start at most "
-                f"{torch.cuda.device_count()} processes per node"
-            )
-        torch.cuda.set_device(local_rank)
-        return "nccl", torch.device("cuda", local_rank), local_rank
-    return "gloo", torch.device("cpu"), local_rank
+    dev = torch.device(rank_device(device, backend))
+    if backend not in ("auto", "gloo", "nccl"):
+        raise RuntimeError(f"dist.backend={backend!r}; choose auto, gloo or nccl")
+    if dev.type != "cuda":
+        if backend == "nccl":
+            raise RuntimeError("dist.backend=nccl needs CUDA devices; use dist.backend=gloo on the CPU")
+        return "gloo", torch.device("cpu"), local_rank
+    if not torch.cuda.is_available():
+        raise RuntimeError(f"device {str(dev)!r} requested but no CUDA device is visible; use "
+                           "train.device=cpu")
+    count = torch.cuda.device_count()
+    index = dev.index if dev.index is not None else local_rank % count
+    if index >= count:
+        raise RuntimeError(f"device cuda:{index} requested but only {count} CUDA device(s) are visible")
+    chosen = "nccl" if backend == "auto" else backend
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    same_gpus = count > 1 or "TORCHELASTIC_RUN_ID" in os.environ or os.environ.get(SPAWNED_ENV) == "1"
+    shared = dev.index is not None or (same_gpus and local_world > count)
+    if chosen == "nccl" and local_world > 1 and shared:
+        raise RuntimeError(
+            f"NCCL needs one GPU a rank: {local_world} ranks on this node share "
+            f"{'cuda:' + str(dev.index) if dev.index is not None else f'{count} GPUs'}; start at most "
+            f"{count} processes a node, or set dist.backend=gloo with train.device=cuda (ranks share GPUs, "
+            "messages staged through CPU memory)"
+        )
+    torch.cuda.set_device(index)
+    return chosen, torch.device("cuda", index), local_rank
 
 
 def init_distributed(
-    timeout_s: float = 120.0, device: str | None = None, cores: int | None = None
+    timeout_s: float = 120.0, device: str | None = None, cores: int | None = None, backend: str = "auto"
 ) -> DistEnv:
     """Initialise the default process group from the environment (torchrun or :func:`launch`).
 
-    Sets the CUDA device from ``LOCAL_RANK`` (NCCL), or ``torch.set_num_threads`` per rank (gloo).
+    Picks the backend and device with :func:`choose_backend` (and sets the CUDA device), or
+    ``torch.set_num_threads`` per rank on the CPU.
     """
     import torch.distributed as dist
 
     rank = int(os.environ.get("RANK", "0"))
     world = int(os.environ.get("WORLD_SIZE", "1"))
     local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
-    backend, dev, local_rank = choose_backend(device)
+    backend, dev, local_rank = choose_backend(device, backend)
     if dev.type == "cpu":
         torch.set_num_threads(threads_per_rank(local_world, cores))
     timeout = datetime.timedelta(seconds=float(timeout_s))
@@ -200,6 +236,23 @@ def elastic_store_prefix() -> str | None:
     return f"parallelnet/attempt_{int(os.environ['TORCHELASTIC_RESTART_COUNT'])}"
 
 
+def agreed_value(key: str, proposal: str, timeout_s: float = 60.0) -> str:
+    """One value that every rank of a torchrun job, and every restart of it, agrees on.
+
+    Under torchrun's agent store (which outlives an attempt) the first rank to ask sets ``proposal`` under
+    ``key`` and the other ranks and later attempts read it. Elsewhere under torchrun the job's
+    ``TORCHELASTIC_RUN_ID`` (what every rank of the job shares), unless it is unset or ``none``; then, and
+    in one process or in ranks that were handed their values (:func:`launch`), ``proposal``."""
+    if os.environ.get("TORCHELASTIC_USE_AGENT_STORE") == "True" and "MASTER_ADDR" in os.environ:
+        import torch.distributed as dist
+
+        store = dist.TCPStore(os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"]), is_master=False,
+                              timeout=datetime.timedelta(seconds=timeout_s))
+        return store.compare_set(f"parallelnet/{key}", "", proposal).decode()
+    run_id = os.environ.get("TORCHELASTIC_RUN_ID", "")
+    return run_id if run_id not in ("", "none") else proposal
+
+
 def shutdown_distributed() -> None:
     """Destroy the default process group if one exists (call in ``finally``)."""
     import torch.distributed as dist
@@ -240,6 +293,7 @@ def _spawned(
             "WORLD_SIZE": str(nproc),
             "LOCAL_WORLD_SIZE": str(nproc),
             "GROUP_RANK": "0",
+            SPAWNED_ENV: "1",
         }
     )
     if init == "file":

@@ -62,22 +62,39 @@ def clip_grads(
     grads: Sequence[Tensor],
     max_norm: float,
     device: torch.device,
-    all_reduce: Callable[[Tensor], Any] | None = None,
+    all_reduce: Callable[[Tensor], Tensor] | None = None,
     count: bool = True,
 ) -> None:
     """Scale ``grads`` in place so that the L2 norm of all of them is at most ``max_norm``: the rule of
     ``torch.nn.utils.clip_grad_norm_`` (coefficient ``max_norm / (norm + 1e-6)`` when below 1), with the
-    squares summed in float64 so that a sum split over processes (``all_reduce`` of each one's share; a
-    process with ``count=False`` holds replicas counted elsewhere) gives one process's coefficient."""
+    squares summed in float64 so that a sum split over processes (``all_reduce(t)`` returns the sum of
+    every process's ``t``; a process with ``count=False`` holds replicas counted elsewhere) gives one
+    process's coefficient."""
     sq = torch.zeros(1, device=device, dtype=torch.float64)
     if count and grads:
         sq += sum(g.detach().double().pow(2).sum() for g in grads)
     if all_reduce is not None:
-        all_reduce(sq)
+        sq = all_reduce(sq)
     coef = max_norm / (float(sq.sqrt()) + 1e-6)
     if coef < 1:
         for g in grads:
             g.mul_(coef)
+
+
+def _float32(output: ModelOutput) -> ModelOutput:
+    """``output`` with every tensor (the hypotheses' fields too) in float32."""
+    hyps = output.hypotheses
+    if hyps is not None:
+        hyps = [type(h)(*(f.float() for f in h)) for h in hyps]
+    scores = output.scores.float() if output.scores is not None else None
+    return ModelOutput(output.trajectories.float(), output.logits.float(), hyps, scores)
+
+
+def host_terms(terms: Mapping[str, Tensor]) -> Terms:
+    """Loss terms (device tensors) as floats, read to the host in one synchronisation."""
+    keys = list(terms)
+    values = torch.stack([torch.as_tensor(terms[k]).detach().float().mean() for k in keys]).tolist()
+    return dict(zip(keys, values, strict=True))
 
 
 def model_output(model: nn.Module, images: Tensor, state: Tensor) -> ModelOutput:
@@ -117,11 +134,16 @@ class ModelLoss:
         return cls.of(model, dataclasses.replace(cfg, fallback="closest"))
 
     def __call__(self, output: ModelOutput, target: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        if output.scores is not None and self.lattice_loss is not None:
-            loss, _ = self.lattice_loss(output.scores, target.to(output.scores.device, output.scores.dtype))
-            return loss, {"loss": loss.detach(), "classification": loss.detach()}
-        fused = (output.trajectories, output.logits)
-        return total_loss(fused, output.hypotheses, target.to(fused[0].device, fused[0].dtype), self.cfg)
+        """The loss in float32 whatever the output's dtype (autocast's bf16 outputs are widened, the
+        target is never rounded to them, and the best mode is chosen on float32 values)."""
+        out = _float32(output)
+        device = out.trajectories.device
+        target = target.to(device, torch.float32)
+        with torch.autocast(device.type, enabled=False):
+            if out.scores is not None and self.lattice_loss is not None:
+                loss, _ = self.lattice_loss(out.scores, target)
+                return loss, {"loss": loss.detach(), "classification": loss.detach()}
+            return total_loss((out.trajectories, out.logits), out.hypotheses, target, self.cfg)
 
     def fan_in(
         self, fused: tuple[Tensor, Tensor], hypotheses: list[Any], target: Tensor
@@ -266,9 +288,9 @@ class LocalEngine:
             out = model_output(
                 self.model, images.to(dev, non_blocking=True), state.to(dev, non_blocking=True)
             )
-            loss, terms = self.loss(out, target.to(dev, non_blocking=True))
+        loss, terms = self.loss(out, target.to(dev, non_blocking=True))  # float32, outside autocast
         loss.backward()
-        return {k: float(v) for k, v in terms.items()}
+        return host_terms(terms)
 
     def clip_grad_norm(self, max_norm: float) -> None:
         grads = [p.grad for p in self.model.parameters() if p.grad is not None]
@@ -315,5 +337,6 @@ __all__ = [
     "ModelOutput",
     "load_engine_state",
     "load_model_state",
+    "host_terms",
     "model_output",
 ]

@@ -26,10 +26,12 @@ running statistics and so silently changes training) is deliberately not used. T
 (``tests/test_executors.py``: outputs, gradients and running statistics; float64 in training mode, where
 float32 rounding is amplified by BatchNorm on tiny test batches).
 
-``auto`` is the known-fastest choice for the device: ``sequential`` on CPU (vmap's grouped convolutions are
-slower than separate ones on CPU, see ``bench infer``), ``batched`` on CUDA (fewer kernel launches: the
-branches of the paper's model are launch-bound at batch 100; to be confirmed by ``launch/gpu_check.sh``,
-which prints the measured comparison; no GPU run has been recorded yet).
+``auto`` is ``sequential`` on every device (``DEFAULT_EXECUTOR``): measured fastest on CPU (vmap's grouped
+convolutions are slower than separate ones there, see ``bench infer``), and the tested reference on CUDA
+until ``launch/gpu_check.sh`` has measured the three there (``batched`` is the expected winner: fewer, larger
+kernels). ``batched`` does not run under autocast: ``torch.vmap`` leaves parts of the computation in float32
+(the bias adds of linear layers, pytorch#192617) and the BatchNorm batching rules do not take low-precision
+inputs, so it would be neither bf16 nor like the other executors; it raises ``ExecutorError`` instead.
 """
 
 from __future__ import annotations
@@ -44,8 +46,14 @@ from parallel_backbones.branch import BranchOutput
 EXECUTORS = ("auto", "sequential", "streams", "batched")
 DEFAULT_EXECUTOR = {"cpu": "sequential", "cuda": "sequential"}
 
-__all__ = ["EXECUTORS", "DEFAULT_EXECUTOR", "ExecutorError", "resolve_executor", "run_branches",
-           "run_sequential", "run_streams", "run_batched", "check_same_architecture"]
+__all__ = ["BATCHED_AUTOCAST", "EXECUTORS", "DEFAULT_EXECUTOR", "ExecutorError", "resolve_executor",
+           "run_branches", "run_sequential", "run_streams", "run_batched", "check_same_architecture"]
+
+
+BATCHED_AUTOCAST = (
+    "gpu.branch_executor='batched' does not run under autocast (torch.vmap keeps parts of the branches in "
+    "float32, pytorch#192617); use gpu.branch_executor=sequential or streams with gpu.autocast=bf16"
+)
 
 
 class ExecutorError(ValueError):
@@ -139,6 +147,8 @@ def run_batched(branches: Sequence[nn.Module], images: torch.Tensor, state: torc
     _split_images(images, n)
     if n == 1:
         return run_sequential(branches, images, state)
+    if torch.is_autocast_enabled(images.device.type):
+        raise ExecutorError(BATCHED_AUTOCAST)
     check_same_architecture(branches)
     named = [dict(b.named_parameters()) for b in branches]
     params = {k: torch.stack([p[k] for p in named]) for k in named[0]}

@@ -13,8 +13,14 @@ do not matter). For every micro-batch ``i`` of a dp column's batch:
   backbone).
 
 With ``dp > 1`` each module set is wrapped in ``DistributedDataParallel`` over the mesh's ``dp``
-group; micro-batches accumulate under ``no_sync`` and the gradient all-reduce happens once a step.
-The same placement runs inference with no gradients (:meth:`FanInEngine.infer`).
+group (``broadcast_buffers=False``: each replica keeps the BatchNorm statistics of its own shard, as a
+process of a single-process run would, and no buffer broadcast precedes every micro-batch; checkpoints
+hold dp column 0's); micro-batches accumulate under ``no_sync`` and the gradient all-reduce happens once a
+step. Under ``autocast`` (bf16) the stages' forwards run in bf16, everything on the wire is float32
+(``parallel_backbones.wire``) and the loss is computed in float32 (``ModelLoss``). The loss terms stay on
+the device until the step's one reduction. The same placement runs inference with no gradients
+(:meth:`FanInEngine.infer`). Messages go through a ``wire.Link``: tensors as they are (NCCL, gloo on CPU)
+or staged through pinned CPU buffers (gloo with a CUDA device: several ranks sharing one GPU).
 """
 
 from __future__ import annotations
@@ -22,38 +28,20 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
-from parallel_backbones.checkpoint import optimizer_state_by_name
+from parallel_backbones.checkpoint_gather import gather_checkpoint_state
 from parallel_backbones.engine import ModelOutput, clip_grads, load_engine_state
 from parallel_backbones.placement import Placement, RankRole
+from parallel_backbones.wire import Layout, Link, pack, unpack
 
 log = logging.getLogger("parallelnet.runner")
 
 LossFn = Callable[[tuple[Tensor, Tensor], list[Any], Tensor], tuple[Tensor, dict[str, Tensor]]]
-
-
-@dataclass(frozen=True)
-class _Layout:
-    """Trailing shapes of one branch's output fields and the output type, learned by a probe."""
-
-    out_type: type
-    field_shapes: tuple[tuple[int, ...], ...]
-
-    @property
-    def width(self) -> int:
-        total = 0
-        for shape in self.field_shapes:
-            n = 1
-            for s in shape:
-                n *= s
-            total += n
-        return total
 
 
 class _BranchStage(nn.Module):
@@ -77,26 +65,6 @@ class _FusionStage(nn.Module):
 
     def forward(self, hypotheses: list[Any]) -> tuple[Tensor, Tensor]:
         return self._fuse(hypotheses)
-
-
-def _pack(outputs: Sequence[Any]) -> Tensor:
-    """Branch outputs (NamedTuples of ``[B, ...]`` tensors) -> one ``[B, sum of widths]`` float32 tensor."""
-    pieces = [f.reshape(f.shape[0], -1).float() for out in outputs for f in out]
-    return torch.cat(pieces, dim=1)
-
-
-def _unpack(packed: Tensor, layout: _Layout, n: int) -> list[Any]:
-    """Inverse of :func:`_pack` for ``n`` branches (differentiable views)."""
-    b = packed.shape[0]
-    sizes = [int(torch.Size(s).numel()) for s in layout.field_shapes]
-    chunks = packed.split(sizes * n, dim=1)
-    outs = []
-    for k in range(n):
-        fields = chunks[k * len(sizes) : (k + 1) * len(sizes)]
-        outs.append(
-            layout.out_type(*[c.reshape(b, *s) for c, s in zip(fields, layout.field_shapes, strict=True)])
-        )
-    return outs
 
 
 def check_fusion_parameters(model: nn.Module) -> None:
@@ -125,6 +93,10 @@ class FanInEngine:
         device: this rank's device.
         micro_batches: ``m``; each column batch is cut into ``m`` GPipe micro-batches.
         dp_group: the mesh's ``dp`` process group (required when ``placement.dp > 1``).
+        autocast: a context manager factory wrapped around the stages' training forwards (bf16); the
+            loss function computes in float32 whatever it is given.
+        compile_mode: ``torch.compile`` this rank's stages (after DDP wrapping) with this mode
+            (``"default"``, ``"reduce-overhead"``, ``"max-autotune"``); ``None``: eager.
     """
 
     def __init__(
@@ -136,6 +108,8 @@ class FanInEngine:
         device: torch.device,
         micro_batches: int = 1,
         dp_group: dist.ProcessGroup | None = None,
+        autocast: Callable[[], contextlib.AbstractContextManager[Any]] = contextlib.nullcontext,
+        compile_mode: str | None = None,
     ) -> None:
         if micro_batches < 1:
             raise ValueError(f"micro_batches must be >= 1, got {micro_batches}")
@@ -149,6 +123,8 @@ class FanInEngine:
         self.device = device
         self.micro_batches = micro_batches
         self.dp_group = dp_group
+        self.autocast = autocast
+        self.link = Link(device, staged=device.type == "cuda" and dist.get_backend() == "gloo")
         self.is_writer = role.is_writer
         self.min_batch = placement.dp  # every dp column needs a sample
         self.names = {id(p): n for n, p in model.named_parameters()}
@@ -166,10 +142,17 @@ class FanInEngine:
 
             ids = [device.index] if device.type == "cuda" else None
             if self.stage is not None:
-                self.stage = DDP(self.stage, process_group=dp_group, device_ids=ids)
+                self.stage = DDP(self.stage, process_group=dp_group, device_ids=ids,
+                                 broadcast_buffers=False)
             if self.fusion is not None:
-                self.fusion = DDP(self.fusion, process_group=dp_group, device_ids=ids)
-        self._layout: _Layout | None = None
+                self.fusion = DDP(self.fusion, process_group=dp_group, device_ids=ids,
+                                  broadcast_buffers=False)
+        if compile_mode is not None:
+            mode = None if compile_mode == "default" else compile_mode
+            for mod in (self.stage, self.fusion):
+                if mod is not None:
+                    mod.compile(mode=mode)
+        self._layout: Layout | None = None
 
     # ------------------------------------------------------------------ parameters
     def named_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
@@ -216,7 +199,7 @@ class FanInEngine:
             f"or {n_local} (this rank's branches {self.role.branches})"
         )
 
-    def _probe(self, images: Tensor, state: Tensor) -> _Layout:
+    def _probe(self, images: Tensor, state: Tensor) -> Layout:
         """Learn the output layout of one branch from a 1-sample eval-mode forward (once)."""
         if self._layout is None:
             branch = self.model.branches[self.role.branches[0] if self.role.branches else 0]
@@ -231,7 +214,7 @@ class FanInEngine:
                 branch.eval()
                 out = branch(img, state[:1].to(dev))
                 branch.train(was_training)
-            self._layout = _Layout(type(out), tuple(tuple(f.shape[1:]) for f in out))
+            self._layout = Layout.of(out)
         return self._layout
 
     def _micro(self, *tensors: Tensor) -> list[tuple[Tensor, ...]]:
@@ -262,7 +245,7 @@ class FanInEngine:
 
         Returns:
             The global batch's mean loss ``{"loss": ...}`` on every rank (a collective); on the fusion ranks
-            also every other loss term, averaged over the dp columns.
+            also every other loss term, averaged over the dp columns. One host synchronisation a step.
         """
         b_col = images.shape[0]
         total = global_batch or b_col * self.placement.dp
@@ -274,23 +257,25 @@ class FanInEngine:
             self._branch_train(local, state)
         return self._reduce_terms(terms, b_col)
 
-    def _reduce_terms(self, terms: dict[str, float] | None, b_col: int) -> dict[str, float]:
-        stats = torch.zeros(2, device=self.device, dtype=torch.float64)
-        if terms is not None:
-            stats[0] = terms["loss"] * b_col
-            stats[1] = b_col
-        dist.all_reduce(stats)
-        mean = float(stats[0] / stats[1])
-        if terms is None:
-            return {"loss": mean}
+    def _reduce_terms(self, terms: dict[str, Tensor] | None, b_col: int) -> dict[str, float]:
+        """Sum the loss over every rank (and the other terms over the fusion ranks' dp group), then read
+        all of it to the host at once."""
+        dev, f64 = self.link.reduce_device, torch.float64
+        if terms is None:  # a branch rank: it only takes part in the sum
+            stats = torch.zeros(2, device=dev, dtype=f64)
+        else:
+            count = torch.tensor(b_col, device=dev, dtype=f64)
+            stats = torch.stack([terms["loss"].to(dev, f64) * b_col, count])
+        stats = self.link.all_reduce(stats)
+        keys = [k for k in (terms or {}) if k != "loss"]
+        if terms is None or not keys:
+            return {"loss": float(stats[0] / stats[1])}
+        vec = torch.stack([terms[k].to(dev, torch.float64) for k in keys])
         if self.placement.dp > 1:  # the fusion ranks of all columns: mean of every term over the columns
-            keys = [k for k in terms if k != "loss"]
-            vec = torch.tensor(
-                [terms[k] * b_col for k in keys] + [b_col], dtype=torch.float64, device=self.device
-            )
-            dist.all_reduce(vec, group=self.dp_group)
-            terms = {"loss": mean, **{k: float(vec[i] / vec[-1]) for i, k in enumerate(keys)}}
-        return {**terms, "loss": mean}
+            summed = self.link.all_reduce(torch.cat([vec * b_col, vec.new_tensor([b_col])]), self.dp_group)
+            vec = summed[:-1] / summed[-1]
+        values = torch.cat([stats, vec]).tolist()
+        return {"loss": values[0] / values[1], **dict(zip(keys, values[2:], strict=True))}
 
     def _branch_train(self, local: Tensor, state: Tensor) -> None:
         fusion_rank = self.role.fusion_rank
@@ -298,80 +283,68 @@ class FanInEngine:
         outs: list[Tensor] = []
         sends = []
         for i, (img, st) in enumerate(micro):
-            with self._sync_ctx(self.stage, last=i == len(micro) - 1):
-                packed = _pack(self.stage(img.to(self.device), st.to(self.device)))
-            wire = packed.detach().contiguous()
-            sends.append((dist.isend(wire, dst=fusion_rank), wire))
+            with self._sync_ctx(self.stage, last=i == len(micro) - 1), self.autocast():
+                packed = pack(self.stage(_to(img, self.device), _to(st, self.device)))
+            sends.append(self.link.isend(packed.detach().contiguous(), dst=fusion_rank))
             outs.append(packed)
-        grads = [torch.empty_like(p) for p in outs]
         if self.ddp:  # one backward: one DDP all-reduce, overlapped with the backward
-            for g in grads:
-                dist.recv(g, src=fusion_rank)
+            grads = [self.link.recv(p.shape, src=fusion_rank) for p in outs]
             torch.autograd.backward(outs, grads)
         else:  # backward of micro-batch i while the fusion rank still works on i+1
-            for p, g in zip(outs, grads, strict=True):
-                dist.recv(g, src=fusion_rank)
-                torch.autograd.backward(p, g)
-        for req, _ in sends:
+            for p in outs:
+                torch.autograd.backward(p, self.link.recv(p.shape, src=fusion_rank))
+        for req in sends:
             req.wait()
 
     def _fusion_train(
         self, local: Tensor, images: Tensor, state: Tensor, target: Tensor, total: int
-    ) -> dict[str, float]:
+    ) -> dict[str, Tensor]:
         layout = self._probe(images, state)
         p = self.placement
         micro = self._micro(local, state, target)
         rows = self._remote_rows()
         # pre-post every receive of every micro-batch
-        recvs: list[dict[int, tuple[Any, Tensor]]] = []
-        for img, _, _ in micro:
-            per_row = {}
-            for row in rows:
-                n = len(p.branches_of_row(row))
-                buf = torch.empty(img.shape[0], n * layout.width, device=self.device)
-                per_row[row] = (dist.irecv(buf, src=p.rank_of(row, self.role.dp_coord)), buf)
-            recvs.append(per_row)
+        recvs = [{row: self.link.irecv((img.shape[0], len(p.branches_of_row(row)) * layout.width),
+                                       src=p.rank_of(row, self.role.dp_coord)) for row in rows}
+                 for img, _, _ in micro]
         local_packed: list[Tensor] = []
         local_grads: list[Tensor] = []
         sends = []
-        sums: dict[str, float] = {}
+        sums: dict[str, Tensor] = {}
         for i, (img, st, tgt) in enumerate(micro):
             last = i == len(micro) - 1
             leaves: dict[int, Tensor] = {}
             if self.stage is not None:
-                with self._sync_ctx(self.stage, last):
-                    packed = _pack(self.stage(img.to(self.device), st.to(self.device)))
+                with self._sync_ctx(self.stage, last), self.autocast():
+                    packed = pack(self.stage(_to(img, self.device), _to(st, self.device)))
                 local_packed.append(packed)
                 leaves[0] = packed.detach().requires_grad_()
-            for row, (req, buf) in recvs[i].items():
-                req.wait()
-                leaves[row] = buf.requires_grad_()
+            for row, req in recvs[i].items():
+                leaves[row] = req.wait().requires_grad_()
             hyps: list[Any] = []
             for row in range(p.mesh_rows):
                 if row in leaves:
-                    hyps.extend(_unpack(leaves[row], layout, len(p.branches_of_row(row))))
+                    hyps.extend(unpack(leaves[row], layout, len(p.branches_of_row(row))))
             weight = img.shape[0] * p.dp / total
             with self._sync_ctx(self.fusion, last):
-                fused = self.fusion(hyps)
-                loss, terms = self.loss_fn(fused, hyps, tgt.to(self.device))
+                with self.autocast():
+                    fused = self.fusion(hyps)
+                loss, terms = self.loss_fn(fused, hyps, _to(tgt, self.device))  # float32 (ModelLoss)
                 (loss * weight).backward()
             for row in rows:  # ship remote gradients first
                 leaf = leaves[row]
                 g = leaf.grad if leaf.grad is not None else torch.zeros_like(leaf)
-                g = g.contiguous()
-                sends.append((dist.isend(g, dst=p.rank_of(row, self.role.dp_coord)), g))
+                sends.append(self.link.isend(g.contiguous(), dst=p.rank_of(row, self.role.dp_coord)))
             if 0 in leaves:
                 g0 = leaves[0].grad
                 local_grads.append(g0 if g0 is not None else torch.zeros_like(leaves[0]))
             frac = img.shape[0] / local.shape[0]
-            sums["loss"] = sums.get("loss", 0.0) + float(loss.detach()) * frac
-            for k, v in terms.items():
-                if k == "loss":
-                    continue
-                sums[k] = sums.get(k, 0.0) + float(torch.as_tensor(v).detach().float().mean()) * frac
+            for k, v in {**terms, "loss": loss}.items():  # on the device: no host sync a micro-batch
+                v = torch.as_tensor(v).detach().float().mean().double() * frac
+                sums[k] = sums[k] + v if k in sums else v
         if self.stage is not None:  # only now the fusion rank's own backbones
             torch.autograd.backward(local_packed, local_grads)
-        for req, _ in sends:
+        for req in sends:
             req.wait()
         return sums
 
@@ -390,32 +363,23 @@ class FanInEngine:
         if not self.role.is_fusion:
             sends = []
             for img, st in self._micro(local, state):
-                wire = _pack(self.stage(img.to(self.device), st.to(self.device))).contiguous()
-                sends.append((dist.isend(wire, dst=self.role.fusion_rank), wire))
-            for req, _ in sends:
+                packed = pack(self.stage(_to(img, self.device), _to(st, self.device)))
+                sends.append(self.link.isend(packed.contiguous(), dst=self.role.fusion_rank))
+            for req in sends:
                 req.wait()
             return None
         layout = self._probe(images, state)
         trajs, logits, all_hyps = [], [], []
         for img, st in self._micro(local, state):
-            reqs = []
-            for row in self._remote_rows():
-                buf = torch.empty(
-                    img.shape[0], len(p.branches_of_row(row)) * layout.width, device=self.device
-                )
-                reqs.append(
-                    (
-                        len(p.branches_of_row(row)),
-                        dist.irecv(buf, src=p.rank_of(row, self.role.dp_coord)),
-                        buf,
-                    )
-                )
+            reqs = [(len(p.branches_of_row(row)),
+                     self.link.irecv((img.shape[0], len(p.branches_of_row(row)) * layout.width),
+                                     src=p.rank_of(row, self.role.dp_coord)))
+                    for row in self._remote_rows()]
             hyps: list[Any] = []
             if self.stage is not None:
-                hyps.extend(self.stage(img.to(self.device), st.to(self.device)))
-            for n, req, buf in reqs:
-                req.wait()
-                hyps.extend(_unpack(buf, layout, n))
+                hyps.extend(self.stage(_to(img, self.device), _to(st, self.device)))
+            for n, req in reqs:
+                hyps.extend(unpack(req.wait(), layout, n))
             t, lg = self.fusion(hyps)
             trajs.append(t)
             logits.append(lg)
@@ -446,7 +410,7 @@ class FanInEngine:
     def clip_grad_norm(self, max_norm: float) -> None:
         """``clip_grad_norm_`` over the whole model: every parameter counted once (dp column 0)."""
         grads = [p.grad for p in self.parameters() if p.grad is not None]
-        clip_grads(grads, max_norm, self.device, dist.all_reduce, count=self.role.dp_coord == 0)
+        clip_grads(grads, max_norm, self.device, self.link.all_reduce, count=self.role.dp_coord == 0)
 
     def gather(self, obj: Any) -> list[Any] | None:
         """Every rank's ``obj`` on global rank 0 (the writer), ``None`` elsewhere (collective)."""
@@ -463,7 +427,7 @@ class FanInEngine:
     def checkpoint_state(
         self, optimizer: torch.optim.Optimizer | None
     ) -> tuple[dict[str, Tensor], dict[str, Any] | None] | None:
-        """:func:`gather_checkpoint_state` (collective)."""
+        """:func:`parallel_backbones.checkpoint_gather.gather_checkpoint_state` (collective)."""
         return gather_checkpoint_state(self, optimizer)
 
     def load_checkpoint_state(
@@ -482,56 +446,6 @@ class FanInEngine:
         dist.barrier()
 
 
-def _to_cpu(obj: Any) -> Any:
-    if isinstance(obj, Tensor):
-        return obj.detach().cpu()
-    if isinstance(obj, dict):
-        return {k: _to_cpu(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return type(obj)(_to_cpu(v) for v in obj)
-    return obj
-
-
-def gather_checkpoint_state(
-    engine: FanInEngine, optimizer: torch.optim.Optimizer | None
-) -> tuple[dict[str, Tensor], dict[str, Any] | None] | None:
-    """Collective: every branch's and the fusion's weights (and name-keyed optimizer state) on rank 0.
-
-    dp column 0 contributes (its replicas are identical); returns ``(model_state, optimizer_state)`` on
-    global rank 0 in the single-process layout (``branches.{i}.*``, ``fusion.*``), ``None`` elsewhere.
-    """
-    role, model = engine.role, engine.model
-    mine = None
-    if role.dp_coord == 0:
-        state: dict[str, Tensor] = {}
-        for i in role.branches:
-            state.update({f"branches.{i}.{k}": v for k, v in model.branches[i].state_dict().items()})
-        if role.is_fusion:
-            state.update({f"fusion.{k}": v for k, v in model.fusion.state_dict().items()})
-        opt = optimizer_state_by_name(optimizer, engine.named_parameters()) if optimizer is not None else None
-        mine = _to_cpu((state, opt))
-    parts: list[Any] | None = [None] * dist.get_world_size() if dist.get_rank() == 0 else None
-    dist.gather_object(mine, parts, dst=0)
-    if parts is None:
-        return None
-    model_state: dict[str, Tensor] = {}
-    opt_state: dict[str, Any] = {"state": {}, "param_groups": []}
-    for part in parts:
-        if part is None:
-            continue
-        model_state.update(part[0])
-        if part[1] is not None:
-            opt_state["state"].update(part[1]["state"])
-            for g, group in enumerate(part[1]["param_groups"]):
-                if g == len(opt_state["param_groups"]):
-                    opt_state["param_groups"].append({**group, "params": []})
-                opt_state["param_groups"][g]["params"].extend(group["params"])
-    expected = set(model.state_dict())
-    if set(model_state) != expected:
-        missing = sorted(expected - set(model_state))[:5]
-        raise RuntimeError(f"checkpoint gather is incomplete; missing {missing}")
-    order = {n: i for i, (n, _) in enumerate(model.named_parameters())}
-    for group in opt_state["param_groups"]:
-        group["params"].sort(key=lambda n: order[n])
-    ordered = {k: model_state[k] for k in model.state_dict()}
-    return ordered, (opt_state if optimizer is not None else None)
+def _to(x: Tensor, device: torch.device) -> Tensor:
+    """``x`` on ``device``; a copy from pinned host memory overlaps with the work already queued."""
+    return x.to(device, non_blocking=True)
