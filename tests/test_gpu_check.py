@@ -64,3 +64,21 @@ def test_summary_reads_steps_tests_and_benchmarks_against_the_goals(tmp_path: Pa
     _write(tmp_path / "train_bf16" / "train.json", {"rows": [train]})
     assert summary_main([str(tmp_path), "0"]) == 0  # not strict: reported, not failed
     assert json.loads((tmp_path / "summary.json").read_text())["goals"]["training"] is False
+
+
+def test_paper_script_plans_the_epochs_that_fit_and_refuses_without_a_gpu(capsys) -> None:  # noqa: ANN001
+    from launch.experiments.gpu_paper import PAPER_EPOCHS, Plan, main
+
+    plan = Plan("w", "v1.0-trainval", 12000, 480.0, rates={"parallelnet": 1000.0, "mtp": 3000.0})
+    plan.fit_epochs()  # 210 s of training: 12 s + 4 s an epoch
+    assert plan.epochs == {"parallelnet": 13, "mtp": 13} and plan.train_s("parallelnet") == 156.0
+    plan.rates = {"parallelnet": 10.0, "mtp": 30.0}
+    plan.fit_epochs()
+    assert plan.epochs["parallelnet"] == 1  # never none
+    plan.rates = {"parallelnet": 1e6, "mtp": 3e6}
+    plan.fit_epochs()
+    assert plan.epochs["mtp"] == PAPER_EPOCHS  # never more than the paper's
+    assert main(["--dry-run", "--world", "/nonexistent", "--train-samples", "12000"]) == 0
+    assert "of 20 epochs" in capsys.readouterr().out
+    assert main(["--world", "/nonexistent"]) == 2  # no GPU here
+    assert "no CUDA device" in capsys.readouterr().err
