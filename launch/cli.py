@@ -1,6 +1,7 @@
-"""The ``parallelnet`` command.
+"""The ``parallelnet`` command: the dispatcher, nothing else.
 
-Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``run(args) -> int``.
+Each subcommand lives in its own module of ``launch.commands`` exposing ``add_arguments(parser)`` and
+``run(args) -> int``.
 ``main`` imports only the module of the subcommand it runs (``parallelnet --help`` imports none), so the
 command starts fast and one subcommand's heavy imports never slow down another; ``build_parser()``
 without a name builds every subcommand's full parser (for checking command lines).
@@ -14,15 +15,29 @@ import sys
 
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "world": ("data.world.cli", "build an embedded SUMO world in the nuScenes format, or --check a dataroot"),
-    "rasterize": ("launch.rasterize_cmd", "rasterize a split's layers into a memory-mapped cache (--parity)"),
-    "train": ("launch.train", "train ParallelNet or a baseline (single process, --nproc N, or torchrun)"),
-    "evaluate": ("launch.evaluate", "write a challenge submission for a run and score it with the devkit"),
-    "compare": ("launch.compare", "baseline comparison and ablation tables from evaluated runs"),
-    "bench": ("launch.bench", "throughput-scaling, inference, raster and loss benchmarks"),
-    "visualize": ("launch.visualize", "PNG pictures: predictions, layer inputs, training curves, world map"),
-    "probe": ("launch.probe", "retrain a ParallelNet run's fusion alone on its frozen branches (diagnosis)"),
-    "demo": ("launch.demo", "the end-to-end demo: world, training, evaluation, report"),
+    "world": (
+        "launch.commands.world", "build an embedded SUMO world in the nuScenes format, or --check a dataroot"
+    ),
+    "rasterize": (
+        "launch.commands.rasterize", "rasterize a split's layers into a memory-mapped cache (--parity)"
+    ),
+    "train": (
+        "launch.commands.train", "train ParallelNet or a baseline (single process, --nproc N, or torchrun)"
+    ),
+    "evaluate": (
+        "launch.commands.evaluate", "write a challenge submission for a run and score it with the devkit"
+    ),
+    "compare": (
+        "launch.commands.compare", "baseline comparison and ablation tables from evaluated runs"
+    ),
+    "bench": ("launch.commands.bench", "throughput-scaling, inference, raster and loss benchmarks"),
+    "visualize": (
+        "launch.commands.visualize", "PNG pictures: predictions, layer inputs, training curves, world map"
+    ),
+    "probe": (
+        "launch.commands.probe", "retrain a ParallelNet run's fusion alone on its frozen branches (diagnosis)"
+    ),
+    "demo": ("launch.commands.demo", "the end-to-end demo: world, training, evaluation, report"),
 }
 
 

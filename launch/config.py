@@ -2,10 +2,11 @@
 
     cfg = load_config("quick", ["model.num_modes=6", "train.epochs=3"])
 
-``preset_or_path`` is a preset name (``quick``, ``paper``: ``launch/presets/<name>.toml``) or a path to a
-TOML file. A file may name a preset to start from with a top-level ``preset = "quick"`` key. Overrides
-are ``section.key=value`` with TOML values (``model.branch_layers=["drivable","agents"]``; bare words are
-strings). Every key is checked: an unknown one is an error that names the valid keys.
+``preset_or_path`` is a preset name (``quick``, ``paper``, ``study``, ``tiny``:
+``launch/presets/<name>.toml``) or a path to a TOML file. A file may name a preset to start from with a
+top-level ``preset = "quick"`` key. Overrides are ``section.key=value`` with TOML values
+(``model.branch_layers=["drivable","agents"]``; bare words are strings). Every key is checked: an unknown
+one is an error that names the valid keys; the loaded config is validated once, here.
 """
 
 from __future__ import annotations
@@ -23,8 +24,7 @@ from data.atomic import atomic_write_text
 from data.dataset import DataConfig
 from data.raster.config import RasterSettings
 from fusion.losses import LossConfig
-from launch.fit import OptimConfig, TrainConfig
-from launch.gpu import GpuConfig
+from launch.settings import GpuConfig, OptimConfig, TrainConfig
 from parallel_backbones.config import ModelConfig
 from parallel_backbones.placement import DistConfig
 
@@ -39,8 +39,8 @@ class ConfigError(ValueError):
 class RunConfig:
     """A whole run: each section is its owner's config (``[data]`` ``data.dataset.DataConfig``, ``[raster]``
     ``data.raster.RasterSettings``, ``[model]`` ``parallel_backbones.config.ModelConfig``, ``[loss]``
-    ``fusion.losses.LossConfig``, ``[optim]``/``[train]`` ``launch.fit``, ``[dist]``
-    ``parallel_backbones.placement.DistConfig``, ``[gpu]`` ``launch.gpu.GpuConfig``)."""
+    ``fusion.losses.LossConfig``, ``[optim]``/``[train]``/``[gpu]`` ``launch.settings``, ``[dist]``
+    ``parallel_backbones.placement.DistConfig``)."""
 
     data: DataConfig = field(default_factory=DataConfig)
     raster: RasterSettings = field(default_factory=RasterSettings)
@@ -222,7 +222,8 @@ def config_from_dict(table: dict[str, Any]) -> RunConfig:
 
 
 # ----------------------------------------------------------------------------------------------- writing
-def _toml_value(v: Any) -> str:
+def toml_value(v: Any) -> str:
+    """``v`` (bool, int, float, string or a list of them) as a TOML value."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int):
@@ -234,7 +235,7 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 
@@ -242,7 +243,7 @@ def to_toml(cfg: RunConfig) -> str:
     lines = []
     for section, values in cfg.to_dict().items():
         lines.append(f"[{section}]")
-        lines.extend(f"{k} = {_toml_value(v)}" for k, v in values.items())
+        lines.extend(f"{k} = {toml_value(v)}" for k, v in values.items())
         lines.append("")
     return "\n".join(lines)
 

@@ -15,7 +15,7 @@ import torch
 from data.cache import CacheError, open_cache
 from launch.cli import main as cli_main
 from launch.config import RunConfig, load_config
-from tests.settings import CACHE_SPLIT, TINY_TRAINING
+from tests.settings import CACHE_SPLIT, TINY_PRESET, TINY_TRAINING
 
 SPLIT = CACHE_SPLIT
 TINY = [*TINY_TRAINING, "train.epochs=1"]
@@ -23,7 +23,7 @@ TINY = [*TINY_TRAINING, "train.epochs=1"]
 
 def _cfg(world: Path, *extra: str) -> RunConfig:
     return load_config(
-        "quick", [f"data.dataroot={json.dumps(str(world))}", "data.version=v1.0-mini", *TINY, *extra]
+        TINY_PRESET, [f"data.dataroot={json.dumps(str(world))}", "data.version=v1.0-mini", *TINY, *extra]
     )
 
 
@@ -69,7 +69,7 @@ def test_rasterize_config_writes_the_config_geometry_and_the_dataroot_identity(
 def test_training_from_the_cache_sees_the_on_the_fly_images_and_losses(
     quick_cache: Path, mini_world: Path, tmp_path: Path
 ) -> None:
-    from launch.trainer import build_dataset
+    from launch.training.build import build_dataset
     from parallel_backbones.checkpoint import read_checkpoint
 
     cached = build_dataset(_cfg(mini_world, f"data.cache={json.dumps(str(quick_cache))}"), SPLIT)
@@ -83,7 +83,7 @@ def test_training_from_the_cache_sees_the_on_the_fly_images_and_losses(
         torch.testing.assert_close(a["target"], b["target"], rtol=0, atol=0)
 
     # `parallelnet train --set data.cache=ROOT` trains a few steps from the cache, as on the fly
-    base = ["train", "--config", "quick", "--dataroot", str(mini_world), "--version", "v1.0-mini"]
+    base = ["train", "--config", TINY_PRESET, "--dataroot", str(mini_world), "--version", "v1.0-mini"]
     sets = [x for kv in TINY for x in ("--set", kv)]
     assert (
         cli_main(
@@ -115,8 +115,8 @@ def test_training_from_the_cache_sees_the_on_the_fly_images_and_losses(
 @pytest.mark.timeout(240)
 def test_missing_cache_names_the_command_that_builds_it(mini_world: Path, tmp_path: Path) -> None:
     """The trainer's error is one line, and its command rasterizes exactly what the trainer asks for."""
-    from launch import rasterize_cmd
-    from launch.trainer import build_dataset
+    from launch.commands import rasterize
+    from launch.training.build import build_dataset
 
     cfg = _cfg(mini_world, f"data.cache={json.dumps(str(tmp_path / 'none'))}")
     with pytest.raises(CacheError, match="no raster cache") as info:
@@ -126,9 +126,9 @@ def test_missing_cache_names_the_command_that_builds_it(mini_world: Path, tmp_pa
     cmd = shlex.split(msg.split("`")[1])
     assert cmd[:2] == ["parallelnet", "rasterize"]
     parser = __import__("argparse").ArgumentParser()
-    rasterize_cmd.add_arguments(parser)
+    rasterize.add_arguments(parser)
     args = parser.parse_args(cmd[2:])
-    job = rasterize_cmd._resolve(args)
+    job = rasterize.resolve_job(args)
     assert job.config == cfg.raster.to_raster_config()
     assert Path(job.dataroot).resolve() == mini_world.resolve()
     assert (job.version, job.splits, args.out) == ("v1.0-mini", [SPLIT], tmp_path / "none" / SPLIT)
@@ -140,7 +140,7 @@ def test_cache_from_another_dataroot_is_refused(
 ) -> None:
     """Same version and split, other data: refused in one line naming the fix; a copy of the same dataroot
     elsewhere is the same data and is accepted."""
-    from launch.trainer import build_dataset
+    from launch.training.build import build_dataset
 
     copy = tmp_path / "copy"
     shutil.copytree(mini_world, copy)

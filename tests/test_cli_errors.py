@@ -27,7 +27,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.settings import TINY_TRAINING
+from tests.settings import TINY_PRESET, TINY_TRAINING
 
 REPO = Path(__file__).resolve().parent.parent
 RANK_START_LINE = re.compile(r"^\d\d:\d\d:\d\d rank \d+/\d+ \[[^\]]*\] INFO ")
@@ -85,8 +85,8 @@ def _run(case: Case, cwd: Path) -> Result:
 
 
 def _tiny(world: Path, *extra: str) -> list[str]:
-    """``train`` flags: the mini world, the tiny model of tests/settings.py, then ``extra``."""
-    flags = ["--config", "quick", "--dataroot", str(world), "--version", "v1.0-mini"]
+    """``train`` flags: the mini world, the tiny preset with tests/settings.py's data, then ``extra``."""
+    flags = ["--config", TINY_PRESET, "--dataroot", str(world), "--version", "v1.0-mini"]
     for item in (*TINY_TRAINING, *extra):
         flags += ["--set", item]
     return flags
@@ -96,12 +96,12 @@ def _tiny(world: Path, *extra: str) -> list[str]:
 def tiny_run(tmp_path_factory: pytest.TempPathFactory, mini_world: Path, quick_cache: Path) -> Path:
     """A run folder of one training step (config.toml, metrics.jsonl, best.pt, last.pt), from the cache."""
     from launch.config import load_config
-    from launch.trainer import train
+    from launch.training.trainer import train
 
     out = tmp_path_factory.mktemp("tiny-run") / "run"
     overrides = [f"data.dataroot={json.dumps(str(mini_world))}", "data.version=v1.0-mini", *TINY_TRAINING,
                  f"data.cache={json.dumps(str(quick_cache))}", "train.max_steps=1"]
-    train(load_config("quick", overrides), out)
+    train(load_config(TINY_PRESET, overrides), out)
     assert (out / "last.pt").is_file()
     return out
 
@@ -269,8 +269,8 @@ def test_a_folder_a_run_left_before_its_first_checkpoint_is_reused_by_a_new_run(
     """A failure or Ctrl-C in the first epoch leaves config.toml, metrics.jsonl (maybe best.pt) and no
     last.pt: --resume says to start again, and a new run into the same folder replaces what it left."""
     from launch.config import load_config
-    from launch.fit import TrainError, check_run_dir
-    from launch.trainer import train
+    from launch.runs import RunFolderError, check_trainable
+    from launch.training.trainer import train
 
     folder = tmp_path / "run"
     shutil.copytree(tiny_run, folder)
@@ -279,15 +279,15 @@ def test_a_folder_a_run_left_before_its_first_checkpoint_is_reused_by_a_new_run(
     with open(folder / "metrics.jsonl", "a") as f:
         f.write('{"kind": "train", "step": 7, "lo')  # a line cut short by the kill
     (folder / ".last.pt.x1y2.tmp").write_bytes(b"half a checkpoint")  # the killed writer's temporary file
-    with pytest.raises(TrainError, match="stopped before its first checkpoint"):
-        check_run_dir(folder, resume=True)
+    with pytest.raises(RunFolderError, match="stopped before its first checkpoint"):
+        check_trainable(folder, resume=True)
     result = train(load_config(str(folder / "config.toml")), folder)
     assert result is not None and result.step == 1
     assert _train_records(folder) == _train_records(tiny_run)  # the same run, from the start, once
     assert torch.load(folder / "best.pt", weights_only=True)["step"] == 1
     assert not list(folder.glob(".*.tmp"))
-    with pytest.raises(TrainError, match="already holds a run; pass --resume"):
-        check_run_dir(folder, resume=False)  # now it holds a checkpointed run
+    with pytest.raises(RunFolderError, match="already holds a run; pass --resume"):
+        check_trainable(folder, resume=False)  # now it holds a checkpointed run
 
 
 @pytest.mark.timeout(300)
@@ -298,7 +298,7 @@ def test_resume_drops_a_line_cut_short_and_says_what_changed(tiny_run: Path, tmp
 
     from data.atomic import read_jsonl
     from launch.config import load_config
-    from launch.trainer import train
+    from launch.training.trainer import train
 
     folder = tmp_path / "run"
     shutil.copytree(tiny_run, folder)

@@ -15,8 +15,11 @@ from nuscenes.prediction.helper import convert_global_coords_to_local
 
 from data import atomic, physics_baselines, submission
 from data.submission import SubmissionError
-from launch import compare, evaluate
-from launch.evaluate import EvaluationError
+from launch import runs
+from launch.evaluation import EvaluationError, evaluate
+from launch.evaluation.tables import scalar_metrics
+from launch.experiments import plans
+from launch.runs import RunFolderError
 
 VERSION = "v1.0-mini"
 SPLIT = "mini_val"
@@ -122,13 +125,13 @@ def test_baseline_evaluation_writes_a_valid_scored_submission(baseline_runs, hel
         for key in ("MinADEK_1", "MinADEK_5", "MinADEK_10", "MinFDEK_1", "MissRateTopK_2_5",
                     "MissRateTopK_2_10", "OffRoadRate"):
             assert key in metrics, (name, key)
-        values = evaluate.scalar_metrics(metrics)
+        values = scalar_metrics(metrics)
         assert all(np.isfinite(v) for v in values.values())
         # one mode: every k gives the same number
         assert values["MinADEK_1"] == values["MinADEK_5"] == values["MinADEK_10"]
         assert 0.0 <= values["OffRoadRate"] <= 1.0
-    cv = evaluate.scalar_metrics(results["constant_velocity"].metrics)
-    po = evaluate.scalar_metrics(results["physics_oracle"].metrics)
+    cv = scalar_metrics(results["constant_velocity"].metrics)
+    po = scalar_metrics(results["physics_oracle"].metrics)
     # the oracle picks the best of four models including constant velocity, per agent, by L2 (~ADE)
     assert po["MinADEK_1"] <= cv["MinADEK_1"] + 1e-9
 
@@ -163,7 +166,7 @@ def test_the_devkit_command_line_scores_the_file_the_same(baseline_runs, mini_wo
                     "--data_root", str(mini_world), "--submission_path", str(sub)], check=True,
                    capture_output=True, timeout=230)
     nested = json.loads((tmp_path / "submission_metrics.json").read_text())
-    ours = evaluate.scalar_metrics(json.loads((res.out_dir / "metrics.json").read_text()))
+    ours = scalar_metrics(json.loads((res.out_dir / "metrics.json").read_text()))
     for name, aggs in nested.items():
         values = aggs["RowMean"]
         if name == "OffRoadRate":
@@ -246,13 +249,13 @@ def test_a_run_folder_without_checkpoint(tmp_path, capsys):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     (run_dir / "config.toml").write_text("[model]\narch = 'parallelnet'\n")
-    with pytest.raises(EvaluationError, match="no checkpoint best.pt"):
-        evaluate.check_run_dir(run_dir)
+    with pytest.raises(RunFolderError, match="no checkpoint best.pt"):
+        runs.check_evaluable(run_dir)
     (run_dir / "last.pt").write_bytes(b"")
-    with pytest.raises(EvaluationError, match="--checkpoint last"):
-        evaluate.check_run_dir(run_dir)
-    with pytest.raises(EvaluationError, match="does not exist"):
-        evaluate.check_run_dir(tmp_path / "nowhere")
+    with pytest.raises(RunFolderError, match="--checkpoint last"):
+        runs.check_evaluable(run_dir)
+    with pytest.raises(RunFolderError, match="does not exist"):
+        runs.check_evaluable(tmp_path / "nowhere")
     from launch.cli import main
 
     assert main(["evaluate", "--run", str(tmp_path / "nowhere")]) == 2
@@ -279,35 +282,35 @@ def test_compare_writes_paper_layout_tables_with_provenance(baseline_runs, tmp_p
     table = json.loads((tmp_path / "t.json").read_text())
     rows = {r["label"]: r for r in table["rows"]}
     assert set(rows) == {"Physics oracle", "Constant velocity"}
-    po = evaluate.scalar_metrics(results["physics_oracle"].metrics)
+    po = scalar_metrics(results["physics_oracle"].metrics)
     assert rows["Physics oracle"]["metrics"]["MinADEK_5"] == pytest.approx(po["MinADEK_5"])
     assert f"{po['MinADEK_5']:.3f}" in md
     for r in rows.values():
         assert any("parallelnet evaluate --baseline" in c for c in r["commands"])
         assert r["run"] and r["split"] == SPLIT
     # the better of the two on minADE5 is bold
-    cv = evaluate.scalar_metrics(results["constant_velocity"].metrics)
+    cv = scalar_metrics(results["constant_velocity"].metrics)
     best = min(po["MinADEK_5"], cv["MinADEK_5"])
     assert f"**{best:.3f}**" in md
 
 
 def test_plans_list_what_reproduces_each_row(tmp_path, baseline_runs):
-    plan = compare.builtin_plan("layers", "quick")
+    plan = plans.builtin_plan("layers", "quick")
     assert [r.label for r in plan.rows] == ["2, 3, 4", "1, 2, 4", "1, 2, 3", "1, 2, 3, 4"]
     assert plan.rows[0].overrides == ['model.branch_layers=["lane+agents","drivable","agents"]']
     from launch.config import load_config
 
-    for r in plan.rows + compare.builtin_plan("loss", "quick").rows + compare.builtin_plan("baselines",
+    for r in plan.rows + plans.builtin_plan("loss", "quick").rows + plans.builtin_plan("baselines",
                                                                                            "quick").rows:
         if r.baseline is None:  # every override is a valid config
             load_config(r.config, r.overrides)
-    rows, todo = compare.plan_rows(plan, tmp_path, "val", "worlds/small", "v1.0-trainval")
+    rows, todo = plans.plan_rows(plan, tmp_path, "val", "worlds/small", "v1.0-trainval")
     assert all(r.metrics is None and r.note == "not run yet" for r in rows)
     assert len(todo) == 2 * len(plan.rows)  # train + evaluate each
     assert todo[0][:4] == ["parallelnet", "train", "--config", "quick"]
     assert "--set" in todo[0] and any("branch_layers" in a for a in todo[0])
     # --nproc reaches the ParallelNet rows only: the single-image baselines train in one process
-    base_rows, base_todo = compare.plan_rows(compare.builtin_plan("baselines", "quick"), tmp_path, "val",
+    base_rows, base_todo = plans.plan_rows(plans.builtin_plan("baselines", "quick"), tmp_path, "val",
                                              "worlds/small", "v1.0-trainval", ["--nproc=2", "--seed", "3"])
     trains = {r.label: r.commands[0] for r in base_rows if r.commands[0].startswith("parallelnet train")}
     assert set(trains) == {"MTP", "CoverNet", "ParallelNet"}
@@ -315,7 +318,7 @@ def test_plans_list_what_reproduces_each_row(tmp_path, baseline_runs):
     assert "--nproc" not in trains["MTP"] and "--seed 3" in trains["MTP"]
     assert "--nproc" not in trains["CoverNet"]
     # the shipped plan parses and its configs load
-    seeds = compare.load_plan(str(Path(__file__).resolve().parents[1] / "launch" / "plans" / "seeds.toml"))
+    seeds = plans.load_plan(str(Path(__file__).resolve().parents[1] / "launch" / "plans" / "seeds.toml"))
     assert [r.name for r in seeds.rows] == ["layers-1234", "seed-1", "seed-2", "mtp-seed-1"]
     for r in seeds.rows:
         load_config(r.config, r.overrides)
@@ -323,16 +326,16 @@ def test_plans_list_what_reproduces_each_row(tmp_path, baseline_runs):
     plan_file.write_text('title = "mine"\n[[row]]\nlabel = "CV"\nname = "constant_velocity"\n'
                          'baseline = "constant_velocity"\n[[row]]\nlabel = "six modes"\nconfig = "quick"\n'
                          'set = ["model.num_modes=6"]\n')
-    mine = compare.load_plan(str(plan_file))
-    rows, todo = compare.plan_rows(mine, baseline_runs[0], SPLIT, "D", VERSION)
+    mine = plans.load_plan(str(plan_file))
+    rows, todo = plans.plan_rows(mine, baseline_runs[0], SPLIT, "D", VERSION)
     assert rows[0].metrics is not None and rows[0].metrics["MinADEK_5"] == pytest.approx(
-        evaluate.scalar_metrics(baseline_runs[1]["constant_velocity"].metrics)["MinADEK_5"])
+        scalar_metrics(baseline_runs[1]["constant_velocity"].metrics)["MinADEK_5"])
     assert rows[1].metrics is None and rows[1].config == "quick --set model.num_modes=6"
     assert [a[:2] for a in todo] == [["parallelnet", "train"], ["parallelnet", "evaluate"]]
     bad = tmp_path / "bad.toml"
     bad.write_text('[[row]]\nlabel = "x"\nconfig = "quick"\nsets = []\n')
     with pytest.raises(ValueError, match="unknown keys"):
-        compare.load_plan(str(bad))
+        plans.load_plan(str(bad))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -344,7 +347,7 @@ def test_plans_list_what_reproduces_each_row(tmp_path, baseline_runs):
 def trained_run(mini_world, tmp_path_factory):
     """A ParallelNet trained for two steps on the mini world at a tiny raster (a real run folder)."""
     from launch.config import load_config
-    from launch.trainer import train
+    from launch.training.trainer import train
 
     run_dir = tmp_path_factory.mktemp("trained") / "run"
     cfg = load_config("quick", [f"data.dataroot={mini_world}", f"data.version={VERSION}",
@@ -372,10 +375,10 @@ def test_evaluate_a_trained_run(trained_run, mini_world, helper, tokens, capsys)
     summary = json.loads((ev / "summary.json").read_text())
     assert summary["kind"] == "run" and summary["num_predictions"] == len(tokens)
     assert summary["timing"]["batch_size"] == 100 and summary["timing"]["ms_per_scene"] > 0
-    values = evaluate.scalar_metrics(summary["metrics"])
+    values = scalar_metrics(summary["metrics"])
     assert all(np.isfinite(v) for v in values.values())
     # the submission is the model's output mapped to global coordinates
-    from launch.trainer import load_run_model
+    from launch.training.build import load_run_model
 
     model, cfg = load_run_model(run_dir, which="best")
     ds = evaluate.build_eval_dataset(cfg, mini_world, VERSION, SPLIT)
@@ -442,8 +445,8 @@ def test_a_readout_override_scores_the_same_weights_in_both_layouts(trained_run,
 
 def test_demo_stages_are_valid_commands(tmp_path):
     """Every stage of `parallelnet demo` parses with the real CLI (a renamed flag fails here first)."""
-    from launch import demo
     from launch.cli import build_parser
+    from launch.experiments import demo, demo_report
 
     plan = demo.DemoPlan(world=tmp_path / "w", version="v1.0-trainval", preset="small", runs=tmp_path / "r",
                          report=tmp_path / "rep", split="val", nproc=2,
@@ -456,7 +459,7 @@ def test_demo_stages_are_valid_commands(tmp_path):
         parser.parse_args(stage.argv[1:])
     train_pn = stages[1].argv
     assert train_pn[train_pn.index("--nproc") + 1] == "2" and "--max-steps" in train_pn
-    report = demo.write_report(plan, stages, 1.0)
+    report = demo_report.write_report(plan, stages, 1.0)
     text = report.read_text()
     assert "not nuScenes results" in text and "Demo goal" in text
 
@@ -464,7 +467,7 @@ def test_demo_stages_are_valid_commands(tmp_path):
 def test_demo_prediction_shape_is_frame_free_and_sees_collapse(tmp_path):
     """The demo's spread/roughness come from the global-frame submission: a rigid motion of the frame
     changes neither, collapsed modes read 0 spread and a zig-zag reads rougher than a straight line."""
-    from launch import demo
+    from launch.experiments import demo_report
 
     rng = np.random.default_rng(0)
     t = np.arange(1, 13, dtype=np.float64)
@@ -485,13 +488,14 @@ def test_demo_prediction_shape_is_frame_free_and_sees_collapse(tmp_path):
     write(tmp_path / "b", [fans @ rot.T + [300.0, -40.0], fans @ rot.T + [12.0, 900.0]])
     write(tmp_path / "c", [np.repeat(straight[None], 5, 0)] * 2)
     write(tmp_path / "d", [zig, zig])
-    a, b, c_, d = (demo.prediction_shape(tmp_path / x, "val") for x in "abcd")
+    a, b, c_, d = (demo_report.prediction_shape(tmp_path / x, "val") for x in "abcd")
     assert a["spread"] > 5 and a["spread"] == pytest.approx(b["spread"])
     assert a["roughness"] == pytest.approx(b["roughness"])
     assert c_["spread"] == 0 and c_["roughness"] == pytest.approx(0, abs=1e-9)
     assert d["roughness"] > 5 * a["roughness"]
-    text = demo.versus_mtp({"MinADEK_5": 2.0, "MissRateTopK_2_5": 0.6, "MinFDEK_1": 9.0, "OffRoadRate": 0.1},
-                           {"MinADEK_5": 2.5, "MissRateTopK_2_5": 0.8, "MinFDEK_1": 9.0, "OffRoadRate": 0.2},
-                           {"ParallelNet (quick)": a, "MTP (quick)": c_}, 550)
+    text = demo_report.versus_mtp(
+        {"MinADEK_5": 2.0, "MissRateTopK_2_5": 0.6, "MinFDEK_1": 9.0, "OffRoadRate": 0.1},
+        {"MinADEK_5": 2.5, "MissRateTopK_2_5": 0.8, "MinFDEK_1": 9.0, "OffRoadRate": 0.2},
+        {"ParallelNet (quick)": a, "MTP (quick)": c_}, 550)
     assert "550 training steps" in text and "minADE5 2.000 vs 2.500 (0.80x)" in text
     assert "MissRateTop5 0.600 vs 0.800 (0.75x)" in text

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from launch.config import ConfigError, load_config, save_config
-from launch.gpu import autocast_context, prepare_model
+from launch.training.gpu import autocast_context, prepare_model
 from parallel_backbones.branch import Branch
 from parallel_backbones.checkpoint import CheckpointError, check_arch, read_checkpoint, save_checkpoint
 from parallel_backbones.executors import (

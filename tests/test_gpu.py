@@ -22,7 +22,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from launch.gpu import GpuConfig, StepTimer, autocast_context, prepare_model
+from launch.settings import GpuConfig
+from launch.training.gpu import StepTimer, autocast_context, prepare_model
 from parallel_backbones.executors import run_branches
 from parallel_backbones.model import ModelConfig, ParallelNet
 
@@ -158,11 +159,12 @@ class _Scenes(torch.utils.data.Dataset):
 
 
 def _train_one_device(tmp: Path, executor: str, autocast: str) -> list[float]:
-    """``launch.trainer.train`` on ``DEVICE`` (2 epochs of 2 steps), channels_last on; the logged losses."""
+    """``launch.training.trainer.train`` on ``DEVICE`` (2 epochs of 2 steps), channels_last on; the logged
+    losses."""
     import json
 
     from launch.config import load_config
-    from launch.trainer import train
+    from launch.training.trainer import train
 
     cfg = load_config("quick", [
         f"raster.image_size={S}", "model.width_mult=0.5", "model.hidden=64", "model.fusion_dim=32",

@@ -21,7 +21,7 @@ TINY_VIEW = RasterConfig(resolution=0.1, meters_ahead=2, meters_behind=2, meters
 def test_parity_of_no_sample_measures_nothing(mini_world: Path, mini_version: str) -> None:
     """Nothing compared (as when the devkit fails on every sample): no IoU, not a perfect one."""
     from data.nuscenes_io import open_nuscenes
-    from launch.rasterize_cmd import parity_problems
+    from data.raster import parity_problems
 
     _, helper = open_nuscenes(mini_world, mini_version)
     report = parity_report(LayerRasterizer(mini_world, mini_version), helper, [])
@@ -69,7 +69,7 @@ def test_parity_command_fails_on_a_layer_nothing_drew(
 
 
 def test_raster_benchmark_times_only_the_devkit_calls_that_rendered() -> None:
-    from launch.benchmarks.raster import _time_calls
+    from launch.benchmarks.raster_timing import time_calls
 
     def render(instance: str, sample: str) -> None:
         if instance == "bad":  # burns CPU, then fails like the devkit's get_map_mask crash
@@ -79,11 +79,11 @@ def test_raster_benchmark_times_only_the_devkit_calls_that_rendered() -> None:
             raise AttributeError("'MultiPolygon' object has no attribute 'exterior'")
 
     failures: list[str] = []
-    wall, cpu, done = _time_calls(render, ["a_1", "bad_2", "c_3"], failures)
+    wall, cpu, done = time_calls(render, ["a_1", "bad_2", "c_3"], failures)
     assert done == 2 and len(failures) == 1 and failures[0].startswith("bad_2")
     assert cpu < 0.3, "the failed call's time was counted"
     failures.clear()
-    assert _time_calls(render, ["bad_1"], failures)[2] == 0
+    assert time_calls(render, ["bad_1"], failures)[2] == 0
 
 
 def test_raster_benchmark_refuses_an_unmeasurable_loader_rate(

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from launch import probe
+from launch.evaluation import probe
 from tests.settings import CACHE_SPLIT, TINY_TRAINING
 
 torch.set_num_threads(1)
@@ -41,8 +41,8 @@ def test_epoch_zero_is_the_run_as_evaluated(run, readout):
     """Before any training the probe scores the run's own fusion: the numbers of the prediction path
     that evaluate and validation use, with the same readout."""
     from data.metrics import prediction_metrics
-    from launch.predict import predict_dataset
-    from launch.trainer import build_dataset, load_run_model, local_engine
+    from launch.training.build import build_dataset, load_run_model, local_engine
+    from launch.training.predict import predict_dataset
 
     sets = [f"model.fusion_readout={readout}"]
     result = probe.probe_fusion(run, _cfg(), sets, progress=False)
@@ -65,7 +65,7 @@ def test_fresh_select_fusion_starts_as_the_union_top_k(run):
     own log-probability, so epoch 0 is the union's top K (``fusion_diagnostics``' union_minADE_5 for K >= 5,
     here the top 3 of the 8 by branch probability)."""
     from data.metrics import prediction_metrics
-    from launch.trainer import build_dataset, load_run_model
+    from launch.training.build import build_dataset, load_run_model
 
     result = probe.probe_fusion(run, _cfg(init="fresh"), progress=False)
     model, cfg = load_run_model(run)

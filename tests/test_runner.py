@@ -22,7 +22,8 @@ from torch import Tensor, nn
 
 from data.atomic import read_jsonl
 from launch.config import RunConfig, load_config
-from launch.trainer import load_run_model, train
+from launch.training.build import load_run_model
+from launch.training.trainer import train
 from parallel_backbones.checkpoint import read_checkpoint
 from parallel_backbones.distributed import DistributedRunError, init_distributed, launch, shutdown_distributed
 from parallel_backbones.model import ParallelNet
@@ -294,28 +295,9 @@ class SyntheticScenes(torch.utils.data.Dataset):
 
 
 def tiny_config(*extra: str, **dist: object) -> RunConfig:
-    overrides = [
-        "raster.image_size=32",
-        "model.width_mult=0.25",
-        "model.hidden=16",
-        "model.fusion_dim=16",
-        "model.fusion_heads=2",
-        "model.num_modes=3",
-        "model.num_branch_modes=2",
-        "loss.aux_weight=0.5",
-        "train.batch_size=8",
-        "train.epochs=2",
-        "train.max_steps=0",
-        "train.threads=1",
-        "train.progress=false",
-        "train.log_every=1",
-        "train.device=cpu",
-        "optim.lr=1e-3",
-        f"dist.timeout_s={PG_TIMEOUT_S}",
-        "gpu.channels_last=off",  # not measured: a run timed differently must not compute differently
-    ]
+    overrides = ["raster.image_size=32", "train.epochs=2", f"dist.timeout_s={PG_TIMEOUT_S}"]
     overrides += [*extra, *(f"dist.{k}={v}" for k, v in dist.items())]
-    return load_config("quick", overrides)
+    return load_config("tiny", overrides)  # the tiny preset (launch/presets/tiny.toml) at 32 px
 
 
 def _final_params(run: Path) -> dict[str, Tensor]:
@@ -387,7 +369,7 @@ SGD_CLIPPED = ("optim.name=sgd", "optim.lr=0.01", "optim.momentum=0.9", "optim.g
 def _one_rank_run(cfg: RunConfig, out: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     """``run_rank`` as the only rank of a job, in this process: the runner's engine at W = 1, which cuts a
     batch into ``dist.micro_batches`` pieces as the multi-rank layouts do (the reference they equal)."""
-    from launch.trainer import run_rank
+    from launch.training.trainer import run_rank
     from parallel_backbones.distributed import free_port
 
     with monkeypatch.context() as m:
@@ -448,7 +430,7 @@ _WRITER_JOB = """
 import sys
 from pathlib import Path
 from tests.test_runner import SyntheticScenes, big_config
-from launch.trainer import train
+from launch.training.trainer import train
 train(big_config(), Path(sys.argv[1]), SyntheticScenes(24, 4), SyntheticScenes(8, 4, seed=1), nproc=2)
 """
 

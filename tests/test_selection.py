@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from data.dataset import DataConfig
-from launch.fit import OptimConfig
-from launch.gpu import GpuConfig, channels_last_speedup, resolve_channels_last
-from launch.trainer import train
+from launch.settings import GpuConfig, OptimConfig
+from launch.training.gpu import channels_last_speedup, resolve_channels_last
+from launch.training.trainer import train
 from parallel_backbones.checkpoint import read_checkpoint
 from parallel_backbones.config import ModelConfig
 from parallel_backbones.model import ParallelNet
@@ -107,7 +107,7 @@ def test_channels_last_auto_is_a_rule_and_the_benchmark_measures_on_a_copy() -> 
 
 
 def test_study_jobs_share_runs_order_seeds_and_resume(tmp_path: Path) -> None:
-    from launch.study import aggregate, job_commands, study_jobs
+    from launch.experiments.study import aggregate, job_commands, study_jobs
 
     jobs = study_jobs("study", tmp_path / "runs", tmp_path / "results")
     seeds = [j.seed for j in jobs if j.seed is not None]
@@ -144,7 +144,7 @@ def test_study_jobs_share_runs_order_seeds_and_resume(tmp_path: Path) -> None:
     for j in loss:
         model = load_config(j.row.config, j.row.overrides).model
         assert model.num_branch_modes == model.num_modes == int(j.row.name.rsplit("-", 1)[1])
-    from launch.compare import find_summary
+    from launch.runs import find_summary
 
     plain = chosen.run_dir / "eval" / "val"
     plain.mkdir(parents=True)
@@ -172,10 +172,10 @@ def test_evaluate_records_the_selection_and_compare_refuses_a_leak(
     tmp_path: Path, quick_cache: Path, mini_world: Path, mini_version: str
 ) -> None:
     from launch.cli import main
-    from tests.settings import TINY_TRAINING
+    from tests.settings import TINY_PRESET, TINY_TRAINING
 
     run = tmp_path / "run"
-    base = ["--config", "quick", "--dataroot", str(mini_world), "--version", mini_version]
+    base = ["--config", TINY_PRESET, "--dataroot", str(mini_world), "--version", mini_version]
     sets = [x for o in [*TINY_TRAINING, "train.epochs=1", "train.selection=best", "gpu.channels_last=off",
                         f"data.cache={json.dumps(str(quick_cache))}"] for x in ("--set", o)]
     assert main(["train", *base, "--out", str(run), *sets]) == 0
@@ -270,7 +270,7 @@ def test_study_copies_a_shared_runs_result_instead_of_training_it_again(
 def test_a_study_row_takes_only_its_own_seed_files(tmp_path: Path) -> None:
     """`parallelnet-s*.json` would also match `parallelnet-soft-s0.json`: each row aggregates exactly
     `<row>-s<seed>.json` (the soft-target row once leaked into the main row's mean this way)."""
-    from launch.study import study_plans, study_table
+    from launch.experiments.study import study_plans, study_table
 
     res = tmp_path / "res"
     (res / "baselines").mkdir(parents=True)

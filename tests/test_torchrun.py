@@ -26,7 +26,7 @@ import torch
 
 from parallel_backbones.checkpoint import read_checkpoint
 from parallel_backbones.distributed import free_port
-from tests.settings import TINY_TRAINING
+from tests.settings import TINY_PRESET, TINY_TRAINING
 
 ROOT = Path(__file__).resolve().parent.parent
 PG_TIMEOUT_S = 30
@@ -40,7 +40,7 @@ STANDALONE += ["--monitor-interval", "0.2"]
 def _train_args(mini_world: Path, cache: Path, out: Path) -> list[str]:
     sets = [x for kv in [*SETTINGS, f"data.cache={json.dumps(str(cache))}"] for x in ("--set", kv)]
     data = ["--dataroot", str(mini_world), "--version", "v1.0-mini"]
-    return ["--config", "quick", *data, *sets, "--out", str(out)]
+    return ["--config", TINY_PRESET, *data, *sets, "--out", str(out)]
 
 
 def _env() -> dict[str, str]:

@@ -14,8 +14,10 @@ from torch.utils.data import Dataset
 
 from data.metrics import prediction_metrics
 from launch.config import ConfigError, RunConfig, load_config, save_config
-from launch.predict import validate
-from launch.trainer import TrainError, load_run_model, seed_everything, train
+from launch.runs import RunFolderError
+from launch.training.build import load_run_model, seed_everything
+from launch.training.predict import validate
+from launch.training.trainer import train
 from parallel_backbones.checkpoint import CheckpointError
 from parallel_backbones.engine import LocalEngine, ModelLoss, model_output
 from parallel_backbones.model import build_model
@@ -47,12 +49,9 @@ class TensorSet(Dataset):
 
 
 def _tiny(*extra: str) -> RunConfig:
-    return load_config("quick", [f"raster.image_size={S}", 'model.branch_layers=["drivable+lane", "agents"]',
-                                 "model.num_modes=3", "model.num_branch_modes=2", "model.hidden=32",
-                                 "model.fusion_dim=16", "model.fusion_layers=1", "train.batch_size=8",
-                                 "train.epochs=2", "train.log_every=1", "train.progress=false",
-                                 "loss.aux_weight=0.5", "loss.fallback=random",
-                                 "gpu.channels_last=off", *extra])  # auto is timed: not for equality
+    return load_config("tiny", [f"raster.image_size={S}", 'model.branch_layers=["drivable+lane", "agents"]',
+                                "model.hidden=32", "model.fusion_heads=4", "model.fusion_layers=1",
+                                "train.epochs=2", "loss.fallback=random", *extra])
 
 
 def _lines(run: Path, kind: str) -> list[dict]:
@@ -94,7 +93,10 @@ def test_run_folder_and_best_checkpoint(tmp_path: Path) -> None:
     cfg = _tiny()
     res = train(cfg, tmp_path / "run", train_set, val_set)
     run = tmp_path / "run"
-    assert sorted(p.name for p in run.iterdir()) == ["best.pt", "config.toml", "last.pt", "metrics.jsonl"]
+    files = sorted(p.name for p in run.iterdir())
+    assert [f for f in files if not f.startswith("events.out.tfevents.")] == [
+        "best.pt", "config.toml", "last.pt", "metrics.jsonl"]
+    assert len(files) == 5, "one TensorBoard event file beside metrics.jsonl"
     assert load_config(str(run / "config.toml")) == cfg
     tr, va = _lines(run, "train"), _lines(run, "val")
     assert [r["step"] for r in tr] == list(range(1, 7)) and res.step == 6 and res.epoch == 2
@@ -106,7 +108,7 @@ def test_run_folder_and_best_checkpoint(tmp_path: Path) -> None:
     engine = LocalEngine(model, ModelLoss.of(model, cfg.loss), torch.device("cpu"))
     again = validate(engine, val_set, ModelLoss.for_validation(model, cfg.loss), 8)
     assert again["val_loss"] == pytest.approx(min(r["val_loss"] for r in va), rel=1e-5)
-    with pytest.raises(TrainError, match="already holds a run"):
+    with pytest.raises(RunFolderError, match="already holds a run"):
         train(cfg, run, train_set, val_set)
 
 
@@ -135,7 +137,7 @@ def test_same_seed_same_losses_and_exact_resume(tmp_path: Path) -> None:
 
     with pytest.raises(CheckpointError, match="num_modes"):
         train(_tiny("model.num_modes=4"), tmp_path / "r", train_set, val_set, resume=True)
-    with pytest.raises(TrainError, match="cannot resume"):
+    with pytest.raises(RunFolderError, match="cannot resume"):
         train(_tiny(), tmp_path / "nothing", train_set, val_set, resume=True)
 
 
@@ -182,7 +184,7 @@ def test_parallelnet_overfits_16_real_samples(mini_world: Path) -> None:
     ~8.5 m to under 0.8 m. (At this tiny size, 40 px and a 128-unit head, the fit does not keep improving
     and its best value moves with a few input pixels: 0.44 m, then 0.53 m after a rasterizer fix; the
     bound leaves a margin rather than asking for 0.5 m.)"""
-    from launch.trainer import build_dataset
+    from launch.training.build import build_dataset
 
     cfg = load_config("quick", ["raster.image_size=40", "model.hidden=128", "loss.angle_scaling=none",
                                 'model.branch_layers=["drivable+lane", "lane+agents"]', "optim.lr=1e-3"])

@@ -10,7 +10,7 @@ import pytest
 import torch
 from nuscenes.prediction.helper import convert_global_coords_to_local
 
-from launch import evaluate, plots, visualize
+from launch.evaluation import evaluate, pictures, plot_curves, plots
 
 VERSION = "v1.0-mini"
 SPLIT = "mini_val"
@@ -117,7 +117,7 @@ def test_missing_evaluation_is_a_clear_error(tmp_path, capsys):
 
 
 def test_layer_panel_png(mini_world, tmp_path):
-    out = visualize.draw_layers(mini_world, VERSION, tmp_path / "layers.png", SPLIT, 0)
+    out = pictures.draw_layers(mini_world, VERSION, tmp_path / "layers.png", SPLIT, 0)
     _png(out)
 
 
@@ -130,30 +130,30 @@ def test_curves_png(tmp_path):
              {"step": 59, "epoch": 1, "val_loss": 1.0, "val_minADE_5": 1.6, "val_minADE_10": 1.2,
               "val_minFDE_1": 5.0, "val_MissRate_5": 0.5}]
     (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n{\"step\": 6")  # live tail
-    assert len(plots.read_metrics_jsonl(run / "metrics.jsonl")) == len(rows)
-    fig = plots.plot_training_curves({"run": run})
+    assert len(plot_curves.read_metrics_jsonl(run / "metrics.jsonl")) == len(rows)
+    fig = plot_curves.plot_training_curves({"run": run})
     val_ax = fig.axes[1]
     assert any(len(line.get_xdata()) == 2 for line in val_ax.get_lines())  # two validation points drawn
     assert any(list(line.get_ydata()) == [0.6, 0.5] for line in fig.axes[2].get_lines())
     _png(plots.save_figure(fig, tmp_path / "curves.png"))
     with pytest.raises(plots.VisualizeError, match="metrics.jsonl"):
-        plots.plot_training_curves({"none": tmp_path / "none"})
+        plot_curves.plot_training_curves({"none": tmp_path / "none"})
 
 
 def test_world_map_png(mini_world, tmp_path):
-    _png(visualize.draw_map(mini_world, VERSION, tmp_path / "map.png", SPLIT))
+    _png(pictures.draw_map(mini_world, VERSION, tmp_path / "map.png", SPLIT))
 
 
 def test_fusion_png_draws_every_branch_beside_the_fused_modes(
     mini_world, mini_version, quick_cache, tmp_path, monkeypatch
 ):
     from launch.cli import main
-    from tests.settings import TINY_TRAINING
+    from tests.settings import TINY_PRESET, TINY_TRAINING
 
     run = tmp_path / "run"
     sets = [x for o in [*TINY_TRAINING, "train.epochs=1", "gpu.channels_last=off",
                         f"data.cache={json.dumps(str(quick_cache))}"] for x in ("--set", o)]
-    assert main(["train", "--config", "quick", "--dataroot", str(mini_world), "--version", mini_version,
+    assert main(["train", "--config", TINY_PRESET, "--dataroot", str(mini_world), "--version", mini_version,
                  "--out", str(run), *sets]) == 0
     grids = []
 
@@ -161,7 +161,7 @@ def test_fusion_png_draws_every_branch_beside_the_fused_modes(
         grids.append(plots.plot_fusion_grid(*args, **kwargs))
         return grids[-1]
 
-    monkeypatch.setattr(visualize, "plot_fusion_grid", keep)
+    monkeypatch.setattr(pictures, "plot_fusion_grid", keep)
     out = tmp_path / "fusion.png"
     assert main(["visualize", "fusion", "--run", str(run), "--split", SPLIT, "--n", "3", "--top-k", "2",
                  "--out", str(out)]) == 0

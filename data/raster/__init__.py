@@ -52,7 +52,13 @@ from data.raster.config import (
 )
 from data.raster.geometry import clip_rings_to_square, lane_colors, quaternion_yaw_wxyz
 from data.raster.map_tables import MapTables
-from data.raster.parity import LANE_HUE_GOAL_DEG, PARITY_GOALS, devkit_base_layers, parity_report
+from data.raster.parity import (
+    LANE_HUE_GOAL_DEG,
+    PARITY_GOALS,
+    devkit_base_layers,
+    parity_problems,
+    parity_report,
+)
 from data.raster.rasterizer import LayerRasterizer
 
 __all__ = [
@@ -78,6 +84,7 @@ __all__ = [
     "devkit_base_layers",
     "lane_color_table",
     "lane_colors",
+    "parity_problems",
     "parity_report",
     "parse_layer_name",
     "quaternion_yaw_wxyz",

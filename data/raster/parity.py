@@ -168,3 +168,30 @@ PARITY_GOALS: dict[str, float] = {
 }
 """Minimum pooled IoU per layer against the devkit (lane also: mean hue difference <= 10 degrees)."""
 LANE_HUE_GOAL_DEG = 10.0
+
+
+def parity_problems(report: dict[str, Any]) -> list[str]:
+    """Why ``report`` (``data.raster.parity_report``) does not show the parity goals met: a goal missed, or
+    a figure nothing measured (no sample compared, a layer drawn by neither rendering, no lane pixel drawn
+    by both). Empty when every goal was measured and met."""
+    problems = []
+    if report["samples"] == 0:
+        failed = report["devkit_failures"]
+        why = f"the devkit failed on all {len(failed)} (first: {failed[0]})" if failed else "no samples given"
+        return [f"no sample was compared ({why}): nothing was measured"]
+    for name, goal in PARITY_GOALS.items():
+        m = report["layers"][name]
+        if m["iou"] is None:
+            problems.append(
+                f"{name}: not measured (neither rendering drew it on the {report['samples']} samples); "
+                "compare more or other samples"
+            )
+        elif m["iou"] < goal:
+            problems.append(f"{name}: IoU {m['iou']:.4f} is below the goal {goal:.2f}")
+    lane = report["layers"]["lane"]
+    hue = lane.get("mean_hue_diff_deg")
+    if lane["iou"] is not None and hue is None:
+        problems.append("lane: hue difference not measured (no pixel drawn by both); compare more samples")
+    elif hue is not None and hue > LANE_HUE_GOAL_DEG:
+        problems.append(f"lane: mean hue difference {hue:.2f} deg is above the goal {LANE_HUE_GOAL_DEG:g}")
+    return problems

@@ -6,7 +6,7 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-from launch.benchmarks.harness import BenchSpec, Layout, _device, run_layouts, summarize
+from launch.benchmarks.harness import BenchSpec, Layout, device_of, run_layouts, summarize
 
 EXECUTOR_CHOICES = ("sequential", "streams", "batched")
 
@@ -21,7 +21,7 @@ def executor_comparison(
 
     from parallel_backbones.executors import resolve_executor
 
-    device = _device(cfg)
+    device = device_of(cfg)
     specs = []
     for name in EXECUTOR_CHOICES:
         c = copy.deepcopy(cfg)

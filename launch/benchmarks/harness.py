@@ -3,7 +3,7 @@ fresh processes (one process group a world size), summaries, the machine record.
 
 Every layout trains (or infers) the same model at the same **global** batch on the same synthetic batch
 (random uint8 rasters: data loading and rasterization are excluded, see ``bench raster``). After
-``warmup`` steps every step of ``repeats`` x ``steps`` is timed on rank 0 (``launch.gpu.StepTimer``:
+``warmup`` steps every step of ``repeats`` x ``steps`` is timed on rank 0 (``launch.training.gpu.StepTimer``:
 CUDA events on a CUDA device).
 """
 
@@ -24,8 +24,10 @@ import torch
 from torch import nn
 
 from data.atomic import atomic_write_json
-from launch.fit import make_optimizer
-from launch.trainer import model_for_data, resolve_device, seed_everything
+from launch.config import RunConfig, load_config
+from launch.training.build import model_for_data, resolve_device, seed_everything
+from launch.training.fit import make_optimizer
+from launch.training.gpu import StepTimer, autocast_context, prepare_model
 from parallel_backbones.distributed import available_cores, launch
 from parallel_backbones.engine import ModelLoss, ModelOutput, model_output
 
@@ -55,7 +57,7 @@ class Layout:
 class BenchSpec:
     """What every benchmark process needs (picklable)."""
 
-    cfg: Any  # launch.config.RunConfig
+    cfg: RunConfig
     layout: Layout
     batch: int
     warmup: int
@@ -66,31 +68,19 @@ class BenchSpec:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def make_config(preset: str, overrides: list[str], quick: bool, device: str = "") -> Any:
-    """The benchmarked ``RunConfig``: ``preset`` + ``overrides`` (tiny sizes with ``quick``); ``device``
-    (cpu | cuda | cuda:N | auto; "" = the config's ``train.device``) sets ``train.device``."""
-    from launch.config import load_config
+def make_config(preset: str, overrides: list[str], quick: bool, device: str = "") -> RunConfig:
+    """The benchmarked ``RunConfig``: ``preset`` + ``overrides`` (the ``tiny`` preset with ``quick``);
+    ``device`` (cpu | cuda | cuda:N | auto; "" = the config's ``train.device``) sets ``train.device``.
 
-    tiny = (
-        [
-            "raster.image_size=64",
-            "model.width_mult=0.25",
-            "model.hidden=16",
-            "model.fusion_dim=16",
-            "model.fusion_heads=2",
-            "model.num_modes=3",
-            "model.num_branch_modes=2",
-        ]
-        if quick
-        else []
-    )
-    cfg = load_config(preset, tiny + list(overrides) + ([f"train.device={device}"] if device else []))
+    :raises RuntimeError: CUDA asked for where there is none."""
+    device_override = [f"train.device={device}"] if device else []
+    cfg = load_config("tiny" if quick else preset, list(overrides) + device_override)
     if cfg.train.device.startswith("cuda") and not torch.cuda.is_available():
         raise RuntimeError(f"--device {cfg.train.device}: no CUDA device is available here; use --device cpu")
     cfg.train.device = (
         "cpu" if cfg.train.device == "auto" and not torch.cuda.is_available() else cfg.train.device
     )
-    return cfg.validate()
+    return cfg
 
 
 def synthetic_batch(cfg: Any, batch: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -104,9 +94,9 @@ def synthetic_batch(cfg: Any, batch: int, seed: int = 0) -> dict[str, torch.Tens
     }
 
 
-def _device(cfg: Any) -> torch.device:
+def device_of(cfg: RunConfig) -> torch.device:
+    """The benchmarked config's ``train.device``."""
     return resolve_device(cfg.train.device)
-
 
 
 def time_steps(
@@ -118,9 +108,7 @@ def time_steps(
     barrier: Callable[[], None] | None = None,
 ) -> list[list[float]]:
     """Time of every step: ``repeats`` lists of ``steps`` seconds, after ``warmup`` untimed steps (CUDA
-    events on a CUDA device, wall time of a synchronised step elsewhere: ``launch.gpu.StepTimer``)."""
-    from launch.gpu import StepTimer
-
+    events on a CUDA device, wall time of a synchronised step elsewhere: ``StepTimer``)."""
     timer = StepTimer(device)
     for _ in range(warmup):
         step()
@@ -159,69 +147,78 @@ def _run_spec(spec: BenchSpec, device: torch.device, distributed: bool) -> list[
         seed_everything(cfg.train.seed)
         model = model_for_data(cfg, None)
         loss_fn = ModelLoss.of(model, cfg.loss)
-        batch = {k: v.to(device) for k, v in data.items()} if lay.name in ("single", "ddp") else data
-        step_fn: Callable[[], None]
         barrier = dist.barrier if distributed else None
         if lay.name in ("single", "ddp"):
-            from launch.gpu import autocast_context, prepare_model
-
-            model = prepare_model(model.to(device), cfg.gpu, device)
-            module: nn.Module = model
-            if lay.name == "ddp":
-                from torch.nn.parallel import DistributedDataParallel as DDP
-
-                batch = {k: torch.tensor_split(v, lay.world)[dist.get_rank()] for k, v in batch.items()}
-                module = DDP(
-                    _WithHypotheses(model), device_ids=[device.index] if device.type == "cuda" else None
-                )
-            opt = make_optimizer(model.named_parameters(), cfg.optim)
-
-            def train_step() -> None:
-                opt.zero_grad(set_to_none=True)
-                with autocast_context(cfg.gpu, device):
-                    if lay.name == "ddp":
-                        out = ModelOutput(*module(batch["images"], batch["state"]))
-                    else:
-                        out = model_output(model, batch["images"], batch["state"])
-                    loss, _ = loss_fn(out, batch["target"])
-                loss.backward()
-                opt.step()
-
-            def infer_step() -> None:
-                with torch.no_grad(), autocast_context(cfg.gpu, device):
-                    model(batch["images"], batch["state"])
-
-            if not spec.train:
-                model.eval()
-            step_fn = train_step if spec.train else infer_step
+            batch = {k: v.to(device) for k, v in data.items()}
+            step_fn = _local_step(spec, model, loss_fn, batch, device)
         else:
-            from parallel_backbones.placement import Placement
-            from parallel_backbones.runner import FanInEngine
-
-            placement = Placement.from_world(len(model.branches), lay.world, dp=lay.dp)
-            mesh = placement.build_mesh(device.type)
-            role = placement.role_from_mesh(mesh)
-            dp_group = mesh["dp"].get_group() if placement.dp > 1 else None
-            engine = FanInEngine(
-                model, placement, role, loss_fn.fan_in, device, lay.micro_batches, dp_group=dp_group
-            )
-            opt = make_optimizer(engine.named_parameters(), cfg.optim)
-            col = {k: engine.column_shard(v) for k, v in batch.items()}
-
-            def fan_in_step() -> None:
-                opt.zero_grad(set_to_none=True)
-                engine.train_step(col["images"], col["state"], col["target"], global_batch=spec.batch)
-                opt.step()
-
-            def fan_in_infer() -> None:
-                engine.infer(col["images"], col["state"])
-
-            if not spec.train:
-                engine.eval()
-            step_fn = fan_in_step if spec.train else fan_in_infer
+            step_fn = _fan_in_step(spec, model, loss_fn, data, device)
         return time_steps(step_fn, spec.warmup, spec.steps, spec.repeats, device, barrier)
     finally:
         torch.set_num_threads(threads)
+
+
+def _local_step(spec: BenchSpec, model: nn.Module, loss_fn: ModelLoss, batch: dict[str, torch.Tensor],
+                device: torch.device) -> Callable[[], None]:
+    """One training (or inference) step of the single-process or DDP layout (this rank's share)."""
+    import torch.distributed as dist
+
+    cfg, lay = spec.cfg, spec.layout
+    model = prepare_model(model.to(device), cfg.gpu, device)
+    module: nn.Module = model
+    if lay.name == "ddp":
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        batch = {k: torch.tensor_split(v, lay.world)[dist.get_rank()] for k, v in batch.items()}
+        module = DDP(_WithHypotheses(model), device_ids=[device.index] if device.type == "cuda" else None)
+    opt = make_optimizer(model.named_parameters(), cfg.optim)
+
+    def train_step() -> None:
+        opt.zero_grad(set_to_none=True)
+        with autocast_context(cfg.gpu, device):
+            if lay.name == "ddp":
+                out = ModelOutput(*module(batch["images"], batch["state"]))
+            else:
+                out = model_output(model, batch["images"], batch["state"])
+            loss, _ = loss_fn(out, batch["target"])
+        loss.backward()
+        opt.step()
+
+    def infer_step() -> None:
+        with torch.no_grad(), autocast_context(cfg.gpu, device):
+            model(batch["images"], batch["state"])
+
+    if not spec.train:
+        model.eval()
+    return train_step if spec.train else infer_step
+
+
+def _fan_in_step(spec: BenchSpec, model: nn.Module, loss_fn: ModelLoss, batch: dict[str, torch.Tensor],
+                 device: torch.device) -> Callable[[], None]:
+    """One training (or inference) step of this rank of the branch-parallel or hybrid layout."""
+    from parallel_backbones.placement import Placement
+    from parallel_backbones.runner import FanInEngine
+
+    cfg, lay = spec.cfg, spec.layout
+    placement = Placement.from_world(len(model.branches), lay.world, dp=lay.dp)
+    mesh = placement.build_mesh(device.type)
+    role = placement.role_from_mesh(mesh)
+    dp_group = mesh["dp"].get_group() if placement.dp > 1 else None
+    engine = FanInEngine(model, placement, role, loss_fn.fan_in, device, lay.micro_batches, dp_group=dp_group)
+    opt = make_optimizer(engine.named_parameters(), cfg.optim)
+    col = {k: engine.column_shard(v) for k, v in batch.items()}
+
+    def fan_in_step() -> None:
+        opt.zero_grad(set_to_none=True)
+        engine.train_step(col["images"], col["state"], col["target"], global_batch=spec.batch)
+        opt.step()
+
+    def fan_in_infer() -> None:
+        engine.infer(col["images"], col["state"])
+
+    if not spec.train:
+        engine.eval()
+    return fan_in_step if spec.train else fan_in_infer
 
 
 def _bench_group(specs: list[BenchSpec], result: str) -> None:
@@ -285,7 +282,6 @@ def summarize(times: list[list[float]], batch: int) -> dict[str, float]:
     }
 
 
-
 def machine() -> dict[str, Any]:
     info = {
         "platform": platform.platform(),
@@ -301,10 +297,9 @@ def machine() -> dict[str, Any]:
     return info
 
 
-
-def _write_json(obj: Any, path: Path) -> None:
+def write_json(obj: Any, path: Path) -> None:
+    """``obj`` as indented JSON at ``path`` (atomically)."""
     atomic_write_json(path, obj, indent=2)
-
 
 
 def add_device_arguments(parser: Any) -> None:

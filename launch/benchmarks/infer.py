@@ -25,12 +25,12 @@ from launch.benchmarks.executors import executor_comparison, print_executor_tabl
 from launch.benchmarks.harness import (
     BenchSpec,
     Layout,
-    _write_json,
     add_device_arguments,
     machine,
     make_config,
     run_layouts,
     summarize,
+    write_json,
 )
 from parallel_backbones.distributed import available_cores
 
@@ -66,12 +66,64 @@ def _plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def _layouts(cfg: Any, cores: int, gpu: bool, max_world: int, quick: bool) -> list[tuple[str, Any, Layout]]:
+    """(model name, config, layout) of every timed row: ParallelNet in one process and branch-parallel
+    over every world size that places its branches, then the devkit's MTP in one process."""
+    from parallel_backbones.placement import Placement, PlacementError
+
+    todo: list[tuple[str, Any, Layout]] = [("ParallelNet", cfg, Layout("single", 1, 1))]
+    if cores > 1 and not gpu and not quick:  # quick: the same code path as 1 thread
+        todo.append(("ParallelNet", cfg, Layout("single", 1, cores)))
+    for w in range(2, max_world + 1):
+        try:
+            Placement.from_world(len(cfg.model.branch_layers), w)
+        except PlacementError:
+            continue
+        todo.append(("ParallelNet", cfg, Layout("branch", w, 1)))
+    mtp = _mtp_config(cfg)
+    todo.append(("devkit MTP", mtp, Layout("single", 1, 1)))
+    if cores > 1 and not gpu and not quick:  # quick: the same code path as 1 thread
+        todo.append(("devkit MTP", mtp, Layout("single", 1, cores)))
+    return todo
+
+
+def _latency_rows(todo: list[tuple[str, Any, Layout]], all_times: list[list[list[float]]],
+                  batch: int) -> list[dict[str, Any]]:
+    rows = []
+    for (model_name, _, lay), times in zip(todo, all_times, strict=True):
+        s = summarize(times, batch)
+        per = [1000 * b / batch for b in (batch / s["max"], batch / s["min"])]
+        rows.append({
+            "model": model_name,
+            "label": f"{model_name}: {lay.label.replace(', m=1', '')}",
+            "layout": lay.name,
+            "world": lay.world,
+            "threads": lay.threads,
+            "ms_per_scene": 1000 / s["samples_per_s"],
+            "ms_min": per[0],
+            "ms_max": per[1],
+            "scenes_per_s": s["samples_per_s"],
+            "batch_ms": s["step_ms"],
+        })
+    return rows
+
+
+def _latency_table(rows: list[dict[str, Any]], batch: int) -> Any:
+    from rich.table import Table
+
+    table = Table(title=f"inference latency (batch {batch})")
+    for col in ("model / layout", "cores", "ms / scene", "spread", "scenes/s", "batch ms"):
+        table.add_column(col, justify="left" if col == "model / layout" else "right")
+    for r in rows:
+        table.add_row(r["label"], str(r["world"] * r["threads"]), f"{r['ms_per_scene']:.2f}",
+                      f"{r['ms_min']:.2f}..{r['ms_max']:.2f}", f"{r['scenes_per_s']:.1f}",
+                      f"{r['batch_ms']:.0f}")
+    return table
+
+
 def run_infer_benchmark(args: Any) -> dict[str, Any]:
     """The ``bench infer`` subcommand: table, ``infer.json`` and ``infer.png`` in ``args.out``."""
     from rich.console import Console
-    from rich.table import Table
-
-    from parallel_backbones.placement import Placement, PlacementError
 
     console = Console(width=max(120, Console().width))
     quick = bool(args.quick)
@@ -83,85 +135,30 @@ def run_infer_benchmark(args: Any) -> dict[str, Any]:
     max_world = args.max_world or (torch.cuda.device_count() if gpu else cores)
     if quick:
         max_world = min(max_world, 2)
-    n = len(cfg.model.branch_layers)
-    todo: list[tuple[str, Any, Layout]] = [("ParallelNet", cfg, Layout("single", 1, 1))]
-    if cores > 1 and not gpu and not quick:  # quick: the same code path as 1 thread
-        todo.append(("ParallelNet", cfg, Layout("single", 1, cores)))
-    for w in range(2, max_world + 1):
-        try:
-            Placement.from_world(n, w)
-        except PlacementError:
-            continue
-        todo.append(("ParallelNet", cfg, Layout("branch", w, 1)))
-    mtp = _mtp_config(cfg)
-    todo.append(("devkit MTP", mtp, Layout("single", 1, 1)))
-    if cores > 1 and not gpu and not quick:  # quick: the same code path as 1 thread
-        todo.append(("devkit MTP", mtp, Layout("single", 1, cores)))
+    todo = _layouts(cfg, cores, gpu, max_world, quick)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     console.print(
-        f"[bold]inference benchmark[/]: batch {batch}, {cfg.raster.image_size} px, {n} branches; "
-        f"{warmup} warm-up + {repeats} x {steps} timed batches"
+        f"[bold]inference benchmark[/]: batch {batch}, {cfg.raster.image_size} px, "
+        f"{len(cfg.model.branch_layers)} branches; {warmup} warm-up + {repeats} x {steps} timed batches"
     )
-    rows = []
     all_times = run_layouts(
         [BenchSpec(c, lay, batch, warmup, steps, repeats, train=False) for _, c, lay in todo]
     )
-    for (model_name, _, lay), times in zip(todo, all_times, strict=True):
-        s = summarize(times, batch)
-        per = [1000 * b / batch for b in (batch / s["max"], batch / s["min"])]
-        label = f"{model_name}: {lay.label.replace(', m=1', '')}"
-        rows.append(
-            {
-                "model": model_name,
-                "label": label,
-                "layout": lay.name,
-                "world": lay.world,
-                "threads": lay.threads,
-                "ms_per_scene": 1000 / s["samples_per_s"],
-                "ms_min": per[0],
-                "ms_max": per[1],
-                "scenes_per_s": s["samples_per_s"],
-                "batch_ms": s["step_ms"],
-            }
-        )
-    table = Table(title=f"inference latency (batch {batch})")
-    for col in ("model / layout", "cores", "ms / scene", "spread", "scenes/s", "batch ms"):
-        table.add_column(col, justify="left" if col == "model / layout" else "right")
-    for r in rows:
-        table.add_row(
-            r["label"],
-            str(r["world"] * r["threads"]),
-            f"{r['ms_per_scene']:.2f}",
-            f"{r['ms_min']:.2f}..{r['ms_max']:.2f}",
-            f"{r['scenes_per_s']:.1f}",
-            f"{r['batch_ms']:.0f}",
-        )
-    console.print(table)
+    rows = _latency_rows(todo, all_times, batch)
+    console.print(_latency_table(rows, batch))
     executors = None
     if cfg.model.arch == "parallelnet" and not args.skip_executors:
         executors = executor_comparison(cfg, batch, warmup, steps, repeats, train=False)
         print_executor_table(console, executors, batch)
     result = {
-        "benchmark": "infer",
-        "machine": machine(),
-        "config": cfg.to_dict(),
-        "batch": batch,
-        "warmup": warmup,
-        "steps": steps,
-        "repeats": repeats,
-        "rows": rows,
-        "executors": executors,
-        "gpu_settings": dataclasses.asdict(cfg.gpu),
-        "quick": quick,
-        "paper_v100_ms_per_scene": 5.4,
+        "benchmark": "infer", "machine": machine(), "config": cfg.to_dict(), "batch": batch,
+        "warmup": warmup, "steps": steps, "repeats": repeats, "rows": rows, "executors": executors,
+        "gpu_settings": dataclasses.asdict(cfg.gpu), "quick": quick, "paper_v100_ms_per_scene": 5.4,
     }
-    _write_json(result, out / "infer.json")
-    _plot(
-        rows,
-        out / "infer.png",
-        f"batch {batch}, {cfg.raster.image_size} px, {result['machine']['processor']}",
-    )
+    write_json(result, out / "infer.json")
+    _plot(rows, out / "infer.png",
+          f"batch {batch}, {cfg.raster.image_size} px, {result['machine']['processor']}")
     console.print(f"wrote {out / 'infer.json'} and {out / 'infer.png'}")
     return result
 

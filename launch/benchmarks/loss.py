@@ -58,20 +58,15 @@ def _time(fn, n: int, repeats: int) -> list[float]:
     return out
 
 
-def run_loss_benchmark(args: argparse.Namespace) -> dict[str, Any]:
-    """Run the benchmark; returns (and writes) the result dict (times in milliseconds)."""
+def _measure(batch: int, k: int, repeats: int, quick: bool) -> tuple[list[float], list[float], float, float]:
+    """Forward + backward of ours and of the devkit's ``MTPLoss`` on the same batch: (our times, the
+    devkit's times, our value, the devkit's value); ``BenchmarkError`` when the values differ."""
     import torch
     from nuscenes.prediction.models.mtp import MTPLoss
-    from rich.console import Console
-    from rich.table import Table
 
     from fusion.losses import mtp_loss
     from launch.benchmarks import BenchmarkError
 
-    quick = bool(getattr(args, "quick", False))
-    batch, k = args.batch, args.modes
-    repeats = 2 if quick else args.repeats
-    torch.set_num_threads(args.threads)
     modes, logits, target = _batch(batch, k)
     m_ours, l_ours = modes.clone().requires_grad_(), logits.clone().requires_grad_()
     m_dev, l_dev = modes.clone().requires_grad_(), logits.clone().requires_grad_()
@@ -92,8 +87,7 @@ def run_loss_benchmark(args: argparse.Namespace) -> dict[str, Any]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the devkit converts grad tensors to floats
         v_ours, v_dev = ours(), dev()
-        same = abs(v_ours - v_dev) < SAME_VALUE_ATOL
-        if not same:
+        if not abs(v_ours - v_dev) < SAME_VALUE_ATOL:
             raise BenchmarkError(
                 f"the losses differ on the benchmark batch (ours {v_ours:.6f}, the devkit's MTPLoss "
                 f"{v_dev:.6f}, more than {SAME_VALUE_ATOL:g} apart): a speed-up would compare two different "
@@ -101,6 +95,39 @@ def run_loss_benchmark(args: argparse.Namespace) -> dict[str, Any]:
             )
         t_dev = _time(dev, 1 if quick else 3, repeats)
     t_ours = _time(ours, 5 if quick else 50, repeats)
+    return t_ours, t_dev, v_ours, v_dev
+
+
+def _print(result: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"MTP loss forward+backward, batch {result['batch']}, {result['modes']} modes, "
+                        f"{result['threads']} thread(s)")
+    for col in ("implementation", "median ms", "min-max ms", "speed-up"):
+        table.add_column(col)
+    table.add_row("devkit MTPLoss", f"{result['devkit_ms']:.2f}",
+                  f"{result['devkit_ms_min']:.2f}-{result['devkit_ms_max']:.2f}", "1x")
+    table.add_row("fusion.losses.mtp_loss", f"{result['ours_ms']:.3f}",
+                  f"{result['ours_ms_min']:.3f}-{result['ours_ms_max']:.3f}", f"{result['speedup']:.0f}x")
+    console = Console(stderr=True)
+    console.print(table)
+    verdict = "[green]meets[/]" if result["speedup"] >= GOAL_SPEEDUP else "[red]misses[/]"
+    same = result["same_value"]
+    console.print(f"{verdict} the goal of {GOAL_SPEEDUP:.0f}x; same value as the devkit: {same}")
+
+
+def run_loss_benchmark(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the benchmark; returns (and writes) the result dict (times in milliseconds).
+
+    :raises BenchmarkError: the two losses differ on the batch (nothing is written)."""
+    import torch
+
+    quick = bool(getattr(args, "quick", False))
+    batch, k = args.batch, args.modes
+    repeats = 2 if quick else args.repeats
+    torch.set_num_threads(args.threads)
+    t_ours, t_dev, v_ours, v_dev = _measure(batch, k, repeats, quick)
     med_o, med_d = statistics.median(t_ours) * 1e3, statistics.median(t_dev) * 1e3
     result = {
         "benchmark": "loss",
@@ -116,7 +143,7 @@ def run_loss_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         "devkit_ms_max": max(t_dev) * 1e3,
         "speedup": med_d / med_o,
         "goal_speedup": GOAL_SPEEDUP,
-        "same_value": same,
+        "same_value": True,
         "ours_value": v_ours,
         "devkit_value": v_dev,
         "machine": {
@@ -128,22 +155,7 @@ def run_loss_benchmark(args: argparse.Namespace) -> dict[str, Any]:
         },
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    table = Table(title=f"MTP loss forward+backward, batch {batch}, {k} modes, {args.threads} thread(s)")
-    for col in ("implementation", "median ms", "min-max ms", "speed-up"):
-        table.add_column(col)
-    table.add_row(
-        "devkit MTPLoss", f"{med_d:.2f}", f"{result['devkit_ms_min']:.2f}-{result['devkit_ms_max']:.2f}", "1x"
-    )
-    table.add_row(
-        "fusion.losses.mtp_loss",
-        f"{med_o:.3f}",
-        f"{result['ours_ms_min']:.3f}-{result['ours_ms_max']:.3f}",
-        f"{result['speedup']:.0f}x",
-    )
-    console = Console(stderr=True)
-    console.print(table)
-    verdict = "[green]meets[/]" if result["speedup"] >= GOAL_SPEEDUP else "[red]misses[/]"
-    console.print(f"{verdict} the goal of {GOAL_SPEEDUP:.0f}x; same value as the devkit: {same}")
+    _print(result)
     out = Path(getattr(args, "out", None) or "report/bench")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "loss.json", result, indent=2)

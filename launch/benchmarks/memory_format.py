@@ -3,10 +3,11 @@
     parallelnet bench memory-format                         # the quick model, 64/112/300 px, this device
     parallelnet bench memory-format --config paper --sizes 300,500 --device cuda
 
-For each size, ``launch.gpu.channels_last_speedup`` on the config's model (its MobileNetV2 backbone, one
-forward + backward at ``--batch``, the contiguous format and channels_last interleaved, median of
-``--repeats`` after a warm-up) and what ``auto`` then chooses (on at >= ``CHANNELS_LAST_MIN_SPEEDUP``).
-Training runs the same measurement once at the config's own size. Writes ``<out>/memory_format.json``.
+For each size, ``launch.training.gpu.channels_last_speedup`` on the config's model (its MobileNetV2
+backbone, one forward + backward at ``--batch``, the contiguous format and channels_last interleaved,
+median of ``--repeats`` after a warm-up) and what a timing rule would choose (on at >=
+``CHANNELS_LAST_MIN_SPEEDUP``); ``gpu.channels_last=auto`` itself is the rule ``on``, not this timing.
+Writes ``<out>/memory_format.json``.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def run_memory_format_benchmark(args: argparse.Namespace) -> dict[str, Any]:
 
     from launch.benchmarks import BenchmarkError
     from launch.config import load_config
-    from launch.gpu import CHANNELS_LAST_MIN_SPEEDUP, channels_last_speedup
+    from launch.training.gpu import CHANNELS_LAST_MIN_SPEEDUP, channels_last_speedup
     from parallel_backbones.model import build_model
 
     try:

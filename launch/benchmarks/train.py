@@ -25,6 +25,7 @@ import dataclasses
 import math
 import os
 import statistics
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,17 +36,17 @@ from launch.benchmarks.executors import executor_comparison, print_executor_tabl
 from launch.benchmarks.harness import (
     BenchSpec,
     Layout,
-    _device,
-    _write_json,
     add_device_arguments,
+    device_of,
     machine,
     make_config,
     run_layouts,
     summarize,
     synthetic_batch,
     time_steps,
+    write_json,
 )
-from launch.trainer import model_for_data, seed_everything
+from launch.training.build import model_for_data, seed_everything
 from parallel_backbones.distributed import available_cores
 from parallel_backbones.engine import ModelLoss
 
@@ -63,7 +64,7 @@ def stage_times(cfg: Any, batch: int, warmup: int, steps: int) -> dict[str, floa
     torch.set_num_threads(1)
     try:
         seed_everything(cfg.train.seed)
-        dev = _device(cfg)  # the CPU at 1 thread, or the GPU
+        dev = device_of(cfg)  # the CPU at 1 thread, or the GPU
         model = model_for_data(cfg, None).to(dev)
         loss_fn = ModelLoss.of(model, cfg.loss)
         data = {k: v.to(dev) for k, v in synthetic_batch(cfg, batch).items()}
@@ -139,50 +140,12 @@ def _plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def run_train_benchmark(args: Any) -> dict[str, Any]:
-    """``bench train``: runs the sweep, prints the table, writes JSON and PNG to ``args.out``."""
-    from rich.console import Console
-    from rich.table import Table
-
-    console = Console(width=max(120, Console().width))
-    quick = bool(args.quick)
-    cfg = make_config(args.preset, list(args.set or []), quick, args.device)
-    batch = args.batch or (4 if quick else cfg.train.batch_size)
-    warmup, steps, repeats = (1, 2, 1) if quick else (args.warmup, args.steps, args.repeats)
-    cores = available_cores()
-    gpus = torch.cuda.device_count() if cfg.train.device != "cpu" and torch.cuda.is_available() else 0
-    max_world = args.max_world or (gpus or cores)
-    micro = [int(m) for m in (args.micro_batches or "1,2,4").split(",")]
-    if quick:
-        micro = micro[:2]
-        max_world = min(max_world, 2)
-    n = len(cfg.model.branch_layers)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    console.print(
-        f"[bold]train benchmark[/]: {n} branches, {cfg.raster.image_size} px, width "
-        f"{cfg.model.width_mult}, global batch {batch}; {warmup} warm-up + {repeats} x {steps} timed "
-        f"steps; {cores} core(s){f', {gpus} GPU(s)' if gpus else ''}"
-    )
-    stages = stage_times(cfg, batch, warmup, max(2, steps // 2))
+def _rows(todo: list[Layout], all_times: list[list[list[float]]], batch: int, n: int,
+          stages: dict[str, float], loads: list[float]) -> list[dict[str, Any]]:
+    """One row a layout: samples/s with its spread, the speed-up and efficiency against the first layout,
+    the fan-in bound of the branch-parallel ones and the load average after it ran."""
     rows: list[dict[str, Any]] = []
     base = None
-    loads: list[float] = []
-    only = {x.strip() for x in args.only.split(",") if x.strip()}
-    if quick and not only:  # the all-cores single process is the same code path as 1 thread
-        only = {"single1", "ddp", "branch", "hybrid"}
-    todo = [
-        lay
-        for lay in layouts(n, max_world, cores, micro, gpus)
-        if batch >= lay.world and (not only or _family(lay) in only)
-    ]
-    all_times = run_layouts(
-        [BenchSpec(cfg, lay, batch, warmup, steps, repeats) for lay in todo],
-        lambda msg: (
-            loads.append(os.getloadavg()[0]),
-            console.print(f"  {msg}  (load average {loads[-1]:.1f})"),
-        ),
-    )
     for lay, times in zip(todo, all_times, strict=True):
         s = summarize(times, batch)
         if base is None:
@@ -190,7 +153,7 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
         w_rows = lay.world // lay.dp
         held = math.ceil(n / w_rows) if lay.name in ("branch", "hybrid") else n
         bound = (n * stages["T_b"] + stages["T_f"]) / (held * stages["T_b"] + stages["T_f"])
-        row = {
+        rows.append({
             "load_avg_after": loads[len(rows)],
             "layout": lay.name,
             "label": lay.label,
@@ -202,8 +165,13 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
             "speedup": s["samples_per_s"] / base,
             "efficiency": s["samples_per_s"] / (lay.world * lay.threads * base),
             "bound": bound if lay.name in ("branch", "hybrid") else float("nan"),
-        }
-        rows.append(row)
+        })
+    return rows
+
+
+def _scaling_table(rows: list[dict[str, Any]], batch: int) -> Any:
+    from rich.table import Table
+
     table = Table(title=f"training strong scaling (global batch {batch})")
     for col in ("layout", "cores", "samples/s", "spread", "step ms", "speedup", "efficiency", "fan-in bound"):
         table.add_column(col, justify="right" if col != "layout" else "left")
@@ -218,7 +186,71 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
             f"{r['efficiency']:.2f}",
             "" if math.isnan(r["bound"]) else f"{r['bound']:.2f}x",
         )
-    console.print(table)
+    return table
+
+
+@dataclass
+class _Sweep:
+    """What ``bench train`` measures: the config, the global batch, the step counts and the layouts."""
+
+    cfg: Any
+    batch: int
+    warmup: int
+    steps: int
+    repeats: int
+    cores: int
+    gpus: int
+    todo: list[Layout]
+
+
+def _sweep(args: Any) -> _Sweep:
+    quick = bool(args.quick)
+    cfg = make_config(args.preset, list(args.set or []), quick, args.device)
+    batch = args.batch or (4 if quick else cfg.train.batch_size)
+    warmup, steps, repeats = (1, 2, 1) if quick else (args.warmup, args.steps, args.repeats)
+    cores = available_cores()
+    gpus = torch.cuda.device_count() if cfg.train.device != "cpu" and torch.cuda.is_available() else 0
+    max_world = args.max_world or (gpus or cores)
+    micro = [int(m) for m in (args.micro_batches or "1,2,4").split(",")]
+    if quick:
+        micro = micro[:2]
+        max_world = min(max_world, 2)
+    only = {x.strip() for x in args.only.split(",") if x.strip()}
+    if quick and not only:  # the all-cores single process is the same code path as 1 thread
+        only = {"single1", "ddp", "branch", "hybrid"}
+    todo = [
+        lay
+        for lay in layouts(len(cfg.model.branch_layers), max_world, cores, micro, gpus)
+        if batch >= lay.world and (not only or _family(lay) in only)
+    ]
+    return _Sweep(cfg, batch, warmup, steps, repeats, cores, gpus, todo)
+
+
+def run_train_benchmark(args: Any) -> dict[str, Any]:
+    """``bench train``: runs the sweep, prints the table, writes JSON and PNG to ``args.out``."""
+    from rich.console import Console
+
+    console = Console(width=max(120, Console().width))
+    sw = _sweep(args)
+    cfg, batch, n = sw.cfg, sw.batch, len(sw.cfg.model.branch_layers)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    console.print(
+        f"[bold]train benchmark[/]: {n} branches, {cfg.raster.image_size} px, width "
+        f"{cfg.model.width_mult}, global batch {batch}; {sw.warmup} warm-up + {sw.repeats} x {sw.steps} "
+        f"timed steps; {sw.cores} core(s){f', {sw.gpus} GPU(s)' if sw.gpus else ''}"
+    )
+    stages = stage_times(cfg, batch, sw.warmup, max(2, sw.steps // 2))
+    loads: list[float] = []
+    all_times = run_layouts(
+        [BenchSpec(cfg, lay, batch, sw.warmup, sw.steps, sw.repeats) for lay in sw.todo],
+        lambda msg: (
+            loads.append(os.getloadavg()[0]),
+            console.print(f"  {msg}  (load average {loads[-1]:.1f})"),
+        ),
+    )
+    rows = _rows(sw.todo, all_times, batch, n, stages, loads)
+    console.print(_scaling_table(rows, batch))
     bound_n = (n * stages["T_b"] + stages["T_f"]) / (stages["T_b"] + stages["T_f"])
     console.print(
         f"T_b = {1000 * stages['T_b']:.1f} ms (one branch fwd+bwd, batch {batch}, 1 thread), "
@@ -226,30 +258,18 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
     )
     executors = None
     if cfg.model.arch == "parallelnet" and not args.skip_executors:
-        executors = executor_comparison(cfg, batch, warmup, steps, repeats, train=True)
+        executors = executor_comparison(cfg, batch, sw.warmup, sw.steps, sw.repeats, train=True)
         print_executor_table(console, executors, batch)
     result = {
-        "benchmark": "train",
-        "machine": machine(),
-        "config": cfg.to_dict(),
-        "batch": batch,
-        "warmup": warmup,
-        "steps": steps,
-        "repeats": repeats,
-        "stages": stages,
+        "benchmark": "train", "machine": machine(), "config": cfg.to_dict(), "batch": batch,
+        "warmup": sw.warmup, "steps": sw.steps, "repeats": sw.repeats, "stages": stages,
         "bound_at_N": bound_n,
-        "rows": rows,
-        "executors": executors,
-        "gpu_settings": dataclasses.asdict(cfg.gpu),
-        "quick": quick,
+        "rows": rows, "executors": executors, "gpu_settings": dataclasses.asdict(cfg.gpu),
+        "quick": bool(args.quick),
     }
-    _write_json(result, out / "train.json")
-    _plot(
-        rows,
-        out / "train.png",
-        f"{n} branches, {cfg.raster.image_size} px, batch {batch}, "
-        f"{result['machine']['processor']} ({cores} cores)",
-    )
+    write_json(result, out / "train.json")
+    _plot(rows, out / "train.png", f"{n} branches, {cfg.raster.image_size} px, batch {batch}, "
+          f"{result['machine']['processor']} ({sw.cores} cores)")
     console.print(f"wrote {out / 'train.json'} and {out / 'train.png'}")
     return result
 

@@ -9,7 +9,6 @@ parallelnet world --sweep 30 --preset mini --start 100 --results sweep.jsonl   #
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -17,8 +16,8 @@ from rich.console import Console
 from rich.table import Table
 
 from data.atomic import atomic_write_json, atomic_write_text
-
-from .presets import PRESETS
+from data.world.presets import PRESETS
+from launch.console import fail
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -135,24 +134,20 @@ def _summary(info: dict, out: Path, seconds: float, console: Console) -> None:
 
 
 def _run_sweep(args: argparse.Namespace, console: Console) -> int:
-    from .sweep import SweepConfig, markdown, print_sweep, run_sweep
+    from data.world.sweep import SweepConfig, markdown, print_sweep, run_sweep
 
     if args.sweep < 1:
-        console.print(f"[red]error:[/red] --sweep needs a positive number of seeds, got {args.sweep}")
-        return 2
+        return fail("error", f"--sweep needs a positive number of seeds, got {args.sweep}", 2, console)
     if args.preset not in PRESETS:
-        console.print(
-            f"[red]error:[/red] unknown world preset {args.preset!r}; choose one of: {', '.join(PRESETS)}"
-        )
-        return 2
-    from .network import SumoError, sumo_binary
+        return fail("error", f"unknown world preset {args.preset!r}; choose one of: {', '.join(PRESETS)}", 2,
+                    console)
+    from data.world.network import SumoError, sumo_binary
 
     try:
         for binary in ("netgenerate", "netconvert", "sumo"):
             sumo_binary(binary)
     except SumoError as err:
-        console.print(f"[red]error:[/red] {err}")
-        return 2
+        return fail("error", err, 2, console)
     cfg = SweepConfig(args.preset, args.start, args.sweep, args.net_only, args.results, args.work, args.keep)
     records = run_sweep(cfg, lambda m: console.log(m))
     print_sweep(records, console, args.net_only)
@@ -169,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     if args.sweep is not None:
         return _run_sweep(args, console if console.is_terminal else Console(width=170))
     if args.check is not None:
-        from .check import check_world, print_report
+        from data.world.check import check_world, print_report
 
         report = check_world(
             args.check, version=args.version, max_agents=args.max_agents, progress=lambda m: console.log(m)
@@ -179,8 +174,8 @@ def run(args: argparse.Namespace) -> int:
             atomic_write_json(args.json, report.to_dict(), indent=1)
         return 0 if report.ok else 1
 
-    from .build import WorldExistsError, build_world
-    from .network import SumoError
+    from data.world.build import WorldExistsError, build_world
+    from data.world.network import SumoError
 
     t0 = time.perf_counter()
     try:
@@ -193,22 +188,14 @@ def run(args: argparse.Namespace) -> int:
             progress=lambda m: console.log(m),
         )
     except (WorldExistsError, SumoError, ValueError) as err:
-        console.print(f"[red]error:[/red] {err}")
-        return 2
+        return fail("error", err, 2, console)
     except RuntimeError as err:  # e.g. too little traffic for the preset's scenes; nothing was left at --out
-        console.print(f"[red]build failed, nothing written to {args.out}:[/red] {err}")
-        return 1
+        return fail(f"build failed, nothing written to {args.out}", err, 1, console)
     _summary(info, args.out, time.perf_counter() - t0, console)
     if args.no_check:
         return 0
-    from .check import check_world, print_report
+    from data.world.check import check_world, print_report
 
     report = check_world(args.out, version=info["version"], progress=lambda m: console.log(m))
     print_report(report, console)
     return 0 if report.ok else 1
-
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="world")
-    add_arguments(parser)
-    sys.exit(run(parser.parse_args()))

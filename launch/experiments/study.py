@@ -1,30 +1,12 @@
-"""The seeded study: the paper's three tables, each row trained with several seeds, resumable anywhere.
+"""The seeded study (``parallelnet compare --plan study``): the paper's three tables, each row trained with
+several seeds, resumable anywhere (docs/evaluation.md, "The seeded study").
 
-    parallelnet compare --plan study --config study --dataroot worlds/small --version v1.0-trainval \\
-        --root runs/study --results docs/results/study --train-arg=--nproc=2 --execute
+    code = run_study(StudyOptions(config="study", root=Path("runs/study"), dataroot="worlds/small",
+                                  version="v1.0-trainval", execute=True))
 
-Tables (the ``study`` plan): ``baselines`` (ParallelNet with the config's fusion, ParallelNet with the
-original PMA fusion, MTP, CoverNet: seeds 0, 1, 2; the config's ParallelNet runs scored again with the
-``coverage`` and ``minade`` readouts chosen on ``train_val``, ``CHOSEN_READOUT`` / ``MINADE_READOUT``, and
-MTP's runs with ``minade``, no training of their own; the config's ParallelNet with the soft fused
-classification target, ``SOFT_TARGET``, with both readouts; the devkit's physics oracle and constant
-velocity once),
-``layers`` (the branch sets {2,3,4}, {1,2,4}, {1,2,3}, {1,2,3,4}: seeds 0, 1) and ``loss`` (angle-scaled vs
-MTP loss at 12 and 3 modes, K_b = K: seeds 0, 1). Every run is selected on ``train_val`` (the ``study``
-preset's ``data.val_split``) and reported on ``val``; a row whose checkpoint was chosen on the reported
-split is refused.
-
-Jobs run seed by seed (every row's seed 0 first), each a ``parallelnet train`` (``--resume`` when its
-``last.pt`` exists: a killed run continues where it stopped) then ``parallelnet evaluate``; the evaluation
-summary, with the checkpoint's provenance and the training wall time, is then written to
-``<results>/<table>/<run>.json``. Those small files are the study's record (commit them): a job whose
-file exists is done, even on a machine without its run folder, so a study continues later elsewhere.
-Rows with the same training config share one run (``{1,2,3,4}`` is the chosen ParallelNet); a job whose
-run is already recorded by another row with the same readout copies that row's result (``copied_from``)
-instead of training the run again where its folder is gone. A result file or run folder made under an
-older definition of its row (other overrides) stops the command with exit 2 before anything runs, instead
-of being counted as the row's. Each table is
-written as ``<results>/<table>.md`` / ``.json``: per column the mean over the seeds and its range.
+Jobs (``study_jobs``: a table, row and seed, seed-major) train (or resume) then evaluate; each finished job's
+evaluation summary is recorded in ``<results>/<table>/<row>-s<seed>.json`` and a job whose file exists is
+done. ``<results>/<table>.md`` / ``.json`` give per column the mean over the seeds and its range.
 """
 
 from __future__ import annotations
@@ -34,26 +16,36 @@ import math
 import re
 import shlex
 import statistics
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from rich.table import Table
 
-from data.atomic import atomic_write_json, atomic_write_text, read_jsonl
-from launch.compare import PlanRow, builtin_plan, find_summary, plan_evaluate_command, train_command
-from launch.evaluate import PAPER_COLUMNS, scalar_metrics
+from data.atomic import atomic_write_json, atomic_write_text
+from launch.config import load_config
+from launch.console import fail, stdout
+from launch.evaluation.tables import PAPER_COLUMNS, scalar_metrics
+from launch.experiments.plans import Plan, PlanRow, builtin_plan, row_train_args, run_cli
+from launch.runs import (
+    checkpoint_file,
+    config_file,
+    find_summary,
+    folder_evaluate_command,
+    metrics_file,
+    train_command,
+    training_finished,
+)
 
 STUDY_TABLES = (("baselines", (0, 1, 2)), ("layers", (0, 1)), ("loss", (0, 1)))
 # the original fusion (PMA seeds decoded afresh, default head initialisation) as one named variant
 ORIGINAL_FUSION = ["model.fusion_decoder=pma", "model.head_init=default"]
-# readouts chosen on train_val over seeds 0 and 1 (docs/model.md, "What the fusion does", points 7 and
-# 11): the chosen row's own runs scored again with them, no training of their own. ``minade`` is also
-# applied to MTP's runs (its 10 modes reordered), so what the readout alone gains is in the table too.
+# readouts scored on the chosen row's own runs (rows with no training of their own); ``minade`` also on
+# MTP's runs, so the table shows what the readout alone gains (docs/evaluation.md, the study's tables)
 CHOSEN_READOUT = ["model.fusion_readout=coverage", "model.fusion_radius=1"]
 MINADE_READOUT = ["model.fusion_readout=minade"]
-# a fusion variant that passed the 2-epoch screen on train_val (docs/model.md point 13), trained as its
-# own row at the study's budget before any preset takes it
+# the soft fused classification target, a row of its own (trained, and scored with both readouts)
 SOFT_TARGET = ["loss.fused_target=soft"]
 
 
@@ -68,16 +60,14 @@ class Job:
     result: Path
 
 
-def study_plans(config: str) -> list[tuple[Any, tuple[int, ...]]]:
-    """The study's tables as (``launch.compare.Plan``, seeds) over ``config``."""
+def study_plans(config: str) -> list[tuple[Plan, tuple[int, ...]]]:
+    """The study's tables as (``Plan``, seeds) over ``config``."""
     out = []
     for name, seeds in STUDY_TABLES:
         plan = builtin_plan(name, config)
         if name == "baselines":
             learned = [r for r in plan.rows if not r.baseline and r.name != "parallelnet"]
             chosen = next(r for r in plan.rows if r.name == "parallelnet")
-            from launch.config import load_config
-
             chosen.label = f"ParallelNet ({load_config(config).model.fusion_decoder} fusion)"
             original = PlanRow("ParallelNet (original PMA fusion)", "parallelnet-pma", config,
                                list(ORIGINAL_FUSION))
@@ -105,8 +95,6 @@ def equal_candidate_rows(config: str, learned: list[PlanRow]) -> list[PlanRow]:
     ``config``'s ParallelNet union (N x K_b), each with the ``top`` and the ``minade`` readout. MTP trains
     that many modes (winner-takes-all over all of them) and returns K; CoverNet's readout considers that
     many of its most likely set members (its training is the same as the CoverNet row's)."""
-    from launch.config import load_config
-
     m = load_config(config).model
     union = len(m.branch_layers) * m.num_branch_modes
     rows = []
@@ -122,8 +110,6 @@ def equal_candidate_rows(config: str, learned: list[PlanRow]) -> list[PlanRow]:
 def _run_key(row: PlanRow) -> str:
     """Rows that train the same thing share a run: the resolved config of the row (seed and readout
     aside)."""
-    from launch.config import load_config
-
     return json.dumps(load_config(str(row.config), row.overrides).to_dict(), sort_keys=True)
 
 
@@ -148,13 +134,13 @@ def study_jobs(config: str, root: Path, results: Path) -> list[Job]:
 def job_commands(job: Job, split: str, dataroot: str | None, version: str | None,
                  train_args: list[str]) -> list[list[str]]:
     """The commands still needed for ``job`` (argv lists): train (or resume), then evaluate."""
-    ev = shlex.split(plan_evaluate_command(job.run_dir, split, job.row.baseline, dataroot, version,
-                                           job.row.readout))
+    ev = shlex.split(folder_evaluate_command(job.run_dir, split, job.row.baseline, dataroot, version,
+                                             job.row.readout))
     if job.row.baseline:
         return [] if find_summary(job.run_dir, split) else [ev]
     cmds = []
-    last = job.run_dir / "last.pt"
-    finished = (job.run_dir / "best.pt").is_file() and _finished(job.run_dir)
+    last = checkpoint_file(job.run_dir, "last")
+    finished = checkpoint_file(job.run_dir, "best").is_file() and _finished(job.run_dir)
     if not finished:
         argv = shlex.split(train_command(job.run_dir, job.row.config, job.row.overrides, dataroot, version,
                                          [*train_args, "--seed", str(job.seed)]))
@@ -165,17 +151,10 @@ def job_commands(job: Job, split: str, dataroot: str | None, version: str | None
 
 
 def _finished(run_dir: Path) -> bool:
-    """A run whose training loop ended: its last record is the last epoch's validation, or a stop."""
-    from launch.config import load_config
-
-    log = run_dir / "metrics.jsonl"
-    if not log.is_file() or not (run_dir / "config.toml").is_file():
+    """A run whose training loop ended (``launch.runs.training_finished`` with its own ``train.epochs``)."""
+    if not metrics_file(run_dir).is_file() or not config_file(run_dir).is_file():
         return False
-    records = read_jsonl(log)  # a last line cut short by a kill is not a record
-    epochs = load_config(str(run_dir / "config.toml")).train.epochs
-    last_epoch = [r for r in records if r.get("kind") == "val" and not r.get("partial_epoch")
-                  and r.get("epoch") == epochs - 1]
-    return bool(last_epoch) or any(r.get("kind") == "stop" for r in records)
+    return training_finished(run_dir, load_config(str(config_file(run_dir))).train.epochs)
 
 
 def _setting(cfg: Any, key: str) -> Any:
@@ -189,8 +168,6 @@ def stale_reason(job: Job) -> str | None:
     was recorded or trained), or None. A result file must carry the row's overrides and readout; a run
     folder's ``config.toml`` must hold the row's value for every key the row overrides (other keys, such
     as the dataroot, the cache or the seed, come from the command line and may differ)."""
-    from launch.config import load_config
-
     if job.result.is_file():
         try:
             record = json.loads(job.result.read_text())
@@ -204,10 +181,10 @@ def stale_reason(job: Job) -> str | None:
                         f"has {now}; move the file (and the run folder {job.run_dir}, if any) aside to run "
                         "the row as it is defined now")
         return None
-    config_file = job.run_dir / "config.toml"
-    if job.row.baseline or not config_file.is_file():
+    folder_config = config_file(job.run_dir)
+    if job.row.baseline or not folder_config.is_file():
         return None
-    have, want = load_config(str(config_file)), load_config(str(job.row.config), job.row.overrides)
+    have, want = load_config(str(folder_config)), load_config(str(job.row.config), job.row.overrides)
     keys = [o.split("=", 1)[0].strip() for o in job.row.overrides]
     changed = [f"{k} {_setting(have, k)!r} -> {_setting(want, k)!r}" for k in keys
                if _setting(have, k) != _setting(want, k)]
@@ -273,7 +250,7 @@ def _cell(stat: dict[str, float] | None, n: int) -> str:
     return f"{stat['mean']:.3f}" + (f" ({stat['min']:.3f}-{stat['max']:.3f})" if n > 1 else "")
 
 
-def study_table(plan: Any, results: Path) -> tuple[list[dict[str, Any]], str]:
+def study_table(plan: Plan, results: Path) -> tuple[list[dict[str, Any]], str]:
     """A table's rows (aggregated over the result files present) and its markdown."""
     rows = []
     for pr in plan.rows:
@@ -314,75 +291,101 @@ def write_study_tables(config: str, results: Path) -> list[tuple[str, Table]]:
 
 
 # ------------------------------------------------------------------------------------------------ command
-def run_study(args: Any, console: Any, err_console: Any, run_cli: Any) -> int:
-    """``parallelnet compare --plan study``: list (or, with ``--execute``, run) the jobs without a result
-    file, record each as it finishes, and write the tables. Exit 2 when a result was chosen on the
-    reported split (unless ``--allow-selection-on-reported-split``)."""
-    from launch.compare import _row_train_args
+@dataclass
+class StudyOptions:
+    """What ``run_study`` lists or runs (the ``compare --plan study`` flags)."""
 
-    config = args.config or "study"
-    results = Path(args.results or Path("docs") / "results" / "study")
-    split = args.split or "val"
-    jobs = study_jobs(config, Path(args.root), results)
-    every_job = list(jobs)
-    if args.tables:
-        wanted = [t.strip() for t in str(args.tables).split(",") if t.strip()]
-        known = [name for name, _ in STUDY_TABLES]
-        unknown = [t for t in wanted if t not in known]
-        if unknown or not wanted:
-            err_console.print(f"[bold red]compare:[/] --tables {args.tables!r}: unknown table(s) "
-                              f"{', '.join(unknown) or '(none given)'}; choose from {', '.join(known)}")
-            return 2
-        jobs = [j for j in jobs if j.table in wanted]
-    if args.rows:
-        wanted = [r.strip() for r in str(args.rows).split(",") if r.strip()]
-        known = sorted({j.row.name for j in jobs})
-        unknown = [r for r in wanted if r not in known]
-        if unknown or not wanted:
-            err_console.print(f"[bold red]compare:[/] --rows {args.rows!r}: unknown row(s) "
-                              f"{', '.join(unknown) or '(none given)'}; choose from {', '.join(known)}")
-            return 2
-        jobs = [j for j in jobs if j.row.name in wanted]
+    config: str = "study"
+    root: Path = Path("runs")
+    results: Path = Path("docs") / "results" / "study"
+    split: str = "val"
+    dataroot: str | None = None
+    version: str | None = None
+    train_args: list[str] = field(default_factory=list)
+    tables: str | None = None  # comma-separated table names; None: all
+    rows: str | None = None  # comma-separated row names; None: all
+    execute: bool = False
+    allow_selection_on_reported_split: bool = False
+
+
+def _wanted(spec: str, known: list[str], flag: str, what: str) -> list[str]:
+    """The comma-separated names of ``spec``; ``ValueError`` naming the unknown ones."""
+    wanted = [t.strip() for t in spec.split(",") if t.strip()]
+    unknown = [t for t in wanted if t not in known]
+    if unknown or not wanted:
+        raise ValueError(f"{flag} {spec!r}: unknown {what}(s) {', '.join(unknown) or '(none given)'}; "
+                         f"choose from {', '.join(known)}")
+    return wanted
+
+
+def selected_jobs(jobs: list[Job], options: StudyOptions) -> list[Job]:
+    """The jobs of ``--tables`` and ``--rows`` (all when not given); ``ValueError`` for unknown names."""
+    if options.tables:
+        tables = _wanted(str(options.tables), [name for name, _ in STUDY_TABLES], "--tables", "table")
+        jobs = [j for j in jobs if j.table in tables]
+    if options.rows:
+        rows = _wanted(str(options.rows), sorted({j.row.name for j in jobs}), "--rows", "row")
+        jobs = [j for j in jobs if j.row.name in rows]
+    return jobs
+
+
+def _run_job(job: Job, every_job: list[Job], options: StudyOptions,
+             run: Callable[[list[str]], int]) -> tuple[int, bool]:
+    """List (or, with ``execute``, run and record) one pending job; -> (exit code, copied)."""
+    split = options.split
+    source = shared_result(job, every_job, split)
+    if source is not None:  # the same run, scored the same way, is recorded under another row
+        copied = " (copied)" if options.execute else " (will be copied)"
+        stdout.print(f"  {job.result.name}: the same run and evaluation as {source.parent.name}/"
+                     f"{source.name}{copied}", soft_wrap=True)
+    else:
+        cmds = job_commands(job, split, options.dataroot, options.version,
+                            row_train_args(job.row, options.train_args))
+        for argv in cmds:
+            if not options.execute:
+                stdout.print("  " + " ".join(shlex.quote(a) for a in argv), soft_wrap=True)
+            elif (rc := run(argv)) != 0:
+                return fail("compare", f"stage failed (exit {rc}): {' '.join(argv)}", rc), False
+    if not options.execute:
+        return 0, source is not None
+    record = job_record(job, split, source)
+    if record.get("selected_on") == split and not options.allow_selection_on_reported_split:
+        return fail("compare", f"{job.run_dir} was selected on {split!r}, the split it is scored on; "
+                    "set data.val_split=train_val (the study preset does) or pass "
+                    "--allow-selection-on-reported-split"), False  # nothing recorded: the job stays pending
+    atomic_write_json(job.result, record, indent=2)
+    write_study_tables(options.config, options.results)
+    return 0, source is not None
+
+
+def run_study(options: StudyOptions, run: Callable[[list[str]], int] = run_cli) -> int:
+    """List (or, with ``execute``, run with ``run``) the jobs without a result file, record each as it
+    finishes, and write the tables; -> the exit code: 2 for unknown ``tables``/``rows``, a stale record or
+    a result chosen on the reported split (unless allowed), a failed stage's own code."""
+    results = Path(options.results)
+    options.results = results
+    every_job = study_jobs(options.config, Path(options.root), results)
+    try:
+        jobs = selected_jobs(every_job, options)
+    except ValueError as err:
+        return fail("compare", err)
     stale = [reason for j in jobs if (reason := stale_reason(j)) is not None]
     for reason in stale:
-        err_console.print(f"[bold red]compare:[/] {reason}", soft_wrap=True)
+        fail("compare", reason)
     if stale:
         return 2  # nothing run, nothing written: the record and the plan disagree
     pending = [j for j in jobs if not j.result.is_file()]
-    console.print(f"study: {len(jobs) - len(pending)} of {len(jobs)} jobs recorded in {results}")
+    stdout.print(f"study: {len(jobs) - len(pending)} of {len(jobs)} jobs recorded in {results}")
     copies = 0
     for job in pending:
-        source = shared_result(job, every_job, split)
-        if source is not None:  # the same run, scored the same way, is recorded under another row
-            console.print(f"  {job.result.name}: the same run and evaluation as {source.parent.name}/"
-                          f"{source.name}" + (" (copied)" if args.execute else " (will be copied)"),
-                          soft_wrap=True)
-            copies += 1
-        else:
-            cmds = job_commands(job, split, args.dataroot, args.version,
-                                _row_train_args(job.row, args.train_arg))
-            for argv in cmds:
-                if not args.execute:
-                    console.print("  " + " ".join(shlex.quote(a) for a in argv), soft_wrap=True)
-                elif (rc := run_cli(argv)) != 0:
-                    err_console.print(f"[bold red]compare:[/] stage failed (exit {rc}): {' '.join(argv)}")
-                    return rc
-        if not args.execute:
-            continue
-        record = job_record(job, split, source)
-        if record.get("selected_on") == split and not args.allow_selection_on_reported_split:
-            err_console.print(
-                f"[bold red]compare:[/] {job.run_dir} was selected on {split!r}, the split it is scored on; "
-                "set data.val_split=train_val (the study preset does) or pass "
-                "--allow-selection-on-reported-split"
-            )
-            return 2  # nothing recorded: the job stays pending
-        atomic_write_json(job.result, record, indent=2)
-        write_study_tables(config, results)
+        code, copied = _run_job(job, every_job, options, run)
+        if code != 0:
+            return code
+        copies += copied
     if any(j.result.is_file() for j in jobs):  # a listing of a study not begun writes nothing
-        for _, table in write_study_tables(config, results):
-            console.print(table)
-    if pending and not args.execute:
-        console.print(f"[yellow]{len(pending) - copies} jobs still to run[/]"
-                      + (f", {copies} to copy" if copies else "") + " (pass --execute)")
+        for _, table in write_study_tables(options.config, results):
+            stdout.print(table)
+    if pending and not options.execute:
+        stdout.print(f"[yellow]{len(pending) - copies} jobs still to run[/]"
+                     + (f", {copies} to copy" if copies else "") + " (pass --execute)")
     return 0

@@ -29,10 +29,18 @@ from pathlib import Path
 from typing import Any
 
 from data.atomic import atomic_write_json
-from data.raster import LANE_HUE_GOAL_DEG, PARITY_GOALS, RASTER_ENGINES, RASTER_PRESETS, RasterConfig
+from data.raster import (
+    LANE_HUE_GOAL_DEG,
+    PARITY_GOALS,
+    RASTER_ENGINES,
+    RASTER_PRESETS,
+    RasterConfig,
+    parity_problems,
+)
+from launch.console import fail, stderr, stdout
 
 
-class _UsageError(ValueError):
+class UsageError(ValueError):
     """Flags that do not go together (exit code 2)."""
 
 
@@ -137,7 +145,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 @dataclasses.dataclass
-class _Job:
+class RasterizeJob:
     """What the flags resolve to."""
 
     dataroot: str | None
@@ -147,16 +155,16 @@ class _Job:
     geometry_given: bool  # the geometry came from a flag (checked by --verify), not a default
 
 
-def _resolve(args: argparse.Namespace) -> _Job:
-    """Raster config, dataroot, version and splits from the flags (``_UsageError`` / ``ConfigError``)."""
+def resolve_job(args: argparse.Namespace) -> RasterizeJob:
+    """Raster config, dataroot, version and splits from the flags (``UsageError`` / ``ConfigError``)."""
     from data.nuscenes_io import default_splits
 
     if args.out is not None and args.cache is not None:
-        raise _UsageError("give --out (one split's folder) or --cache (a root of <split> folders), not both")
+        raise UsageError("give --out (one split's folder) or --cache (a root of <split> folders), not both")
     if args.overrides and args.config is None:
-        raise _UsageError("--set overrides a --config; give --config too (e.g. --config quick)")
+        raise UsageError("--set overrides a --config; give --config too (e.g. --config quick)")
     if args.config is not None and args.preset is not None:
-        raise _UsageError("--config sets the geometry; drop --preset (or use --image-size to change it)")
+        raise UsageError("--config sets the geometry; drop --preset (or use --image-size to change it)")
     for_parity = args.parity is not None
     if args.config is not None:
         from launch.config import load_config
@@ -174,12 +182,12 @@ def _resolve(args: argparse.Namespace) -> _Job:
         default = list(default_splits(version))
     if args.image_size is not None:
         if args.image_size < 1:
-            raise _UsageError(f"--image-size must be a positive number of pixels, got {args.image_size}")
+            raise UsageError(f"--image-size must be a positive number of pixels, got {args.image_size}")
         config = dataclasses.replace(
             config, resolution=(config.meters_ahead + config.meters_behind) / args.image_size
         )
         if config.image_size[0] != args.image_size:
-            raise _UsageError(
+            raise UsageError(
                 f"--image-size {args.image_size} gives {config.image_size[0]} rows over this field of view; "
                 "choose a size that divides it"
             )
@@ -196,7 +204,7 @@ def _resolve(args: argparse.Namespace) -> _Job:
     else:
         splits = default[:1]
     if len(splits) > 1 and (args.out is not None or for_parity):
-        raise _UsageError(
+        raise UsageError(
             f"{'--parity' if for_parity else '--out'} takes one split, got {', '.join(splits)}; use --cache "
             "ROOT for several"
         )
@@ -204,64 +212,34 @@ def _resolve(args: argparse.Namespace) -> _Job:
         v is not None
         for v in (args.config, args.preset, args.image_size, args.seconds_of_history, args.engine)
     )
-    return _Job(dataroot, version, splits, config, given)
-
-
-def parity_problems(report: dict[str, Any]) -> list[str]:
-    """Why ``report`` (``data.raster.parity_report``) does not show the parity goals met: a goal missed, or
-    a figure nothing measured (no sample compared, a layer drawn by neither rendering, no lane pixel drawn
-    by both). Empty when every goal was measured and met."""
-    problems = []
-    if report["samples"] == 0:
-        failed = report["devkit_failures"]
-        why = f"the devkit failed on all {len(failed)} (first: {failed[0]})" if failed else "no samples given"
-        return [f"no sample was compared ({why}): nothing was measured"]
-    for name, goal in PARITY_GOALS.items():
-        m = report["layers"][name]
-        if m["iou"] is None:
-            problems.append(
-                f"{name}: not measured (neither rendering drew it on the {report['samples']} samples); "
-                "compare more or other samples"
-            )
-        elif m["iou"] < goal:
-            problems.append(f"{name}: IoU {m['iou']:.4f} is below the goal {goal:.2f}")
-    lane = report["layers"]["lane"]
-    hue = lane.get("mean_hue_diff_deg")
-    if lane["iou"] is not None and hue is None:
-        problems.append("lane: hue difference not measured (no pixel drawn by both); compare more samples")
-    elif hue is not None and hue > LANE_HUE_GOAL_DEG:
-        problems.append(f"lane: mean hue difference {hue:.2f} deg is above the goal {LANE_HUE_GOAL_DEG:g}")
-    return problems
+    return RasterizeJob(dataroot, version, splits, config, given)
 
 
 def _fmt(x: float | None, spec: str, scale: float = 1.0, suffix: str = "") -> str:
     return "not measured" if x is None else f"{scale * x:{spec}}{suffix}"
 
 
-def run_parity(args: argparse.Namespace, job: _Job) -> int:
-    from rich.console import Console
-    from rich.markup import escape
-    from rich.table import Table
+def _parity_tokens(args: argparse.Namespace, job: RasterizeJob) -> list[str]:
+    """``--tokens``, else ``--parity`` samples spread over the split (deterministically)."""
+    from data.nuscenes_io import split_tokens
 
-    from data.nuscenes_io import open_nuscenes, split_tokens
-    from data.raster import LayerRasterizer, parity_report
-
-    console = Console()
-    split, config = job.splits[0], job.config
-    _, helper = open_nuscenes(job.dataroot, job.version)
     if args.tokens:
         tokens = list(args.tokens)
         bad = [t for t in tokens if t.count("_") != 1]
         if bad:
-            raise _UsageError(f"--tokens takes <instance>_<sample> tokens, got {bad[0]!r}")
-    else:
-        tokens = split_tokens(split, job.dataroot)
-        n = min(args.parity, len(tokens))
-        if n < len(tokens):  # spread over the split, deterministically
-            step = len(tokens) / n
-            tokens = [tokens[int(i * step)] for i in range(n)]
-    rasterizer = LayerRasterizer(job.dataroot, job.version, config)
-    report = parity_report(rasterizer, helper, tokens, progress=not args.quiet)
+            raise UsageError(f"--tokens takes <instance>_<sample> tokens, got {bad[0]!r}")
+        return tokens
+    tokens = split_tokens(job.splits[0], job.dataroot)
+    n = min(args.parity, len(tokens))
+    if n < len(tokens):  # spread over the split, deterministically
+        step = len(tokens) / n
+        tokens = [tokens[int(i * step)] for i in range(n)]
+    return tokens
+
+
+def _parity_table(report: dict[str, Any], split: str, config: RasterConfig) -> Any:
+    from rich.table import Table
+
     table = Table(
         title=f"parity with nuscenes-devkit ({report['samples']} samples of {split}, "
         f"{config.image_size[0]}x{config.image_size[1]} px, {config.resolution:g} m/px)"
@@ -279,9 +257,25 @@ def run_parity(args: argparse.Namespace, job: _Job) -> int:
             if "mean_hue_diff_deg" in m
             else "",
         )
-    console.print(table)
+    return table
+
+
+def run_parity(args: argparse.Namespace, job: RasterizeJob) -> int:
+    """``--parity``: compare with the devkit's rendering, print the table; -> 0 when every goal was
+    measured and met, 1 otherwise (each problem one line on stderr)."""
+    from rich.markup import escape
+
+    from data.nuscenes_io import open_nuscenes
+    from data.raster import LayerRasterizer, parity_report
+
+    split, config = job.splits[0], job.config
+    _, helper = open_nuscenes(job.dataroot, job.version)
+    tokens = _parity_tokens(args, job)
+    rasterizer = LayerRasterizer(job.dataroot, job.version, config)
+    report = parity_report(rasterizer, helper, tokens, progress=not args.quiet)
+    stdout.print(_parity_table(report, split, config))
     if report["devkit_failures"]:
-        console.print(
+        stdout.print(
             f"[yellow]the devkit itself failed on {len(report['devkit_failures'])} samples "
             f"(skipped): {escape(report['devkit_failures'][0])}",
             soft_wrap=True,
@@ -292,28 +286,27 @@ def run_parity(args: argparse.Namespace, job: _Job) -> int:
     if args.parity_json:
         args.parity_json.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(args.parity_json, report, indent=2)
-        console.print(f"wrote {args.parity_json}")
+        stdout.print(f"wrote {args.parity_json}")
     if problems:
-        errors = Console(stderr=True)
         for p in problems:
-            errors.print(f"[red]parity goal not shown:[/] {escape(p)}", soft_wrap=True)
+            fail("parity goal not shown", p, 1)
         return 1
-    console.print("[green]every parity goal measured and met")
+    stdout.print("[green]every parity goal measured and met")
     return 0
 
 
-def _folders(args: argparse.Namespace, job: _Job) -> list[tuple[Path, str]]:
+def _folders(args: argparse.Namespace, job: RasterizeJob) -> list[tuple[Path, str]]:
     if args.cache is not None:
         return [(args.cache / s, s) for s in job.splits]
     if args.out is None:
-        raise _UsageError(
+        raise UsageError(
             "--out CACHE (one split's folder) or --cache ROOT (the folder data.cache names) is required, "
             "or use --parity N"
         )
     return [(args.out, job.splits[0])]
 
 
-def _verify(args: argparse.Namespace, job: _Job, console: Any) -> int:
+def _verify(args: argparse.Namespace, job: RasterizeJob) -> int:
     from data.cache import open_cache
 
     for folder, split in _folders(args, job):
@@ -326,7 +319,7 @@ def _verify(args: argparse.Namespace, job: _Job, console: Any) -> int:
             verify="full",
         )
         h, w = cache.image_size
-        console.print(
+        stderr.print(
             f"{folder}: {len(cache)} samples of {cache.manifest['split']} at {h}x{w} px in "
             f"{len(cache.manifest['shards'])} shards; every shard's sha256 verified",
             soft_wrap=True,
@@ -334,66 +327,58 @@ def _verify(args: argparse.Namespace, job: _Job, console: Any) -> int:
     return 0
 
 
-def run(args: argparse.Namespace) -> int:
-    from rich.console import Console
+def _build(args: argparse.Namespace, job: RasterizeJob, folders: list[tuple[Path, str]]) -> int:
+    """Build (or resume) each folder's cache, or with ``--index-only`` only its sample index."""
+    from data.cache import build_cache
 
-    from data.cache import CacheError, build_cache
-    from launch.config import ConfigError
+    if args.index_only:
+        from data.index import build_index
 
-    console = Console(stderr=True)
-    try:
-        job = _resolve(args)
-        if args.parity is not None:
-            if args.parity <= 0:
-                raise _UsageError("--parity needs a positive number of samples")
-            if job.dataroot is None:
-                raise _UsageError("--dataroot is required (or a --config that names one)")
-            return run_parity(args, job)
-        if args.workers < 1 or args.shard_size < 1:
-            raise _UsageError("--workers and --shard-size must be >= 1")
-        folders = _folders(args, job)
-        if args.verify:
-            return _verify(args, job, console)
-        if job.dataroot is None:
-            raise _UsageError("--dataroot is required (or a --config that names one)")
-        if args.index_only:
-            from data.index import build_index
-
-            for folder, split in folders:
-                path = build_index(job.dataroot, job.version, split).save(folder / "index.npz")
-                console.print(f"wrote {path}")
-            return 0
-        h, w = job.config.image_size
         for folder, split in folders:
-            summary = build_cache(
-                folder,
-                job.dataroot,
-                job.version,
-                split,
-                job.config,
-                workers=args.workers,
-                shard_size=args.shard_size,
-                force=args.force,
-                progress=not args.quiet,
-            )
-            state = "complete" if summary["complete"] else "partial (other ranks still working)"
-            console.print(
-                f"{summary['out']}: {split}, {summary['num_samples']} samples at {h}x{w} px in "
-                f"{summary['num_shards']} shards, {summary['rendered']} rendered, {summary['reused']} "
-                f"reused; {state}",
-                soft_wrap=True,
-            )
-    except (_UsageError, ConfigError) as exc:
-        _error(console, exc)
-        return 2
-    except (CacheError, ValueError, FileNotFoundError) as exc:  # bad split / dataroot / token / cache
-        _error(console, exc)
-        return 1
+            path = build_index(job.dataroot, job.version, split).save(folder / "index.npz")
+            stderr.print(f"wrote {path}")
+        return 0
+    h, w = job.config.image_size
+    for folder, split in folders:
+        summary = build_cache(folder, job.dataroot, job.version, split, job.config, workers=args.workers,
+                              shard_size=args.shard_size, force=args.force, progress=not args.quiet)
+        state = "complete" if summary["complete"] else "partial (other ranks still working)"
+        stderr.print(
+            f"{summary['out']}: {split}, {summary['num_samples']} samples at {h}x{w} px in "
+            f"{summary['num_shards']} shards, {summary['rendered']} rendered, {summary['reused']} "
+            f"reused; {state}",
+            soft_wrap=True,
+        )
     return 0
 
 
-def _error(console: Any, exc: BaseException) -> None:
-    """One line on stderr, never wrapped, the message taken literally (no rich markup inside it)."""
-    from rich.markup import escape
+def _rasterize(args: argparse.Namespace) -> int:
+    job = resolve_job(args)
+    if args.parity is not None:
+        if args.parity <= 0:
+            raise UsageError("--parity needs a positive number of samples")
+        if job.dataroot is None:
+            raise UsageError("--dataroot is required (or a --config that names one)")
+        return run_parity(args, job)
+    if args.workers < 1 or args.shard_size < 1:
+        raise UsageError("--workers and --shard-size must be >= 1")
+    folders = _folders(args, job)
+    if args.verify:
+        return _verify(args, job)
+    if job.dataroot is None:
+        raise UsageError("--dataroot is required (or a --config that names one)")
+    return _build(args, job, folders)
 
-    console.print(f"[red]error:[/] {escape(str(exc))}", soft_wrap=True)
+
+def run(args: argparse.Namespace) -> int:
+    """Entry of ``parallelnet rasterize``: 0; 2 for flags that do not go together or a bad config; 1 for a
+    cache, split, dataroot or token that cannot be used, or a parity goal not shown (one line each)."""
+    from data.cache import CacheError
+    from launch.config import ConfigError
+
+    try:
+        return _rasterize(args)
+    except (UsageError, ConfigError) as exc:
+        return fail("error", exc, 2)
+    except (CacheError, ValueError, FileNotFoundError) as exc:  # bad split / dataroot / token / cache
+        return fail("error", exc, 1)

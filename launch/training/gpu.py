@@ -1,5 +1,5 @@
-"""How one process runs the model (``[gpu]`` config section): the branch executor, channels_last, bf16
-autocast, ``torch.compile``, event timing.
+"""How one process runs the model, as the ``[gpu]`` section (``launch.settings.GpuConfig``) says: the branch
+executor, channels_last, bf16 autocast, ``torch.compile``; and event timing (``StepTimer``).
 
     model = prepare_model(model, cfg.gpu, device)       # executor, memory format, compile; in place
     with autocast_context(cfg.gpu, device):
@@ -21,13 +21,12 @@ import logging
 import statistics
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import nn
 
-from parallel_backbones.executors import EXECUTORS
+from launch.settings import GpuConfig
 from parallel_backbones.model import ParallelNet
 
 __all__ = ["GpuConfig", "use_channels_last", "resolve_channels_last", "channels_last_speedup",
@@ -35,35 +34,6 @@ __all__ = ["GpuConfig", "use_channels_last", "resolve_channels_last", "channels_
 CHANNELS_LAST_MIN_SPEEDUP = 1.05  # bench memory-format: a speed-up below this is noise, not a gain
 AUTO_CHANNELS_LAST = "on"  # what gpu.channels_last=auto means (docs/gpu.md: why a rule, not a timing)
 log = logging.getLogger("parallelnet.gpu")
-
-
-@dataclass
-class GpuConfig:
-    """How one process runs the model (the ``[gpu]`` table, docs/gpu.md): the branch executor and the CUDA
-    settings of single-process training and the benchmarks. None of it is architecture (checkpoints do not
-    record it); CPU runs ignore ``channels_last`` = auto and ``compile`` stays off unless asked for."""
-
-    branch_executor: str = "auto"  # auto | sequential | streams | batched (parallel_backbones.executors)
-    channels_last: str = "auto"  # auto (= on, by rule: see resolve_channels_last) | on | off
-    autocast: str = "off"  # off | bf16 (torch.autocast with bfloat16 around forward + loss)
-    compile: bool = False  # torch.compile the model's forward
-    compile_mode: str = "default"  # default | reduce-overhead | max-autotune
-
-    def validate(self) -> None:
-        if self.branch_executor not in EXECUTORS:
-            raise ValueError(
-                f"gpu.branch_executor={self.branch_executor!r} is not valid; choose one of {list(EXECUTORS)}"
-            )
-        if self.channels_last not in ("auto", "on", "off"):
-            raise ValueError(f"gpu.channels_last={self.channels_last!r}; choose auto, on or off")
-        if self.autocast not in ("off", "bf16"):
-            raise ValueError(
-                f"gpu.autocast={self.autocast!r}; choose off or bf16 (fp16 would need a gradient scaler)"
-            )
-        if self.compile_mode not in ("default", "reduce-overhead", "max-autotune"):
-            raise ValueError(
-                f"gpu.compile_mode={self.compile_mode!r}; choose default, reduce-overhead or max-autotune"
-            )
 
 
 def use_channels_last(gpu: GpuConfig, device: torch.device) -> bool:

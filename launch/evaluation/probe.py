@@ -1,54 +1,42 @@
-"""Retrain a ParallelNet run's fusion alone on its frozen branches: is the fusion the limit, or its inputs?
+"""Retrain a ParallelNet run's fusion alone on its frozen branches, scored every epoch (``parallelnet
+probe``; what it tells is in docs/model.md, "Is the fusion under-trained").
 
-    parallelnet probe --run runs/study/parallelnet-s0                        # fine-tune the run's fusion
-    parallelnet probe --run RUN --init fresh --seed 0 --seed 1 --set model.fusion_readout=minade
-    parallelnet probe --run RUN --epochs 0 --split train_val                 # the run's own numbers only
+    result = probe_fusion("runs/study/parallelnet-s0", ProbeConfig(init="fresh", seeds=[0, 1]))
 
-The run's branches (``best.pt``, eval mode: BatchNorm with its running statistics) run once over the
-training split (``--train-split``, default the run's ``data.train_split``) and the probe split
-(``--split``, default the run's selection split ``data.val_split``); their hypotheses (trajectories
-[S, N, K_b, 12, 2], logits [S, N, K_b]) and pooled features [S, N, D] stay in memory. Then the run's fusion
-module, with its trained weights (``--init checkpoint``) or the same architecture re-initialised
-(``--init fresh``; then ``--set model.fusion_dim=...`` and the other ``FRESH_FUSION_KEYS`` give it
-another architecture), is trained on them alone: ``--epochs`` passes over the training split in a data
-order seeded by ``--seed``, Adam at ``--lr``, batches of ``--batch-size``, the run's fused loss
-(``fusion.losses.total_loss`` with the run's ``[loss]``, or with ``--set loss.KEY=VALUE``, and no
-hypotheses: the auxiliary term has nothing to train, the branches never change). After epoch 0 (no
-training: the run as trained, the same numbers ``parallelnet evaluate`` computes in the agent frame) and
-after every epoch, the probe split is scored: the fused loss (``probe_loss``), minADE_5/10 and
-MissRate_5/10 of the fused output under the run's readout (``--set model.fusion_readout=R`` as for
-``evaluate``), and the union oracle (best of the N x K_b hypotheses, fixed by the branches).
-
-What it tells: if a fusion trained longer, or afresh, on the same frozen inputs scores no better than the
-jointly trained one, while its training loss keeps falling and its ``probe_loss`` rises, the fusion is not
-under-trained: what its inputs say about the scene limits the ranking, not the fusion's training
-(``docs/model.md``, point 17). Nothing is written to the run folder; ``--out FILE.json`` gets every
-epoch's record (written to a temporary name and renamed). One process, CPU or ``--device cuda``.
+The run's branches (``best.pt``, eval mode) run once over the training split and the probe split
+(``ProbeConfig.train_split`` / ``split``, default the run's ``data.train_split`` / ``data.val_split``); their
+hypotheses (trajectories [S, N, K_b, 12, 2], logits [S, N, K_b]) and pooled features [S, N, D] stay in
+memory. The run's fusion (``init="checkpoint"``) or the same architecture re-initialised (``"fresh"``,
+optionally with other ``FRESH_FUSION_KEYS``) is trained on them alone with Adam, the run's fused loss
+(``fusion.losses.total_loss``, or with ``loss.*`` overrides) and no auxiliary term. Epoch 0 is the run as
+trained; after every epoch the probe split is scored: ``probe_loss``, minADE_5/10 and MissRate_5/10 under
+the run's readout (or a readout override), and the union oracle of the N x K_b hypotheses. Nothing is
+written to the run folder.
 """
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
-import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
-from rich.console import Console
 from rich.table import Table
 from torch import Tensor, nn
 
-from data.atomic import atomic_path
 from data.metrics import prediction_metrics
 from fusion.losses import total_loss
+from launch import runs
+from launch.config import RunConfig, load_config
+from launch.console import stdout
+from launch.training.build import build_dataset, load_run_model
 from parallel_backbones.branch import BranchOutput
+from parallel_backbones.checkpoint import INFERENCE_FIELDS
+from parallel_backbones.model import build_fusion
 
-console = Console()
-err_console = Console(stderr=True, soft_wrap=True)
 INITS = ("checkpoint", "fresh")
 FRESH_FUSION_KEYS = tuple(f"model.fusion_{k}" for k in ("decoder", "dim", "heads", "layers", "inducing",
                                                        "use_feature", "layer_norm"))
@@ -61,7 +49,8 @@ class ProbeError(RuntimeError):
 
 @dataclass
 class ProbeConfig:
-    """What ``probe`` trains and scores (see the module docstring)."""
+    """What ``probe_fusion`` trains and scores (see the module docstring); ``validate`` raises
+    ``ProbeError``."""
 
     init: str = "checkpoint"  # checkpoint | fresh
     epochs: int = 10
@@ -162,7 +151,7 @@ def split_probe_overrides(overrides: list[str], init: str) -> tuple[list[str], l
 
     The branches are the run's; the loss the probe trains with may differ; a ``--init fresh`` fusion may
     also have another architecture (``FRESH_FUSION_KEYS``). Anything else is refused."""
-    from launch.evaluate import INFERENCE_OVERRIDES
+    from launch.evaluation.evaluate import INFERENCE_OVERRIDES
 
     run, fusion = [], []
     for o in overrides:
@@ -191,12 +180,9 @@ def probe_fusion(run_dir: str | Path, cfg: ProbeConfig, overrides: list[str] | N
     "split_samples", "union_oracle", "seeds": [{"seed", "epochs": [{"epoch", "train_loss" (None at
     epoch 0), "train_cls", "train_reg" (its classification and regression terms; with the select fusion
     the regression term is fixed by the frozen hypotheses), "probe_loss", "minADE_5", ...}]}]}``.
-    """
-    from launch.config import load_config
-    from launch.trainer import build_dataset, load_run_model
-    from parallel_backbones.checkpoint import INFERENCE_FIELDS
-    from parallel_backbones.model import build_fusion
 
+    :raises ProbeError: a bad option, or a run without branches and a fusion.
+    """
     cfg.validate()
     overrides = list(overrides or [])
     run_overrides, fusion_overrides = split_probe_overrides(overrides, cfg.init)
@@ -206,57 +192,71 @@ def probe_fusion(run_dir: str | Path, cfg: ProbeConfig, overrides: list[str] | N
                          "and only ParallelNet has branches and a fusion")
     fusion_cfg = run_cfg.model  # the architecture of the fusion the probe trains
     if fusion_overrides:
-        fusion_cfg = load_config(str(Path(run_dir) / "config.toml"), overrides).model
+        fusion_cfg = load_config(str(runs.config_file(run_dir)), overrides).model
     device = torch.device(cfg.device)
     model = model.to(device)
     run_train, run_val = run_cfg.data.splits()
     train_split, split = cfg.train_split or run_train, cfg.split or run_val
-    data = {}
-    for name, s, limit in (("train", train_split, cfg.max_train_samples), ("probe", split, 0)):
-        if progress:
-            console.print(f"[dim]branches over {s} ...[/dim]")
-        data[name] = frozen_outputs(model, build_dataset(run_cfg, s), device, max_samples=limit)
-    train, probe = data["train"], data["probe"]
-    loss_cfg, score_cfg = run_cfg.loss, dataclasses.replace(run_cfg.loss, fallback="closest")
-    runs = []
-    for seed in cfg.seeds:
-        torch.manual_seed(seed)  # fresh weights and the loss.fallback = "random" draws
-        if cfg.init == "checkpoint":
-            fusion = copy.deepcopy(model.fusion)
-        else:
-            fusion = build_fusion(fusion_cfg, model.branches[0].feature_dim).to(device)
-        opt = torch.optim.Adam(fusion.parameters(), lr=cfg.lr)
-        generator = torch.Generator().manual_seed(seed)
-        records = [{"epoch": 0, "train_loss": None, **score_split(fusion, probe, score_cfg, device)}]
-        if progress:
-            console.print(f"seed {seed} " + _row(records[-1]))
-        for epoch in range(1, cfg.epochs + 1):
-            fusion.train()
-            order = torch.randperm(len(train), generator=generator)
-            sums = {"loss": 0.0, "fused_cls": 0.0, "fused_reg": 0.0}
-            for i in range(0, len(order), cfg.batch_size):
-                rows = order[i:i + cfg.batch_size]
-                loss, terms = total_loss(fusion(train.hypotheses(rows, device)), None,
-                                         train.target[rows].to(device), loss_cfg)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                for k in sums:
-                    sums[k] += float(terms[k]) * len(rows)
-            records.append({"epoch": epoch, "train_loss": sums["loss"] / len(order),
-                            "train_cls": sums["fused_cls"] / len(order),
-                            "train_reg": sums["fused_reg"] / len(order),
-                            **score_split(fusion, probe, score_cfg, device)})
-            if progress:
-                console.print(f"seed {seed} " + _row(records[-1]))
-        runs.append({"seed": seed, "epochs": records})
+    train = _frozen_split(model, run_cfg, train_split, device, cfg.max_train_samples, progress)
+    probe = _frozen_split(model, run_cfg, split, device, 0, progress)
+    seeds = [{"seed": seed, "epochs": _train_fusion(model, fusion_cfg, run_cfg, cfg, seed, train, probe,
+                                                    device, progress)} for seed in cfg.seeds]
     return {
         "run": str(run_dir), "config": asdict(cfg) | {"train_split": train_split, "split": split},
         "overrides": overrides, "readout": {k: getattr(fusion_cfg, k) for k in INFERENCE_FIELDS},
         "fusion": {k: v for k, v in asdict(fusion_cfg).items() if k.startswith("fusion_")},
         "loss": asdict(run_cfg.loss), "train_samples": len(train), "split_samples": len(probe),
-        "union_oracle": union_oracle(probe), "seeds": runs,
+        "union_oracle": union_oracle(probe), "seeds": seeds,
     }
+
+
+def _frozen_split(model: nn.Module, run_cfg: RunConfig, split: str, device: torch.device, limit: int,
+                  progress: bool) -> FrozenOutputs:
+    if progress:
+        stdout.print(f"[dim]branches over {split} ...[/dim]")
+    return frozen_outputs(model, build_dataset(run_cfg, split), device, max_samples=limit)
+
+
+def _train_fusion(model: nn.Module, fusion_cfg: Any, run_cfg: RunConfig, cfg: ProbeConfig, seed: int,
+                  train: FrozenOutputs, probe: FrozenOutputs, device: torch.device,
+                  progress: bool) -> list[dict[str, Any]]:
+    """One seed: a fusion trained ``cfg.epochs`` epochs on ``train``; -> its record of every epoch."""
+    loss_cfg, score_cfg = run_cfg.loss, dataclasses.replace(run_cfg.loss, fallback="closest")
+    torch.manual_seed(seed)  # fresh weights and the loss.fallback = "random" draws
+    if cfg.init == "checkpoint":
+        fusion = copy.deepcopy(model.fusion)
+    else:
+        fusion = build_fusion(fusion_cfg, model.branches[0].feature_dim).to(device)
+    opt = torch.optim.Adam(fusion.parameters(), lr=cfg.lr)
+    generator = torch.Generator().manual_seed(seed)
+    records = [{"epoch": 0, "train_loss": None, **score_split(fusion, probe, score_cfg, device)}]
+    if progress:
+        stdout.print(f"seed {seed} " + _row(records[-1]))
+    for epoch in range(1, cfg.epochs + 1):
+        sums = _fusion_epoch(fusion, opt, train, loss_cfg, cfg.batch_size, generator, device)
+        records.append({"epoch": epoch, "train_loss": sums["loss"], "train_cls": sums["fused_cls"],
+                        "train_reg": sums["fused_reg"], **score_split(fusion, probe, score_cfg, device)})
+        if progress:
+            stdout.print(f"seed {seed} " + _row(records[-1]))
+    return records
+
+
+def _fusion_epoch(fusion: nn.Module, opt: torch.optim.Optimizer, train: FrozenOutputs, loss_cfg: Any,
+                  batch_size: int, generator: torch.Generator, device: torch.device) -> dict[str, float]:
+    """One pass over ``train`` in a seeded order; -> the mean loss and its fused terms."""
+    fusion.train()
+    order = torch.randperm(len(train), generator=generator)
+    sums = {"loss": 0.0, "fused_cls": 0.0, "fused_reg": 0.0}
+    for i in range(0, len(order), batch_size):
+        rows = order[i:i + batch_size]
+        loss, terms = total_loss(fusion(train.hypotheses(rows, device)), None,
+                                 train.target[rows].to(device), loss_cfg)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        for k in sums:
+            sums[k] += float(terms[k]) * len(rows)
+    return {k: v / len(order) for k, v in sums.items()}
 
 
 def _row(r: dict[str, Any]) -> str:
@@ -265,8 +265,8 @@ def _row(r: dict[str, Any]) -> str:
             + ", ".join(f"{k} {r[k]:.4f}" for k in METRICS))
 
 
-def print_table(result: dict[str, Any]) -> None:
-    """Every seed's and epoch's record as a rich table."""
+def result_table(result: dict[str, Any]) -> Table:
+    """Every seed's and epoch's record of a ``probe_fusion`` result as a rich table."""
     cfg = result["config"]
     table = Table(title=f"probe {result['run']}: its fusion ({cfg['init']}) trained on frozen branches "
                         f"({cfg['train_split']}), scored on {cfg['split']} (readout "
@@ -278,50 +278,4 @@ def print_table(result: dict[str, Any]) -> None:
             table.add_row(str(s["seed"]), str(r["epoch"]),
                           "-" if r["train_loss"] is None else f"{r['train_loss']:.4f}",
                           f"{r['probe_loss']:.4f}", *(f"{r[k]:.4f}" for k in METRICS))
-    console.print(table)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """``parallelnet probe`` options."""
-    parser.add_argument("--run", type=Path, required=True, help="a ParallelNet run folder (its best.pt)")
-    parser.add_argument("--init", default="checkpoint", choices=INITS,
-                        help="start from the run's trained fusion or re-initialise it")
-    parser.add_argument("--epochs", type=int, default=10,
-                        help="passes over the training split (0: score the run as trained)")
-    parser.add_argument("--lr", type=float, default=1e-3, help="Adam's learning rate (constant)")
-    parser.add_argument("--batch-size", type=int, default=32, help="training samples a step")
-    parser.add_argument("--seed", type=int, action="append", default=None,
-                        help="data order (and fresh weights) seed; repeat for several (none given: 0)")
-    parser.add_argument("--train-split", default="", help="\"\": the run's training split")
-    parser.add_argument("--split", default="",
-                        help="scored split; \"\": the run's selection split (data.val_split)")
-    parser.add_argument("--max-train-samples", type=int, default=0, help="> 0: the first rows only")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="a readout setting (model.fusion_readout, model.fusion_radius), a loss.KEY "
-                        "the probe trains with, or with --init fresh a model.fusion_* architecture "
-                        "setting (repeat)")
-    parser.add_argument("--out", type=Path, default=None, help="write the records to this JSON file")
-
-
-def run(args: argparse.Namespace) -> int:
-    """Entry of ``parallelnet probe``."""
-    if args.threads < 0:
-        err_console.print(f"error: --threads {args.threads} must be >= 0 (0: torch's default)")
-        return 2
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    cfg = ProbeConfig(args.init, args.epochs, args.lr, args.batch_size, args.seed or [0], args.train_split,
-                      args.split, args.max_train_samples, args.device)
-    try:
-        result = probe_fusion(args.run, cfg, args.overrides)
-    except (ProbeError, ValueError, FileNotFoundError, RuntimeError) as e:
-        err_console.print(f"error: {e}")
-        return 2
-    print_table(result)
-    if args.out is not None:
-        with atomic_path(args.out) as tmp:
-            tmp.write_text(json.dumps(result, indent=1) + "\n")
-        console.print(f"wrote {args.out}")
-    return 0
+    return table

@@ -1,0 +1,258 @@
+"""Plans: a table's rows (a training config, or a physics baseline) with the run folders they live in
+and the commands that train and evaluate the missing ones. Built-in plans are the paper's tables:
+``baselines`` (ParallelNet, MTP, CoverNet, physics oracle, constant velocity), ``loss`` (MTP vs angle-scaled
+loss at 3 and 12 modes) and ``layers`` (branch sets {2,3,4}, {1,2,4}, {1,2,3}, {1,2,3,4} with 1
+drivable+lane, 2 lane+agents, 3 drivable, 4 agents); a TOML file with ``[[row]]`` tables (``label``,
+``config``, ``set``, or ``baseline``) defines others.
+"""
+
+from __future__ import annotations
+
+import shlex
+import subprocess
+import sys
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from data.physics_baselines import BASELINES
+from launch.console import stdout
+from launch.evaluation.tables import Row, TableError, row_from_folder
+from launch.runs import checkpoint_file, find_summary, folder_evaluate_command, train_command
+
+PAPER_LAYERS = {1: "drivable+lane", 2: "lane+agents", 3: "drivable", 4: "agents"}
+FULL_RASTER = "drivable+lane+ped_crossing+walkway+agents"  # the single-image baselines' input
+FULL_RASTER_OVERRIDE = f'model.branch_layers=["{FULL_RASTER}"]'
+
+
+@dataclass
+class PlanRow:
+    """One row of a plan: a training config (preset or TOML path + ``--set`` overrides) or a physics
+    baseline; ``name`` is its run folder under the plan's root. ``readout``: ``evaluate --set`` overrides
+    (readout settings, e.g. ``model.fusion_readout=coverage``) that score the trained weights another way
+    (``RUN/eval/SPLIT+...``); rows that differ only in them share one training."""
+
+    label: str
+    name: str
+    config: str | None = None
+    overrides: list[str] = field(default_factory=list)
+    baseline: str | None = None
+    readout: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Plan:
+    """A named table: its title, a caption and rows."""
+
+    name: str
+    title: str
+    rows: list[PlanRow]
+    caption: str = ""
+
+
+def _layers(ids: tuple[int, ...]) -> str:
+    names = ",".join(f'"{PAPER_LAYERS[i]}"' for i in ids)
+    return f"model.branch_layers=[{names}]"
+
+
+def builtin_plan(name: str, config: str = "paper") -> Plan:
+    """The paper's three tables as plans over ``config`` (``paper`` or ``quick``, or a TOML path).
+
+    Override keys follow ``launch/config.py``: ``model.arch``, ``model.num_modes``,
+    ``model.num_branch_modes``, ``model.branch_layers``, ``loss.angle_scaling``. MTP and CoverNet take one
+    image, the full raster (:data:`FULL_RASTER`), as the devkit's ``InputRepresentation`` draws it.
+    """
+    if name == "baselines":
+        return Plan(
+            "baselines",
+            "Comparison with the baselines (paper Table 3 layout)",
+            [
+                PlanRow("MTP", "mtp", config, ["model.arch=mtp", FULL_RASTER_OVERRIDE]),
+                PlanRow("CoverNet", "covernet", config, ["model.arch=covernet", FULL_RASTER_OVERRIDE]),
+                PlanRow("Physics oracle", "physics_oracle", baseline="physics_oracle"),
+                PlanRow("Constant velocity", "constant_velocity", baseline="constant_velocity"),
+                PlanRow("ParallelNet", "parallelnet", config, []),
+            ],
+        )
+    if name == "loss":
+        # "K modes" is the whole model's mode count, as in the paper, where every branch is an MTP model
+        # of K modes: the branches' hypotheses (K_b) follow K, so the 3-mode rows are sparse models and
+        # the 12-mode rows dense ones, not one model read out at two lengths (with the ``select`` fusion,
+        # K alone only changes how many of the same hypotheses are returned)
+        rows = []
+        for modes in (12, 3):
+            rows.append(
+                PlanRow(
+                    f"Angle scaled loss {modes} modes",
+                    f"loss-angle-{modes}",
+                    config,
+                    [f"model.num_modes={modes}", f"model.num_branch_modes={modes}",
+                     "loss.angle_scaling=described"],
+                )
+            )
+            rows.append(
+                PlanRow(
+                    f"MTP loss {modes} modes",
+                    f"loss-mtp-{modes}",
+                    config,
+                    [f"model.num_modes={modes}", f"model.num_branch_modes={modes}",
+                     "loss.angle_scaling=none"],
+                )
+            )
+        return Plan("loss", "Loss function ablation (paper Table 1 layout)", rows)
+    if name == "layers":
+        sets = ((2, 3, 4), (1, 2, 4), (1, 2, 3), (1, 2, 3, 4))
+        rows = [
+            PlanRow(", ".join(map(str, ids)), "layers-" + "".join(map(str, ids)), config, [_layers(ids)])
+            for ids in sets
+        ]
+        caption = "rasterized layer ablation, " + ", ".join(f"{i}: {n}" for i, n in PAPER_LAYERS.items())
+        return Plan("layers", "Rasterized layer ablation (paper Table 2 layout)", rows, caption)
+    raise ValueError(f"unknown plan {name!r}; built-in plans are baselines, loss, layers (or a TOML path)")
+
+
+def load_plan(spec: str, config: str = "paper") -> Plan:
+    """A built-in plan name or a TOML file::
+
+    title = "My table"
+    [[row]]
+    label = "ParallelNet, 6 modes"
+    config = "quick"
+    set = ["model.num_modes=6"]
+    [[row]]
+    label = "Constant velocity"
+    baseline = "constant_velocity"
+    """
+    path = Path(spec)
+    if not path.suffix == ".toml":
+        return builtin_plan(spec, config)
+    if not path.is_file():
+        raise ValueError(f"plan file {path} does not exist")
+    with open(path, "rb") as f:
+        doc = tomllib.load(f)
+    rows = []
+    for i, r in enumerate(doc.get("row", [])):
+        unknown = set(r) - {"label", "name", "config", "set", "baseline"}
+        if unknown:
+            raise ValueError(
+                f"{path}: row {i} has unknown keys {sorted(unknown)} "
+                "(allowed: label, name, config, set, baseline)"
+            )
+        if "label" not in r or ("config" not in r and "baseline" not in r):
+            raise ValueError(f"{path}: row {i} needs a label and either config or baseline")
+        if r.get("baseline") and r["baseline"] not in BASELINES:
+            raise ValueError(f"{path}: row {i}: baseline must be one of {', '.join(BASELINES)}")
+        name = r.get("name") or "".join(c if c.isalnum() else "-" for c in r["label"].lower()).strip("-")
+        rows.append(PlanRow(r["label"], name, r.get("config"), list(r.get("set", [])), r.get("baseline")))
+    if not rows:
+        raise ValueError(f"{path}: a plan needs at least one [[row]]")
+    return Plan(path.stem, doc.get("title", path.stem), rows, doc.get("caption", ""))
+
+
+def row_train_args(pr: PlanRow, extra: list[str] | None) -> list[str]:
+    """The plan's extra training arguments for one row: a row that trains a single-image baseline
+    (``model.arch=mtp`` / ``covernet``, which train in one process) drops ``--nproc`` (the branch-parallel
+    runner's option), so ``--train-arg=--nproc=2`` can serve a whole table."""
+    extra = list(extra or [])
+    arch = next(
+        (
+            o.split("=", 1)[1].strip().strip("\"'")
+            for o in pr.overrides
+            if o.split("=", 1)[0].strip() == "model.arch"
+        ),
+        "parallelnet",
+    )
+    if arch == "parallelnet":
+        return extra
+    out, skip = [], False
+    for a in extra:
+        if skip:
+            skip = False
+        elif a == "--nproc":
+            skip = True
+        elif not a.startswith("--nproc="):
+            out.append(a)
+    return out
+
+
+def plan_rows(
+    plan: Plan,
+    root: Path,
+    split: str,
+    dataroot: str | None,
+    version: str | None,
+    extra_train: list[str] | None = None,
+) -> tuple[list[Row], list[list[str]]]:
+    """Rows of a plan (evaluated folders under ``root``) and the commands still to run, as argv lists."""
+    rows, todo = [], []
+    for pr in plan.rows:
+        run_dir = Path(root) / pr.name
+        ev = folder_evaluate_command(run_dir, split, pr.baseline, dataroot, version)
+        cmds = (
+            []
+            if pr.baseline
+            else [
+                train_command(
+                    run_dir, pr.config, pr.overrides, dataroot, version, row_train_args(pr, extra_train)
+                )
+            ]
+        )
+        cmds.append(ev)
+        config = None if pr.baseline else " ".join([str(pr.config), *(f"--set {o}" for o in pr.overrides)])
+        if find_summary(run_dir, split) is not None:
+            row = row_from_folder(run_dir, split, pr.label)
+            row.commands, row.config = cmds, config
+            rows.append(row)
+            continue
+        missing = []
+        if not pr.baseline and not checkpoint_file(run_dir, "best").is_file():
+            missing.append(shlex.split(cmds[0]))
+        missing.append(shlex.split(ev))
+        todo.extend(missing)
+        rows.append(
+            Row(pr.label, str(run_dir), config, pr.baseline or "?", None, split, cmds, note="not run yet")
+        )
+    return rows, todo
+
+
+def run_cli(argv: list[str]) -> int:
+    """Run one ``parallelnet ...`` stage in its own process, like a user at a shell (clean state, clean
+    failure boundary); -> its exit code."""
+    cmd = [sys.executable, "-m", "launch.cli", *argv[1:]] if argv[0] == "parallelnet" else argv
+    stdout.print(f"[bold]$[/] {' '.join(shlex.quote(a) for a in argv)}", soft_wrap=True)
+    return subprocess.call(cmd)
+
+
+def plan_table(
+    spec: str,
+    config: str,
+    root: Path,
+    split: str,
+    dataroot: str | None,
+    version: str | None,
+    train_args: list[str],
+    execute: bool,
+) -> tuple[Plan, list[Row]]:
+    """A plan's rows; with ``execute``, its missing rows trained and evaluated first (one subprocess a
+    stage), else the commands still to run listed.
+
+    :raises TableError: an unknown plan or a bad plan file, baselines to execute without a dataroot and
+        version (exit 2), a failed stage (its exit code)."""
+    try:
+        plan = load_plan(spec, config)
+    except ValueError as err:
+        raise TableError(str(err)) from None
+    rows, todo = plan_rows(plan, root, split, dataroot, version, train_args)
+    if todo and execute:
+        if any(r.baseline for r in plan.rows) and not (dataroot and version):
+            raise TableError("--execute with physics baselines needs --dataroot and --version")
+        for argv in todo:
+            rc = run_cli(argv)
+            if rc != 0:
+                raise TableError(f"stage failed (exit {rc}): {' '.join(argv)}", rc)
+        rows, todo = plan_rows(plan, root, split, dataroot, version, train_args)
+    elif todo:
+        stdout.print(f"[yellow]{len(todo)} commands still to run[/] (or pass --execute):")
+        for argv in todo:
+            stdout.print("  " + " ".join(shlex.quote(a) for a in argv), soft_wrap=True)
+    return plan, rows

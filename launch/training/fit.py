@@ -1,0 +1,358 @@
+"""ONE training loop for every layout: ``fit`` drives an ``Engine`` (one process or branch-parallel ranks).
+
+    engine = LocalEngine(model, ModelLoss.of(model, cfg.loss), device)     # or a FanInEngine on each rank
+    optimizer = make_optimizer(engine.named_parameters(), cfg.optim)
+    result = fit(engine, optimizer, cfg, Path("runs/quick"), train_set, val_set,
+                 ModelLoss.for_validation(model, cfg.loss))      # launch.training.trainer.train does this
+
+``fit`` knows nothing of the placement: every layout-specific step is an ``Engine`` method. Every process
+of a job calls it with the same arguments; only ``engine.is_writer`` writes the run folder
+(``launch.runs``). What a run folder holds, how ``best.pt`` is chosen and why a resumed run trains the same
+numbers are in docs/training.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from torch import nn
+from torch.utils.data import Dataset
+
+from data.dataset import epoch_batches, make_loader
+from launch import runs
+from launch.settings import OptimConfig
+from launch.training import TrainError, TrainResult
+from launch.training.predict import validate
+from launch.training.runlog import RunLog
+from parallel_backbones.checkpoint import (
+    CheckpointError,
+    atomic_torch_save,
+    check_arch,
+    make_checkpoint,
+    read_checkpoint,
+    set_rng_state,
+)
+from parallel_backbones.engine import Engine, ModelLoss
+
+if TYPE_CHECKING:  # pragma: no cover
+    from launch.config import RunConfig
+
+log = logging.getLogger("parallelnet.fit")
+
+
+def make_optimizer(
+    named_parameters: Iterable[tuple[str, nn.Parameter]], cfg: OptimConfig
+) -> torch.optim.Optimizer:
+    """The ``[optim]`` optimizer over the trainable parameters among ``named_parameters`` (in order)."""
+    params = [p for _, p in named_parameters if p.requires_grad]
+    if cfg.name == "adam":
+        return torch.optim.Adam(params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
+    if cfg.name == "adamw":
+        return torch.optim.AdamW(params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
+    return torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+
+
+def read_resume_checkpoint(out: Path, arch: dict[str, Any]) -> dict[str, Any]:
+    """``out/last.pt``, checked against the model config ``arch`` (``CheckpointError`` with the fix)."""
+    path = runs.checkpoint_file(out, "last")
+    ckpt = read_checkpoint(path)
+    check_arch(ckpt["arch"], arch, path)
+    return ckpt
+
+
+@dataclass
+class RunState:
+    """Where a run stands: ``step`` optimizer steps done, epoch ``epoch`` resumes at its batch ``batch``."""
+
+    step: int = 0
+    epoch: int = 0
+    batch: int = 0
+    best: float = math.inf
+    best_epoch: int = -1  # the epoch whose validation gave ``best``
+    stopped_early: bool = False  # train.patience ended the run
+    elapsed_s: float = 0.0  # wall seconds of fit before this process started it (earlier attempts)
+    started: float = field(default_factory=time.perf_counter)
+    last_val: dict[str, float] = field(default_factory=dict)
+
+    def wall_s(self) -> float:
+        """Wall seconds of training and validation so far, over every attempt of the run."""
+        return self.elapsed_s + time.perf_counter() - self.started
+
+    @classmethod
+    def restored(cls, engine: Engine, optimizer: torch.optim.Optimizer, ckpt: dict[str, Any],
+                 path: Path) -> RunState:
+        """Load ``ckpt`` (a ``last.pt``) into the engine, the optimizer and the RNGs; -> its state."""
+        try:
+            engine.load_checkpoint_state(ckpt["model"], optimizer, ckpt["optimizer"])
+        except CheckpointError as e:
+            raise CheckpointError(f"{path}: {e}") from None
+        set_rng_state(ckpt["rng"])
+        extra = ckpt["extra"]
+        return cls(
+            step=ckpt["step"],
+            epoch=ckpt["sampler"].get("epoch", ckpt["epoch"]),
+            batch=ckpt["sampler"].get("batch", 0),
+            best=float(extra.get("best_value", math.inf)),
+            best_epoch=int(extra.get("best_epoch", -1)),
+            stopped_early=bool(extra.get("stopped_early", False)),
+            elapsed_s=float(extra.get("elapsed_s", 0.0)),
+        )
+
+
+def _progress_bar(console: Console, enabled: bool) -> Progress:
+    return Progress(
+        TextColumn("[bold]train"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=not enabled,
+        transient=False,
+    )
+
+
+class _Fit:
+    """The state and the named steps of one ``fit`` (every process calls each step; the writer writes)."""
+
+    def __init__(self, engine: Engine, optimizer: torch.optim.Optimizer, cfg: RunConfig, out: Path,
+                 train_set: Dataset, val_set: Dataset, val_loss: ModelLoss,
+                 checkpoint: dict[str, Any] | None, console: Console) -> None:
+        self.engine, self.optimizer, self.cfg, self.out = engine, optimizer, cfg, out
+        self.train_set, self.val_set, self.val_loss, self.console = train_set, val_set, val_loss, console
+        t = cfg.train
+        self.st = (RunState() if checkpoint is None else
+                   RunState.restored(engine, optimizer, checkpoint, runs.checkpoint_file(out, "last")))
+        resume_step = None if checkpoint is None else self.st.step
+        self.log = RunLog(out, resume_step, t.tensorboard) if engine.is_writer else None
+        self.arch = dataclasses.asdict(cfg.model)
+        self.selects = t.selects(cfg.data)
+        n_batches = len(epoch_batches(len(train_set), t.batch_size, t.seed, 0))
+        self.schedule_steps = t.epochs * n_batches  # the learning-rate schedule's length; max_steps cuts it
+        self.total_steps = min(self.schedule_steps, t.max_steps) if t.max_steps else self.schedule_steps
+        self.progress = _progress_bar(console, t.progress and engine.is_writer)
+        self.task: Any = None
+        # a resumed run that already reached max_steps, or that train.patience stopped
+        self.stopped = (bool(t.max_steps) and self.st.step >= t.max_steps) or self.st.stopped_early
+        self.skipped_warned = False
+        self.window = (time.perf_counter(), 0)  # (start, samples) of the throughput window
+
+    # -------------------------------------------------------------------------------------- the loop
+    def run(self) -> None:
+        """Epochs until ``train.epochs``, ``train.max_steps`` or ``train.patience`` ends the run."""
+        self.say_if_nothing_to_train()
+        with self.progress:
+            self.task = self.progress.add_task(
+                "train", total=self.total_steps, completed=min(self.st.step, self.total_steps), info=""
+            )
+            self.engine.train()
+            self.window = (time.perf_counter(), 0)
+            while self.st.epoch < self.cfg.train.epochs and not self.stopped:
+                if self.train_epoch() or self.end_of_epoch():
+                    break
+
+    def train_epoch(self) -> bool:
+        """The rest of epoch ``st.epoch``; -> True when ``train.max_steps`` stopped it part-way (validated
+        and checkpointed where it stopped)."""
+        t, st = self.cfg.train, self.st
+        batches = epoch_batches(len(self.train_set), t.batch_size, t.seed, st.epoch)
+        kept = self.batches_to_train(batches)
+        loader = make_loader(self.train_set, [rows for _, rows in kept], self.cfg.data.num_workers,
+                             t.seed * 7919 + st.epoch)
+        for (bi, _), batch in zip(kept, loader, strict=True):
+            self.train_step(batch, bi, len(batches[bi]))
+            if t.max_steps and st.step >= t.max_steps and bi + 1 < len(batches):
+                self.validate(partial=True)
+                self.save_last(st.epoch, bi + 1)
+                self.stopped = True
+                return True
+        return False
+
+    def end_of_epoch(self) -> bool:
+        """Validate the finished epoch, select ``best.pt``, checkpoint ``last.pt``; -> True when the run
+        ends here (``train.patience`` spent or ``train.max_steps`` reached)."""
+        t, st = self.cfg.train, self.st
+        st.batch = 0
+        self.validate(partial=False)
+        st.epoch += 1
+        # only the writer holds the validation: every process takes its decision, or the others would
+        # wait for a step that never comes
+        st.stopped_early = bool(self.engine.share(self.patience_spent(st.epoch - 1)))
+        self.save_last(st.epoch, 0)
+        self.progress.update(self.task, info=f"val minADE_5 {st.last_val.get('minADE_5', float('nan')):.3f}")
+        if st.stopped_early:
+            if self.log is not None:
+                self.log.write({"kind": "stop", "step": st.step, "epoch": st.epoch - 1,
+                                "reason": f"no better {t.best_metric} for {t.patience} epochs",
+                                "best_epoch": st.best_epoch, "elapsed_s": st.wall_s()})
+            return True
+        return bool(t.max_steps and st.step >= t.max_steps)
+
+    # ------------------------------------------------------------------------------------------ steps
+    def batches_to_train(self, batches: list[list[int]]) -> list[tuple[int, list[int]]]:
+        """(batch index, this process's rows) of the epoch's batches from ``st.batch`` on; a global batch
+        smaller than the engine's data-parallel degree is skipped (every process agrees)."""
+        engine = self.engine
+        todo = [(bi, engine.shard(b)) for bi, b in enumerate(batches) if bi >= self.st.batch]
+        kept = [(bi, rows) for bi, rows in todo if len(batches[bi]) >= engine.min_batch]
+        if len(kept) < len(todo) and engine.is_writer and not self.skipped_warned:
+            log.warning("skipping a final batch smaller than the %d data-parallel shards", engine.min_batch)
+            self.skipped_warned = True
+        return kept
+
+    def train_step(self, batch: dict[str, Any], bi: int, global_batch: int) -> None:
+        """One optimizer step at the scheduled learning rate; a non-finite loss checkpoints the state
+        before the step and raises ``TrainError``."""
+        st, optim = self.st, self.cfg.optim
+        lr = optim.lr_at(st.step, self.schedule_steps)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self.optimizer.zero_grad(set_to_none=True)
+        terms = self.engine.train_step(batch["images"], batch["state"], batch["target"],
+                                       global_batch=global_batch)
+        if not math.isfinite(terms["loss"]):
+            self.save_last(st.epoch, bi)
+            raise TrainError(
+                f"loss is {terms['loss']} at step {st.step + 1}; lower optim.lr or set "
+                "optim.grad_clip (last.pt holds the state before this step)"
+            )
+        if optim.grad_clip > 0:
+            self.engine.clip_grad_norm(optim.grad_clip)
+        self.optimizer.step()
+        st.step += 1
+        self.window = (self.window[0], self.window[1] + global_batch)
+        self.log_step(terms, lr)
+        self.progress.update(self.task, completed=min(st.step, self.total_steps))
+
+    def log_step(self, terms: dict[str, float], lr: float) -> None:
+        """A ``train`` record every ``train.log_every`` steps (and at step 1), with the samples/s since the
+        last one."""
+        st = self.st
+        if self.log is None or not (st.step % self.cfg.train.log_every == 0 or st.step == 1):
+            return
+        now = time.perf_counter()
+        sps = self.window[1] / max(now - self.window[0], 1e-9)
+        self.window = (now, 0)
+        self.log.write({"kind": "train", "step": st.step, "epoch": st.epoch, **terms, "lr": lr,
+                        "samples_per_s": sps})
+        self.progress.update(self.task, info=f"loss {terms['loss']:.3f}  {sps:.1f} samples/s")
+
+    def validate(self, partial: bool) -> None:
+        """Validate the current weights (collective); the writer records the values and selects."""
+        t, st = self.cfg.train, self.st
+        metrics = validate(self.engine, self.val_set, self.val_loss, t.eval_batch_size or t.batch_size,
+                           self.cfg.data.num_workers)
+        self.engine.train()
+        state = self.engine.checkpoint_state(None)
+        if metrics is None or state is None or self.log is None:
+            return
+        st.last_val = metrics
+        self.log.write({"kind": "val", "step": st.step, "epoch": st.epoch, "partial_epoch": partial,
+                        **metrics, "elapsed_s": st.wall_s()})
+        value = metrics.get(t.best_metric)
+        if value is None:
+            raise TrainError(
+                f"train.best_metric={t.best_metric!r} is not a validation value; "
+                f"choose one of {sorted(metrics)}"
+            )
+        self.select(value, state[0])
+
+    def select(self, value: float, model_state: dict[str, Any]) -> None:
+        """``best.pt``: the best validation so far (selecting runs), or the latest weights."""
+        st, t, best = self.st, self.cfg.train, runs.checkpoint_file(self.out, "best")
+        if self.selects and not (value < st.best or not best.exists()):
+            return
+        if value < st.best or not self.selects:
+            st.best, st.best_epoch = value, st.epoch
+        extra = {"best_value": value, t.best_metric: value, "best_metric": t.best_metric,
+                 "selected_on": self.cfg.data.splits()[1] if self.selects else None}
+        ckpt = make_checkpoint(None, self.arch, step=st.step, epoch=st.epoch, model_state=model_state,
+                               extra=extra)
+        atomic_torch_save(ckpt, best)
+
+    def save_last(self, next_epoch: int, next_batch: int) -> None:
+        """``last.pt``: everything needed to continue at batch ``next_batch`` of epoch ``next_epoch``."""
+        state = self.engine.checkpoint_state(self.optimizer)
+        if state is None:
+            return
+        st = self.st
+        ckpt = make_checkpoint(
+            None,
+            self.arch,
+            step=st.step,
+            epoch=next_epoch,
+            sampler={"epoch": next_epoch, "batch": next_batch, "seed": self.cfg.train.seed},
+            extra={"best_value": st.best, "best_epoch": st.best_epoch, "stopped_early": st.stopped_early,
+                   "elapsed_s": st.wall_s()},
+            model_state=state[0],
+            optimizer_state=state[1],
+        )
+        atomic_torch_save(ckpt, runs.checkpoint_file(self.out, "last"))
+
+    def patience_spent(self, epoch: int) -> bool:
+        """Early stopping: ``train.patience`` epochs since the best validation (selecting runs only)."""
+        p = self.cfg.train.patience
+        return self.selects and p > 0 and self.st.best_epoch >= 0 and epoch - self.st.best_epoch >= p
+
+    def say_if_nothing_to_train(self) -> None:
+        t, st = self.cfg.train, self.st
+        if not ((self.stopped or st.epoch >= t.epochs) and self.engine.is_writer):
+            return
+        if st.stopped_early:
+            why = f"train.patience={t.patience} stopped it at epoch {st.epoch}"
+            self.console.print(f"{self.out}: nothing to train ({why})")
+        else:
+            why = f"step {st.step}, epoch {st.epoch}; train.epochs={t.epochs}, train.max_steps={t.max_steps}"
+            self.console.print(f"{self.out}: nothing to train ({why}); raise --epochs or --max-steps to "
+                               "continue")
+
+
+def fit(
+    engine: Engine,
+    optimizer: torch.optim.Optimizer,
+    cfg: RunConfig,
+    out: Path,
+    train_set: Dataset,
+    val_set: Dataset,
+    val_loss: ModelLoss,
+    checkpoint: dict[str, Any] | None = None,
+    console: Console | None = None,
+) -> TrainResult | None:
+    """Train with ``engine`` for ``cfg.train.epochs`` (or ``max_steps``), validating on ``val_set`` each
+    epoch with ``val_loss`` (``ModelLoss.for_validation``), writing the run folder ``out`` (its
+    ``config.toml`` is the caller's); ``checkpoint`` (``read_resume_checkpoint``) is the ``last.pt`` to
+    continue from. Every process of the job calls it with the same arguments (``engine.shard`` picks its
+    share of each batch). -> the result on the writer, ``None`` elsewhere.
+
+    :raises TrainError: a non-finite loss (``last.pt`` holds the state before that step) or a
+        ``train.best_metric`` that validation does not produce.
+    """
+    run = _Fit(engine, optimizer, cfg, out, train_set, val_set, val_loss, checkpoint,
+               console or Console(stderr=True))
+    try:
+        run.run()
+    finally:
+        if run.log is not None:
+            run.log.close()
+    if not engine.is_writer:
+        return None
+    st = run.st
+    return TrainResult(out, st.step, st.epoch, st.best, st.last_val)
