@@ -34,6 +34,22 @@ class RunFolderError(RuntimeError):
 
 
 # ------------------------------------------------------------------------------------------------ paths
+def default_run_dir(config: str, root: str | Path = "runs") -> Path:
+    """``ROOT/<config stem>-<YYYYmmdd-HHMMSS>``, the folder of a run started without ``--out``. Under
+    torchrun every rank and every ``--max-restarts`` attempt of the job gets the same one (the first rank
+    to ask picks the time, in torchrun's agent store: ``parallel_backbones.distributed.agreed_value``), so a
+    restart resumes in it instead of starting over elsewhere."""
+    import time
+
+    from parallel_backbones.distributed import agreed_value, env_world_size
+
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    if env_world_size() > 1:
+        stamp = agreed_value("default_run_dir", stamp)
+    return Path(root) / f"{Path(config).stem}-{stamp}"
+
+
+
 def config_file(run_dir: str | Path) -> Path:
     """``RUN/config.toml``."""
     return Path(run_dir) / CONFIG

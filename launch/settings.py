@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass, field
 
 from data.dataset import DataConfig
-from parallel_backbones.executors import EXECUTORS
+from parallel_backbones.executors import BATCHED_AUTOCAST, EXECUTORS
 
 SCHEDULES = ("constant", "cosine")
 SELECTIONS = ("auto", "best", "last")
@@ -111,9 +111,10 @@ class GpuConfig:
 
     branch_executor: str = "auto"  # auto | sequential | streams | batched (parallel_backbones.executors)
     channels_last: str = "auto"  # auto (= on, by rule: launch.training.gpu.resolve_channels_last) | on | off
-    autocast: str = "off"  # off | bf16 (torch.autocast with bfloat16 around forward + loss)
-    compile: bool = False  # torch.compile the model's forward
+    autocast: str = "off"  # off | bf16 (torch.autocast with bfloat16 around the training forward)
+    compile: bool = False  # torch.compile the model's forward (one process) or each rank's stages
     compile_mode: str = "default"  # default | reduce-overhead | max-autotune
+    cudnn_benchmark: bool = True  # CUDA: let cuDNN time its convolution algorithms (fixed shapes: faster)
 
     def validate(self) -> None:
         if self.branch_executor not in EXECUTORS:
@@ -126,6 +127,8 @@ class GpuConfig:
             raise ValueError(
                 f"gpu.autocast={self.autocast!r}; choose off or bf16 (fp16 would need a gradient scaler)"
             )
+        if self.branch_executor == "batched" and self.autocast == "bf16":
+            raise ValueError(BATCHED_AUTOCAST)
         if self.compile_mode not in ("default", "reduce-overhead", "max-autotune"):
             raise ValueError(
                 f"gpu.compile_mode={self.compile_mode!r}; choose default, reduce-overhead or max-autotune"

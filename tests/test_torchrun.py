@@ -37,10 +37,10 @@ STANDALONE = [*TORCHRUN, "--standalone", "--nproc-per-node", "2", "--max-restart
 STANDALONE += ["--monitor-interval", "0.2"]
 
 
-def _train_args(mini_world: Path, cache: Path, out: Path) -> list[str]:
+def _train_args(mini_world: Path, cache: Path, out: Path | None) -> list[str]:
     sets = [x for kv in [*SETTINGS, f"data.cache={json.dumps(str(cache))}"] for x in ("--set", kv)]
     data = ["--dataroot", str(mini_world), "--version", "v1.0-mini"]
-    return ["--config", TINY_PRESET, *data, *sets, "--out", str(out)]
+    return ["--config", TINY_PRESET, *data, *sets, *(["--out", str(out)] if out is not None else [])]
 
 
 def _env() -> dict[str, str]:
@@ -96,12 +96,14 @@ def test_torchrun_restarts_a_killed_rank_and_resumes_to_the_uninterrupted_result
     mini_world: Path, quick_cache: Path, one_process: Path, tmp_path: Path
 ) -> None:
     """Rank 1 is SIGKILLed entering step 4 (epoch 2); torchrun's agent restarts both ranks once, and
-    ``launch/train.py`` resumes from the epoch-1 ``last.pt`` to the uninterrupted run.
+    ``launch/train.py`` resumes from the epoch-1 ``last.pt`` to the uninterrupted run. No ``--out``: every
+    rank of both attempts writes the one default folder ``runs/<config>-<time>`` (the time the first rank
+    picked, agreed in the agent's store), so the restart resumes there instead of starting over elsewhere.
 
     Step 4, not 3: rank 0 writes the epoch-1 ``last.pt`` after the checkpoint gather, while rank 1 already
     starts step 3, so a kill entering step 3 may stop rank 0 before the file exists (the restart then finds
     no checkpoint; see docs/distributed.md). Step 3's exchange with rank 0 proves the file was written."""
-    out, marker = tmp_path / "run", tmp_path / "killed"
+    marker = tmp_path / "killed"
     cmd = [
         *STANDALONE,
         str(ROOT / "tests" / "torchrun_fault.py"),
@@ -112,11 +114,14 @@ def test_torchrun_restarts_a_killed_rank_and_resumes_to_the_uninterrupted_result
         "--marker",
         str(marker),
         "--",
-        *_train_args(mini_world, quick_cache, out),
+        *_train_args(mini_world, quick_cache, None),
     ]
     proc = subprocess.run(cmd, env=_env(), cwd=tmp_path, capture_output=True, text=True, timeout=150)
     assert proc.returncode == 0, _tail(proc.stdout) + _tail(proc.stderr)
     assert marker.read_text().startswith("rank 1 killed at its training step 4"), "the kill never happened"
+    folders = sorted((tmp_path / "runs").iterdir())
+    assert len(folders) == 1 and folders[0].name.startswith(f"{TINY_PRESET}-"), folders
+    out = folders[0]
     assert not list(out.glob("*.tmp")), "a temporary file was left behind"
     _assert_same_training(out, one_process)
 

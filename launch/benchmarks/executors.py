@@ -17,28 +17,26 @@ def executor_comparison(
     """ParallelNet in this process on ``cfg.train.device`` (1 thread on CPU) with each branch executor
     (``parallel_backbones.executors``), same batch and weights. -> {"device", "auto", "fastest", "rows"}:
     rows of executor, runs_as (``streams`` runs as ``sequential`` off CUDA), samples/s (min..max), step ms,
-    ms a scene."""
+    ms a scene, or ``error`` (the executor could not run: ``batched`` refuses autocast, a CUDA failure)."""
 
     from parallel_backbones.executors import resolve_executor
 
     device = device_of(cfg)
-    specs = []
-    for name in EXECUTOR_CHOICES:
+    rows = []
+    for name in EXECUTOR_CHOICES:  # one at a time: an executor that fails there loses only its own row
         c = copy.deepcopy(cfg)
         c.gpu.branch_executor = name
-        specs.append(BenchSpec(c, Layout("single", 1, 1), batch, warmup, steps, repeats, train=train))
-    rows = []
-    for name, times in zip(EXECUTOR_CHOICES, run_layouts(specs), strict=True):
+        spec = BenchSpec(c, Layout("single", 1, 1), batch, warmup, steps, repeats, train=train)
+        row: dict[str, Any] = {"executor": name, "runs_as": resolve_executor(name, device)}
+        try:
+            (times,) = run_layouts([spec])
+        except Exception as err:  # noqa: BLE001 - recorded in the row: the others are still measured
+            rows.append({**row, "error": f"{type(err).__name__}: {' '.join(str(err).split())}"})
+            continue
         s = summarize(times, batch)
-        rows.append(
-            {
-                "executor": name,
-                "runs_as": resolve_executor(name, device),
-                **s,
-                "ms_per_scene": 1000 / s["samples_per_s"],
-            }
-        )
-    fastest = max(rows, key=lambda r: r["samples_per_s"])["executor"]
+        rows.append({**row, **s, "ms_per_scene": 1000 / s["samples_per_s"]})
+    measured = [r for r in rows if "error" not in r]
+    fastest = max(measured, key=lambda r: r["samples_per_s"])["executor"] if measured else None
     return {
         "device": str(device),
         "auto": resolve_executor("auto", device),
@@ -57,6 +55,9 @@ def print_executor_table(console: Any, comp: dict[str, Any], batch: int) -> None
     for col in ("executor", "runs as", "samples/s", "spread", "step ms", "ms / scene"):
         table.add_column(col, justify="left" if col in ("executor", "runs as") else "right")
     for r in comp["rows"]:
+        if "error" in r:
+            table.add_row(r["executor"], r["runs_as"], "[red]not run[/]", r["error"][:60], "", "")
+            continue
         table.add_row(
             r["executor"],
             r["runs_as"],

@@ -27,7 +27,14 @@ from data.atomic import atomic_write_json
 from launch.config import RunConfig, load_config
 from launch.training.build import model_for_data, resolve_device, seed_everything
 from launch.training.fit import make_optimizer
-from launch.training.gpu import StepTimer, autocast_context, prepare_model
+from launch.training.gpu import (
+    StepTimer,
+    autocast_context,
+    autocast_factory,
+    compile_mode,
+    prepare_device,
+    prepare_model,
+)
 from parallel_backbones.distributed import available_cores, launch
 from parallel_backbones.engine import ModelLoss, ModelOutput, model_output
 
@@ -143,6 +150,7 @@ def _run_spec(spec: BenchSpec, device: torch.device, distributed: bool) -> list[
     threads = torch.get_num_threads()
     if device.type == "cpu":
         torch.set_num_threads(lay.threads)
+    prepare_device(cfg.gpu, device)
     try:
         seed_everything(cfg.train.seed)
         model = model_for_data(cfg, None)
@@ -200,11 +208,15 @@ def _fan_in_step(spec: BenchSpec, model: nn.Module, loss_fn: ModelLoss, batch: d
     from parallel_backbones.runner import FanInEngine
 
     cfg, lay = spec.cfg, spec.layout
+    import torch.distributed as dist
+
     placement = Placement.from_world(len(model.branches), lay.world, dp=lay.dp)
-    mesh = placement.build_mesh(device.type)
+    mesh = placement.build_mesh("cuda" if dist.get_backend() == "nccl" else "cpu")
     role = placement.role_from_mesh(mesh)
     dp_group = mesh["dp"].get_group() if placement.dp > 1 else None
-    engine = FanInEngine(model, placement, role, loss_fn.fan_in, device, lay.micro_batches, dp_group=dp_group)
+    model = prepare_model(model.to(device), cfg.gpu, device, compiled=False)  # the runner compiles its stages
+    engine = FanInEngine(model, placement, role, loss_fn.fan_in, device, lay.micro_batches, dp_group=dp_group,
+                         autocast=autocast_factory(cfg.gpu, device), compile_mode=compile_mode(cfg.gpu))
     opt = make_optimizer(engine.named_parameters(), cfg.optim)
     col = {k: engine.column_shard(v) for k, v in batch.items()}
 
@@ -214,7 +226,8 @@ def _fan_in_step(spec: BenchSpec, model: nn.Module, loss_fn: ModelLoss, batch: d
         opt.step()
 
     def fan_in_infer() -> None:
-        engine.infer(col["images"], col["state"])
+        with autocast_context(cfg.gpu, device):
+            engine.infer(col["images"], col["state"])
 
     if not spec.train:
         engine.eval()
@@ -229,11 +242,8 @@ def _bench_group(specs: list[BenchSpec], result: str) -> None:
 
     cfg = specs[0].cfg
     lay = specs[0].layout
-    env = init_distributed(
-        cfg.dist.timeout_s,
-        device=None if cfg.train.device == "auto" else cfg.train.device,
-        cores=lay.world * lay.threads,
-    )
+    env = init_distributed(cfg.dist.timeout_s, device=cfg.train.device, cores=lay.world * lay.threads,
+                           backend=cfg.dist.backend)
     try:
         times = [_run_spec(spec, env.device, True) for spec in specs]
         if dist.get_rank() == 0:

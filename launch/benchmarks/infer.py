@@ -147,18 +147,18 @@ def run_infer_benchmark(args: Any) -> dict[str, Any]:
     )
     rows = _latency_rows(todo, all_times, batch)
     console.print(_latency_table(rows, batch))
-    executors = None
-    if cfg.model.arch == "parallelnet" and not args.skip_executors:
-        executors = executor_comparison(cfg, batch, warmup, steps, repeats, train=False)
-        print_executor_table(console, executors, batch)
     result = {
         "benchmark": "infer", "machine": machine(), "config": cfg.to_dict(), "batch": batch,
-        "warmup": warmup, "steps": steps, "repeats": repeats, "rows": rows, "executors": executors,
+        "warmup": warmup, "steps": steps, "repeats": repeats, "rows": rows, "executors": None,
         "gpu_settings": dataclasses.asdict(cfg.gpu), "quick": quick, "paper_v100_ms_per_scene": 5.4,
     }
-    write_json(result, out / "infer.json")
+    write_json(result, out / "infer.json")  # the layouts are on disk before the executors run
     _plot(rows, out / "infer.png",
           f"batch {batch}, {cfg.raster.image_size} px, {result['machine']['processor']}")
+    if cfg.model.arch == "parallelnet" and not args.skip_executors:
+        result["executors"] = executor_comparison(cfg, batch, warmup, steps, repeats, train=False)
+        print_executor_table(console, result["executors"], batch)
+        write_json(result, out / "infer.json")
     console.print(f"wrote {out / 'infer.json'} and {out / 'infer.png'}")
     return result
 

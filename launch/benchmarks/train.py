@@ -256,20 +256,20 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
         f"T_b = {1000 * stages['T_b']:.1f} ms (one branch fwd+bwd, batch {batch}, 1 thread), "
         f"T_f = {1000 * stages['T_f']:.1f} ms (fusion + loss); bound at W = N = {n}: {bound_n:.2f}x"
     )
-    executors = None
-    if cfg.model.arch == "parallelnet" and not args.skip_executors:
-        executors = executor_comparison(cfg, batch, sw.warmup, sw.steps, sw.repeats, train=True)
-        print_executor_table(console, executors, batch)
     result = {
         "benchmark": "train", "machine": machine(), "config": cfg.to_dict(), "batch": batch,
         "warmup": sw.warmup, "steps": sw.steps, "repeats": sw.repeats, "stages": stages,
         "bound_at_N": bound_n,
-        "rows": rows, "executors": executors, "gpu_settings": dataclasses.asdict(cfg.gpu),
+        "rows": rows, "executors": None, "gpu_settings": dataclasses.asdict(cfg.gpu),
         "quick": bool(args.quick),
     }
-    write_json(result, out / "train.json")
+    write_json(result, out / "train.json")  # the layouts are on disk before the executors run
     _plot(rows, out / "train.png", f"{n} branches, {cfg.raster.image_size} px, batch {batch}, "
           f"{result['machine']['processor']} ({sw.cores} cores)")
+    if cfg.model.arch == "parallelnet" and not args.skip_executors:
+        result["executors"] = executor_comparison(cfg, batch, sw.warmup, sw.steps, sw.repeats, train=True)
+        print_executor_table(console, result["executors"], batch)
+        write_json(result, out / "train.json")
     console.print(f"wrote {out / 'train.json'} and {out / 'train.png'}")
     return result
 

@@ -46,7 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="dataset version, e.g. v1.0-mini, v1.0-trainval; default: the config's data.version",
     )
     parser.add_argument(
-        "--out", type=Path, default=None, help="run folder to write (default: runs/<config>-<timestamp>)"
+        "--out", type=Path, default=None,
+        help="run folder to write (default: runs/<config>-<timestamp>, one for every rank and restart)",
     )
     parser.add_argument("--epochs", type=int, default=None, help="override train.epochs")
     parser.add_argument(
@@ -165,7 +166,9 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         print(to_toml(cfg))
         return 0
-    out = args.out or Path("runs") / f"{Path(args.config).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+    from launch import runs
+
+    out = args.out or runs.default_run_dir(args.config)  # one folder for every rank and restart
     return _train(cfg, args, out)
 
 

@@ -173,16 +173,17 @@ def _infer_rank(
     model, cfg = load_run_model(run_dir, which=which, overrides=overrides)
     d = cfg.dist
     placement = d.placement_for(len(cfg.model.branch_layers), env_world_size())
-    env = init_distributed(d.timeout_s, device="cpu" if d.backend == "gloo" else None, cores=d.cores or None)
+    env = init_distributed(d.timeout_s, device=cfg.train.device, cores=d.cores or None, backend=d.backend)
     try:
-        mesh = placement.build_mesh(env.device.type)
+        mesh = placement.build_mesh("cuda" if env.backend == "nccl" else "cpu")
         role = placement.role_from_mesh(mesh)
         layers = [cfg.model.branch_layers[i] for i in role.branches] or [cfg.model.branch_layers[0]]
         if str(dataroot) != str(cfg.data.dataroot) or version != cfg.data.version:
             cfg.data.cache = ""
         dataset = build_eval_dataset(cfg, dataroot, version, split, branch_layers=layers)
         dp_group = mesh["dp"].get_group() if placement.dp > 1 else None
-        engine = FanInEngine(model, placement, role, None, env.device, d.micro_batches, dp_group=dp_group)
+        engine = FanInEngine(model.to(env.device), placement, role, None, env.device, d.micro_batches,
+                             dp_group=dp_group)
         outputs = predict_dataset(engine, dataset, batch_size)
         label = f"{env.device} x {env.world_size} ranks ({placement.describe()})"
         timing = time_inference(engine, dataset, batch_size=100, device_label=label)

@@ -17,7 +17,7 @@ from data import dataset as D
 from launch import runs
 from launch.config import RunConfig, load_config
 from launch.training import TrainError
-from launch.training.gpu import autocast_context, prepare_model
+from launch.training.gpu import autocast_factory, prepare_device, prepare_model
 from parallel_backbones.checkpoint import check_arch, read_checkpoint
 from parallel_backbones.engine import LocalEngine, ModelLoss, load_model_state
 from parallel_backbones.model import build_model
@@ -97,10 +97,9 @@ def model_for_data(cfg: RunConfig, train_set: Dataset | None) -> nn.Module:
 
 def local_engine(cfg: RunConfig, model: nn.Module, device: torch.device) -> LocalEngine:
     """``model`` (on ``device``, with the ``[gpu]`` settings applied) as this process's engine."""
+    prepare_device(cfg.gpu, device)
     model = prepare_model(model.to(device), cfg.gpu, device)  # docs/gpu.md
-    return LocalEngine(
-        model, ModelLoss.of(model, cfg.loss), device, lambda: autocast_context(cfg.gpu, device)
-    )
+    return LocalEngine(model, ModelLoss.of(model, cfg.loss), device, autocast_factory(cfg.gpu, device))
 
 
 def load_run_model(

@@ -30,7 +30,8 @@ from launch.settings import GpuConfig
 from parallel_backbones.model import ParallelNet
 
 __all__ = ["GpuConfig", "use_channels_last", "resolve_channels_last", "channels_last_speedup",
-           "prepare_model", "autocast_context", "StepTimer"]
+           "prepare_model", "prepare_device", "autocast_context", "autocast_factory", "compile_mode",
+           "StepTimer"]
 CHANNELS_LAST_MIN_SPEEDUP = 1.05  # bench memory-format: a speed-up below this is noise, not a gain
 AUTO_CHANNELS_LAST = "on"  # what gpu.channels_last=auto means (docs/gpu.md: why a rule, not a timing)
 log = logging.getLogger("parallelnet.gpu")
@@ -83,16 +84,17 @@ def resolve_channels_last(gpu: GpuConfig) -> str:
     return gpu.channels_last
 
 
-def prepare_model(model: nn.Module, gpu: GpuConfig, device: torch.device) -> nn.Module:
+def prepare_model(model: nn.Module, gpu: GpuConfig, device: torch.device, compiled: bool = True) -> nn.Module:
     """Apply ``gpu`` to ``model`` (already on ``device``) and return it: ParallelNet's branch executor, the
-    memory format and ``torch.compile``. The module keeps its type and state_dict keys: ParallelNet's
-    ``forward_with_hypotheses`` is compiled on the instance (what training and ``forward`` call), any other
-    model with ``nn.Module.compile``."""
+    memory format and (``compiled``) ``torch.compile``. The module keeps its type and state_dict keys:
+    ParallelNet's ``forward_with_hypotheses`` is compiled on the instance (what one process calls), any
+    other model with ``nn.Module.compile``. The branch-parallel runner calls neither: it compiles each
+    rank's stages itself (``compile_mode``), so its ranks pass ``compiled=False``."""
     if isinstance(model, ParallelNet):
         model.branch_executor = gpu.branch_executor
     if use_channels_last(gpu, device):
         model = model.to(memory_format=torch.channels_last)
-    if gpu.compile:
+    if gpu.compile and compiled:
         mode = None if gpu.compile_mode == "default" else gpu.compile_mode
         if isinstance(model, ParallelNet):
             model.forward_with_hypotheses = torch.compile(  # type: ignore[method-assign]
@@ -101,6 +103,26 @@ def prepare_model(model: nn.Module, gpu: GpuConfig, device: torch.device) -> nn.
         else:
             model.compile(mode=mode)
     return model
+
+
+def prepare_device(gpu: GpuConfig, device: torch.device) -> None:
+    """Process-wide settings of ``gpu`` for ``device``: ``torch.backends.cudnn.benchmark`` on CUDA (cuDNN
+    times its convolution algorithms once a shape and keeps the fastest; with it two runs of one command
+    can differ in float rounding on a GPU, as cuDNN's backward kernels can anyway)."""
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = gpu.cudnn_benchmark
+
+
+def autocast_factory(
+    gpu: GpuConfig, device: torch.device
+) -> Callable[[], contextlib.AbstractContextManager[Any]]:
+    """A new :func:`autocast_context` each call (what the engines wrap around their training forwards)."""
+    return lambda: autocast_context(gpu, device)
+
+
+def compile_mode(gpu: GpuConfig) -> str | None:
+    """``gpu.compile_mode`` when ``gpu.compile`` is on, else ``None`` (eager): what ``FanInEngine`` takes."""
+    return gpu.compile_mode if gpu.compile else None
 
 
 def autocast_context(gpu: GpuConfig, device: torch.device) -> contextlib.AbstractContextManager[Any]:

@@ -41,7 +41,8 @@ def predict_batches(
     shards = [engine.shard(b) for b in ordered_batches(len(dataset), batch_size)]
     shards = [rows for rows in shards if rows]  # a column's share of a short last batch may be empty
     with preserved_rng(), torch.no_grad():
-        for rows, batch in zip(shards, make_loader(dataset, shards, num_workers, 0), strict=True):
+        loader = make_loader(dataset, shards, num_workers, 0, pin_memory=engine.device.type == "cuda")
+        for rows, batch in zip(shards, loader, strict=True):
             output = engine.predict(batch["images"], batch["state"])
             if output is not None:
                 yield rows, output, batch

@@ -38,12 +38,19 @@ from launch.training.build import (
     seed_everything,
 )
 from launch.training.fit import fit, make_optimizer, read_resume_checkpoint
-from launch.training.gpu import prepare_model, resolve_channels_last
+from launch.training.gpu import (
+    autocast_factory,
+    compile_mode,
+    prepare_device,
+    prepare_model,
+    resolve_channels_last,
+)
 from parallel_backbones.checkpoint import read_checkpoint
 from parallel_backbones.distributed import (
     env_world_size,
     init_distributed,
     launch,
+    rank_device,
     setup_rank_logging,
     shutdown_distributed,
 )
@@ -91,8 +98,8 @@ def train(
         model = model_for_data(cfg, train_set)
         engine = local_engine(cfg, model, device)
         return fit_in_folder(engine, model, cfg, out, train_set, val_set, checkpoint, console)
-    # what every rank would refuse, refused here once (the ranks check it again)
-    if cfg.dist.backend != "gloo" and cfg.train.device != "auto":
+    # what every rank would refuse, refused here once (the ranks check it again); not a CUDA context
+    if rank_device(cfg.train.device, cfg.dist.backend) != "cpu":
         resolve_device(cfg.train.device)
     if train_set is None or val_set is None:
         check_data(cfg)
@@ -145,10 +152,9 @@ def run_rank(
     if restarted and runs.checkpoint_file(out, "last").is_file():
         resume = True
     runs.check_trainable(out, resume)
-    device = "cpu" if d.backend == "gloo" else (None if cfg.train.device == "auto" else cfg.train.device)
-    env = init_distributed(d.timeout_s, device=device, cores=d.cores or None)
+    env = init_distributed(d.timeout_s, device=cfg.train.device, cores=d.cores or None, backend=d.backend)
     try:
-        mesh = placement.build_mesh(env.device.type)
+        mesh = placement.build_mesh("cuda" if env.backend == "nccl" else "cpu")  # the groups' backend
         role = placement.role_from_mesh(mesh)
         logger = setup_rank_logging(role.label)
         if cfg.train.threads > 0 and env.device.type == "cpu":
@@ -159,10 +165,14 @@ def run_rank(
         layers = [cfg.model.branch_layers[i] for i in role.branches] or [cfg.model.branch_layers[0]]
         train_set, val_set = run_datasets(cfg, train_set, val_set, layers)
         seed_everything(cfg.train.seed)
-        model = prepare_model(model_for_data(cfg, train_set).to(env.device), cfg.gpu, env.device)
+        prepare_device(cfg.gpu, env.device)
+        model = prepare_model(model_for_data(cfg, train_set).to(env.device), cfg.gpu, env.device,
+                              compiled=False)
         dp_group = mesh["dp"].get_group() if placement.dp > 1 else None
         loss = ModelLoss.of(model, cfg.loss).fan_in
-        engine = FanInEngine(model, placement, role, loss, env.device, d.micro_batches, dp_group=dp_group)
+        engine = FanInEngine(model, placement, role, loss, env.device, d.micro_batches, dp_group=dp_group,
+                             autocast=autocast_factory(cfg.gpu, env.device),
+                             compile_mode=compile_mode(cfg.gpu))
         checkpoint = read_resume_checkpoint(out, dataclasses.asdict(cfg.model)) if resume else None
         return fit_in_folder(engine, model, cfg, out, train_set, val_set, checkpoint, None)
     finally:
