@@ -29,6 +29,7 @@ from parallel_backbones.distributed import DistributedRunError, init_distributed
 from parallel_backbones.model import ParallelNet
 from parallel_backbones.placement import Placement, PlacementError
 from parallel_backbones.runner import FanInEngine
+from tests.message_contract import contract_problems, message_count, recording
 
 PG_TIMEOUT_S = 30.0
 N_BRANCHES = 4
@@ -147,16 +148,17 @@ def _worker(
             dp_group=mesh["dp"].get_group() if placement.dp > 1 else None,
         )
         opt = torch.optim.Adam(engine.parameters(), lr=1e-2)
-        for step in range(steps):
-            images, state, target = make_data(step, n=n)
-            opt.zero_grad()
-            engine.train_step(
-                engine.column_shard(images),
-                engine.column_shard(state),
-                engine.column_shard(target),
-                global_batch=BATCH,
-            )
-            opt.step()
+        with recording(Path(out_dir) / "messages"):  # every message checked against NCCL's contract
+            for step in range(steps):
+                images, state, target = make_data(step, n=n)
+                opt.zero_grad()
+                engine.train_step(
+                    engine.column_shard(images),
+                    engine.column_shard(state),
+                    engine.column_shard(target),
+                    global_batch=BATCH,
+                )
+                opt.step()
         torch.save(
             {name: p.detach() for name, p in engine.named_parameters()}, Path(out_dir) / f"rank{role.rank}.pt"
         )
@@ -205,6 +207,8 @@ def test_parameters_match_single_process(
     ref = reference_params(n, chunks=placement.dp * m)
     per_rank = _collect(tmp_path, world)
     _assert_matches(per_rank, ref)
+    assert contract_problems(tmp_path / "messages") == []
+    assert (message_count(tmp_path / "messages") > 0) == (placement.mesh_rows > 1)
     # the step really trained: parameters moved away from their initialisation
     init = dict(make_model(n).named_parameters())
     assert any((ref[k] - init[k].detach()).abs().max() > 1e-3 for k in ref)
@@ -239,7 +243,8 @@ def _infer_worker(out_dir: str, n: int) -> None:
         role = placement.role_from_mesh(placement.build_mesh("cpu"))
         engine = FanInEngine(make_model(n), placement, role, None, env.device).eval()
         images, state, _ = make_data(0, n=n)
-        out = engine.infer(images, state)
+        with recording(Path(out_dir) / "messages"):
+            out = engine.infer(images, state)
         assert (out is None) == (not role.is_fusion)
         if out is not None:
             torch.save({"traj": out[0], "logits": out[1]}, Path(out_dir) / "infer.pt")
@@ -252,6 +257,7 @@ def _infer_worker(out_dir: str, n: int) -> None:
 def test_inference_matches_single_process(tmp_path: Path) -> None:
     launch(_infer_worker, 3, (str(tmp_path), 4), join_timeout_s=50)
     got = torch.load(tmp_path / "infer.pt", weights_only=True)
+    assert message_count(tmp_path / "messages") > 0 and contract_problems(tmp_path / "messages") == []
     model = make_model(4).eval()
     images, state, _ = make_data(0)
     with torch.no_grad():
