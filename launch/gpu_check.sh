@@ -8,16 +8,18 @@
 #
 # Environment: PYTHON (default .venv/bin/python, else python3), OUT, MINI_WORLD (a built mini world for the
 # tests that train on one; default worlds/mini, else the tests build one with SUMO), GPU_CHECK_STRICT=1
-# (exit 1 when a goal is missed). Every step runs under its own `timeout`, and its status is written before
+# (exit 1 when a goal is missed), GPU_CHECK_COMPILE=1 (also torch.compile's test, 1-3 minutes more: then
+# the tests step gets 300 s and the check no longer fits 7 minutes). Every step runs under its own `timeout`, and its status is written before
 # the next one starts, so a step that fails or overruns never loses what the others measured.
 # Exit status: 0 every step ran (goals are reported), 1 a step failed (or a goal, when strict), 2 no GPU.
 set -u
 cd "$(dirname "$0")/.."
+if [ "${GPU_CHECK_COMPILE:-0}" = 1 ]; then GPU_CHECK_TESTS_S=300; fi
 
 # name, limit in seconds, what it runs (the limits add up to at most 7 minutes: a rerun fits a 15-minute slot)
 STEPS=(
   "env|15|torch, CUDA and the GPU: env.json"
-  "tests|150|pytest tests/test_gpu.py: executors (fp32, bf16), the trainer, the runner on one GPU (2 and 4 ranks sharing it, 1-rank NCCL step with clipping and the checkpoint gather), resume across device counts"
+  "tests|${GPU_CHECK_TESTS_S:-150}|pytest tests/test_gpu.py: executors (fp32, bf16), the trainer, the runner on one GPU (2 and 4 ranks sharing it, 1-rank NCCL step with clipping and the checkpoint gather), resume across device counts"
   "infer|75|bench infer --preset paper --batch 100: bf16 (with the executor comparison), then fp32"
   "train|150|bench train --preset paper: bf16, single process (and DDP / branch-parallel when >= 2 GPUs), executors"
   "summary|15|one table against the goals: summary.json"
@@ -77,7 +79,9 @@ print(info)
 EOF
 NGPU=$("$PY" -c "import torch; print(torch.cuda.device_count())")
 MAXW=$(( NGPU < 2 ? 1 : 2 ))  # layouts of several GPUs (DDP, branch-parallel over NCCL) with 2 GPUs at most
-step tests "$PY" -m pytest tests/test_gpu.py -q -rs -p no:cacheprovider --junitxml="$OUT/tests.xml"
+# torch.compile's test (one to three minutes of compilation) does not fit the budget: GPU_CHECK_COMPILE=1 adds it
+KEEP=(-k "not compile"); [ "${GPU_CHECK_COMPILE:-0}" = 1 ] && KEEP=()
+step tests "$PY" -m pytest tests/test_gpu.py -q -rs -p no:cacheprovider "${KEEP[@]}" --junitxml="$OUT/tests.xml"
 COMMON=(--preset paper --device cuda --warmup 3 --steps 10 --repeats 3)
 step infer bash -c "'$PY' launch/bench.py infer ${COMMON[*]} --batch 100 --max-world $MAXW --set gpu.autocast=bf16 --out '$OUT/infer_bf16' && '$PY' launch/bench.py infer ${COMMON[*]} --batch 100 --max-world 1 --skip-executors --out '$OUT/infer_fp32'"
 step train "$PY" launch/bench.py train "${COMMON[@]}" --max-world "$MAXW" --micro-batches 1 --set gpu.autocast=bf16 --out "$OUT/train_bf16"

@@ -6,7 +6,11 @@
 - one GPU: the trainer (what ``torchrun --nproc_per_node 1`` and ``parallelnet train`` run there) with a
   branch a CUDA stream, bf16 autocast and channels_last trains what the sequential executor trains, close
   to fp32; a 1-rank NCCL fan-in engine gives the single-process outputs;
-- the NCCL fan-in runner (2 ranks) gives the single-process outputs (needs >= 2 GPUs).
+- the NCCL fan-in runner (2 ranks) gives the single-process outputs (needs >= 2 GPUs);
+- the runner's training step on one GPU: 2 and 4 gloo ranks sharing it (messages staged through pinned
+  CPU buffers, every one checked by ``tests/message_contract.py``) train what one process trains, in fp32
+  and bf16; a 1-rank NCCL step with gradient clipping and the checkpoint gather equals one process; a
+  ``last.pt`` written with 4 visible GPUs (one CUDA RNG state a device) resumes here.
 
 ``PARALLELNET_GPU_TEST_DEVICE=cpu`` runs the one-device tests on the CPU (streams fall back to sequential,
 NCCL to gloo): a check of the tests themselves where no GPU is at hand.
@@ -234,3 +238,162 @@ def test_nccl_inference_matches_single_process(tmp_path: Path, ranks: int) -> No
         traj, logits = net(*_data())
     torch.testing.assert_close(got["traj"], traj.cpu(), rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(got["logits"], logits.cpu(), rtol=1e-4, atol=1e-4)
+
+
+# ------------------------------------------------------------------ the runner on one GPU (gpu_check.sh)
+def _shared_worker(out_dir: str, autocast: str) -> None:
+    """One of several ranks sharing ``DEVICE`` (gloo, messages staged through pinned CPU buffers on CUDA):
+    two training steps of the fan-in, every message recorded for the contract check."""
+    from parallel_backbones.distributed import init_distributed, shutdown_distributed
+    from parallel_backbones.placement import Placement
+    from parallel_backbones.runner import FanInEngine
+    from tests.message_contract import recording
+
+    env = init_distributed(timeout_s=60.0, device=DEVICE.type, backend="gloo")
+    try:
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+        placement = Placement.from_world(len(LAYERS), env.world_size)
+        role = placement.role_from_mesh(placement.build_mesh("cpu"))
+        torch.manual_seed(0)
+        model = ParallelNet(_cfg(fusion_decoder="select")).to(env.device)
+        gpu = GpuConfig(autocast=autocast)
+        engine = FanInEngine(model, placement, role, _loss().fan_in, env.device,
+                             autocast=lambda: autocast_context(gpu, env.device))
+        opt = torch.optim.SGD(engine.parameters(), lr=1e-3)
+        losses = []
+        with recording(Path(out_dir) / "messages"):
+            for step in range(2):
+                images, state = _data(step)
+                opt.zero_grad()
+                losses.append(engine.train_step(images.cpu(), state.cpu(), _target(step))["loss"])
+                opt.step()
+        params = {n: p.detach().cpu() for n, p in engine.named_parameters()}
+        torch.save({"losses": losses, "params": params}, Path(out_dir) / f"rank{role.rank}.pt")
+    finally:
+        shutdown_distributed()
+
+
+def _target(step: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(1000 + step)
+    return torch.cumsum(torch.randn(B, 12, 2, generator=g) + 1.0, dim=1)
+
+
+def _loss():  # noqa: ANN202 - the engine's loss
+    from fusion.losses import LossConfig
+    from parallel_backbones.engine import ModelLoss
+
+    return ModelLoss(LossConfig(aux_weight=0.5))
+
+
+def _one_process(autocast: str) -> tuple[list[float], dict[str, torch.Tensor]]:
+    from parallel_backbones.engine import LocalEngine
+
+    torch.manual_seed(0)
+    model = ParallelNet(_cfg(fusion_decoder="select")).to(DEVICE)
+    gpu = GpuConfig(autocast=autocast)
+    engine = LocalEngine(model, _loss(), DEVICE, lambda: autocast_context(gpu, DEVICE))
+    opt = torch.optim.SGD(model.parameters(), lr=1e-3)
+    losses = []
+    for step in range(2):
+        images, state = _data(step)
+        opt.zero_grad()
+        losses.append(engine.train_step(images, state, _target(step))["loss"])
+        opt.step()
+    return losses, {n: p.detach().cpu() for n, p in model.named_parameters()}
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize(("ranks", "autocast"), [(2, "off"), (4, "off"), (2, "bf16")])
+def test_ranks_sharing_one_gpu_train_what_one_process_trains(
+    tmp_path: Path, ranks: int, autocast: str
+) -> None:
+    from parallel_backbones.distributed import launch
+    from tests.message_contract import contract_problems, message_count
+
+    launch(_shared_worker, ranks, (str(tmp_path), autocast), join_timeout_s=120)
+    got = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(ranks)]
+    ref_losses, ref_params = _one_process(autocast)
+    tol = 1e-4 if autocast == "off" else 1e-2
+    assert got[0]["losses"] == pytest.approx(ref_losses, rel=tol)
+    params = {n: v for g in got for n, v in g["params"].items()}
+    assert sorted(params) == sorted(ref_params)
+    a = torch.cat([params[n].flatten() for n in sorted(params)])
+    b = torch.cat([ref_params[n].flatten() for n in sorted(params)])
+    assert float((a - b).norm() / b.norm()) < (1e-5 if autocast == "off" else 1e-3)
+    assert message_count(tmp_path / "messages") > 0 and contract_problems(tmp_path / "messages") == []
+
+
+def _nccl_step_worker(out_dir: str) -> None:
+    from parallel_backbones.distributed import init_distributed, shutdown_distributed
+    from parallel_backbones.placement import Placement
+    from parallel_backbones.runner import FanInEngine
+
+    env = init_distributed(timeout_s=60.0, device=DEVICE.type)  # one rank: NCCL on CUDA
+    try:
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+        placement = Placement.from_world(len(LAYERS), 1)
+        role = placement.role_from_mesh(placement.build_mesh(DEVICE.type))
+        torch.manual_seed(0)
+        torch.set_num_threads(1)  # the CPU dry run: the thread count of the test process
+        engine = FanInEngine(ParallelNet(_cfg(fusion_decoder="select")).to(env.device), placement, role,
+                             _loss().fan_in, env.device)
+        opt = torch.optim.SGD(engine.parameters(), lr=1e-2, momentum=0.9)  # linear in the gradients
+        images, state = _data(0)
+        loss = engine.train_step(images.cpu(), state.cpu(), _target(0))["loss"]
+        engine.clip_grad_norm(0.05)
+        opt.step()
+        model_state, opt_state = engine.checkpoint_state(opt)
+        torch.save({"loss": loss, "backend": env.backend, "model": model_state, "optimizer": opt_state},
+                   Path(out_dir) / "step.pt")
+    finally:
+        shutdown_distributed()
+
+
+@pytest.mark.timeout(120)
+def test_one_rank_nccl_step_with_clipping_and_the_checkpoint_gather(tmp_path: Path) -> None:
+    from parallel_backbones.checkpoint import optimizer_state_by_name
+    from parallel_backbones.distributed import launch
+    from parallel_backbones.engine import LocalEngine
+
+    launch(_nccl_step_worker, 1, (str(tmp_path),), join_timeout_s=100)
+    got = torch.load(tmp_path / "step.pt", weights_only=True)
+    assert got["backend"] == ("nccl" if DEVICE.type == "cuda" else "gloo")
+    torch.manual_seed(0)
+    model = ParallelNet(_cfg(fusion_decoder="select")).to(DEVICE)
+    engine = LocalEngine(model, _loss(), DEVICE)
+    opt = torch.optim.SGD(model.parameters(), lr=1e-2, momentum=0.9)
+    images, state = _data(0)
+    loss = engine.train_step(images, state, _target(0))["loss"]
+    engine.clip_grad_norm(0.05)
+    opt.step()
+    assert got["loss"] == pytest.approx(loss, rel=1e-5)
+    assert list(got["model"]) == list(model.state_dict())  # the single-process layout, in its order
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(got["model"][name], value.cpu(), rtol=1e-4, atol=1e-5, msg=name)
+    ref = optimizer_state_by_name(opt, model.named_parameters())
+    assert sorted(got["optimizer"]["state"]) == sorted(ref["state"])
+
+
+@pytest.mark.timeout(200)
+def test_a_checkpoint_saved_with_more_visible_devices_resumes_here(tmp_path: Path) -> None:
+    """A ``last.pt`` as a run with 4 visible GPUs wrote it before this version (one CUDA RNG state a
+    device) resumes on this machine's one device, through the trainer."""
+    import json
+
+    from launch.config import load_config
+    from launch.training.trainer import train
+    from parallel_backbones.checkpoint import atomic_torch_save, read_checkpoint
+
+    sets = [f"raster.image_size={S}", "model.width_mult=0.5", "model.hidden=64", "model.fusion_dim=32",
+            "model.fusion_heads=2", "model.num_modes=6", "model.num_branch_modes=4", "train.batch_size=8",
+            "train.epochs=2", "train.log_every=1", "train.progress=false", f"train.device={DEVICE.type}"]
+    out = tmp_path / "run"
+    train(load_config("quick", [*sets, "train.max_steps=2"]), out, _Scenes(16, 0), _Scenes(8, 1))
+    ckpt = read_checkpoint(out / "last.pt")
+    state = ckpt["rng"].get("cuda", torch.zeros(16, dtype=torch.uint8))
+    ckpt["rng"]["cuda"] = [state.clone() for _ in range(4)]  # what get_rng_state_all() saved there
+    atomic_torch_save(ckpt, out / "last.pt")
+    train(load_config("quick", [*sets, "train.max_steps=4"]), out, _Scenes(16, 0), _Scenes(8, 1), resume=True)
+    steps = [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines()
+             if json.loads(x)["kind"] == "train"]
+    assert steps == [1, 2, 3, 4]
