@@ -27,7 +27,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.settings import TINY_PRESET, TINY_TRAINING
+from tests.settings import TINY_PRESET, TINY_TRAINING, repo_pythonpath
 
 REPO = Path(__file__).resolve().parent.parent
 RANK_START_LINE = re.compile(r"^\d\d:\d\d:\d\d rank \d+/\d+ \[[^\]]*\] INFO ")
@@ -68,7 +68,7 @@ def _snapshot(folder: Path) -> dict[str, str]:
 
 def _env() -> dict[str, str]:
     env = dict(os.environ)
-    env.update({"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+    env.update({"PYTHONPATH": repo_pythonpath(), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                 "PARALLELNET_CORES": "1", "COLUMNS": "80", "TERM": "dumb"})
     return env
 

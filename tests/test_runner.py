@@ -30,6 +30,7 @@ from parallel_backbones.model import ParallelNet
 from parallel_backbones.placement import Placement, PlacementError
 from parallel_backbones.runner import FanInEngine
 from tests.message_contract import contract_problems, message_count, recording
+from tests.settings import repo_pythonpath
 
 PG_TIMEOUT_S = 30.0
 N_BRANCHES = 4
@@ -481,7 +482,7 @@ def test_a_rank_killed_while_it_writes_last_pt_leaves_only_complete_files(tmp_pa
     from data.atomic import read_jsonl
 
     out = tmp_path / "run"
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent), "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "PYTHONPATH": repo_pythonpath(), "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-c", _WRITER_JOB, str(out)], env=env, stderr=subprocess.PIPE,
                             text=True)
     killed = None

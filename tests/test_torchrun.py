@@ -26,7 +26,7 @@ import torch
 
 from parallel_backbones.checkpoint import read_checkpoint
 from parallel_backbones.distributed import free_port
-from tests.settings import TINY_PRESET, TINY_TRAINING
+from tests.settings import TINY_PRESET, TINY_TRAINING, repo_pythonpath
 
 ROOT = Path(__file__).resolve().parent.parent
 PG_TIMEOUT_S = 30
@@ -44,7 +44,7 @@ def _train_args(mini_world: Path, cache: Path, out: Path | None) -> list[str]:
 
 
 def _env() -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    return {**os.environ, "PYTHONPATH": repo_pythonpath(), "OMP_NUM_THREADS": "1"}
 
 
 def _train_losses(run: Path) -> list[tuple[int, float]]:

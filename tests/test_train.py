@@ -21,6 +21,7 @@ from launch.training.trainer import train
 from parallel_backbones.checkpoint import CheckpointError
 from parallel_backbones.engine import LocalEngine, ModelLoss, model_output
 from parallel_backbones.model import build_model
+from tests.settings import repo_pythonpath
 
 REPO = Path(__file__).resolve().parent.parent
 S = 32
@@ -165,7 +166,7 @@ def test_cli_trains_on_the_mini_world(tmp_path: Path, mini_world: Path) -> None:
            "--set", "data.max_val_samples=8", "--set", "train.batch_size=8", "--set", "train.threads=1",
            "--set", "train.log_every=1"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
-                          env={**os.environ, "PYTHONPATH": str(REPO)})
+                          env={**os.environ, "PYTHONPATH": repo_pythonpath()})
     assert proc.returncode == 0, proc.stderr[-3000:]
     cfg = load_config(str(out / "config.toml"))
     assert (cfg.data.version, cfg.train.seed, cfg.data.dataroot) == ("v1.0-mini", 3, str(mini_world))

@@ -24,6 +24,7 @@ from data.world import presets
 from data.world.build import WorldExistsError, build_world
 from data.world.check import check_world
 from data.world.network import SumoError
+from tests.conftest import needs_sumo
 
 VERSION = "v1.0-mini"
 
@@ -71,7 +72,7 @@ def test_check_passes_with_baselines(mini_world: Path) -> None:
 
 
 def test_lane_arclines_reproduce_sumo_lane_shapes(mini_world: Path) -> None:
-    import sumolib
+    sumolib = pytest.importorskip("sumolib", reason="reads the SUMO networks with sumolib")
     from shapely.geometry import LineString, Point
 
     from data.world.presets import LOCATIONS
@@ -124,6 +125,7 @@ def test_boxes_face_their_motion_and_futures_point_ahead(mini_world: Path) -> No
     assert len(ahead) > 5 and np.median(ahead) > 10.0  # agent frame: heading is +y
 
 
+@needs_sumo
 def test_same_seed_gives_identical_json(mini_world: Path, tmp_path: Path) -> None:
     # Built again by the CLI in another process with another hash seed: nothing may depend on either.
     again = tmp_path / "again"
@@ -187,7 +189,7 @@ def test_refuses_non_empty_out_and_unknown_preset(tmp_path: Path) -> None:
 
 
 def test_missing_sumo_binary_is_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import sumo
+    sumo = pytest.importorskip("sumo", reason="hides the eclipse-sumo package's binaries")
 
     monkeypatch.setenv("PATH", str(tmp_path))  # nothing on PATH ...
     monkeypatch.setattr(sumo, "SUMO_HOME", str(tmp_path / "no-sumo"))  # ... nor in the package
@@ -196,6 +198,7 @@ def test_missing_sumo_binary_is_named(tmp_path: Path, monkeypatch: pytest.Monkey
     assert not (tmp_path / "w").exists()
 
 
+@needs_sumo
 def test_failure_part_way_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # A real failure after SUMO ran: traffic too sparse to find an ego car for every scene.
     tiny = presets.WorldPreset(
@@ -234,6 +237,7 @@ def test_nuscenes_io_errors(mini_world: Path, tmp_path: Path) -> None:
     assert len(split_tokens("mini_val", mini_world)) > 0
 
 
+@needs_sumo
 def test_terminated_build_leaves_nothing(tmp_path: Path) -> None:
     out = tmp_path / "w"
     repo = Path(__file__).resolve().parents[1]

@@ -32,6 +32,7 @@ from data.world.network import (
 )
 from data.world.presets import CITIES, LOCATIONS, get_preset
 from data.world.tokens import TokenFactory
+from tests.conftest import needs_sumo
 
 # Seeds nobody chose: 30 draws from [0, 2**40), fixed so the test is deterministic.
 _DRAW = random.Random("test_world_seeds")
@@ -47,6 +48,7 @@ def _network_stage(seed: int, root: Path) -> dict[str, network.RawNetwork]:
     return out
 
 
+@needs_sumo
 def test_network_stage_connected_and_distinct_over_30_seeds(tmp_path: Path) -> None:
     kinds = {CITIES[loc].kind for loc in LOCATIONS}
     assert kinds == {"grid", "spider", "rand"}  # every city kind is covered, 30 seeds each
@@ -66,6 +68,7 @@ def test_network_stage_connected_and_distinct_over_30_seeds(tmp_path: Path) -> N
     assert len(set(SEEDS)) == 30 and len(shares) == 30 * len(LOCATIONS)
 
 
+@needs_sumo
 def test_unusable_networks_are_pruned_to_their_connected_core(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -106,6 +109,7 @@ def test_geometry_repairs_never_raise() -> None:
     assert rep.as_dict() == {"invalid_polygons": 1, "topology_retries": 1}
 
 
+@needs_sumo
 def test_map_export_repairs_an_invalid_junction_shape(tmp_path: Path) -> None:
     # A real SUMO network whose T junction has a self-intersecting (bow-tie) custom shape.
     (tmp_path / "n.nod.xml").write_text(
@@ -190,6 +194,7 @@ def test_vehicle_box_centres_stay_on_the_drivable_area(mini_world: Path) -> None
     assert off <= total * 1e-3, f"{off} of {total} vehicle centres off the drivable area"
 
 
+@needs_sumo
 @pytest.mark.parametrize("seed", [SEEDS[0], 7])
 def test_other_seeds_build_and_pass_check(seed: int, tmp_path: Path) -> None:
     out = tmp_path / "w"
@@ -211,6 +216,7 @@ def test_other_seeds_build_and_pass_check(seed: int, tmp_path: Path) -> None:
     assert gt <= 0.01 and 0.5 <= report.baselines["PhysicsOracle"]["MissRateTopK_2_1"] <= 0.95
 
 
+@needs_sumo
 def test_sweep_net_only_resumes(tmp_path: Path) -> None:
     from launch.cli import main
 
