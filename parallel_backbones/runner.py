@@ -13,7 +13,7 @@ do not matter). For every micro-batch ``i`` of a dp column's batch:
   backbone).
 
 With ``dp > 1`` each module set is wrapped in ``DistributedDataParallel`` over the mesh's ``dp``
-group (``broadcast_buffers=False``: each replica keeps the BatchNorm statistics of its own shard, as a
+group (no buffer sync before a forward: each replica keeps the BatchNorm statistics of its own shard, as a
 process of a single-process run would, and no buffer broadcast precedes every micro-batch; checkpoints
 hold dp column 0's); micro-batches accumulate under ``no_sync`` and the gradient all-reduce happens once a
 step. Under ``autocast`` (bf16) the stages' forwards run in bf16, everything on the wire is float32
@@ -26,6 +26,7 @@ or staged through pinned CPU buffers (gloo with a CUDA device: several ranks sha
 from __future__ import annotations
 
 import contextlib
+import inspect
 import logging
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
@@ -141,12 +142,16 @@ class FanInEngine:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
             ids = [device.index] if device.type == "cuda" else None
+            # replicas keep their own BatchNorm statistics: no buffer sync before each forward (torch
+            # >= 2.14 names it forward_sync_buffers, deprecating broadcast_buffers; their init sync copies
+            # buffers that the same seed made equal anyway)
+            params = inspect.signature(DDP.__init__).parameters
+            no_sync = {"forward_sync_buffers": False} if "forward_sync_buffers" in params else {
+                "broadcast_buffers": False}
             if self.stage is not None:
-                self.stage = DDP(self.stage, process_group=dp_group, device_ids=ids,
-                                 broadcast_buffers=False)
+                self.stage = DDP(self.stage, process_group=dp_group, device_ids=ids, **no_sync)
             if self.fusion is not None:
-                self.fusion = DDP(self.fusion, process_group=dp_group, device_ids=ids,
-                                  broadcast_buffers=False)
+                self.fusion = DDP(self.fusion, process_group=dp_group, device_ids=ids, **no_sync)
         if compile_mode is not None:
             mode = None if compile_mode == "default" else compile_mode
             for mod in (self.stage, self.fusion):
