@@ -318,3 +318,24 @@ def test_study_stops_on_a_result_or_run_made_under_an_older_row_definition(
                 run / "config.toml")  # the row's settings; what the command line sets may differ
     assert main(base) == 0
     assert "--out " + str(run) in capsys.readouterr().out
+
+
+def test_the_branch_table_shares_the_reference_runs_and_gives_history_its_own_cache(tmp_path: Path) -> None:
+    from launch.experiments.study import rasterize_command, row_cache, study_jobs
+
+    jobs = study_jobs("study", tmp_path / "runs", tmp_path / "results")
+    branch = [j for j in jobs if j.table == "branch"]
+    assert sorted({j.row.name for j in branch}) == ["mtp", "mtp-history", "mtp-width", "parallelnet",
+                                                    "parallelnet-history", "parallelnet-width"]
+    assert {j.seed for j in branch} == {0, 1}
+    by = {(j.table, j.row.name, j.seed): j.run_dir for j in jobs}
+    assert by[("branch", "parallelnet", 0)] == by[("baselines", "parallelnet", 0)]  # one run, two tables
+    history = next(j for j in branch if j.row.name == "parallelnet-history")
+    args, cache = row_cache(history.row, ["--nproc=2", "--set=data.cache=runs/study/cache"])
+    assert cache == "runs/study/cache+raster.seconds_of_history=1"
+    assert args == ["--nproc=2", f"--set=data.cache={cache}"]
+    assert row_cache(next(j for j in branch if j.row.name == "mtp-width").row, ["--set", "data.cache=c"]) == (
+        ["--set", "data.cache=c"], None)  # no raster change: the study's cache
+    argv = rasterize_command(history.row, cache, "worlds/small", "v1.0-trainval")
+    assert argv[:2] == ["parallelnet", "rasterize"] and "raster.seconds_of_history=1" in argv
+    assert [argv[i + 1] for i, a in enumerate(argv) if a == "--split"] == ["train", "train_val", "val"]

@@ -11,6 +11,7 @@ done. ``<results>/<table>.md`` / ``.json`` give per column the mean over the see
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -38,7 +39,11 @@ from launch.runs import (
     training_finished,
 )
 
-STUDY_TABLES = (("baselines", (0, 1, 2)), ("layers", (0, 1)), ("loss", (0, 1)))
+STUDY_TABLES = (("baselines", (0, 1, 2)), ("layers", (0, 1)), ("loss", (0, 1)), ("branch", (0, 1)))
+# the branch side (docs/evaluation.md): more capacity (MobileNetV2 at width 0.5) and 1 s of faded agent
+# history (the devkit's representation), each for ParallelNet and MTP, beside both at the config's setting
+BRANCH_VARIANTS = (("width 0.5", "width", ["model.width_mult=0.5"]),
+                   ("1 s history", "history", ["raster.seconds_of_history=1"]))
 # the original fusion (PMA seeds decoded afresh, default head initialisation) as one named variant
 ORIGINAL_FUSION = ["model.fusion_decoder=pma", "model.head_init=default"]
 # readouts scored on the chosen row's own runs (rows with no training of their own); ``minade`` also on
@@ -64,6 +69,9 @@ def study_plans(config: str) -> list[tuple[Plan, tuple[int, ...]]]:
     """The study's tables as (``Plan``, seeds) over ``config``."""
     out = []
     for name, seeds in STUDY_TABLES:
+        if name == "branch":
+            out.append((branch_plan(config), seeds))
+            continue
         plan = builtin_plan(name, config)
         if name == "baselines":
             learned = [r for r in plan.rows if not r.baseline and r.name != "parallelnet"]
@@ -105,6 +113,46 @@ def equal_candidate_rows(config: str, learned: list[PlanRow]) -> list[PlanRow]:
         rows.append(PlanRow(label + ", minADE readout)", f"{base.name}-c{union}-minade", config,
                             list(overrides), readout=list(MINADE_READOUT)))
     return rows
+
+
+def branch_plan(config: str) -> Plan:
+    """The branch-side table: ParallelNet and MTP at ``config``'s setting (the baselines rows' runs) and
+    with each of ``BRANCH_VARIANTS``."""
+    base = builtin_plan("baselines", config)
+    pn, mtp = (next(r for r in base.rows if r.name == n) for n in ("parallelnet", "mtp"))
+    pn.label = "ParallelNet"
+    rows = [pn, mtp]
+    for label, tag, sets in BRANCH_VARIANTS:
+        rows += [PlanRow(f"ParallelNet ({label})", f"parallelnet-{tag}", config, [*pn.overrides, *sets]),
+                 PlanRow(f"MTP ({label})", f"mtp-{tag}", config, [*mtp.overrides, *sets])]
+    return Plan("branch", "The branch side: capacity and agent history, ParallelNet and MTP alike", rows,
+                "width: MobileNetV2 width multiplier (the config's 0.25); history: raster.seconds_of_history")
+
+
+def row_cache(row: PlanRow, train_args: list[str]) -> tuple[list[str], str | None]:
+    """A row that changes raster settings reads its own raster cache: ``train_args`` with ``data.cache=ROOT``
+    turned into ``ROOT+<the row's raster settings>``, and that cache's root (``None`` for the others)."""
+    raster = [o.strip() for o in row.overrides if o.strip().startswith("raster.")]
+    if not raster:
+        return train_args, None
+    out, root = [], None
+    for a in train_args:
+        flag, _, kv = a.partition("=") if a.startswith("--set=") else ("", "", a)
+        if kv.startswith("data.cache="):
+            root = kv.split("=", 1)[1].strip().strip("\"'") + "+" + "+".join(raster)
+            kv = f"data.cache={root}"
+            a = f"{flag}={kv}" if flag else kv
+        out.append(a)
+    return out, root
+
+
+def rasterize_command(row: PlanRow, cache: str, dataroot: str | None, version: str | None) -> list[str]:
+    """The ``parallelnet rasterize`` command that writes a row's own cache (train, train_val, val)."""
+    argv = ["parallelnet", "rasterize", "--config", str(row.config), "--cache", cache, "--quiet"]
+    argv += [x for o in row.overrides if o.startswith("raster.") for x in ("--set", o)]
+    argv += ["--dataroot", dataroot] if dataroot else []
+    argv += ["--version", version] if version else []
+    return [*argv, *(x for split in ("train", "train_val", "val") for x in ("--split", split))]
 
 
 def _run_key(row: PlanRow) -> str:
@@ -244,6 +292,44 @@ def aggregate(records: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+COSTS_FILE = "costs.json"  # <results>/costs.json: the counted costs of rows, so tables are quick to rewrite
+
+
+def _config_cost(results: Path, config: str, overrides: tuple[str, ...],
+                 lattice_size: int | None) -> dict[str, Any] | None:
+    """``parallel_backbones.cost.config_cost`` of a row's config, kept in ``<results>/costs.json``."""
+    from parallel_backbones.cost import config_cost
+
+    model = load_config(config, list(overrides)).model
+    if model.arch == "covernet" and not lattice_size:
+        return None
+    key = json.dumps([dataclasses.asdict(model), lattice_size], sort_keys=True)
+    path = results / COSTS_FILE
+    known = json.loads(path.read_text()) if path.is_file() else {}
+    if key not in known:
+        known[key] = config_cost(model, lattice_size).to_dict()
+        atomic_write_json(path, known, indent=1)
+    return known[key]
+
+
+def row_cost(row: PlanRow, records: list[dict[str, Any]], results: Path) -> dict[str, Any] | None:
+    """Candidates, parameters and training FLOPs a sample of a row: as its evaluation recorded them, or
+    counted from the row's config (CoverNet's set size from any CoverNet result that recorded it)."""
+    recorded = next((r["cost"] for r in records if r.get("cost")), None)
+    if recorded is not None or row.baseline:
+        return recorded
+    sizes = [json.loads(f.read_text()).get("cost", {}) for f in results.glob("*/covernet*-s*.json")]
+    size = next((c.get("lattice_size") for c in sizes if c.get("lattice_size")), None)
+    return _config_cost(results, str(row.config), (*row.overrides, *row.readout), size)
+
+
+def _cost_cells(cost: dict[str, Any] | None) -> list[str]:
+    if not cost:
+        return ["-", "-", "-"]
+    flops = cost["train_flops_per_sample"] / 1e9
+    return [str(cost["candidates"]), f"{cost['parameters'] / 1e6:.2f}", f"{flops:.3f}"]
+
+
 def _cell(stat: dict[str, float] | None, n: int) -> str:
     if stat is None:
         return "n/a"
@@ -259,12 +345,17 @@ def study_table(plan: Plan, results: Path) -> tuple[list[dict[str, Any]], str]:
         pattern = re.compile(re.escape(pr.name) + (r"\.json" if pr.baseline else r"-s\d+\.json"))
         files = sorted(f for f in (results / plan.name).glob(f"{pr.name}*.json") if pattern.fullmatch(f.name))
         recs = [json.loads(f.read_text()) for f in files]
-        rows.append({"label": pr.label, "row": pr.name, "overrides": pr.overrides, **aggregate(recs)})
-    head = "| Method | seeds | " + " | ".join(h for h, _ in PAPER_COLUMNS) + " | train min |"
-    lines = [f"### {plan.title}", "", "Mean over seeds (min-max); selected on `train_val`, scored on `val`.",
-             "", head, "|" + "---|" * (len(PAPER_COLUMNS) + 3)]
+        cost = row_cost(pr, recs, results) if recs else None
+        rows.append({"label": pr.label, "row": pr.name, "overrides": pr.overrides, **aggregate(recs),
+                     "cost": cost})
+    head = ("| Method | seeds | " + " | ".join(h for h, _ in PAPER_COLUMNS)
+            + " | candidates | params (M) | train GFLOP a sample | train min |")
+    lines = [f"### {plan.title}", "", "Mean over seeds (min-max); selected on `train_val`, scored on `val`. "
+             "Candidates: the modes the readout chooses the K from; GFLOP: one training sample's forward and "
+             "backward, counted (`parallel_backbones.cost`).",
+             "", head, "|" + "---|" * (len(PAPER_COLUMNS) + 6)]
     for r in rows:
-        cells = [_cell(r.get(key), r["n"]) for _, key in PAPER_COLUMNS]
+        cells = [_cell(r.get(key), r["n"]) for _, key in PAPER_COLUMNS] + _cost_cells(r["cost"])
         wall = f"{r['train_min']:.1f}" if r["train_min"] else "-"
         lines.append(f"| {r['label']} | {r['n']} | " + " | ".join(cells) + f" | {wall} |")
     if plan.caption:
@@ -339,8 +430,10 @@ def _run_job(job: Job, every_job: list[Job], options: StudyOptions,
         stdout.print(f"  {job.result.name}: the same run and evaluation as {source.parent.name}/"
                      f"{source.name}{copied}", soft_wrap=True)
     else:
-        cmds = job_commands(job, split, options.dataroot, options.version,
-                            row_train_args(job.row, options.train_args))
+        train_args, cache = row_cache(job.row, row_train_args(job.row, options.train_args))
+        cmds = job_commands(job, split, options.dataroot, options.version, train_args)
+        if cache is not None and any(c[1] == "train" for c in cmds):  # the row's cache first (it resumes)
+            cmds.insert(0, rasterize_command(job.row, cache, options.dataroot, options.version))
         for argv in cmds:
             if not options.execute:
                 stdout.print("  " + " ".join(shlex.quote(a) for a in argv), soft_wrap=True)
