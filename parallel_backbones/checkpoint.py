@@ -197,9 +197,8 @@ def check_arch(saved: Mapping[str, Any], expected: Mapping[str, Any],
             for k in keys if saved.get(k) != expected.get(k)]
     if diff:
         raise CheckpointError(f"{path} was saved for another architecture ({'; '.join(diff)}). "
-                              "Build the model "
-                              "from the checkpoint's own config (launch.trainer.load_run_model) or pass the "
-                              "matching model settings")
+                              "Build the model from the checkpoint's own config "
+                              "(launch.training.build.load_run_model) or pass the matching model settings")
 
 
 def load_checkpoint(path: str | Path, model: nn.Module | None = None, arch: Mapping[str, Any] | None = None,

@@ -5,16 +5,25 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from collections.abc import Iterator
+from typing import Any, Protocol
 
 import torch
 import torch.distributed as dist
-from torch import Tensor
+from torch import Tensor, nn
 
 from parallel_backbones.checkpoint import optimizer_state_by_name
+from parallel_backbones.placement import RankRole
 
-if TYPE_CHECKING:  # pragma: no cover
-    from parallel_backbones.runner import FanInEngine
+
+class PlacedModel(Protocol):
+    """What the gather needs of a rank's engine (``parallel_backbones.runner.FanInEngine``): its role,
+    the whole model it placed parts of, and its own parameters under the single-process names."""
+
+    role: RankRole
+    model: nn.Module
+
+    def named_parameters(self) -> Iterator[tuple[str, nn.Parameter]]: ...
 
 
 def _to_cpu(obj: Any) -> Any:
@@ -28,7 +37,7 @@ def _to_cpu(obj: Any) -> Any:
 
 
 def gather_checkpoint_state(
-    engine: FanInEngine, optimizer: torch.optim.Optimizer | None
+    engine: PlacedModel, optimizer: torch.optim.Optimizer | None
 ) -> tuple[dict[str, Tensor], dict[str, Any] | None] | None:
     """Collective: every branch's and the fusion's weights (and name-keyed optimizer state) on rank 0.
 
@@ -72,4 +81,4 @@ def gather_checkpoint_state(
     return ordered, (opt_state if optimizer is not None else None)
 
 
-__all__ = ["gather_checkpoint_state"]
+__all__ = ["PlacedModel", "gather_checkpoint_state"]

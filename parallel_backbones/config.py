@@ -1,8 +1,8 @@
 """``ModelConfig``: the architecture of ParallelNet and the baselines, beside the models it describes.
 
 It holds the architecture only (what a checkpoint's weights need): how the branches run on a device is
-the ``[gpu]`` table's ``branch_executor`` (``launch.gpu.GpuConfig``). It is the ``[model]`` table of a run
-config; ``launch.config.RunConfig`` composes it with the other owners' configs. ``validate`` raises
+the ``[gpu]`` table's ``branch_executor`` (``launch.settings.GpuConfig``). It is the ``[model]`` table of a
+run config; ``launch.config.RunConfig`` composes it with the other owners' configs. ``validate`` raises
 ``ValueError`` naming the field and the fix."""
 
 from __future__ import annotations

@@ -3,11 +3,11 @@
     engine = LocalEngine(model, ModelLoss.of(model, cfg.loss), device)         # one process
     engine = FanInEngine(model, placement, role, loss.fan_in, device, ...)      # branch-parallel ranks
 
-``launch.fit.fit`` and ``launch.predict`` drive either one through this protocol only, so they never know
-which layout runs (as torchtitan's train loop never knows which parallelism is on): a training step
-returns the loss terms already reduced over the ranks, ``predict`` returns the fused output with every
-branch's hypotheses on the processes that hold the fusion, and the checkpoint state comes back in the
-single-process layout (``branches.{i}.*``, ``fusion.*``) on the writer, whatever the placement.
+``launch.training.fit.fit`` and ``launch.training.predict`` drive either one through this protocol only, so
+they never know which layout runs (as torchtitan's train loop never knows which parallelism is on): a
+training step returns the loss terms already reduced over the ranks, ``predict`` returns the fused output
+with every branch's hypotheses on the processes that hold the fusion, and the checkpoint state comes back in
+the single-process layout (``branches.{i}.*``, ``fusion.*``) on the writer, whatever the placement.
 
 This module also holds what turns a model's output into its training loss (:class:`ModelLoss`) for
 ParallelNet and the devkit baselines; it imports no ``torch.distributed``.
@@ -246,7 +246,7 @@ class LocalEngine:
     """The whole model in this process on ``device``.
 
     Args:
-        model: any model of this project (already on ``device``, see ``launch.gpu.prepare_model``).
+        model: any model of this project (already on ``device``, see ``launch.training.gpu.prepare_model``).
         loss: its training loss (:meth:`ModelLoss.of`).
         device: where batches go.
         autocast: a context manager factory wrapped around the training forward and loss (bf16).

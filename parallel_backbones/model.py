@@ -76,7 +76,7 @@ class ParallelNet(nn.Module):
 
 def build_fusion(cfg: ModelConfig, feature_dim: int) -> HypothesisFusion:
     """ParallelNet's fusion for ``cfg`` (freshly initialised), over branches whose pooled features are
-    ``feature_dim`` wide; ``ParallelNet`` builds its own with it, ``launch.probe`` a fresh copy."""
+    ``feature_dim`` wide; ``ParallelNet`` builds its own with it, ``launch.evaluation.probe`` a fresh copy."""
     return HypothesisFusion(len(cfg.branch_layers), cfg.num_modes, feature_dim, cfg.fusion_dim,
                             cfg.fusion_heads, cfg.fusion_layers, cfg.fusion_inducing, cfg.fusion_use_feature,
                             cfg.fusion_layer_norm, traj_scale=cfg.traj_scale, decoder=cfg.fusion_decoder,

@@ -140,16 +140,17 @@ def test_auto_and_streams_resolve_to_sequential_on_cpu() -> None:
 
 
 def test_settings_round_trip_through_the_config(tmp_path: Path) -> None:
-    cfg = load_config("quick", ["gpu.branch_executor=batched", "gpu.autocast=bf16", "gpu.compile=true",
+    cfg = load_config("quick", ["gpu.branch_executor=streams", "gpu.autocast=bf16", "gpu.compile=true",
                                 "gpu.channels_last=off"])
     save_config(cfg, tmp_path / "config.toml")
     back = load_config(str(tmp_path / "config.toml"))
-    assert back.gpu.branch_executor == "batched"
+    assert back.gpu.branch_executor == "streams"
     assert dataclasses.asdict(back.gpu) == dataclasses.asdict(cfg.gpu)
     # an older config.toml without the new keys loads with the defaults
     old = "\n".join(ln for ln in (tmp_path / "config.toml").read_text().splitlines()
-                    if not ln.startswith(("branch_executor", "channels_last", "autocast", "compile")))
-    (tmp_path / "old.toml").write_text(old.replace("[gpu]", ""))
+                    if not ln.startswith(("branch_executor", "channels_last", "autocast", "compile",
+                                          "cudnn")))
+    (tmp_path / "old.toml").write_text(old.replace("[gpu]", "").replace('autocast = "bf16"', ""))
     prev = load_config(str(tmp_path / "old.toml"))
     assert prev.gpu.branch_executor == "auto" and prev.gpu.autocast == "off" and not prev.gpu.compile
     # a config.toml from before the executor left [model] loads with it in [gpu]

@@ -205,7 +205,7 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_no_import_circle() -> None:
     graph = import_graph()
-    assert _cycles({m: d for m, d in graph.items() if not m.startswith("parallel_backbones")}) == []
+    assert _cycles(graph) == []
 
 
 def test_the_walk_finds_a_circle_and_an_upward_import() -> None:
@@ -218,8 +218,6 @@ def test_the_walk_finds_a_circle_and_an_upward_import() -> None:
 def test_no_private_name_is_imported_from_another_module() -> None:
     bad = []
     for mod, path in _modules().items():
-        if mod.startswith("parallel_backbones"):
-            continue
         for base, names in _import_nodes(path):
             bad += [f"{mod} imports {base}.{n}" for n in names
                     if n.startswith("_") and not n.startswith("__")]
@@ -227,8 +225,7 @@ def test_no_private_name_is_imported_from_another_module() -> None:
 
 
 def test_files_and_functions_read_in_one_sitting() -> None:
-    sizes = {p: len(p.read_text().splitlines()) for m, p in _modules().items()
-             if not m.startswith("parallel_backbones")}
+    sizes = {p: len(p.read_text().splitlines()) for p in _modules().values()}
     long_files = [f"{p.relative_to(ROOT)}: {n} lines" for p, n in sizes.items() if n > MAX_FILE_LINES]
     assert long_files == []
     long_functions = []
