@@ -15,7 +15,7 @@ import torch
 from data.cache import CacheError, open_cache
 from launch.cli import main as cli_main
 from launch.config import RunConfig, load_config
-from tests.settings import CACHE_SPLIT, TINY_PRESET, TINY_TRAINING
+from tests.settings import CACHE_SPLIT, TINY_PRESET, TINY_RUN_STEPS, TINY_TRAINING, tiny_run_args
 
 SPLIT = CACHE_SPLIT
 TINY = [*TINY_TRAINING, "train.epochs=1"]
@@ -67,8 +67,9 @@ def test_rasterize_config_writes_the_config_geometry_and_the_dataroot_identity(
 
 @pytest.mark.timeout(300)
 def test_training_from_the_cache_sees_the_on_the_fly_images_and_losses(
-    quick_cache: Path, mini_world: Path, tmp_path: Path
+    quick_cache: Path, mini_world: Path, tiny_run: Path, tmp_path: Path
 ) -> None:
+    from data.atomic import read_jsonl
     from launch.training.build import build_dataset
     from parallel_backbones.checkpoint import read_checkpoint
 
@@ -82,34 +83,22 @@ def test_training_from_the_cache_sees_the_on_the_fly_images_and_losses(
         assert a["sample_token"] == b["sample_token"]
         torch.testing.assert_close(a["target"], b["target"], rtol=0, atol=0)
 
-    # `parallelnet train --set data.cache=ROOT` trains a few steps from the cache, as on the fly
-    base = ["train", "--config", TINY_PRESET, "--dataroot", str(mini_world), "--version", "v1.0-mini"]
-    sets = [x for kv in TINY for x in ("--set", kv)]
-    assert (
-        cli_main(
-            [
-                *base,
-                *sets,
-                "--set",
-                f"data.cache={json.dumps(str(quick_cache))}",
-                "--out",
-                str(tmp_path / "cached"),
-            ]
-        )
-        == 0
-    )
-    assert cli_main([*base, *sets, "--out", str(tmp_path / "live")]) == 0
-    logs = {
-        k: [json.loads(x) for x in (tmp_path / k / "metrics.jsonl").read_text().splitlines()]
-        for k in ("cached", "live")
-    }
+    # `parallelnet train --set data.cache=ROOT` (the session's tiny run) trains what rasterizing on the fly
+    # trains: the same command without the cache
+    live = tmp_path / "live"
+    argv = tiny_run_args(mini_world, quick_cache, live)
+    at = next(i for i, a in enumerate(argv) if a.startswith("data.cache="))
+    del argv[at - 1 : at + 1]  # its --set
+    assert cli_main(["train", *argv]) == 0
+    logs = {k: read_jsonl(run / "metrics.jsonl") for k, run in (("cached", tiny_run), ("live", live))}
     losses = {k: [r.get("loss", r.get("val_loss")) for r in v] for k, v in logs.items()}
     assert [r["kind"] for r in logs["cached"]] == [r["kind"] for r in logs["live"]]
-    assert sum(r["kind"] == "train" for r in logs["cached"]) == 2
+    assert sum(r["kind"] == "train" for r in logs["cached"]) == TINY_RUN_STEPS
     assert losses["cached"] == losses["live"]
-    a, b = (read_checkpoint(tmp_path / k / "last.pt")["model"] for k in ("cached", "live"))
+    a, b = (read_checkpoint(run / "last.pt")["model"] for run in (tiny_run, live))
     for name in b:
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
+    assert not load_config(str(live / "config.toml")).data.cache  # it really rasterized on the fly
 
 
 @pytest.mark.timeout(240)

@@ -7,8 +7,8 @@ The only other stderr lines allowed are a spawned rank's start line (``HH:MM:SS 
 ``parallel_backbones.distributed.setup_rank_logging``) in the case whose error a rank raises; under
 torchrun, torchrun's own failure report follows the error, which must appear once, not once per rank.
 
-The cases run concurrently (two at a time, one torch thread each) in one module fixture; each test checks
-one case's result.
+The cases run concurrently (two at a time, one torch thread each) in one module fixture, on copies of the
+session's tiny run (tests/conftest.py) or on it unchanged; each test checks one case's result.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.settings import TINY_PRESET, TINY_TRAINING, repo_pythonpath
+from tests.settings import TINY_PRESET, TINY_RUN_SEED, TINY_RUN_STEPS, TINY_TRAINING, repo_pythonpath
 
 REPO = Path(__file__).resolve().parent.parent
 RANK_START_LINE = re.compile(r"^\d\d:\d\d:\d\d rank \d+/\d+ \[[^\]]*\] INFO ")
@@ -92,20 +92,6 @@ def _tiny(world: Path, *extra: str) -> list[str]:
     return flags
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory: pytest.TempPathFactory, mini_world: Path, quick_cache: Path) -> Path:
-    """A run folder of one training step (config.toml, metrics.jsonl, best.pt, last.pt), from the cache."""
-    from launch.config import load_config
-    from launch.training.trainer import train
-
-    out = tmp_path_factory.mktemp("tiny-run") / "run"
-    overrides = [f"data.dataroot={json.dumps(str(mini_world))}", "data.version=v1.0-mini", *TINY_TRAINING,
-                 f"data.cache={json.dumps(str(quick_cache))}", "train.max_steps=1"]
-    train(load_config(TINY_PRESET, overrides), out)
-    assert (out / "last.pt").is_file()
-    return out
-
-
 def _cases(tmp: Path, world: Path, cache: Path, run: Path) -> dict[str, Case]:
     def copy(name: str, *drop: str) -> Path:
         folder = tmp / "runs" / name
@@ -120,6 +106,8 @@ def _cases(tmp: Path, world: Path, cache: Path, run: Path) -> dict[str, Case]:
     cache_flag = f"data.cache={json.dumps(str(cache))}"
     damaged = copy("damaged")
     (damaged / "last.pt").write_bytes(b"not a checkpoint")
+    damaged_one = copy("damaged-one")
+    (damaged_one / "last.pt").write_bytes(b"not a checkpoint")
     early = copy("early", "last.pt", "best.pt")  # a run that stopped before its first checkpoint
     cacheless = copy("cacheless")  # its config names a cache that is gone
     toml = (cacheless / "config.toml").read_text()
@@ -169,11 +157,13 @@ def _cases(tmp: Path, world: Path, cache: Path, run: Path) -> dict[str, Case]:
         # run folders: what --resume refuses leaves them as they were
         "damaged last.pt, 2 ranks": Case(["train", "--out", str(damaged), "--resume", "--nproc", "2"],
                                          "last.pt is not a readable checkpoint", None, [damaged]),
+        "damaged last.pt, 1 process": Case(["train", "--out", str(damaged_one), "--resume"],
+                                           "last.pt is not a readable checkpoint", None, [damaged_one]),
         "resume another batch size": Case(
             ["train", "--out", str(run), "--resume", "--set", "train.batch_size=4"],
             "train.batch_size 8 -> 4", None, [run]),
         "resume another seed": Case(["train", "--out", str(run), "--resume", "--seed", "5"],
-                                    "train.seed 0 -> 5", None, [run]),
+                                    f"train.seed {TINY_RUN_SEED} -> 5", None, [run]),
         "resume other samples": Case(
             ["train", "--out", str(run), "--resume", "--set", "data.max_train_samples=8"],
             "data.max_train_samples 16 -> 8", None, [run]),
@@ -217,7 +207,8 @@ CASE_IDS = [
     "eval_batch_size<0", "nproc 0", "nproc -3", "resume without --out", "cache missing",
     "cache of another config",
     "bad dataroot, 2 ranks", "cuda without a GPU, 2 ranks", "a rank's own error", "layout that does not fit",
-    "layout that does not fit, torchrun", "damaged last.pt, 2 ranks", "resume another batch size",
+    "layout that does not fit, torchrun", "damaged last.pt, 2 ranks", "damaged last.pt, 1 process",
+    "resume another batch size",
     "resume another seed", "resume other samples", "resume before the first checkpoint",
     "evaluate --batch-size 0", "evaluate --workers -1", "evaluate, cache missing",
     "evaluate --set a weight setting",
@@ -254,6 +245,14 @@ def test_bad_input_is_one_line_exit_2_and_leaves_nothing(
         assert res.after[str(folder)] == res.before[str(folder)], f"{folder} changed"
 
 
+def test_a_damaged_checkpoint_gives_the_same_line_in_one_process_and_under_nproc_2(
+    results: tuple[dict[str, Case], dict[str, Result]]
+) -> None:
+    _, out = results
+    one, two = (out[f"damaged last.pt, {k}"].stderr.strip() for k in ("1 process", "2 ranks"))
+    assert one.replace("damaged-one", "damaged") == two, f"--nproc 1:\n{one}\n--nproc 2:\n{two}"
+
+
 # ------------------------------------------------------------------------ run folders a failure left
 def _train_records(folder: Path) -> list[tuple[str, int, float]]:
     from data.atomic import read_jsonl
@@ -282,9 +281,10 @@ def test_a_folder_a_run_left_before_its_first_checkpoint_is_reused_by_a_new_run(
     with pytest.raises(RunFolderError, match="stopped before its first checkpoint"):
         check_trainable(folder, resume=True)
     result = train(load_config(str(folder / "config.toml")), folder)
-    assert result is not None and result.step == 1
+    assert result is not None and result.step == TINY_RUN_STEPS
     assert _train_records(folder) == _train_records(tiny_run)  # the same run, from the start, once
-    assert torch.load(folder / "best.pt", weights_only=True)["step"] == 1
+    assert torch.load(folder / "best.pt", weights_only=True)["step"] == torch.load(
+        tiny_run / "best.pt", weights_only=True)["step"]
     assert not list(folder.glob(".*.tmp"))
     with pytest.raises(RunFolderError, match="already holds a run; pass --resume"):
         check_trainable(folder, resume=False)  # now it holds a checkpointed run
@@ -302,42 +302,19 @@ def test_resume_drops_a_line_cut_short_and_says_what_changed(tiny_run: Path, tmp
 
     folder = tmp_path / "run"
     shutil.copytree(tiny_run, folder)
+    before = read_jsonl(folder / "metrics.jsonl")
     with open(folder / "metrics.jsonl", "a") as f:
         f.write('{"kind": "train", "step": 9, "loss": 1')  # no newline: cut short, never a record
-    assert [r["step"] for r in read_jsonl(folder / "metrics.jsonl")] == [1, 1]
+    assert read_jsonl(folder / "metrics.jsonl") == before
     text = io.StringIO()
-    cfg = load_config(str(folder / "config.toml"), ["train.max_steps=2"])
+    epochs = TINY_RUN_STEPS // 2  # 2 steps an epoch
+    cfg = load_config(str(folder / "config.toml"), [f"train.epochs={epochs + 1}"])
     result = train(cfg, folder, resume=True, console=Console(file=text, width=200))
-    assert result is not None and result.step == 2
-    assert [(r["kind"], r["step"]) for r in read_jsonl(folder / "metrics.jsonl")] == [
-        ("train", 1), ("val", 1), ("train", 2), ("val", 2)
-    ]
-    assert "with changed settings: train.max_steps: 1 -> 2" in text.getvalue()
+    assert result is not None and result.step == TINY_RUN_STEPS + 2
+    n = TINY_RUN_STEPS
+    steps = [(r["kind"], r["step"]) for r in before] + [("train", n + 1), ("train", n + 2), ("val", n + 2)]
+    assert [(r["kind"], r["step"]) for r in read_jsonl(folder / "metrics.jsonl")] == steps
+    assert f"with changed settings: train.epochs: {epochs} -> {epochs + 1}" in text.getvalue()
     (folder / "metrics.jsonl").write_text('{"step": 1}\n{"step": 2, oops}\n{"step": 3}\n')
     with pytest.raises(ValueError, match=r"metrics.jsonl:2 is not a JSON record"):
         read_jsonl(folder / "metrics.jsonl")  # damage inside the log is not a cut write: named
-
-
-# ------------------------------------------------------------------ a rank's error, carried back whole
-def _rank_raises_a_cache_error() -> None:
-    from data.cache import CacheError
-
-    if os.environ["RANK"] == "1":
-        raise CacheError("no raster cache at /x/mini_val;\ncreate it with `parallelnet ...`")
-
-
-@pytest.mark.timeout(120)
-def test_a_ranks_error_comes_back_as_the_exception_it_raised() -> None:
-    """What ``train --nproc N`` and ``evaluate --nproc N`` print when a rank fails: the launcher's error is
-    one line, and its ``cause`` is the rank's own exception (type and message), so the command prints
-    the line one process would; the traceback stays available in ``details``."""
-    from data.cache import CacheError
-    from parallel_backbones.distributed import DistributedRunError, launch
-
-    with pytest.raises(DistributedRunError) as info:
-        launch(_rank_raises_a_cache_error, 2, join_timeout_s=100)
-    err = info.value
-    assert "\n" not in str(err)
-    assert str(err).startswith("rank 1 of 2 failed first: CacheError: no raster cache at /x/mini_val; create")
-    assert isinstance(err.cause, CacheError) and "parallelnet ..." in str(err.cause)
-    assert "Traceback" in err.details and "_rank_raises_a_cache_error" in err.details

@@ -154,7 +154,6 @@ def test_scores_equal_the_devkit_metric_classes(baseline_runs, helper):
         assert ours[key] == pytest.approx(value, rel=1e-12, abs=1e-12), key
 
 
-@pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_the_devkit_command_line_scores_the_file_the_same(baseline_runs, mini_world, tmp_path):
     """The challenge's own CLI (with the devkit's full-size OffRoadRate) reproduces metrics.json."""
@@ -344,18 +343,13 @@ def test_plans_list_what_reproduces_each_row(tmp_path, baseline_runs):
 
 
 @pytest.fixture(scope="module")
-def trained_run(mini_world, tmp_path_factory):
-    """A ParallelNet trained for two steps on the mini world at a tiny raster (a real run folder)."""
-    from launch.config import load_config
-    from launch.training.trainer import train
+def trained_run(tiny_run, tmp_path_factory):
+    """A copy of the session's tiny run (tests/conftest.py: 4 steps on the mini world, the `top` readout,
+    its cache holding the evaluated split): evaluations write into it."""
+    import shutil
 
     run_dir = tmp_path_factory.mktemp("trained") / "run"
-    cfg = load_config("quick", [f"data.dataroot={mini_world}", f"data.version={VERSION}",
-                                "raster.image_size=64",
-                                "train.batch_size=8", "train.max_steps=2", "model.num_modes=3",
-                                "model.num_branch_modes=3", "model.hidden=32", "model.fusion_dim=16",
-                                "data.max_val_samples=8", "train.progress=false"])
-    train(cfg, run_dir)
+    shutil.copytree(tiny_run, run_dir)
     return run_dir
 
 
@@ -396,51 +390,41 @@ def test_evaluate_a_trained_run(trained_run, mini_world, helper, tokens, capsys)
     np.testing.assert_allclose(entry["probabilities"], probs, atol=1e-5)
 
 
-@pytest.mark.timeout(240)
-def test_branch_parallel_inference_gives_the_same_submission(trained_run, tmp_path):
-    """--nproc 2: two real gloo ranks, two branches each, fusion on rank 0; same predictions."""
-    single = evaluate.evaluate_run(trained_run, SPLIT, batch_size=50, out_dir=tmp_path / "one", timing=False,
-                                   progress=False)
-    double = evaluate.evaluate_run(trained_run, SPLIT, batch_size=50, nproc=2, out_dir=tmp_path / "two",
-                                   timing=False)
-    a = json.loads((single.out_dir / "submission.json").read_text())
-    b = json.loads((double.out_dir / "submission.json").read_text())
-    assert [(p["instance"], p["sample"]) for p in a] == [(p["instance"], p["sample"]) for p in b]
-    np.testing.assert_allclose(np.array([p["prediction"] for p in b]),
-                               np.array([p["prediction"] for p in a]), atol=1e-4)
-    assert double.summary["timing_branch_parallel"]["ms_per_scene"] > 0
-    assert "2 ranks" in double.summary["timing_branch_parallel"]["device"]
-    with pytest.raises(EvaluationError, match="cannot place 4 branches on 6 ranks"):
-        evaluate.evaluate_run(trained_run, SPLIT, nproc=6, out_dir=tmp_path / "six", timing=False)
-    assert not (tmp_path / "six").exists()
-
-
 @pytest.mark.timeout(300)
-def test_a_readout_override_scores_the_same_weights_in_both_layouts(trained_run, tmp_path):
-    """``evaluate --set model.fusion_readout=...``: the override reaches the ranks of branch-parallel
-    inference, the result goes to its own folder and records the readout; a weight setting is refused."""
+def test_branch_parallel_inference_and_a_readout_override_give_the_one_process_submission(trained_run,
+                                                                                           tmp_path):
+    """``evaluate --nproc 2 --set model.fusion_readout=...``: two real gloo ranks (two branches each, the
+    fusion on rank 0) predict what one process predicts with the same override, which reaches the ranks
+    (the readout differs from the run's `top`); the result goes to its own folder and records the readout;
+    a layout that does not fit and a weight setting are refused, leaving nothing."""
     def subs(result):
         entries = json.loads((result.out_dir / "submission.json").read_text())
-        return np.array([p["prediction"] for p in entries])
+        return [(p["instance"], p["sample"]) for p in entries], np.array([p["prediction"] for p in entries])
 
-    top = subs(evaluate.evaluate_run(trained_run, SPLIT, batch_size=50, out_dir=tmp_path / "top",
-                                     timing=False, progress=False))
-    # at 0.3 m some of this two-step model's hypotheses (all within a metre or so) are skipped
+    keys, top = subs(evaluate.evaluate_run(trained_run, SPLIT, batch_size=50, out_dir=tmp_path / "top",
+                                           timing=False, progress=False))
+    # at 0.3 m some of this four-step model's hypotheses (all within a metre or so) are skipped
     sets = ["model.fusion_readout=nms", "model.fusion_radius=0.3"]
     one = evaluate.evaluate_run(trained_run, SPLIT, batch_size=50, timing=False, progress=False,
                                 overrides=sets)
     assert one.out_dir == trained_run / "eval" / f"{SPLIT}+fusion_readout=nms+fusion_radius=0.3"
     assert one.summary["readout"] == {"fusion_readout": "nms", "fusion_radius": 0.3}
     assert "--set model.fusion_readout=nms" in one.summary["command"]
-    a = subs(one)
-    assert a.shape == top.shape and not np.allclose(a, top)
+    one_keys, a = subs(one)
+    assert one_keys == keys and a.shape == top.shape and not np.allclose(a, top)
     two = evaluate.evaluate_run(trained_run, SPLIT, batch_size=50, nproc=2, out_dir=tmp_path / "two",
                                 timing=False, overrides=sets)
-    np.testing.assert_allclose(subs(two), a, atol=1e-4)  # the ranks read out the same way
+    two_keys, b = subs(two)
+    assert two_keys == keys
+    np.testing.assert_allclose(b, a, atol=1e-4)  # the ranks read out the same way
+    assert two.summary["timing_branch_parallel"]["ms_per_scene"] > 0
+    assert "2 ranks" in two.summary["timing_branch_parallel"]["device"]
+    with pytest.raises(EvaluationError, match="cannot place 4 branches on 6 ranks"):
+        evaluate.evaluate_run(trained_run, SPLIT, nproc=6, out_dir=tmp_path / "six", timing=False)
     with pytest.raises(EvaluationError, match="only the readout settings"):
         evaluate.evaluate_run(trained_run, SPLIT, out_dir=tmp_path / "bad", timing=False,
                               overrides=["model.num_modes=5"])
-    assert not (tmp_path / "bad").exists()
+    assert not (tmp_path / "six").exists() and not (tmp_path / "bad").exists()
 
 
 def test_demo_stages_are_valid_commands(tmp_path):

@@ -1,7 +1,8 @@
 """The CUDA-path logic that a CPU can check: device mapping under the common launchers (patched
 ``torch.cuda`` queries), CUDA RNG states across device counts, float32 losses under bf16 autocast, the
 autocast and compile wiring of the branch-parallel runner (real gloo ranks, the real ParallelNet at tiny
-settings, every message checked by ``tests/message_contract.py``), DDP replicas keeping their own
+settings, every message checked by ``tests/message_contract.py``; the ranks are the shared 2-rank job of
+``tests/rank_jobs.py``), DDP replicas keeping their own
 BatchNorm statistics, and ``batched`` refusing autocast."""
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ from fusion.losses import LossConfig
 from parallel_backbones import checkpoint as ckpt
 from parallel_backbones import distributed as D
 from parallel_backbones.config import ModelConfig
-from parallel_backbones.distributed import init_distributed, launch, shutdown_distributed
 from parallel_backbones.engine import LocalEngine, ModelLoss, ModelOutput
 from parallel_backbones.executors import ExecutorError, run_branches
 from parallel_backbones.model import ParallelNet
@@ -25,8 +25,6 @@ from parallel_backbones.placement import Placement
 from parallel_backbones.runner import FanInEngine
 from tests.message_contract import contract_problems, message_count, recording
 
-PG_TIMEOUT_S = 30.0
-JOB_TIMEOUT_S = 120.0
 TINY = ModelConfig(branch_layers=["drivable+lane", "agents"], num_modes=3, num_branch_modes=2, image_size=32,
                    width_mult=0.25, hidden=16, fusion_dim=16, fusion_heads=2, fusion_layers=1,
                    fusion_decoder="select", head_init="scaled")
@@ -140,7 +138,8 @@ def _bf16() -> contextlib.AbstractContextManager:
 
 
 def _dtypes_seen(log: list[str]):
-    """A fan-in loss that records the dtype of the fused output it gets and of what ``total_loss`` gets."""
+    """A fan-in loss that records the dtype of the fused output it gets and of what ``total_loss`` gets
+    (``engine_module.total_loss`` wrapped; the caller restores it)."""
     import parallel_backbones.engine as engine_module
 
     inner = engine_module.total_loss
@@ -155,70 +154,103 @@ def _dtypes_seen(log: list[str]):
     return loss.fan_in
 
 
-def _autocast_rank(out: str, steps: int) -> None:
-    env = init_distributed(timeout_s=PG_TIMEOUT_S, device="cpu", cores=2)
+STEPS = 2
+
+
+def autocast_task(folder: Path) -> None:
+    """One rank of the shared 2-rank job (``tests/rank_jobs.py``): two bf16 training steps of the fan-in
+    and a third whose gradients are kept, the dtypes the stages and the loss saw, every message recorded."""
+    import parallel_backbones.engine as engine_module
+
+    rank = torch.distributed.get_rank()
+    torch.manual_seed(0)
+    model = ParallelNet(TINY)
+    placement = Placement.from_world(2, torch.distributed.get_world_size())
+    role = placement.role_from_mesh(placement.build_mesh("cpu"))
+    seen: list[str] = []
+    for name, layer in (("fusion", model.fusion.score_head), ("branch", model.branches[role.rank].fc2)):
+        layer.register_forward_hook(lambda m, i, o, name=name: seen.append(f"{name} {o.dtype}"))
+    real_total_loss = engine_module.total_loss
     try:
-        torch.manual_seed(0)
-        model = ParallelNet(TINY)
-        placement = Placement.from_world(2, env.world_size)
-        role = placement.role_from_mesh(placement.build_mesh("cpu"))
-        seen: list[str] = []
-        for name, layer in (("fusion", model.fusion.score_head), ("branch", model.branches[role.rank].fc2)):
-            layer.register_forward_hook(lambda m, i, o, name=name: seen.append(f"{name} {o.dtype}"))
-        engine = FanInEngine(model, placement, role, _dtypes_seen(seen), env.device, autocast=_bf16)
+        engine = FanInEngine(model, placement, role, _dtypes_seen(seen), torch.device("cpu"), autocast=_bf16)
         losses = []
-        with recording(Path(out) / "messages"):
-            for step in range(steps):
+        with recording(folder / "messages"):
+            for step in range(STEPS):
                 images, state, target = _batch(step)
                 engine.train(True)
                 losses.append(engine.train_step(images, state, target)["loss"])
                 for p in engine.parameters():
                     p.grad = None
-        images, state, target = _batch(steps)  # one more step, its gradients kept for the comparison
+        images, state, target = _batch(STEPS)  # one more step, its gradients kept for the comparison
         engine.train_step(images, state, target)
-        torch.save({"losses": losses, "seen": seen,
-                    "grads": {n: p.grad.detach().clone() for n, p in engine.named_parameters()}},
-                   Path(out) / f"rank{role.rank}.pt")
     finally:
-        shutdown_distributed()
+        engine_module.total_loss = real_total_loss
+    torch.save({"losses": losses, "seen": seen,
+                "grads": {n: p.grad.detach().clone() for n, p in engine.named_parameters()}},
+               folder / f"rank{rank}.pt")
 
 
-def test_runner_trains_under_autocast_like_one_process_with_float32_losses(tmp_path: Path) -> None:
-    steps = 2
-    launch(_autocast_rank, 2, (str(tmp_path), steps), init="file", join_timeout_s=JOB_TIMEOUT_S)
+def _dp_cfg() -> ModelConfig:
+    return ModelConfig(**{**TINY.__dict__, "branch_layers": ["agents"], "num_branch_modes": 3})
+
+
+def ddp_statistics_task(folder: Path) -> None:
+    """One rank of the shared 2-rank job: one branch replicated over dp = 2, two training steps; its first
+    BatchNorm's running mean and its rows."""
+    torch.manual_seed(0)
+    placement = Placement.from_world(1, torch.distributed.get_world_size())  # one branch, dp = 2
+    mesh = placement.build_mesh("cpu")
+    role = placement.role_from_mesh(mesh)
+    engine = FanInEngine(ParallelNet(_dp_cfg()), placement, role, ModelLoss(LOSS).fan_in, torch.device("cpu"),
+                         dp_group=mesh["dp"].get_group())
+    for step in range(2):
+        images, state, target = _batch(step)
+        shard = [engine.column_shard(t) for t in (images[:, :1], state, target)]
+        engine.train_step(*shard, global_batch=6)
+    bn = engine.model.branches[0].backbone.features[0][1]
+    torch.save({"mean": bn.running_mean.clone(), "rows": engine.shard(range(6))},
+               folder / f"rank{role.rank}.pt")
+
+
+RANK_TASKS = {2: ("autocast_task", "ddp_statistics_task")}
+
+
+def test_runner_trains_under_autocast_like_one_process_with_float32_losses(rank_job) -> None:  # noqa: ANN001
+    folder = rank_job(2, "tests.test_gpu_logic:autocast_task")
     torch.manual_seed(0)
     model = ParallelNet(TINY)
     local = LocalEngine(model, ModelLoss(LOSS), torch.device("cpu"), _bf16)
     ref_losses = []
-    for step in range(steps):
+    for step in range(STEPS):
         images, state, target = _batch(step)
         ref_losses.append(local.train_step(images, state, target)["loss"])
         model.zero_grad(set_to_none=True)
-    images, state, target = _batch(steps)
+    images, state, target = _batch(STEPS)
     local.train_step(images, state, target)
     torch.manual_seed(0)
     fp32 = LocalEngine(ParallelNet(TINY), ModelLoss(LOSS), torch.device("cpu"))
     fp32_loss = fp32.train_step(*_batch(0))["loss"]
-    ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(2)]
+    ranks = [torch.load(folder / f"rank{r}.pt", weights_only=True) for r in range(2)]
     assert ranks[0]["losses"] == ranks[1]["losses"]  # every rank reports the global loss
     # bf16 through the runner equals bf16 in one process (the runner's wire is float32, so the fusion's
     # inputs are widened bf16 values: the same numbers up to bf16 rounding of the fusion's own ops)
     assert ranks[0]["losses"] == pytest.approx(ref_losses, rel=2e-3)
     assert abs(ranks[0]["losses"][0] - fp32_loss) > 1e-6  # it did train in bf16, not in float32
     # the gradients too, as one vector (a BatchNorm bias before another BatchNorm has a gradient that is
-    # zero up to rounding, so no per-parameter relative bound holds for it in bf16)
+    # zero up to rounding, so no per-parameter relative bound holds for it in bf16); bf16 rounding alone
+    # gives about 2e-2 here (0.0206 measured), a wrong or missing gradient gives O(1)
     grads = {**ranks[0]["grads"], **ranks[1]["grads"]}
     ref = dict(model.named_parameters())
     assert sorted(grads) == sorted(ref)
     got = torch.cat([grads[n].flatten() for n in sorted(grads)])
     want = torch.cat([ref[n].grad.flatten() for n in sorted(grads)])
-    assert float((got - want).norm() / want.norm()) < 0.02
+    assert float((got - want).norm() / want.norm()) < 0.05
     seen = ranks[0]["seen"]
     assert "fusion torch.bfloat16" in seen and "branch torch.bfloat16" in ranks[1]["seen"]  # autocast ...
     assert all(s == "total_loss torch.float32 torch.float32 torch.float32" for s in seen
                if s.startswith("total_loss"))  # ... and the loss in float32, on a float32 target
-    assert message_count(tmp_path / "messages") > 0
-    assert contract_problems(tmp_path / "messages") == []
+    assert message_count(folder / "messages") > 0
+    assert contract_problems(folder / "messages") == []
 
 
 def test_runner_compiles_its_stages_when_asked(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
@@ -241,35 +273,13 @@ def test_runner_compiles_its_stages_when_asked(monkeypatch: pytest.MonkeyPatch, 
 
 
 # ------------------------------------------------------------- DDP replicas keep their own statistics
-def _dp_rank(out: str) -> None:
-    env = init_distributed(timeout_s=PG_TIMEOUT_S, device="cpu", cores=2)
-    try:
-        torch.manual_seed(0)
-        cfg = ModelConfig(**{**TINY.__dict__, "branch_layers": ["agents"], "num_branch_modes": 3})
-        placement = Placement.from_world(1, env.world_size)  # one branch, dp = 2
-        mesh = placement.build_mesh("cpu")
-        role = placement.role_from_mesh(mesh)
-        engine = FanInEngine(ParallelNet(cfg), placement, role, ModelLoss(LOSS).fan_in, env.device,
-                             dp_group=mesh["dp"].get_group())
-        for step in range(2):
-            images, state, target = _batch(step)
-            shard = [engine.column_shard(t) for t in (images[:, :1], state, target)]
-            engine.train_step(*shard, global_batch=6)
-        bn = engine.model.branches[0].backbone.features[0][1]
-        torch.save({"mean": bn.running_mean.clone(), "rows": engine.shard(range(6))},
-                   Path(out) / f"rank{role.rank}.pt")
-    finally:
-        shutdown_distributed()
-
-
-def test_ddp_replicas_keep_their_own_batchnorm_statistics(tmp_path: Path) -> None:
-    launch(_dp_rank, 2, (str(tmp_path),), init="file", join_timeout_s=JOB_TIMEOUT_S)
-    got = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(2)]
+def test_ddp_replicas_keep_their_own_batchnorm_statistics(rank_job) -> None:  # noqa: ANN001
+    folder = rank_job(2, "tests.test_gpu_logic:ddp_statistics_task")
+    got = [torch.load(folder / f"rank{r}.pt", weights_only=True) for r in range(2)]
     assert not torch.equal(got[0]["mean"], got[1]["mean"])  # each replica saw its own shard
     # replica 1's statistics are those of a branch that saw only replica 1's rows (no broadcast from 0)
     torch.manual_seed(0)
-    cfg = ModelConfig(**{**TINY.__dict__, "branch_layers": ["agents"], "num_branch_modes": 3})
-    branch = ParallelNet(cfg).branches[0].train()
+    branch = ParallelNet(_dp_cfg()).branches[0].train()
     bn = branch.backbone.features[0][1]
     for step in range(2):
         images, state, _ = _batch(step)

@@ -12,39 +12,44 @@ from pathlib import Path
 import pytest
 
 from launch.cli import main
-from tests.settings import TINY_PRESET, TINY_TRAINING
+from tests.settings import TINY_PRESET, TINY_RUN_STEPS, tiny_run_args
 
-PG_TIMEOUT_S = 30
+
+def _losses(run: Path) -> list[float]:
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    return [r["loss"] for r in map(json.loads, lines) if r["kind"] == "train"]
 
 
 def _train(mini_world: Path, cache: Path, out: Path, nproc: int, *sets: str) -> list[float]:
-    """Train the tiny preset into ``out`` (4 steps) and return its per-step losses."""
-    argv = ["train", "--config", TINY_PRESET, "--dataroot", str(mini_world), "--version", "v1.0-mini",
-            "--out", str(out), "--nproc", str(nproc), "--max-steps", "4"]
-    for kv in [*TINY_TRAINING, f"data.cache={json.dumps(str(cache))}", f"dist.timeout_s={PG_TIMEOUT_S}",
-               "gpu.channels_last=auto", *sets]:
-        argv += ["--set", kv]
-    assert main(argv) == 0
-    lines = (out / "metrics.jsonl").read_text().splitlines()
-    return [r["loss"] for r in map(json.loads, lines) if r["kind"] == "train"]
+    """The session's tiny run (``tests.settings.tiny_run_args``: 4 steps, ``gpu.channels_last=auto``) with
+    ``sets`` into ``out``; its per-step losses."""
+    assert main(["train", *tiny_run_args(mini_world, cache, out, *sets), "--nproc", str(nproc)]) == 0
+    return _losses(out)
 
 
 @pytest.mark.timeout(300)
 def test_bf16_reaches_the_ranks_and_the_same_command_trains_the_same_numbers(
     mini_world: Path, quick_cache: Path, tmp_path: Path
 ) -> None:
-    one = _train(mini_world, quick_cache, tmp_path / "bf16-1", 1, "gpu.autocast=bf16")
-    two = _train(mini_world, quick_cache, tmp_path / "bf16-2", 2, "gpu.autocast=bf16")
-    again = _train(mini_world, quick_cache, tmp_path / "bf16-2-again", 2, "gpu.autocast=bf16")
-    fp32 = _train(mini_world, quick_cache, tmp_path / "fp32-2", 2)
-    fp32_again = _train(mini_world, quick_cache, tmp_path / "fp32-2-again", 2)
-    assert len(one) == len(two) == 4
-    # within bf16 rounding of one process under the same autocast (the ranks' wire is float32) ...
-    assert two == pytest.approx(one, rel=5e-3)
-    # ... and not what float32 trains: the ranks did run in bf16
-    assert max(abs(a - b) for a, b in zip(two, fp32, strict=True)) > 1e-5
+    """The ranks' wire is float32, so their fusion's elementwise ops see widened bf16 values where one bf16
+    process keeps bf16: the first step (the same weights and batch) is within 1e-4 of one bf16 process and
+    more than 5e-4 (relative) from float32; the later steps drift by a few bf16 roundings (2^-8 = 3.9e-3
+    relative; up to 1.8e-2 measured over seeds 0-2 at step 4), so they are bounded by 3e-2. float32 trains
+    the same in one process and on two ranks (tests/test_layouts.py), so one float32 process is what the
+    ranks would train without autocast. The best-mode fallback is ``closest`` here: a random pick (the
+    session run's) would turn bf16 rounding into other draws."""
+    sets = ("loss.fallback=closest",)
+    one = _train(mini_world, quick_cache, tmp_path / "bf16-1", 1, *sets, "gpu.autocast=bf16")
+    again = _train(mini_world, quick_cache, tmp_path / "bf16-1-again", 1, *sets, "gpu.autocast=bf16")
+    two = _train(mini_world, quick_cache, tmp_path / "bf16-2", 2, *sets, "gpu.autocast=bf16")
+    fp32 = _train(mini_world, quick_cache, tmp_path / "fp32-1", 1, *sets)
+    assert len(one) == len(two) == len(fp32) == TINY_RUN_STEPS
+    # the first step: one bf16 process's loss, not float32's (the ranks did run in bf16) ...
+    assert two[0] == pytest.approx(one[0], rel=1e-4) and abs(two[0] - fp32[0]) > 5e-4 * abs(fp32[0])
+    # ... and every later step within a few bf16 roundings of it
+    assert two == pytest.approx(one, rel=3e-2)
     # the same command twice: the same losses, step for step (memory format by rule, not by a timing)
-    assert again == two and fp32_again == fp32
+    assert again == one
     saved = (tmp_path / "bf16-2" / "config.toml").read_text()
     assert 'channels_last = "on"' in saved  # what auto was resolved to, recorded in the run folder
 

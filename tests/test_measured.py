@@ -1,11 +1,15 @@
-"""Figures that cannot be reported without being measured: parity, the raster and loss benchmarks, bench all.
+"""The benchmarks and the parity check: every figure they report is measured, finite and positive and in
+their JSON, or the command fails saying why (exit code 1, nothing written).
 
-Each reported figure comes from at least one real measurement, or the command fails saying why.
+``bench ... --quick`` runs each benchmark for a step or two (no speed is asserted: the machine's speed is
+not the code's), so that none of them rots; ``python launch/bench.py`` is the same entry.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import sys
 import time
 from pathlib import Path
 
@@ -13,6 +17,15 @@ import pytest
 
 from data.raster import BASE_LAYERS, LayerRasterizer, RasterConfig, parity_report
 from launch.cli import main as cli_main
+from parallel_backbones.distributed import available_cores
+from tests.settings import ROOT, run_command
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _finite_positive(x: float) -> bool:
+    return isinstance(x, int | float) and math.isfinite(x) and x > 0
+
 
 # a 4 m x 4 m view: most agents have no pedestrian crossing within 2 m
 TINY_VIEW = RasterConfig(resolution=0.1, meters_ahead=2, meters_behind=2, meters_left=2, meters_right=2)
@@ -97,7 +110,7 @@ def test_raster_benchmark_refuses_an_unmeasurable_loader_rate(
 
 
 @pytest.mark.timeout(240)
-def test_loss_benchmark_fails_when_the_two_losses_differ(
+def test_loss_benchmark_measures_both_losses_and_fails_when_they_differ(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """A regression of our loss must not be reported as a speed-up (the fault is injected on purpose)."""
@@ -107,6 +120,11 @@ def test_loss_benchmark_fails_when_the_two_losses_differ(
     assert cli_main(["bench", "loss", "--quick", "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "loss.json").read_text())
     assert result["same_value"] and abs(result["ours_value"] - result["devkit_value"]) < 1e-5
+    for key in ("ours_ms", "devkit_ms", "speedup"):
+        assert _finite_positive(result[key]), key
+    assert result["ours_ms_min"] <= result["ours_ms"] <= result["ours_ms_max"]
+    assert result["devkit_ms_min"] <= result["devkit_ms"] <= result["devkit_ms_max"]
+    assert result["speedup"] == pytest.approx(result["devkit_ms"] / result["ours_ms"])
     (tmp_path / "loss.json").unlink()
 
     def off_by_a_bit(*args: object, **kwargs: object):  # type: ignore[no-untyped-def]
@@ -128,3 +146,72 @@ def test_bench_all_without_a_dataroot_runs_nothing_and_says_why(
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "--dataroot" in lines[0] and "nothing was run" in lines[0]
     assert not any(tmp_path.iterdir())
+
+
+# ------------------------------------------------------------------------------ bench ... --quick
+@pytest.mark.timeout(600)
+def test_train_benchmark_quick(tmp_path: Path) -> None:
+    assert cli_main(["bench", "train", "--quick", "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "train.json").read_text())
+    layouts = {r["layout"] for r in result["rows"]}
+    assert "single" in layouts
+    if available_cores() >= 2:
+        assert {"ddp", "branch"} <= layouts
+        assert {r["micro_batches"] for r in result["rows"] if r["layout"] == "branch"} == {1, 2}
+    for r in result["rows"]:
+        assert _finite_positive(r["samples_per_s"]) and r["min"] <= r["samples_per_s"] <= r["max"]
+        if r["layout"] == "branch":
+            assert r["bound"] >= 1.0
+    assert _finite_positive(result["stages"]["T_b"]) and _finite_positive(result["stages"]["T_f"])
+    assert result["machine"]["cores"] == available_cores()
+    assert (tmp_path / "train.png").read_bytes()[:8] == PNG_MAGIC
+
+
+@pytest.mark.timeout(300)
+def test_infer_benchmark_quick_via_the_script(tmp_path: Path) -> None:
+    proc = run_command([sys.executable, str(ROOT / "launch" / "bench.py"), "infer", "--quick", "--out",
+                        str(tmp_path)], 240, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads((tmp_path / "infer.json").read_text())
+    models = {r["model"] for r in result["rows"]}
+    assert models == {"ParallelNet", "devkit MTP"}
+    assert {r["layout"] for r in result["rows"] if r["model"] == "ParallelNet"} >= {"single"}
+    assert all(_finite_positive(r["ms_per_scene"]) for r in result["rows"])
+    assert (tmp_path / "infer.png").read_bytes()[:8] == PNG_MAGIC
+    assert "inference latency" in proc.stdout
+    ex = result["executors"]  # the branch-executor comparison on this device (docs/gpu.md)
+    assert [r["executor"] for r in ex["rows"]] == ["sequential", "streams", "batched"]
+    assert all(_finite_positive(r["ms_per_scene"]) for r in ex["rows"])
+    assert ex["auto"] in {r["runs_as"] for r in ex["rows"]} and "branch executors" in proc.stdout
+
+
+def test_bench_without_a_benchmark_lists_them(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(["bench"]) == 2
+    err = capsys.readouterr().err
+    for name in ("train", "infer", "raster", "loss", "memory-format", "all"):
+        assert name in err
+
+
+@pytest.mark.timeout(300)
+def test_raster_benchmark_quick(tmp_path: Path, mini_world: Path) -> None:
+    argv = ["bench", "raster", "--quick", "--out", str(tmp_path), "--dataroot", str(mini_world)]
+    assert cli_main(argv) == 0
+    result = json.loads((tmp_path / "raster.json").read_text())
+    for geometry in ("devkit", "paper"):
+        m = result["single_process"][geometry]
+        assert 1 <= m["devkit_samples_timed"] == m["devkit_samples"] - len(m["devkit_failures"])
+        assert _finite_positive(m["devkit_samples_per_cpu_s"]) and _finite_positive(m["speedup_cpu"])
+    assert result["loader"] and all(_finite_positive(r["steady_samples_per_s"]) for r in result["loader"])
+
+
+@pytest.mark.timeout(240)
+def test_memory_format_benchmark_measures_every_size(tmp_path: Path) -> None:
+    assert cli_main(["bench", "memory-format", "--quick", "--sizes", "64,96", "--batch", "2",
+                     "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "memory_format.json").read_text())
+    assert [r["image_size"] for r in result["rows"]] == [64, 96]
+    for r in result["rows"]:
+        assert _finite_positive(r["speedup"])
+        assert r["auto"] == ("on" if r["speedup"] >= result["min_speedup"] else "off")
+    assert cli_main(["bench", "memory-format", "--quick", "--sizes", "8", "--out", str(tmp_path / "x")]) == 1
+    assert not (tmp_path / "x" / "memory_format.json").exists()

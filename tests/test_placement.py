@@ -1,5 +1,6 @@
 """Placement: which layouts are accepted, who holds what, and roles derived from DeviceMeshes built by real
-gloo ranks (16-rank meshes: torch's fake backend in one process, the one exception)."""
+gloo ranks (the shared 4-rank job, tests/rank_jobs.py; 16-rank meshes: torch's fake backend in one process,
+the one exception)."""
 
 from __future__ import annotations
 
@@ -98,58 +99,58 @@ def test_fitting_world_sizes_all_accepted() -> None:
 FOUR_RANK_LAYOUTS = [(4, 2, False), (2, None, False), (4, None, True), (4, 2, True)]
 
 
-def _mesh_worker(out_dir: str) -> None:
-    """One real gloo rank: every layout of ``FOUR_RANK_LAYOUTS`` as a mesh, its role from its coordinate."""
+def mesh_task(folder: Path) -> None:
+    """One real gloo rank of the shared 4-rank job (``tests/rank_jobs.py``): every layout of
+    ``FOUR_RANK_LAYOUTS`` as a mesh, its role from its coordinate."""
     import json
 
-    from parallel_backbones.distributed import init_distributed, shutdown_distributed
-
-    env = init_distributed(timeout_s=30.0, device="cpu")
+    rank, world = dist.get_rank(), dist.get_world_size()
+    seen = []
+    for n, dp, dedicated in FOUR_RANK_LAYOUTS:
+        p = Placement.from_world(n, world, dp=dp, dedicated_fusion=dedicated)
+        mesh = p.build_mesh("cpu")
+        role = p.role_from_mesh(mesh)
+        assert role == p.role_of_rank(rank), (p.describe(), role)
+        dp_ranks = tuple(dist.get_process_group_ranks(mesh["dp"].get_group()))
+        column = tuple(dist.get_process_group_ranks(mesh["branch"].get_group()))
+        assert dp_ranks == role.dp_ranks and column == role.column_ranks, (p.describe(), role)
+        # the mesh's groups really connect this rank's peers: a sum over each group
+        for group, members in ((mesh["dp"].get_group(), dp_ranks), (mesh["branch"].get_group(), column)):
+            x = torch.tensor([float(rank)])
+            dist.all_reduce(x, group=group)
+            assert x.item() == sum(members), (p.describe(), members, x.item())
+        seen.append({"layout": p.describe(), "rank": role.rank, "fusion": role.is_fusion,
+                     "branches": list(role.branches), "dp": list(dp_ranks), "column": list(column)})
     try:
-        seen = []
-        for n, dp, dedicated in FOUR_RANK_LAYOUTS:
-            p = Placement.from_world(n, env.world_size, dp=dp, dedicated_fusion=dedicated)
-            mesh = p.build_mesh("cpu")
-            role = p.role_from_mesh(mesh)
-            assert role == p.role_of_rank(env.rank), (p.describe(), role)
-            dp_ranks = tuple(dist.get_process_group_ranks(mesh["dp"].get_group()))
-            column = tuple(dist.get_process_group_ranks(mesh["branch"].get_group()))
-            assert dp_ranks == role.dp_ranks and column == role.column_ranks, (p.describe(), role)
-            # the mesh's groups really connect this rank's peers: a sum over each group
-            for group, members in ((mesh["dp"].get_group(), dp_ranks), (mesh["branch"].get_group(), column)):
-                x = torch.tensor([float(env.rank)])
-                dist.all_reduce(x, group=group)
-                assert x.item() == sum(members), (p.describe(), members, x.item())
-            seen.append({"layout": p.describe(), "rank": role.rank, "fusion": role.is_fusion,
-                         "branches": list(role.branches), "dp": list(dp_ranks), "column": list(column)})
-        try:
-            Placement.from_world(4, 3).build_mesh("cpu")
-        except PlacementError as err:
-            assert "process group has 4 ranks but the layout needs 3" in str(err), err
-        else:
-            raise AssertionError("a 3-rank layout was built on a 4-rank process group")
-        (Path(out_dir) / f"rank{env.rank}.json").write_text(json.dumps(seen))
-    finally:
-        shutdown_distributed()
+        Placement.from_world(4, 3).build_mesh("cpu")
+    except PlacementError as err:
+        assert "process group has 4 ranks but the layout needs 3" in str(err), err
+    else:
+        raise AssertionError("a 3-rank layout was built on a 4-rank process group")
+    (folder / f"rank{rank}.json").write_text(json.dumps(seen))
 
 
-@pytest.mark.timeout(120)
-def test_roles_from_meshes_built_by_real_gloo_ranks(tmp_path: Path) -> None:
+RANK_TASKS = {4: ("mesh_task",)}
+
+
+def test_roles_from_meshes_built_by_real_gloo_ranks(rank_job) -> None:  # noqa: ANN001
     """Four real gloo processes build the mesh of each 4-rank layout (above) and derive their roles from
     their coordinates; the mesh's groups are the DDP and fan-in groups, and a layout of another size is
     refused."""
     import json
 
-    from parallel_backbones.distributed import launch
-
-    launch(_mesh_worker, 4, (str(tmp_path),), cores=2, join_timeout_s=100)
-    per_rank = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(4)]
+    folder = rank_job(4, "tests.test_placement:mesh_task")
+    per_rank = [json.loads((folder / f"rank{r}.json").read_text()) for r in range(4)]
     for k, (n, dp, dedicated) in enumerate(FOUR_RANK_LAYOUTS):
         p = Placement.from_world(n, 4, dp=dp, dedicated_fusion=dedicated)
         rows = [r[k] for r in per_rank]
         assert [r["rank"] for r in rows] == list(range(4))
         assert sum(r["fusion"] for r in rows) == p.dp  # one fusion rank a dp column
         assert sorted(b for r in rows for b in r["branches"]) == sorted(list(range(n)) * p.dp)
+        for r in rows:  # each rank's groups as the placement computes them
+            role = p.role_of_rank(r["rank"])
+            groups = (tuple(r["dp"]), tuple(r["column"]))
+            assert groups == (role.dp_ranks, role.column_ranks), (p.describe(), r)
 
 
 @pytest.mark.timeout(120)

@@ -1,4 +1,5 @@
-"""``parallelnet probe``: a run's fusion retrained alone on its frozen branches (real runs, mini world)."""
+"""``parallelnet probe``: a run's fusion retrained alone on its frozen branches (the session's tiny run on
+the mini world's cache, and an MTP run)."""
 
 from __future__ import annotations
 
@@ -16,20 +17,11 @@ torch.set_num_threads(1)
 FULL = "drivable+lane+ped_crossing+walkway+agents"
 
 
-def _train(out: Path, world: Path, version: str, cache: Path, *extra: str) -> Path:
-    from launch.cli import main
-
-    sets = [x for o in [*TINY_TRAINING, "train.epochs=1", f"data.cache={json.dumps(str(cache))}", *extra]
-            for x in ("--set", o)]
-    assert main(["train", "--config", "quick", "--dataroot", str(world), "--version", version,
-                 "--out", str(out), *sets]) == 0
-    return out
-
-
 @pytest.fixture(scope="module")
-def run(mini_world, mini_version, quick_cache, tmp_path_factory) -> Path:
-    """A ParallelNet (select fusion, 4 branches x 2 hypotheses, K = 3) trained one epoch."""
-    return _train(tmp_path_factory.mktemp("probe") / "run", mini_world, mini_version, quick_cache)
+def run(tiny_run) -> Path:
+    """The session's tiny run (tests/conftest.py): a ParallelNet (select fusion, 4 branches x 2 hypotheses,
+    K = 3, the `top` readout) trained 4 steps. The probe writes nothing into it."""
+    return tiny_run
 
 
 def _cfg(**kw) -> probe.ProbeConfig:
@@ -92,8 +84,10 @@ def test_training_the_fusion_fits_its_training_set_and_is_seeded(run):
     regression term of the select fusion is fixed by the frozen hypotheses); the same seed gives the same
     records, another seed other ones."""
     kw = {"init": "fresh", "epochs": 6, "lr": 3e-3, "batch_size": 4, "max_train_samples": 16}
-    a = probe.probe_fusion(run, _cfg(**kw, seeds=[0, 1]), progress=False)
-    b = probe.probe_fusion(run, _cfg(**kw, seeds=[0]), progress=False)
+    sets = ["loss.fallback=closest"]  # the run's random best-mode pick would give no target to fit
+    a = probe.probe_fusion(run, _cfg(**kw, seeds=[0, 1]), sets, progress=False)
+    b = probe.probe_fusion(run, _cfg(**kw, seeds=[0]), sets, progress=False)
+    assert a["loss"]["fallback"] == "closest"
     epochs = a["seeds"][0]["epochs"][1:]
     assert epochs[-1]["train_cls"] < 0.8 * epochs[0]["train_cls"]
     assert epochs[-1]["train_reg"] == pytest.approx(epochs[0]["train_reg"], rel=1e-5)
@@ -114,8 +108,11 @@ def test_cli_writes_json_and_refuses_bad_input(run, mini_world, mini_version, qu
     assert result["loss"]["fused_target"] == "soft" and len(result["seeds"][0]["epochs"]) == 2
     assert [p.name for p in out.parent.iterdir()] == ["probe.json"]  # no temporary left
 
-    mtp = _train(tmp_path / "mtp", mini_world, mini_version, quick_cache, "model.arch=mtp",
-                 f'model.branch_layers=["{FULL}"]')
+    mtp = tmp_path / "mtp"  # an MTP run of one step from the same cache
+    sets = [x for o in [*TINY_TRAINING, "train.max_steps=1", f"data.cache={json.dumps(str(quick_cache))}",
+                        "model.arch=mtp", f'model.branch_layers=["{FULL}"]'] for x in ("--set", o)]
+    assert main(["train", "--config", "tiny", "--dataroot", str(mini_world), "--version", mini_version,
+                 "--out", str(mtp), *sets]) == 0
     bad = {
         ("--run", str(mtp)): "only ParallelNet",
         ("--set", "model.fusion_dim=8"): "add --init fresh",

@@ -1,9 +1,19 @@
 """The branch-parallel fan-in step against a single process, with real gloo processes.
 
-Stand-in branches follow the model's interface exactly (``branch(images [B,3,H,W], state [B,3]) ->
-NamedTuple(trajectories [B,K_b,12,2], logits [B,K_b], feature [B,D])``, ``model.fuse(list)``) and
-contain BatchNorm, so micro-batching and data parallelism are checked the way the distributed notes
-describe: against a single-process reference that splits the batch the same way.
+Two levels:
+
+- the fan-in engine in every layout of the README's table (W = 1, 2, 3, 4, hybrid 2 x 2, dedicated fusion,
+  micro-batches, hybrid with micro-batches) and inference, on stand-in branches (``TinyBranch`` /
+  ``TinyFusion``: a convolution with BatchNorm and linear heads, the model's exact interface,
+  ``branch(images [B,3,H,W], state [B,3]) -> NamedTuple(trajectories [B,K_b,12,2], logits [B,K_b],
+  feature [B,D])``, ``model.fuse(list)``), 3 Adam steps against one process that cuts the batch the same
+  way; the ranks of each world size are one shared job (``tests/rank_jobs.py``). The stand-ins stay for
+  this claim: Adam turns rounding noise in the real MobileNetV2's BatchNorm biases into full-size steps
+  once DDP changes the reduction order, and the real model's dp = 2 x 2 micro-batches case is an open
+  issue (docs/distributed.md, Known limits);
+- the real ParallelNet (the tiny preset) through the trainer on the mini world's raster cache: a rank
+  SIGKILLed mid-run and the restart, a dedicated fusion rank, 2 branch rows x dp 2 rasterizing on the fly,
+  each against one process cutting the batch the same way, with gradient clipping.
 """
 
 from __future__ import annotations
@@ -12,6 +22,8 @@ import json
 import math
 import os
 import signal
+import sys
+import time
 from pathlib import Path
 from typing import NamedTuple
 
@@ -19,20 +31,21 @@ import pytest
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
+from torch.utils.data import Dataset
 
 from data.atomic import read_jsonl
+from data.dataset import epoch_batches
 from launch.config import RunConfig, load_config
-from launch.training.build import load_run_model
+from launch.training.build import load_run_model, run_datasets
 from launch.training.trainer import train
 from parallel_backbones.checkpoint import read_checkpoint
-from parallel_backbones.distributed import DistributedRunError, init_distributed, launch, shutdown_distributed
+from parallel_backbones.distributed import DistributedRunError, init_distributed, launch
 from parallel_backbones.model import ParallelNet
 from parallel_backbones.placement import Placement, PlacementError
 from parallel_backbones.runner import FanInEngine
 from tests.message_contract import contract_problems, message_count, recording
-from tests.settings import repo_pythonpath
+from tests.settings import MINI_VERSION, PG_TIMEOUT_S, TINY_TRAINING, run_command
 
-PG_TIMEOUT_S = 30.0
 N_BRANCHES = 4
 K_B, K, D = 2, 3, 8
 H = W = 12
@@ -40,6 +53,7 @@ STEPS = 3
 BATCH = 8
 
 
+# ============================================================ the fan-in engine, on stand-in branches
 class Out(NamedTuple):
     trajectories: Tensor
     logits: Tensor
@@ -128,137 +142,95 @@ def reference_params(n: int, chunks: int, steps: int = STEPS) -> dict[str, Tenso
     return {k: v.detach().clone() for k, v in model.named_parameters()}
 
 
-def _worker(
-    out_dir: str, n: int, dp: int | None, dedicated: bool, m: int, steps: int, raise_on_rank: int = -1
-) -> None:
-    env = init_distributed(timeout_s=PG_TIMEOUT_S, device="cpu")
-    try:
-        torch.set_num_threads(1)
-        placement = Placement.from_world(n, env.world_size, dp=dp, dedicated_fusion=dedicated)
+# (name, world size, branches, dp, dedicated fusion, micro-batches)
+LAYOUTS = [
+    ("W=1", 1, 4, None, False, 1),  # one rank: every branch and the fusion
+    ("W=2", 2, 4, None, False, 1),  # two branches a rank
+    ("W=2 m=2", 2, 4, None, False, 2),  # GPipe micro-batches
+    ("W=3", 3, 4, None, False, 1),  # uneven: 1 + 1 + 2 (lightest on the fusion rank)
+    ("W=3 dedicated fusion", 3, 2, None, True, 1),
+    ("W=4", 4, 4, None, False, 1),  # one branch a rank
+    ("W=4 hybrid 2x2", 4, 2, None, False, 1),  # 2 branches x 2 dp (DDP inside each dp group)
+    ("W=4 hybrid 2x2 m=2", 4, 2, 2, False, 2),  # hybrid with micro-batches
+]
+
+
+def layouts_task(folder: Path) -> None:
+    """Every layout of ``LAYOUTS`` with this job's world size: 3 Adam steps, each rank's parameters saved,
+    every point-to-point message recorded for NCCL's contract."""
+    world, rank = dist.get_world_size(), dist.get_rank()
+    for name, w, n, dp, dedicated, m in LAYOUTS:
+        if w != world:
+            continue
+        out = folder / name
+        out.mkdir(parents=True, exist_ok=True)
+        placement = Placement.from_world(n, world, dp=dp, dedicated_fusion=dedicated)
         mesh = placement.build_mesh("cpu")
         role = placement.role_from_mesh(mesh)
-        if role.rank == raise_on_rank:
-            raise RuntimeError(f"deliberate failure on rank {role.rank}")
-        engine = FanInEngine(
-            make_model(n),
-            placement,
-            role,
-            tiny_loss,
-            env.device,
-            micro_batches=m,
-            dp_group=mesh["dp"].get_group() if placement.dp > 1 else None,
-        )
+        engine = FanInEngine(make_model(n), placement, role, tiny_loss, torch.device("cpu"), micro_batches=m,
+                             dp_group=mesh["dp"].get_group() if placement.dp > 1 else None)
         opt = torch.optim.Adam(engine.parameters(), lr=1e-2)
-        with recording(Path(out_dir) / "messages"):  # every message checked against NCCL's contract
-            for step in range(steps):
+        with recording(out / "messages"):  # every message checked against NCCL's contract
+            for step in range(STEPS):
                 images, state, target = make_data(step, n=n)
                 opt.zero_grad()
-                engine.train_step(
-                    engine.column_shard(images),
-                    engine.column_shard(state),
-                    engine.column_shard(target),
-                    global_batch=BATCH,
-                )
+                engine.train_step(engine.column_shard(images), engine.column_shard(state),
+                                  engine.column_shard(target), global_batch=BATCH)
                 opt.step()
-        torch.save(
-            {name: p.detach() for name, p in engine.named_parameters()}, Path(out_dir) / f"rank{role.rank}.pt"
-        )
-    finally:
-        shutdown_distributed()
+        torch.save({name: p.detach() for name, p in engine.named_parameters()}, out / f"rank{rank}.pt")
+        dist.barrier()
 
 
-def _collect(out_dir: Path, world: int) -> list[dict[str, Tensor]]:
-    return [torch.load(out_dir / f"rank{r}.pt", weights_only=True) for r in range(world)]
+def inference_task(folder: Path) -> None:
+    """Inference with 4 stand-in branches on 3 ranks (1 + 1 + 2): the fusion rank's output."""
+    placement = Placement.from_world(4, dist.get_world_size())
+    role = placement.role_from_mesh(placement.build_mesh("cpu"))
+    engine = FanInEngine(make_model(4), placement, role, None, torch.device("cpu")).eval()
+    images, state, _ = make_data(0)
+    with recording(folder / "messages"):
+        out = engine.infer(images, state)
+    assert (out is None) == (not role.is_fusion)
+    if out is not None:
+        torch.save({"traj": out[0], "logits": out[1]}, folder / "infer.pt")
 
 
-def _assert_matches(per_rank: list[dict[str, Tensor]], ref: dict[str, Tensor]) -> None:
-    seen: dict[str, Tensor] = {}
-    for params in per_rank:
-        for name, value in params.items():
-            if name in seen:  # a DDP replica: identical to the first copy
-                torch.testing.assert_close(value, seen[name], rtol=0, atol=0, msg=f"replicas differ: {name}")
-            seen[name] = value
-    assert set(seen) == set(ref), "some parameters were placed on no rank"
-    moved = 0
-    for name, value in ref.items():
-        torch.testing.assert_close(seen[name], value, rtol=0, atol=1e-5, msg=f"parameter {name}")
-        moved += 1
-    assert moved == len(ref)
+RANK_TASKS = {1: ("layouts_task",), 2: ("layouts_task",), 3: ("layouts_task", "inference_task"),
+              4: ("layouts_task",)}
 
 
-@pytest.mark.timeout(120)
-@pytest.mark.parametrize(
-    ("world", "n", "dp", "dedicated", "m"),
-    [
-        (1, 4, None, False, 1),  # one rank: every branch and the fusion
-        (2, 4, None, False, 1),  # two branches a rank
-        (3, 4, None, False, 1),  # uneven: 1 + 1 + 2 (lightest on the fusion rank)
-        (4, 4, None, False, 1),  # one branch a rank
-        (4, 2, None, False, 1),  # hybrid 2 branches x 2 dp (DDP inside each dp group)
-        (3, 2, None, True, 1),  # dedicated fusion rank
-        (2, 4, None, False, 2),  # GPipe micro-batches
-        (4, 2, 2, False, 2),  # hybrid with micro-batches
-    ],
-)
-def test_parameters_match_single_process(
-    tmp_path: Path, world: int, n: int, dp: int | None, dedicated: bool, m: int
-) -> None:
-    launch(_worker, world, (str(tmp_path), n, dp, dedicated, m, STEPS), join_timeout_s=100)
+@pytest.mark.parametrize("layout", LAYOUTS, ids=[x[0] for x in LAYOUTS])
+def test_parameters_match_single_process(rank_job, layout: tuple) -> None:  # noqa: ANN001
+    name, world, n, dp, dedicated, m = layout
+    folder = rank_job(world, "tests.test_runner:layouts_task") / name
     placement = Placement.from_world(n, world, dp=dp, dedicated_fusion=dedicated)
     ref = reference_params(n, chunks=placement.dp * m)
-    per_rank = _collect(tmp_path, world)
-    _assert_matches(per_rank, ref)
-    assert contract_problems(tmp_path / "messages") == []
-    assert (message_count(tmp_path / "messages") > 0) == (placement.mesh_rows > 1)
-    # the step really trained: parameters moved away from their initialisation
+    seen: dict[str, Tensor] = {}
+    for r in range(world):
+        for key, value in torch.load(folder / f"rank{r}.pt", weights_only=True).items():
+            if key in seen:  # a DDP replica: identical to the first copy
+                torch.testing.assert_close(value, seen[key], rtol=0, atol=0, msg=f"replicas differ: {key}")
+            seen[key] = value
+    assert set(seen) == set(ref), "some parameters were placed on no rank"
+    for key, value in ref.items():
+        torch.testing.assert_close(seen[key], value, rtol=0, atol=1e-5, msg=f"parameter {key}")
+    assert contract_problems(folder / "messages") == []
+    assert (message_count(folder / "messages") > 0) == (placement.mesh_rows > 1)
+    # the steps really trained: parameters moved away from their initialisation
     init = dict(make_model(n).named_parameters())
     assert any((ref[k] - init[k].detach()).abs().max() > 1e-3 for k in ref)
 
 
-@pytest.mark.timeout(60)
-def test_micro_batched_differs_from_full_batch_with_batchnorm(tmp_path: Path) -> None:
+def test_micro_batched_differs_from_full_batch_with_batchnorm() -> None:
     """Guard for the test above: BatchNorm makes m=2 a different computation, so the reference must
     micro-batch the same way (otherwise the equality tests could not tell the two apart)."""
     a, b = reference_params(4, 1, steps=1), reference_params(4, 2, steps=1)
     assert max((a[k] - b[k]).abs().max().item() for k in a) > 1e-5
 
 
-@pytest.mark.timeout(60)
-def test_rank_that_raises_fails_every_rank(tmp_path: Path) -> None:
-    with pytest.raises(DistributedRunError, match="deliberate failure on rank 1"):
-        launch(_worker, 2, (str(tmp_path), 4, None, False, 1, STEPS, 1), join_timeout_s=50)
-
-
-@pytest.mark.timeout(60)
-def test_bad_layout_is_refused_before_work(tmp_path: Path) -> None:
-    with pytest.raises(DistributedRunError, match="cannot place 4 branches on 3 ranks with dp=2"):
-        launch(_worker, 3, (str(tmp_path), 4, 2, False, 1, STEPS), join_timeout_s=50)
-    assert not list(tmp_path.glob("rank*.pt"))
-
-
-def _infer_worker(out_dir: str, n: int) -> None:
-    env = init_distributed(timeout_s=PG_TIMEOUT_S, device="cpu")
-    try:
-        torch.set_num_threads(1)
-        placement = Placement.from_world(n, env.world_size)
-        role = placement.role_from_mesh(placement.build_mesh("cpu"))
-        engine = FanInEngine(make_model(n), placement, role, None, env.device).eval()
-        images, state, _ = make_data(0, n=n)
-        with recording(Path(out_dir) / "messages"):
-            out = engine.infer(images, state)
-        assert (out is None) == (not role.is_fusion)
-        if out is not None:
-            torch.save({"traj": out[0], "logits": out[1]}, Path(out_dir) / "infer.pt")
-        dist.barrier()
-    finally:
-        shutdown_distributed()
-
-
-@pytest.mark.timeout(60)
-def test_inference_matches_single_process(tmp_path: Path) -> None:
-    launch(_infer_worker, 3, (str(tmp_path), 4), join_timeout_s=50)
-    got = torch.load(tmp_path / "infer.pt", weights_only=True)
-    assert message_count(tmp_path / "messages") > 0 and contract_problems(tmp_path / "messages") == []
+def test_inference_matches_single_process(rank_job) -> None:  # noqa: ANN001
+    folder = rank_job(3, "tests.test_runner:inference_task")
+    got = torch.load(folder / "infer.pt", weights_only=True)
+    assert message_count(folder / "messages") > 0 and contract_problems(folder / "messages") == []
     model = make_model(4).eval()
     images, state, _ = make_data(0)
     with torch.no_grad():
@@ -267,249 +239,34 @@ def test_inference_matches_single_process(tmp_path: Path) -> None:
     torch.testing.assert_close(got["logits"], logits, rtol=0, atol=1e-5)
 
 
-# ============================================================ the real ParallelNet through the trainer's loop
-class SyntheticScenes(torch.utils.data.Dataset):
-    """In-memory items with the ``PredictionDataset`` layout (images uint8 [N, 3, H, W], state, target)."""
+# ------------------------------------------------------------------ ranks that fail, ranks that die
+def _rank_raises(marker: str) -> None:
+    """Rank 1 raises a one-line-plus-fix error; rank 0 waits for it in a collective."""
+    from data.cache import CacheError
 
-    def __init__(
-        self, n: int, branches: int, size: int = 32, seed: int = 0, kill: tuple[int, int, str] | None = None
-    ):
-        g = torch.Generator().manual_seed(seed)
-        self.images = torch.randint(0, 256, (n, branches, 3, size, size), generator=g, dtype=torch.uint8)
-        self.state = torch.randn(n, 3, generator=g)
-        self.target = torch.cumsum(torch.randn(n, 12, 2, generator=g), dim=1)
-        self.kill = kill  # (rank, item, marker file): that rank dies (SIGKILL) the 2nd time it loads the item
-        self.loads = 0
-
-    def __len__(self) -> int:
-        return len(self.images)
-
-    def __getitem__(self, i: int) -> dict:
-        if self.kill is not None and int(os.environ.get("RANK", "-1")) == self.kill[0] and i == self.kill[1]:
-            marker = Path(self.kill[2])
-            self.loads += 1
-            if self.loads == 2 and not marker.exists():  # in epoch 2, after the epoch-1 checkpoint
-                marker.write_text("killed")
-                os.kill(os.getpid(), signal.SIGKILL)
-        return {
-            "images": self.images[i],
-            "state": self.state[i],
-            "state_valid": torch.ones(3, dtype=torch.bool),
-            "target": self.target[i],
-            "instance_token": f"i{i}",
-            "sample_token": f"s{i}",
-        }
+    init_distributed(timeout_s=PG_TIMEOUT_S, device="cpu")
+    if dist.get_rank() == 1:
+        raise CacheError("no raster cache at /x/mini_val;\ncreate it with `parallelnet ...`")
+    dist.barrier()  # never passes: its peer is gone
+    Path(marker).write_text("rank 0 went on")
 
 
-def tiny_config(*extra: str, **dist: object) -> RunConfig:
-    overrides = ["raster.image_size=32", "train.epochs=2", f"dist.timeout_s={PG_TIMEOUT_S}"]
-    overrides += [*extra, *(f"dist.{k}={v}" for k, v in dist.items())]
-    return load_config("tiny", overrides)  # the tiny preset (launch/presets/tiny.toml) at 32 px
+@pytest.mark.timeout(120)
+def test_a_rank_that_raises_fails_every_rank_with_its_own_exception(tmp_path: Path) -> None:
+    """What ``train --nproc N`` and ``evaluate --nproc N`` print when a rank fails: the launcher's error is
+    one line naming the rank that failed first, and its ``cause`` is that rank's own exception (type and
+    message), so the command prints the line one process would; the traceback stays in ``details``; no
+    rank goes on."""
+    from data.cache import CacheError
 
-
-def _final_params(run: Path) -> dict[str, Tensor]:
-    return read_checkpoint(run / "last.pt")["model"]
-
-
-@pytest.fixture(scope="module")
-def single_process_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("single") / "run"
-    data = SyntheticScenes(24, 4)
-    train(tiny_config(), out, data, SyntheticScenes(8, 4, seed=1))
-    return out
-
-
-@pytest.mark.timeout(400)
-@pytest.mark.parametrize("nproc", [3])  # uneven: {0}+fusion, {1}, {2,3}; 4 ranks: the mini-world test
-def test_parallelnet_training_equals_the_single_process_trainer(
-    tmp_path: Path, single_process_run: Path, nproc: int
-) -> None:
-    out = tmp_path / "run"
-    result = train(tiny_config(), out, SyntheticScenes(24, 4), SyntheticScenes(8, 4, seed=1), nproc=nproc)
-    ref, got = _final_params(single_process_run), _final_params(out)
-    assert set(got) == set(ref)
-    for name in ref:
-        torch.testing.assert_close(got[name], ref[name], rtol=0, atol=1e-5, msg=f"{name} ({nproc} ranks)")
-    # the run folder is the trainer's: config, metrics (one writer), best and last checkpoints
-    records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    ref_records = [json.loads(x) for x in (single_process_run / "metrics.jsonl").read_text().splitlines()]
-    assert [r["kind"] for r in records] == [r["kind"] for r in ref_records]
-    for r, q in zip(records, ref_records, strict=True):
-        key = "loss" if r["kind"] == "train" else "val_loss"
-        assert r[key] == pytest.approx(q[key], abs=1e-4)
-    val = [r for r in records if r["kind"] == "val"][-1]
-    assert all(math.isfinite(val[k]) for k in ("val_loss", "minADE_5", "minFDE_1"))
-    assert result.step == 6 and result.epoch == 2
-    # the checkpoint is layout independent: it loads into a single-process model
-    model, _ = load_run_model(out, "last")
-    assert isinstance(model, ParallelNet)
-
-
-@pytest.mark.timeout(400)
-def test_killed_rank_fails_the_job_and_a_restart_resumes_to_the_same_parameters(
-    tmp_path: Path, single_process_run: Path
-) -> None:
-    out = tmp_path / "run"
-    data = SyntheticScenes(24, 4, kill=(1, 5, str(tmp_path / "killed")))  # rank 1 dies in epoch 2
-    val = SyntheticScenes(8, 4, seed=1)
-    with pytest.raises(DistributedRunError, match="rank 1 of 2 exited"):
-        train(tiny_config(), out, data, val, nproc=2)
-    assert (tmp_path / "killed").exists()
-    assert read_checkpoint(out / "last.pt")["step"] == 3  # the end-of-epoch-1 checkpoint survived
-    result = train(tiny_config(), out, data, val, resume=True, nproc=2)
-    assert result.step == 6
-    ref, got = _final_params(single_process_run), _final_params(out)
-    for name in ref:
-        torch.testing.assert_close(got[name], ref[name], rtol=0, atol=1e-5, msg=name)
-    steps = [
-        json.loads(x)["step"]
-        for x in (out / "metrics.jsonl").read_text().splitlines()
-        if json.loads(x)["kind"] == "train"
-    ]
-    assert steps == [1, 2, 3, 4, 5, 6], "metrics.jsonl must hold each step once after the restart"
-
-
-# ----------------------------------------------- the real ParallelNet in every kind of layout, clipped
-SGD_CLIPPED = ("optim.name=sgd", "optim.lr=0.01", "optim.momentum=0.9", "optim.grad_clip=0.5")
-
-
-def _one_rank_run(cfg: RunConfig, out: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """``run_rank`` as the only rank of a job, in this process: the runner's engine at W = 1, which cuts a
-    batch into ``dist.micro_batches`` pieces as the multi-rank layouts do (the reference they equal)."""
-    from launch.training.trainer import run_rank
-    from parallel_backbones.distributed import free_port
-
-    with monkeypatch.context() as m:
-        for key, value in (("RANK", "0"), ("LOCAL_RANK", "0"), ("WORLD_SIZE", "1"), ("LOCAL_WORLD_SIZE", "1"),
-                           ("MASTER_ADDR", "127.0.0.1"), ("MASTER_PORT", str(free_port()))):
-            m.setenv(key, value)
-        run_rank(cfg, out, SyntheticScenes(24, 4), SyntheticScenes(8, 4, seed=1))
-    torch.set_num_threads(1)
-    return out
-
-
-def _losses(run: Path) -> list[tuple[int, float]]:
-    """(step, training loss or validation loss) of each record of a run's metrics.jsonl."""
-    return [(r["step"], r.get("loss", r.get("val_loss"))) for r in read_jsonl(run / "metrics.jsonl")]
-
-
-@pytest.mark.timeout(900)
-def test_the_real_parallelnet_trains_what_one_process_trains_in_every_layout(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """W = 2, 3 and 4: micro-batches, a dedicated fusion rank and dp = 2, each with gradient clipping
-    (SGD, where clipping changes every step): the parameters after 2 epochs equal one process's, which cuts
-    the batch the same way (W = 1 with dp x m micro-batches; BatchNorm sees each piece alone). Outside
-    data parallelism the whole state (BatchNorm's running statistics too) and the losses are equal; with
-    dp = 2 each replica keeps its own running statistics, so the parameters are compared."""
-    data, val = SyntheticScenes(24, 4), SyntheticScenes(8, 4, seed=1)
-    one = tmp_path / "one"
-    train(tiny_config(*SGD_CLIPPED), one, data, val)
-    unclipped = tmp_path / "unclipped"
-    train(tiny_config(*SGD_CLIPPED[:-1]), unclipped, data, val)
-    ref, free = _final_params(one), _final_params(unclipped)
-    assert max((ref[k].float() - free[k].float()).abs().max().item() for k in ref) > 1e-3, "no clipping"
-    m2 = _one_rank_run(tiny_config(*SGD_CLIPPED, micro_batches=2), tmp_path / "m2", monkeypatch)
-    params = {name for name, _ in load_run_model(one, "last")[0].named_parameters()}
-    layouts = [  # (label, ranks, dist placement, reference run, whole state)
-        ("W=2, 2 micro-batches", 2, "micro_batches=2", m2, True),
-        ("W=3, a dedicated fusion rank", 3, "dedicated_fusion", one, True),
-        ("W=4, 2 branch rows x dp 2", 4, "dp=2", m2, False),
-    ]
-    for i, (label, nproc, placement, reference, whole) in enumerate(layouts):
-        out = tmp_path / f"layout{i}"
-        train(tiny_config(*SGD_CLIPPED, placement=json.dumps(placement)), out, data, val, nproc=nproc)
-        want, got = _final_params(reference), _final_params(out)
-        names = set(want) if whole else params
-        assert names <= set(got), label
-        for name in sorted(names):
-            torch.testing.assert_close(got[name], want[name], rtol=0, atol=1e-5, msg=f"{name} ({label})")
-        if whole:
-            losses, ref_losses = _losses(out), _losses(reference)
-            assert [s for s, _ in losses] == [s for s, _ in ref_losses], label
-            for (_, a), (_, b) in zip(losses, ref_losses, strict=True):
-                assert a == pytest.approx(b, abs=1e-4), label
-
-
-# the job whose writer is killed while it writes last.pt: 4 MobileNetV2 branches at width 1 (a checkpoint of
-# about 100 MB with the optimizer's state, so the write lasts long enough to be caught)
-_WRITER_JOB = """
-import sys
-from pathlib import Path
-from tests.test_runner import SyntheticScenes, big_config
-from launch.training.trainer import train
-train(big_config(), Path(sys.argv[1]), SyntheticScenes(24, 4), SyntheticScenes(8, 4, seed=1), nproc=2)
-"""
-
-
-def big_config() -> RunConfig:
-    cfg = tiny_config()
-    cfg.model.width_mult = 1.0
-    cfg.train.epochs = 1
-    return cfg.validate()
-
-
-def _children(pid: int) -> list[int]:
-    kids = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        kids += [int(x) for x in (task / "children").read_text().split()]
-    return kids
-
-
-def _writer_of(pids: list[int], name: str) -> tuple[int, Path] | None:
-    """(pid, path) of a process among ``pids`` with a file called ``name`` open."""
-    for pid in pids:
-        try:
-            for fd in Path(f"/proc/{pid}/fd").iterdir():
-                target = Path(os.readlink(fd))
-                if target.name.startswith(name):
-                    return pid, target
-        except OSError:  # exited meanwhile
-            continue
-    return None
-
-
-@pytest.mark.timeout(400)
-@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
-def test_a_rank_killed_while_it_writes_last_pt_leaves_only_complete_files(tmp_path: Path) -> None:
-    """SIGKILL the rank that has last.pt's temporary file open (the writer, mid-write): the job fails, every
-    file under its final name is complete, and the next run into the folder (resumed if last.pt made it,
-    else new) removes the temporary file and trains to the end."""
-    import subprocess
-    import sys
-    import time
-
-    from data.atomic import read_jsonl
-
-    out = tmp_path / "run"
-    env = {**os.environ, "PYTHONPATH": repo_pythonpath(), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-c", _WRITER_JOB, str(out)], env=env, stderr=subprocess.PIPE,
-                            text=True)
-    killed = None
-    while proc.poll() is None and killed is None:
-        found = _writer_of(_children(proc.pid), ".last.pt.")
-        if found is not None:
-            os.kill(found[0], signal.SIGKILL)
-            killed = found
-        time.sleep(0.001)
-    _, stderr = proc.communicate(timeout=120)
-    assert killed is not None, f"the job ended before last.pt was written:\n{stderr}"
-    assert proc.returncode != 0 and "exited with code -9 (signal SIGKILL)" in stderr, stderr
-    # under its final name every file is whole: the kill left at most the temporary file
-    load_config(str(out / "config.toml"))
-    assert [r["kind"] for r in read_jsonl(out / "metrics.jsonl")][-1] == "val"
-    assert read_checkpoint(out / "best.pt")["step"] == 3
-    resume = (out / "last.pt").exists()
-    if resume:  # the rename won the race against the signal
-        assert read_checkpoint(out / "last.pt")["step"] == 3
-    else:
-        assert killed[1].exists(), "neither last.pt nor its temporary file"
-    cfg = big_config()
-    cfg.train.epochs = 2
-    result = train(cfg, out, SyntheticScenes(24, 4), SyntheticScenes(8, 4, seed=1), resume=resume)
-    assert result is not None and result.step == 6
-    assert not list(out.glob(".*.tmp")), "the temporary file of the killed writer was left behind"
-    assert read_checkpoint(out / "last.pt")["step"] == 6
+    with pytest.raises(DistributedRunError) as info:
+        launch(_rank_raises, 2, (str(tmp_path / "went-on"),), join_timeout_s=100)
+    err = info.value
+    assert "\n" not in str(err)
+    assert str(err).startswith("rank 1 of 2 failed first: CacheError: no raster cache at /x/mini_val; create")
+    assert isinstance(err.cause, CacheError) and "parallelnet ..." in str(err.cause)
+    assert "Traceback" in err.details and "_rank_raises" in err.details
+    assert not (tmp_path / "went-on").exists()
 
 
 def _survivor_worker(out_dir: str) -> None:
@@ -553,25 +310,261 @@ def test_survivors_of_a_dead_peer_exit_nonzero_within_the_timeout(tmp_path: Path
     assert not list(tmp_path.glob("done*"))
 
 
-@pytest.mark.timeout(30)
-def test_bad_layout_refused_before_any_process_starts(tmp_path: Path) -> None:
-    with pytest.raises(PlacementError, match="cannot place 4 branches on 6 ranks"):
-        train(tiny_config(), tmp_path / "run", SyntheticScenes(8, 4), SyntheticScenes(8, 4), nproc=6)
-    assert not (tmp_path / "run").exists()
+# ============================================= the real ParallelNet through the trainer, on the mini world
+SGD_CLIPPED = ("optim.name=sgd", "optim.lr=0.01", "optim.momentum=0.9", "optim.grad_clip=0.5")
+EPOCHS = 2  # 2 steps an epoch: 4 steps
 
 
-@pytest.mark.timeout(600)
-def test_four_rank_run_on_the_mini_world(tmp_path: Path, mini_world: Path) -> None:
-    """The real data path: each rank rasterizes only its own branch's layer; metrics are finite."""
-    cfg = load_config("quick", [
-        f"data.dataroot={json.dumps(str(mini_world))}", "data.version=v1.0-mini", "data.max_train_samples=16",
-        "data.max_val_samples=8", "raster.image_size=50", "model.width_mult=0.25", "model.hidden=16",
-        "model.fusion_dim=16", "model.fusion_heads=2", "model.num_modes=3", "model.num_branch_modes=2",
-        "train.batch_size=8", "train.epochs=1", "train.progress=false", "train.device=cpu",
-        f"dist.timeout_s={PG_TIMEOUT_S}",
-    ])
-    result = train(cfg, tmp_path / "run", nproc=4)
-    assert result.step == 2 and result.epoch == 1
-    assert all(math.isfinite(result.last_val[k]) for k in ("val_loss", "minADE_5", "minFDE_1", "MissRate_5"))
-    model, _ = load_run_model(tmp_path / "run", "best")
-    assert isinstance(model, ParallelNet) and len(model.branches) == 4
+def run_config(world: Path, cache: Path | None, *extra: str, **placement: object) -> RunConfig:
+    """The tiny preset on the mini world (from ``cache``, or rasterized on the fly without it), 2 epochs,
+    SGD with clipping (active at every step), ``extra`` and ``dist.*`` settings added."""
+    sets = [f"data.dataroot={json.dumps(str(world))}", f"data.version={MINI_VERSION}", *TINY_TRAINING,
+            f"train.epochs={EPOCHS}", f"dist.timeout_s={PG_TIMEOUT_S}", "model.fusion_readout=top",
+            *SGD_CLIPPED, *extra, *(f"dist.{k}={v}" for k, v in placement.items())]
+    if cache is not None:
+        sets.append(f"data.cache={json.dumps(str(cache))}")
+    return load_config("tiny", sets)
+
+
+class Runs(NamedTuple):
+    world: Path
+    cache: Path
+    train_set: Dataset
+    val_set: Dataset
+    one: Path  # one process, LocalEngine
+    m2: Path  # one rank of the runner cutting each batch into 2 micro-batches (what dp 2 or m = 2 equal)
+
+
+def _one_rank_run(cfg: RunConfig, out: Path, train_set: Dataset, val_set: Dataset) -> Path:
+    """``run_rank`` as the only rank of a job, in this process: the runner's engine at W = 1."""
+    from launch.training.trainer import run_rank
+    from parallel_backbones.distributed import free_port
+
+    with pytest.MonkeyPatch.context() as m:
+        for key, value in (("RANK", "0"), ("LOCAL_RANK", "0"), ("WORLD_SIZE", "1"), ("LOCAL_WORLD_SIZE", "1"),
+                           ("MASTER_ADDR", "127.0.0.1"), ("MASTER_PORT", str(free_port()))):
+            m.setenv(key, value)
+        run_rank(cfg, out, train_set, val_set)
+    torch.set_num_threads(1)
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs(mini_world: Path, quick_cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Runs:
+    """The cache's tiny datasets and the one-process references every layout below is compared with."""
+    root = tmp_path_factory.mktemp("runner")
+    cfg = run_config(mini_world, quick_cache)
+    train_set, val_set = run_datasets(cfg, None, None, cfg.model.branch_layers)
+    train(cfg, root / "one", train_set, val_set)
+    m2 = _one_rank_run(run_config(mini_world, quick_cache, micro_batches=2), root / "m2", train_set, val_set)
+    return Runs(mini_world, quick_cache, train_set, val_set, root / "one", m2)
+
+
+def _params(run: Path) -> dict[str, Tensor]:
+    return read_checkpoint(run / "last.pt")["model"]
+
+
+def _losses(run: Path) -> list[tuple[str, int, float]]:
+    """(kind, step, training or validation loss) of each record of a run's metrics.jsonl."""
+    records = read_jsonl(run / "metrics.jsonl")
+    return [(r["kind"], r["step"], r.get("loss", r.get("val_loss"))) for r in records]
+
+
+def _assert_trains_like(run: Path, reference: Path, names: set[str] | None = None, label: str = "") -> None:
+    """``run`` ends where ``reference`` ends (to 1e-5): every entry of the checkpoint (``names``: only
+    those) and, for the whole state, every training and validation loss, each step once."""
+    want, got = _params(reference), _params(run)
+    names = set(want) if names is None else names
+    assert names <= set(got), label
+    for name in sorted(names):
+        torch.testing.assert_close(got[name], want[name], rtol=0, atol=1e-5, msg=f"{name} ({label})")
+    if names == set(want):
+        losses, ref = _losses(run), _losses(reference)
+        assert [x[:2] for x in losses] == [x[:2] for x in ref], label
+        for a, b in zip(losses, ref, strict=True):
+            assert a[2] == pytest.approx(b[2], abs=1e-4), (label, a, b)
+
+
+def test_gradient_clipping_is_active_at_every_step(runs: Runs, tmp_path: Path) -> None:
+    """Guard for the layouts below: without clipping the same run ends elsewhere, so clipping is compared."""
+    cfg = run_config(runs.world, runs.cache, "optim.grad_clip=0")
+    train(cfg, tmp_path / "unclipped", runs.train_set, runs.val_set)
+    ref, free = _params(runs.one), _params(tmp_path / "unclipped")
+    assert max((ref[k].float() - free[k].float()).abs().max().item() for k in ref) > 1e-3, "no clipping"
+
+
+class KillOnSecondLoad(Dataset):
+    """The wrapped dataset, except that rank ``rank`` dies (SIGKILL, no cleanup) the second time it loads
+    row ``row`` (in epoch 2), unless ``marker`` exists; it writes ``marker`` first."""
+
+    def __init__(self, base: Dataset, rank: int, row: int, marker: Path) -> None:
+        self.base, self.rank, self.row, self.marker, self.loads = base, rank, row, str(marker), 0
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def _visit(self, rows: list[int]) -> None:
+        if int(os.environ.get("RANK", "-1")) == self.rank and self.row in rows:
+            self.loads += 1
+            if self.loads == 2 and not Path(self.marker).exists():
+                Path(self.marker).write_text("killed")
+                os.kill(os.getpid(), signal.SIGKILL)
+
+    def __getitem__(self, i: int) -> dict:
+        self._visit([i])
+        return self.base[i]
+
+    def __getitems__(self, rows: list[int]) -> list[dict]:
+        self._visit(list(rows))
+        return self.base.__getitems__(rows)
+
+
+@pytest.mark.timeout(300)
+def test_a_killed_rank_ends_the_job_and_a_restart_resumes_to_the_uninterrupted_result(
+    runs: Runs, tmp_path: Path
+) -> None:
+    """W = 2 with 2 micro-batches: rank 1 is SIGKILLed as it loads step 4's batch (epoch 2, after the
+    epoch-1 last.pt): the job fails naming it, the end-of-epoch-1 checkpoint survived, and ``--resume``
+    ends at one process's result that micro-batches the same way (whole state, each loss logged once)."""
+    cfg = run_config(runs.world, runs.cache, micro_batches=2)
+    # a row of epoch 2's second batch (step 4): its exchange at step 3 proves rank 0 wrote last.pt
+    row = epoch_batches(len(runs.train_set), cfg.train.batch_size, cfg.train.seed, 1)[1][0]
+    data = KillOnSecondLoad(runs.train_set, 1, row, tmp_path / "killed")
+    out = tmp_path / "run"
+    t0 = time.monotonic()
+    with pytest.raises(DistributedRunError, match="rank 1 of 2 exited"):
+        train(cfg, out, data, runs.val_set, nproc=2)
+    assert time.monotonic() - t0 < 100 + PG_TIMEOUT_S, "the job outlived its ranks' timeout"
+    assert (tmp_path / "killed").exists()
+    assert read_checkpoint(out / "last.pt")["step"] == 2  # the end-of-epoch-1 checkpoint survived
+    result = train(cfg, out, data, runs.val_set, resume=True, nproc=2)
+    assert result.step == 4 and result.epoch == EPOCHS
+    _assert_trains_like(out, runs.m2, label="killed and resumed")
+    assert [s for k, s, _ in _losses(out) if k == "train"] == [1, 2, 3, 4], "each step logged once"
+
+
+@pytest.mark.timeout(300)
+def test_a_dedicated_fusion_rank_trains_what_one_process_trains(runs: Runs, tmp_path: Path) -> None:
+    """``train(nproc=3)`` with the fusion and the loss on their own rank: the whole state (BatchNorm's
+    running statistics too), every training and validation loss; the run folder is the trainer's (one
+    writer) and its checkpoint loads into one process."""
+    cfg = run_config(runs.world, runs.cache, placement=json.dumps("dedicated_fusion"))
+    out = tmp_path / "run"
+    result = train(cfg, out, runs.train_set, runs.val_set, nproc=3)
+    assert result.step == 4 and result.epoch == EPOCHS
+    assert all(math.isfinite(result.last_val[k]) for k in ("val_loss", "minADE_5", "minFDE_1"))
+    _assert_trains_like(out, runs.one, label="W=3, a dedicated fusion rank")
+    model, _ = load_run_model(out, "last")  # layout independent: one process loads it
+    assert isinstance(model, ParallelNet)
+
+
+@pytest.mark.timeout(400)
+def test_four_ranks_rasterizing_their_own_layers_train_what_one_process_trains(
+    runs: Runs, tmp_path: Path
+) -> None:
+    """W = 4 as 2 branch rows x dp 2 on the mini world, each rank rasterizing only its own row's layers on
+    the fly: the parameters equal one process that cuts each batch in 2 (from the cache: the same pixels);
+    each dp replica keeps its own BatchNorm statistics, so the parameters are compared."""
+    cfg = run_config(runs.world, None, placement=json.dumps("dp=2"))
+    assert not cfg.data.cache
+    out = tmp_path / "run"
+    result = train(cfg, out, nproc=4)
+    assert result.step == 4 and result.epoch == EPOCHS
+    assert all(math.isfinite(result.last_val[k]) for k in ("val_loss", "minADE_5", "MissRate_5"))
+    params = {name for name, _ in load_run_model(runs.one, "last")[0].named_parameters()}
+    _assert_trains_like(out, runs.m2, params, "W=4, 2 branch rows x dp 2")
+
+
+def test_a_layout_that_does_not_fit_is_refused_before_any_process_starts(runs: Runs, tmp_path: Path) -> None:
+    cases = ((6, {}, "cannot place 4 branches on 6 ranks"),
+             (3, {"placement": json.dumps("dp=2")}, "cannot place 4 branches on 3 ranks with dp=2"))
+    for nproc, sets, expect in cases:
+        with pytest.raises(PlacementError, match=expect) as info:
+            train(run_config(runs.world, runs.cache, **sets), tmp_path / "run", runs.train_set, runs.val_set,
+                  nproc=nproc)
+        assert "Layouts that fit" in str(info.value)
+        assert not (tmp_path / "run").exists()
+
+
+# the job whose writer is killed while it writes last.pt: 4 MobileNetV2 branches at width 1 (a checkpoint of
+# about 100 MB with the optimizer's state, so the write lasts long enough to be caught)
+_WRITER_JOB = """
+import sys
+from pathlib import Path
+from tests.test_runner import big_config
+from launch.training.trainer import train
+train(big_config(Path(sys.argv[2]), Path(sys.argv[3]), 1), Path(sys.argv[1]), nproc=2)
+"""
+
+
+def big_config(world: Path, cache: Path, epochs: int) -> RunConfig:
+    return run_config(world, cache, "model.width_mult=1.0", f"train.epochs={epochs}")
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        kids += [int(x) for x in (task / "children").read_text().split()]
+    return kids
+
+
+def _writer_of(pids: list[int], name: str) -> tuple[int, Path] | None:
+    """(pid, path) of a process among ``pids`` with a file called ``name`` open."""
+    for pid in pids:
+        try:
+            for fd in Path(f"/proc/{pid}/fd").iterdir():
+                target = Path(os.readlink(fd))
+                if target.name.startswith(name):
+                    return pid, target
+        except OSError:  # exited meanwhile
+            continue
+    return None
+
+
+@pytest.mark.timeout(400)
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_a_rank_killed_while_it_writes_last_pt_leaves_only_complete_files(runs: Runs, tmp_path: Path) -> None:
+    """SIGKILL the rank that has last.pt's temporary file open (the writer, mid-write): the job fails, every
+    file under its final name is complete, and the next run into the folder (resumed if last.pt made it,
+    else new) removes the temporary file and trains to the end."""
+    import subprocess
+
+    out = tmp_path / "run"
+    from tests.settings import subprocess_env
+
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER_JOB, str(out), str(runs.world), str(runs.cache)],
+                            env=subprocess_env(), stderr=subprocess.PIPE, text=True, start_new_session=True)
+    killed = None
+    deadline = time.monotonic() + 240
+    while proc.poll() is None and killed is None and time.monotonic() < deadline:
+        found = _writer_of(_children(proc.pid), ".last.pt.")
+        if found is not None:
+            os.kill(found[0], signal.SIGKILL)
+            killed = found
+        time.sleep(0.001)
+    try:
+        _, stderr = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise
+    assert killed is not None, f"the job ended before last.pt was written:\n{stderr}"
+    assert proc.returncode != 0 and "exited with code -9 (signal SIGKILL)" in stderr, stderr
+    # under its final name every file is whole: the kill left at most the temporary file
+    load_config(str(out / "config.toml"))
+    assert [r["kind"] for r in read_jsonl(out / "metrics.jsonl")][-1] == "val"
+    assert read_checkpoint(out / "best.pt")["step"] == 2
+    resume = (out / "last.pt").exists()
+    if resume:  # the rename won the race against the signal
+        assert read_checkpoint(out / "last.pt")["step"] == 2
+    else:
+        assert killed[1].exists(), "neither last.pt nor its temporary file"
+    result = train(big_config(runs.world, runs.cache, 2), out, runs.train_set, runs.val_set, resume=resume)
+    assert result is not None and result.step == 4
+    assert not list(out.glob(".*.tmp")), "the temporary file of the killed writer was left behind"
+    assert read_checkpoint(out / "last.pt")["step"] == 4
+
+
+def test_run_command_kills_what_outlives_its_limit(tmp_path: Path) -> None:
+    """The suite's subprocess helper: a command past its limit is a failure, its whole process group gone."""
+    with pytest.raises(TimeoutError, match="ran past 1 s"):
+        run_command([sys.executable, "-c", "import time; time.sleep(60)"], 1.0)

@@ -62,8 +62,11 @@ def test_no_selection_on_the_reported_split_and_patience(tmp_path: Path) -> None
     assert best["extra"]["selected_on"] is None and best["step"] == last["step"] == 9
     for k, v in best["model"].items():
         assert torch.equal(v, last["model"][k]), k
-    # selecting on train_val: lr 0 never improves after epoch 0, so patience 1 stops after epoch 1
-    flat = _tiny("optim.lr=0", "train.epochs=6", "train.patience=1", "gpu.channels_last=off")
+    # selecting on train_val: with lr 0 the weights stay as they are and only BatchNorm's running statistics
+    # move (so the validation loss moves too); an untrained model misses every target, so its MissRate_5
+    # stays 1.0 and never improves: patience 1 stops after epoch 1
+    flat = _tiny("optim.lr=0", "train.epochs=6", "train.patience=1", "train.best_metric=MissRate_5",
+                 "gpu.channels_last=off")
     res = train(flat, tmp_path / "pat", train_set, val_set)
     stops = _lines(tmp_path / "pat", "stop")
     assert res.epoch == 2 and len(_lines(tmp_path / "pat", "val")) == 2
@@ -76,8 +79,8 @@ def test_no_selection_on_the_reported_split_and_patience(tmp_path: Path) -> None
     two = train(flat, tmp_path / "pat2", train_set, val_set, nproc=2)
     assert two is not None and two.epoch == 2 and len(_lines(tmp_path / "pat2", "stop")) == 1
     # patience is off without selection
-    train(_tiny("optim.lr=0", "train.epochs=3", "train.patience=1", "data.val_split=val",
-                "gpu.channels_last=off"), tmp_path / "nopat", train_set, val_set)
+    train(_tiny("optim.lr=0", "train.epochs=3", "train.patience=1", "train.best_metric=MissRate_5",
+                "data.val_split=val", "gpu.channels_last=off"), tmp_path / "nopat", train_set, val_set)
     assert len(_lines(tmp_path / "nopat", "val")) == 3 and not _lines(tmp_path / "nopat", "stop")
 
 
@@ -168,21 +171,17 @@ def test_study_jobs_share_runs_order_seeds_and_resume(tmp_path: Path) -> None:
     assert agg["train_min"] == pytest.approx(1.5) and agg["selected_on"] == ["train_val"]
 
 
-def test_evaluate_records_the_selection_and_compare_refuses_a_leak(
-    tmp_path: Path, quick_cache: Path, mini_world: Path, mini_version: str
-) -> None:
+def test_evaluate_records_the_selection_and_compare_refuses_a_leak(tiny_run: Path, copy_run) -> None:  # noqa: ANN001
+    """The session's tiny run chose best.pt on mini_val (``train.selection=best``), the split it is scored
+    on: evaluate records it, compare refuses the row unless told it may."""
     from launch.cli import main
-    from tests.settings import TINY_PRESET, TINY_TRAINING
 
-    run = tmp_path / "run"
-    base = ["--config", TINY_PRESET, "--dataroot", str(mini_world), "--version", mini_version]
-    sets = [x for o in [*TINY_TRAINING, "train.epochs=1", "train.selection=best", "gpu.channels_last=off",
-                        f"data.cache={json.dumps(str(quick_cache))}"] for x in ("--set", o)]
-    assert main(["train", *base, "--out", str(run), *sets]) == 0
-    assert main(["evaluate", "--run", str(run), "--split", "mini_val", "--batch-size", "32"]) == 0
+    run = copy_run(tiny_run)  # evaluate writes RUN/eval
+    assert main(["evaluate", "--run", str(run), "--split", "mini_val", "--batch-size", "32",
+                 "--no-timing"]) == 0
     summary = json.loads((run / "eval" / "mini_val" / "summary.json").read_text())
     assert summary["selected_on"] == "mini_val" and summary["train_wall_s"] > 0
-    out = tmp_path / "tables"
+    out = run.parent / "tables"
     assert main(["compare", str(run), "--split", "mini_val", "--out", str(out)]) == 2
     assert not (out / "compare.md").exists()
     assert main(["compare", str(run), "--split", "mini_val", "--out", str(out),

@@ -1,8 +1,9 @@
 """The real torchrun: an elastic restart after a killed rank, and two "nodes" on one machine.
 
-Both run ``launch/train.py`` (the README's commands) on the session's mini world from its raster cache, and
-both must reach what one process trains: the same per-step losses and final parameters (to 1e-5; equal
-thread counts, 1 a rank). torchrun's own timeouts are explicit (``--rdzv-conf join_timeout``,
+Both run ``launch/train.py`` (the README's commands) on the session's mini world from its raster cache with
+the session's tiny run settings (``tests.settings.tiny_run_args``), and both must reach what that run
+trained in one process (``tests/conftest.py: tiny_run``): the same per-step losses and final parameters
+(to 1e-5; equal thread counts, 1 a rank). torchrun's own timeouts are explicit (``--rdzv-conf join_timeout``,
 ``dist.timeout_s``), and every subprocess has a wall-clock limit under the pytest timeout.
 
 The restart test once failed now and then with "Connection refused": torchrun's agent keeps its TCP store
@@ -26,21 +27,12 @@ import torch
 
 from parallel_backbones.checkpoint import read_checkpoint
 from parallel_backbones.distributed import free_port
-from tests.settings import TINY_PRESET, TINY_TRAINING, repo_pythonpath
+from tests.settings import ROOT, TINY_PRESET, TINY_RUN_STEPS, repo_pythonpath, tiny_run_args
 
-ROOT = Path(__file__).resolve().parent.parent
-PG_TIMEOUT_S = 30
 TORCHRUN = [sys.executable, "-m", "torch.distributed.run"]
-SETTINGS = [*TINY_TRAINING, "train.epochs=2", f"dist.timeout_s={PG_TIMEOUT_S}"]  # 4 steps in all
 # one node, two ranks, exactly the one restart a killed rank needs
 STANDALONE = [*TORCHRUN, "--standalone", "--nproc-per-node", "2", "--max-restarts", "1"]
 STANDALONE += ["--monitor-interval", "0.2"]
-
-
-def _train_args(mini_world: Path, cache: Path, out: Path | None) -> list[str]:
-    sets = [x for kv in [*SETTINGS, f"data.cache={json.dumps(str(cache))}"] for x in ("--set", kv)]
-    data = ["--dataroot", str(mini_world), "--version", "v1.0-mini"]
-    return ["--config", TINY_PRESET, *data, *sets, *(["--out", str(out)] if out is not None else [])]
 
 
 def _env() -> dict[str, str]:
@@ -52,23 +44,13 @@ def _train_losses(run: Path) -> list[tuple[int, float]]:
     return [(r["step"], r["loss"]) for r in records if r["kind"] == "train"]
 
 
-@pytest.fixture(scope="module")
-def one_process(mini_world: Path, quick_cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The uninterrupted reference: the same command in one process."""
-    from launch.cli import main
-
-    out = tmp_path_factory.mktemp("one-process") / "run"
-    assert main(["train", *_train_args(mini_world, quick_cache, out)]) == 0
-    return out
-
-
 def _assert_same_training(run: Path, ref: Path) -> None:
     losses, ref_losses = _train_losses(run), _train_losses(ref)
-    assert [s for s, _ in losses] == [1, 2, 3, 4], "each step logged once"
+    assert [s for s, _ in losses] == list(range(1, TINY_RUN_STEPS + 1)), "each step logged once"
     for (step, a), (_, b) in zip(losses, ref_losses, strict=True):
         assert a == pytest.approx(b, abs=1e-4), f"loss at step {step}"
     got, want = read_checkpoint(run / "last.pt"), read_checkpoint(ref / "last.pt")
-    assert got["step"] == want["step"] == 4
+    assert got["step"] == want["step"] == TINY_RUN_STEPS
     assert set(got["model"]) == set(want["model"])
     for name, value in want["model"].items():
         torch.testing.assert_close(got["model"][name], value, rtol=0, atol=1e-5, msg=name)
@@ -93,7 +75,7 @@ def test_a_restarted_rank_never_reads_the_dead_attempts_addresses(tmp_path: Path
 
 @pytest.mark.timeout(170)
 def test_torchrun_restarts_a_killed_rank_and_resumes_to_the_uninterrupted_result(
-    mini_world: Path, quick_cache: Path, one_process: Path, tmp_path: Path
+    mini_world: Path, quick_cache: Path, tiny_run: Path, tmp_path: Path
 ) -> None:
     """Rank 1 is SIGKILLed entering step 4 (epoch 2); torchrun's agent restarts both ranks once, and
     ``launch/train.py`` resumes from the epoch-1 ``last.pt`` to the uninterrupted run. No ``--out``: every
@@ -114,7 +96,7 @@ def test_torchrun_restarts_a_killed_rank_and_resumes_to_the_uninterrupted_result
         "--marker",
         str(marker),
         "--",
-        *_train_args(mini_world, quick_cache, None),
+        *tiny_run_args(mini_world, quick_cache, None),
     ]
     proc = subprocess.run(cmd, env=_env(), cwd=tmp_path, capture_output=True, text=True, timeout=150)
     assert proc.returncode == 0, _tail(proc.stdout) + _tail(proc.stderr)
@@ -123,12 +105,12 @@ def test_torchrun_restarts_a_killed_rank_and_resumes_to_the_uninterrupted_result
     assert len(folders) == 1 and folders[0].name.startswith(f"{TINY_PRESET}-"), folders
     out = folders[0]
     assert not list(out.glob("*.tmp")), "a temporary file was left behind"
-    _assert_same_training(out, one_process)
+    _assert_same_training(out, tiny_run)
 
 
 @pytest.mark.timeout(170)
 def test_two_torchrun_nodes_on_one_machine_train_what_one_process_trains(
-    mini_world: Path, quick_cache: Path, one_process: Path, tmp_path: Path
+    mini_world: Path, quick_cache: Path, tiny_run: Path, tmp_path: Path
 ) -> None:
     """``torchrun --nnodes 2`` twice, one rank each, meeting at a c10d rendezvous on localhost."""
     out = tmp_path / "run"
@@ -148,7 +130,7 @@ def test_two_torchrun_nodes_on_one_machine_train_what_one_process_trains(
         "--max-restarts",
         "0",
     ]
-    train = [str(ROOT / "launch" / "train.py"), *_train_args(mini_world, quick_cache, out)]
+    train = [str(ROOT / "launch" / "train.py"), *tiny_run_args(mini_world, quick_cache, out)]
     cmd = [*TORCHRUN, *rendezvous, *train]
     logs = [tmp_path / f"node{i}.log" for i in range(2)]
     handles = [log.open("w") for log in logs]
@@ -165,4 +147,4 @@ def test_two_torchrun_nodes_on_one_machine_train_what_one_process_trains(
         for h in handles:
             h.close()
     assert codes == [0, 0], "\n".join(_tail(log.read_text()) for log in logs)
-    _assert_same_training(out, one_process)
+    _assert_same_training(out, tiny_run)

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -21,9 +18,8 @@ from launch.training.trainer import train
 from parallel_backbones.checkpoint import CheckpointError
 from parallel_backbones.engine import LocalEngine, ModelLoss, model_output
 from parallel_backbones.model import build_model
-from tests.settings import repo_pythonpath
+from tests.settings import TINY_RUN_SEED, TINY_RUN_STEPS
 
-REPO = Path(__file__).resolve().parent.parent
 S = 32
 FULL = "drivable+lane+ped_crossing+walkway+agents"
 
@@ -52,7 +48,7 @@ class TensorSet(Dataset):
 def _tiny(*extra: str) -> RunConfig:
     return load_config("tiny", [f"raster.image_size={S}", 'model.branch_layers=["drivable+lane", "agents"]',
                                 "model.hidden=32", "model.fusion_heads=4", "model.fusion_layers=1",
-                                "train.epochs=2", "loss.fallback=random", *extra])
+                                "model.fusion_readout=top", "train.epochs=2", "loss.fallback=random", *extra])
 
 
 def _lines(run: Path, kind: str) -> list[dict]:
@@ -157,21 +153,14 @@ def test_baselines_train_and_reload(tmp_path: Path, arch: str) -> None:
 
 
 # ------------------------------------------------------------------------------------------ real world
-def test_cli_trains_on_the_mini_world(tmp_path: Path, mini_world: Path) -> None:
-    out = tmp_path / "cli"
-    cmd = [sys.executable, str(REPO / "launch" / "train.py"), "--config", "quick",
-           "--dataroot", str(mini_world),
-           "--version", "v1.0-mini", "--out", str(out), "--max-steps", "2", "--seed", "3",
-           "--set", "raster.image_size=48", "--set", "data.max_train_samples=16",
-           "--set", "data.max_val_samples=8", "--set", "train.batch_size=8", "--set", "train.threads=1",
-           "--set", "train.log_every=1"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
-                          env={**os.environ, "PYTHONPATH": repo_pythonpath()})
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    cfg = load_config(str(out / "config.toml"))
-    assert (cfg.data.version, cfg.train.seed, cfg.data.dataroot) == ("v1.0-mini", 3, str(mini_world))
-    assert [r["step"] for r in _lines(out, "train")] == [1, 2]
-    assert (out / "best.pt").is_file() and (out / "last.pt").is_file()
+def test_the_script_trains_on_the_mini_world(tiny_run: Path, mini_world: Path, tmp_path: Path) -> None:
+    """The session's tiny run is ``python launch/train.py`` with flags (tests/conftest.py): its folder
+    records what the flags asked for, and an unknown key is refused before anything is written."""
+    cfg = load_config(str(tiny_run / "config.toml"))
+    assert (cfg.data.version, cfg.data.dataroot) == ("v1.0-mini", str(mini_world))
+    assert (cfg.train.seed, cfg.train.epochs) == (TINY_RUN_SEED, TINY_RUN_STEPS // 2)
+    assert [r["step"] for r in _lines(tiny_run, "train")] == list(range(1, TINY_RUN_STEPS + 1))
+    assert (tiny_run / "best.pt").is_file() and (tiny_run / "last.pt").is_file()
 
     from launch.cli import main
 
@@ -188,6 +177,7 @@ def test_parallelnet_overfits_16_real_samples(mini_world: Path) -> None:
     from launch.training.build import build_dataset
 
     cfg = load_config("quick", ["raster.image_size=40", "model.hidden=128", "loss.angle_scaling=none",
+                                "model.fusion_readout=top",
                                 'model.branch_layers=["drivable+lane", "lane+agents"]', "optim.lr=1e-3"])
     ds = build_dataset(cfg, "mini_train", dataroot=mini_world, version="v1.0-mini")
     items = [ds[i] for i in range(16)]

@@ -144,17 +144,10 @@ def test_world_map_png(mini_world, tmp_path):
     _png(pictures.draw_map(mini_world, VERSION, tmp_path / "map.png", SPLIT))
 
 
-def test_fusion_png_draws_every_branch_beside_the_fused_modes(
-    mini_world, mini_version, quick_cache, tmp_path, monkeypatch
-):
+def test_fusion_png_draws_every_branch_beside_the_fused_modes(tiny_run, tmp_path, monkeypatch):
     from launch.cli import main
-    from tests.settings import TINY_PRESET, TINY_TRAINING
 
-    run = tmp_path / "run"
-    sets = [x for o in [*TINY_TRAINING, "train.epochs=1", "gpu.channels_last=off",
-                        f"data.cache={json.dumps(str(quick_cache))}"] for x in ("--set", o)]
-    assert main(["train", "--config", TINY_PRESET, "--dataroot", str(mini_world), "--version", mini_version,
-                 "--out", str(run), *sets]) == 0
+    run = tiny_run  # the session's tiny run: 4 branches; visualize writes only --out
     grids = []
 
     def keep(*args, **kwargs):  # the real figure, kept to read its panels

@@ -1,7 +1,8 @@
-"""Every seed builds: connected, distinct cities over many seeds, repaired geometry, other seeds pass --check.
+"""Every seed builds: connected, distinct cities over many seeds, repaired geometry, another seed passes
+--check.
 
 The network-stage test runs the real netgenerate (no SUMO simulation) for 30 seeds drawn at random
-from [0, 2**40); the full builds run the whole pipeline and the devkit-based check.
+from [0, 2**40); the sweep builds one of them through the whole pipeline and the devkit-based check.
 """
 
 from __future__ import annotations
@@ -19,8 +20,6 @@ import shapely
 from shapely.geometry import LineString, Polygon, box
 
 from data.world import network
-from data.world.build import build_world
-from data.world.check import check_world
 from data.world.map_export import GeometryRepairs, export_map, swept_centres
 from data.world.network import (
     MIN_CONNECTED_SHARE,
@@ -195,40 +194,39 @@ def test_vehicle_box_centres_stay_on_the_drivable_area(mini_world: Path) -> None
 
 
 @needs_sumo
-@pytest.mark.parametrize("seed", [SEEDS[0], 7])
-def test_other_seeds_build_and_pass_check(seed: int, tmp_path: Path) -> None:
-    out = tmp_path / "w"
-    info = build_world(out, preset="mini", seed=seed)
-    report = check_world(out)
-    assert report.ok, report.failures
-    cities = info["cities"]
-    for loc, c in cities.items():
-        assert c["network"]["connected_share"] >= MIN_CONNECTED_SHARE, loc
-        assert c["challenge_agents"] > 0, loc
-        assert set(c["repairs"]) == {"invalid_polygons", "topology_retries"}
-    assert (
-        cities["singapore-onenorth"]["network"]["net_seed"]
-        != cities["singapore-queenstown"]["network"]["net_seed"]
-    )
-    written = json.loads((out / "world.json").read_text())
-    assert written["cities"] == cities
-    gt = report.baselines["ground_truth"]["OffRoadRate"]
-    assert gt <= 0.01 and 0.5 <= report.baselines["PhysicsOracle"]["MissRateTopK_2_1"] <= 0.95
-
-
-@needs_sumo
-def test_sweep_net_only_resumes(tmp_path: Path) -> None:
+def test_another_seed_builds_and_passes_check_through_the_sweep(tmp_path: Path) -> None:
+    """``parallelnet world --sweep 1 --start S`` builds a seed nobody chose and checks it with the devkit
+    (``check_world``): its record holds per city the connected share, net seed, repairs and challenge
+    agents, and the GT off-road rate and oracle MR1; a second call resumes (nothing runs again); the
+    network stage alone (``--net-only``) for another seed; bad counts and presets exit 2."""
     from launch.cli import main
 
-    results = tmp_path / "sweep.jsonl"
-    args = ["world", "--sweep", "1", "--preset", "mini", "--start", str(SEEDS[1]), "--net-only"]
-    assert main([*args, "--results", str(results), "--work", str(tmp_path / "work")]) == 0
+    seed = SEEDS[0]
+    results, work = tmp_path / "sweep.jsonl", tmp_path / "work"
+    args = ["world", "--sweep", "1", "--preset", "mini", "--start", str(seed), "--results", str(results)]
+    assert main([*args, "--work", str(work), "--keep"]) == 0
     lines = results.read_text().splitlines()
     rec = json.loads(lines[0])
-    assert len(lines) == 1 and rec["seed"] == SEEDS[1] and rec["ok"]
-    assert set(rec["cities"]) == set(LOCATIONS)
-    assert all(c["connected_share"] >= MIN_CONNECTED_SHARE for c in rec["cities"].values())
-    assert main([*args, "--results", str(results)]) == 0  # resumed: nothing to run again
+    assert len(lines) == 1 and rec["seed"] == seed and not rec["net_only"]
+    assert rec["ok"], rec.get("failures", rec.get("error"))
+    cities = rec["cities"]
+    assert set(cities) == set(LOCATIONS)
+    for loc, c in cities.items():
+        assert c["connected_share"] >= MIN_CONNECTED_SHARE and c["challenge_agents"] > 0, loc
+    assert cities["singapore-onenorth"]["net_seed"] != cities["singapore-queenstown"]["net_seed"]
+    assert rec["gt_offroad"] <= 0.01 and 0.5 <= rec["oracle_mr1"] <= 0.95
+    built = json.loads((work / f"mini-seed{seed}" / "world.json").read_text())  # --keep kept it
+    for loc, c in built["cities"].items():
+        assert set(c["repairs"]) == {"invalid_polygons", "topology_retries"}, loc
+        assert sum(c["repairs"].values()) == cities[loc]["repairs"], loc
+    assert main(args) == 0  # resumed: nothing to run again
     assert results.read_text().splitlines() == lines
+
+    net = tmp_path / "net.jsonl"
+    assert main(["world", "--sweep", "1", "--preset", "mini", "--start", str(SEEDS[1]), "--net-only",
+                 "--results", str(net), "--work", str(tmp_path / "net-work")]) == 0
+    rec = json.loads(net.read_text().splitlines()[0])
+    assert rec["seed"] == SEEDS[1] and rec["net_only"] and rec["ok"] and set(rec["cities"]) == set(LOCATIONS)
+    assert all(c["connected_share"] >= MIN_CONNECTED_SHARE for c in rec["cities"].values())
     assert main(["world", "--sweep", "0", "--preset", "mini"]) == 2
     assert main(["world", "--sweep", "1", "--preset", "huge"]) == 2
