@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from launch.commands.options import add_set_option
 from launch.console import stdout
 from launch.experiments.demo import DEMO_MAX_STEPS, demo_plan, run_stages, stage_table
 from launch.experiments.demo_report import write_report
@@ -32,13 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="cap the training steps of both models (0: the quick preset's epochs)",
     )
     parser.add_argument("--epochs", type=int, default=None, help="epochs of both models (default: quick's)")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        dest="overrides",
-        help="extra config override for both trainings (repeat)",
-    )
+    add_set_option(parser, "extra config override for both trainings (repeat)")
     parser.add_argument("--fresh", action="store_true", help="redo every stage, even those already done")
 
 

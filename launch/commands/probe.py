@@ -16,6 +16,7 @@ import json
 from pathlib import Path
 
 from data.atomic import atomic_path
+from launch.commands.options import add_set_option
 from launch.console import fail, stdout
 from launch.evaluation.probe import INITS
 
@@ -37,10 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-train-samples", type=int, default=0, help="> 0: the first rows only")
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="a readout setting (model.fusion_readout, model.fusion_radius), a loss.KEY "
-                        "the probe trains with, or with --init fresh a model.fusion_* architecture "
-                        "setting (repeat)")
+    add_set_option(parser, "a readout setting (model.fusion_readout, model.fusion_radius), a loss.KEY "
+                   "the probe trains with, or with --init fresh a model.fusion_* architecture setting "
+                   "(repeat)")
     parser.add_argument("--out", type=Path, default=None, help="write the records to this JSON file")
 
 

@@ -37,6 +37,7 @@ from data.raster import (
     RasterConfig,
     parity_problems,
 )
+from launch.commands.options import add_set_option
 from launch.console import fail, stderr, stdout
 
 
@@ -75,14 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="run config (preset name or TOML) whose raster settings, dataroot, version and splits to use",
     )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a field of --config, e.g. --set raster.image_size=112 (repeatable)",
-    )
+    add_set_option(parser, "override a field of --config, e.g. --set raster.image_size=112 (repeatable)")
     parser.add_argument(
         "--preset",
         choices=sorted(RASTER_PRESETS),

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from launch.commands.options import add_set_option
 from launch.console import fail, stderr
 
 # seconds a rank that does not print a command-line error waits before it exits (see ``run``)
@@ -57,14 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="stop after this many optimizer steps (override train.max_steps; 0 = no limit)",
     )
     parser.add_argument("--seed", type=int, default=None, help="override train.seed")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field, e.g. --set model.num_modes=6 (repeatable)",
-    )
+    add_set_option(parser, "override a config field, e.g. --set model.num_modes=6 (repeatable)")
     parser.add_argument(
         "--resume",
         action="store_true",
