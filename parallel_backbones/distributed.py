@@ -2,8 +2,9 @@
 
 * Under ``torchrun`` the environment (``RANK, LOCAL_RANK, WORLD_SIZE, LOCAL_WORLD_SIZE, MASTER_ADDR,
   MASTER_PORT``) is already there; :func:`init_distributed` reads it.
-* :func:`launch` is the CPU fallback (detectron2-style ``launch()``): it spawns ``nproc`` local
-  processes, gives each the same environment torchrun would (a free localhost port, or a
+* :func:`launch` is the CPU fallback (detectron2-style ``launch()``): it starts ``nproc`` local
+  processes (forked from a clean forkserver that imported torch once, or spawned), gives each the
+  launcher's environment and working folder plus what torchrun would set (a free localhost port, or a
   ``FileStore`` file with ``init="file"``), and calls ``fn(*args)`` in each. If any rank raises or
   dies, the others are terminated and :class:`DistributedRunError` carries the first error.
 
@@ -35,6 +36,9 @@ from data.atomic import atomic_open, atomic_write_json
 FILE_INIT_ENV = "PARALLELNET_INIT_FILE"
 SPAWNED_ENV = "PARALLELNET_SPAWNED"  # set in the ranks :func:`launch` starts (they all see the same GPUs)
 THREADS_ENV = "PARALLELNET_CORES"
+START_METHODS = ("forkserver", "spawn")
+# imported once by the forkserver, so that a rank starts in ~0.1 s instead of re-importing them (~5 CPU-s)
+FORKSERVER_PRELOAD = ("torch", "torchvision", "parallel_backbones", "fusion", "data")
 
 log = logging.getLogger("parallelnet.dist")
 
@@ -285,7 +289,11 @@ def _spawned(
     cores: int | None,
     args: tuple[Any, ...],
     error_dir: str | None = None,
+    parent_env: dict[str, str] | None = None,
 ) -> None:
+    if parent_env is not None:  # a forkserver's child has the server's environment, not the launcher's
+        os.environ.clear()
+        os.environ.update(parent_env)
     os.environ.update(
         {
             "RANK": str(local_rank),
@@ -366,8 +374,9 @@ def launch(
     init: str = "tcp",
     cores: int | None = None,
     join_timeout_s: float | None = None,
+    start_method: str = "forkserver",
 ) -> None:
-    """Run ``fn(*args)`` in ``nproc`` spawned local processes set up exactly as torchrun would.
+    """Run ``fn(*args)`` in ``nproc`` local processes set up exactly as torchrun would.
 
     Args:
         fn: a module-level (picklable) function; it calls :func:`init_distributed` itself.
@@ -376,6 +385,10 @@ def launch(
         init: ``"tcp"`` (a free localhost port) or ``"file"`` (a ``FileStore`` in a temp dir).
         cores: core budget shared by the ranks (default: this process's affinity mask).
         join_timeout_s: outer guard: terminate everything if the job runs longer than this.
+        start_method: ``"forkserver"`` (ranks forked from one clean server process per launcher that
+            imported ``FORKSERVER_PRELOAD`` once; it never touches CUDA) or ``"spawn"`` (each rank a fresh
+            interpreter). Either way a rank sees the launcher's ``os.environ``, ``sys.path`` and working
+            folder as they are at this call.
 
     Raises:
         DistributedRunError: a rank raised or died; the one-line message names the rank and its error,
@@ -387,6 +400,12 @@ def launch(
         raise ValueError(f"nproc must be >= 1, got {nproc}")
     if init not in ("tcp", "file"):
         raise ValueError(f"init must be 'tcp' or 'file', got {init!r}")
+    if start_method not in START_METHODS:
+        raise ValueError(f"start_method must be one of {START_METHODS}, got {start_method!r}")
+    if start_method == "forkserver":
+        import multiprocessing
+
+        multiprocessing.set_forkserver_preload(list(FORKSERVER_PRELOAD))  # no effect once the server runs
     # torch warns for each peer it terminates after a rank failed; the DistributedRunError says what failed
     logging.getLogger("torch.multiprocessing.spawn").setLevel(logging.ERROR)
     tmp = tempfile.TemporaryDirectory(prefix="parallelnet-launch-")
@@ -396,10 +415,10 @@ def launch(
     try:
         ctx = mp.start_processes(
             _spawned,
-            args=(fn, nproc, init, address, cores, tuple(args), error_dir),
+            args=(fn, nproc, init, address, cores, tuple(args), error_dir, dict(os.environ)),
             nprocs=nproc,
             join=False,
-            start_method="spawn",
+            start_method=start_method,
         )
         import time
 

@@ -269,6 +269,32 @@ def test_a_rank_that_raises_fails_every_rank_with_its_own_exception(tmp_path: Pa
     assert not (tmp_path / "went-on").exists()
 
 
+def _report_surroundings(out: str) -> None:
+    """Write what a rank sees of its launcher: an environment variable, the working folder, the rank."""
+    Path(out, f"rank{os.environ['RANK']}.json").write_text(json.dumps(
+        {"var": os.environ.get("PARALLELNET_TEST_VAR"), "cwd": os.getcwd()}))
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("start_method", ["forkserver", "spawn"])
+def test_ranks_see_the_launchers_environment_and_folder_as_at_the_call(
+    start_method: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A forkserver outlives the launch that started it and its children inherit the server's own
+    environment: ``launch`` still hands each rank the launcher's ``os.environ`` and working folder as they
+    are at the call (here changed after a first launch started the server)."""
+    first = tmp_path / "first"
+    first.mkdir()
+    launch(_report_surroundings, 1, (str(first),), join_timeout_s=100, start_method=start_method)
+    monkeypatch.setenv("PARALLELNET_TEST_VAR", "changed after the first launch")
+    monkeypatch.chdir(tmp_path)
+    nproc = 2 if start_method == "forkserver" else 1  # a spawned rank costs ~5 CPU-s of imports
+    launch(_report_surroundings, nproc, (str(tmp_path),), join_timeout_s=100, start_method=start_method)
+    for rank in range(nproc):
+        seen = json.loads((tmp_path / f"rank{rank}.json").read_text())
+        assert seen == {"var": "changed after the first launch", "cwd": str(tmp_path)}, rank
+
+
 def _survivor_worker(out_dir: str) -> None:
     """Rank 1 dies abruptly after the first step; rank 0 is blocked on it and must leave by itself."""
     env = init_distributed(timeout_s=10.0, device="cpu")
@@ -501,11 +527,15 @@ def big_config(world: Path, cache: Path, epochs: int) -> RunConfig:
     return run_config(world, cache, "model.width_mult=1.0", f"train.epochs={epochs}")
 
 
-def _children(pid: int) -> list[int]:
+def _descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (the ranks are the forkserver's children, the job's grandchildren)."""
     kids = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        kids += [int(x) for x in (task / "children").read_text().split()]
-    return kids
+    try:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            kids += [int(x) for x in (task / "children").read_text().split()]
+    except OSError:  # exited meanwhile
+        return []
+    return kids + [d for k in kids for d in _descendants(k)]
 
 
 def _writer_of(pids: list[int], name: str) -> tuple[int, Path] | None:
@@ -537,7 +567,7 @@ def test_a_rank_killed_while_it_writes_last_pt_leaves_only_complete_files(runs: 
     killed = None
     deadline = time.monotonic() + 240
     while proc.poll() is None and killed is None and time.monotonic() < deadline:
-        found = _writer_of(_children(proc.pid), ".last.pt.")
+        found = _writer_of(_descendants(proc.pid), ".last.pt.")
         if found is not None:
             os.kill(found[0], signal.SIGKILL)
             killed = found
