@@ -313,21 +313,27 @@ def _config_cost(results: Path, config: str, overrides: tuple[str, ...],
 
 
 def row_cost(row: PlanRow, records: list[dict[str, Any]], results: Path) -> dict[str, Any] | None:
-    """Candidates, parameters and training FLOPs a sample of a row: as its evaluation recorded them, or
-    counted from the row's config (CoverNet's set size from any CoverNet result that recorded it)."""
-    recorded = next((r["cost"] for r in records if r.get("cost")), None)
-    if recorded is not None or row.baseline:
-        return recorded
-    sizes = [json.loads(f.read_text()).get("cost", {}) for f in results.glob("*/covernet*-s*.json")]
-    size = next((c.get("lattice_size") for c in sizes if c.get("lattice_size")), None)
-    return _config_cost(results, str(row.config), (*row.overrides, *row.readout), size)
+    """Candidates, parameters and training FLOPs a sample of a row, each a ``[min, max]`` over its seeds
+    (CoverNet's lattice, and so its size, differs by seed): as the evaluations recorded them, or counted
+    from the row's config with the lattice size another CoverNet result recorded for the same seed."""
+    costs = [r["cost"] for r in records if r.get("cost")]
+    if not costs and not row.baseline:
+        sizes: dict[Any, int] = {}
+        for f in sorted(results.glob("*/covernet*-s*.json")):
+            rec = json.loads(f.read_text())
+            sizes.setdefault(rec.get("seed"), (rec.get("cost") or {}).get("lattice_size"))
+        costs = [c for r in records if (c := _config_cost(results, str(row.config),
+                 (*row.overrides, *row.readout), sizes.get(r.get("seed"))))]
+    keys = ("candidates", "parameters", "train_flops_per_sample")
+    return {k: [min(c[k] for c in costs), max(c[k] for c in costs)] for k in keys} if costs else None
 
 
 def _cost_cells(cost: dict[str, Any] | None) -> list[str]:
     if not cost:
         return ["-", "-", "-"]
-    flops = cost["train_flops_per_sample"] / 1e9
-    return [str(cost["candidates"]), f"{cost['parameters'] / 1e6:.2f}", f"{flops:.3f}"]
+    spans = [(cost["candidates"], "{:d}"), ([v / 1e6 for v in cost["parameters"]], "{:.2f}"),
+             ([v / 1e9 for v in cost["train_flops_per_sample"]], "{:.3f}")]
+    return ["-".join(dict.fromkeys(f.format(v) for v in span)) for span, f in spans]
 
 
 def _cell(stat: dict[str, float] | None, n: int) -> str:
