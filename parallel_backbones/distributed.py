@@ -386,9 +386,9 @@ def launch(
         cores: core budget shared by the ranks (default: this process's affinity mask).
         join_timeout_s: outer guard: terminate everything if the job runs longer than this.
         start_method: ``"forkserver"`` (ranks forked from one clean server process per launcher that
-            imported ``FORKSERVER_PRELOAD`` once; it never touches CUDA) or ``"spawn"`` (each rank a fresh
-            interpreter). Either way a rank sees the launcher's ``os.environ``, ``sys.path`` and working
-            folder as they are at this call.
+            imported ``FORKSERVER_PRELOAD`` once, imports that do not initialise CUDA) or ``"spawn"``
+            (each rank a fresh interpreter). Either way a rank sees the launcher's ``os.environ``,
+            ``sys.path`` and working folder as they are at this call.
 
     Raises:
         DistributedRunError: a rank raised or died; the one-line message names the rank and its error,
