@@ -249,6 +249,97 @@ def _visibility(dist: float) -> str:
     return "4" if dist < 20.0 else "3" if dist < 35.0 else "2" if dist < 50.0 else "1"
 
 
+def _add_sample(tables: Tables, spec: SceneSpec, k: int, ts: int, ego: tuple[float, float, float],
+                sample_toks: list[str]) -> None:
+    """The ``sample``, ``ego_pose`` and LIDAR_TOP ``sample_data`` records of sample ``k``."""
+    t = tables.tokens
+    ex, ey, eyaw = ego
+    last = k + 1 == SAMPLES_PER_SCENE
+    tables.sample.append({
+        "token": sample_toks[k], "timestamp": ts, "prev": sample_toks[k - 1] if k else "",
+        "next": "" if last else sample_toks[k + 1], "scene_token": t.token("scene", spec.name)})
+    ego_tok = t.token("ego_pose", spec.name, k)
+    tables.ego_pose.append({"token": ego_tok, "timestamp": ts, "rotation": quaternion(eyaw),
+                            "translation": [round(ex, 3), round(ey, 3), 0.0]})
+    tables.sample_data.append({
+        "token": t.token("sample_data", spec.name, k), "sample_token": sample_toks[k],
+        "ego_pose_token": ego_tok, "calibrated_sensor_token": tables.calib_token, "timestamp": ts,
+        "fileformat": "pcd", "is_key_frame": True, "height": 0, "width": 0,
+        "filename": f"samples/LIDAR_TOP/{spec.name}__LIDAR_TOP__{ts}.pcd.bin",
+        "prev": t.token("sample_data", spec.name, k - 1) if k else "",
+        "next": "" if last else t.token("sample_data", spec.name, k + 1)})
+
+
+Seen = dict[int, list[tuple[int, int]]]  # agent -> [(sample k, track row)]
+
+
+def _add_samples(tables: Tables, spec: SceneSpec, tracks: Tracks, t0: int, radius: float,
+                 sample_toks: list[str]) -> tuple[list[tuple[float, float]], Seen]:
+    """Every sample of the scene; returns the ego's positions and agent -> [(sample k, track row)] of the
+    agents within ``radius`` of the ego."""
+    slices = tracks.step_slices()
+    ego_xy: list[tuple[float, float]] = []
+    seen: Seen = {}
+    for k in range(SAMPLES_PER_SCENE):
+        s = spec.start_step + k
+        r0, r1 = int(slices[s]), int(slices[s + 1])
+        agents = tracks.agent[r0:r1]
+        e = r0 + int(np.searchsorted(agents, spec.ego))
+        if e >= r1 or tracks.agent[e] != spec.ego:
+            raise RuntimeError(f"ego {tracks.agent_ids[spec.ego]} missing at step {s}")
+        ex, ey, eyaw = float(tracks.x[e]), float(tracks.y[e]), float(tracks.yaw[e])
+        ego_xy.append((ex, ey))
+        _add_sample(tables, spec, k, t0 + k * SAMPLE_US, (ex, ey, eyaw), sample_toks)
+        d = np.hypot(tracks.x[r0:r1] - ex, tracks.y[r0:r1] - ey)
+        for j in np.nonzero((d <= radius) & (agents != spec.ego))[0].tolist():
+            seen.setdefault(int(agents[j]), []).append((k, r0 + j))
+    return ego_xy, seen
+
+
+def _add_instance(tables: Tables, spec: SceneSpec, tracks: Tracks, a: int, obs: list[tuple[int, int]],
+                  ego_xy: list[tuple[float, float]], sample_toks: list[str], parked: np.ndarray) -> str:
+    """Agent ``a``'s annotations at its samples ``obs`` and its ``instance`` record; returns its token."""
+    t = tables.tokens
+    kind = tracks.agent_types[a]
+    category, _vc, length, width, height = VTYPES[kind][:5]
+    inst_tok = t.token("instance", spec.name, tracks.agent_ids[a])
+    ann_toks = [t.token("ann", spec.name, tracks.agent_ids[a], k) for k, _ in obs]
+    for i, (k, row) in enumerate(obs):
+        x, y, yaw, v = (float(tracks.x[row]), float(tracks.y[row]), float(tracks.yaw[row]),
+                        float(tracks.speed[row]))
+        dist = math.hypot(x - ego_xy[k][0], y - ego_xy[k][1])
+        tables.sample_annotation.append({
+            "token": ann_toks[i], "sample_token": sample_toks[k], "instance_token": inst_tok,
+            "visibility_token": _visibility(dist),
+            "attribute_tokens": [tables.attribute_token[_attribute(kind, v, bool(parked[row]))]],
+            "translation": [round(x, 3), round(y, 3), round(height / 2.0, 3)],
+            "size": [width, length, height], "rotation": quaternion(yaw),
+            "prev": ann_toks[i - 1] if i else "", "next": ann_toks[i + 1] if i + 1 < len(obs) else "",
+            "num_lidar_pts": int(max(1.0, 4000.0 * length * height / (1.0 + dist * dist))),
+            "num_radar_pts": int(max(0.0, 12.0 - dist / 5.0)) if kind != "ped" else 0})
+    tables.instance.append({
+        "token": inst_tok, "category_token": tables.category_token[category], "nbr_annotations": len(obs),
+        "first_annotation_token": ann_toks[0], "last_annotation_token": ann_toks[-1]})
+    return inst_tok
+
+
+def _challenge_pairs(tracks: Tracks, obs: list[tuple[int, int]], parked: np.ndarray, inst_tok: str,
+                     sample_toks: list[str]) -> list[tuple[int, str]]:
+    """(sample k, ``instance_sample`` token) of every sample of ``obs`` with the full past and future in
+    consecutive samples, not parked, and a path of at least ``MIN_CHALLENGE_PATH_M`` over the window."""
+    ks = [k for k, _ in obs]
+    rows = [r for _, r in obs]
+    out = []
+    for i in range(PAST, len(obs) - FUTURE):
+        if ks[i + FUTURE] - ks[i - PAST] != PAST + FUTURE or bool(parked[rows[i]]):
+            continue
+        window = rows[i - PAST : i + FUTURE + 1]
+        path = float(np.hypot(np.diff(tracks.x[window]), np.diff(tracks.y[window])).sum())
+        if path >= MIN_CHALLENGE_PATH_M:
+            out.append((ks[i], f"{inst_tok}_{sample_toks[ks[i]]}"))
+    return out
+
+
 def add_scene(
     tables: Tables,
     spec: SceneSpec,
@@ -264,127 +355,19 @@ def add_scene(
     ``vehicle.parked`` attribute there and never enters the challenge at those samples.
     """
     t = tables.tokens
-    slices = tracks.step_slices()
-    scene_tok = t.token("scene", spec.name)
     sample_toks = [t.token("sample", spec.name, k) for k in range(SAMPLES_PER_SCENE)]
     t0 = BASE_TIMESTAMP_US + scene_index * 60_000_000
-    ego_xy: list[tuple[float, float]] = []
-    # agent -> list of (k, row)
-    seen: dict[int, list[tuple[int, int]]] = {}
-    for k in range(SAMPLES_PER_SCENE):
-        s = spec.start_step + k
-        r0, r1 = int(slices[s]), int(slices[s + 1])
-        agents = tracks.agent[r0:r1]
-        e = r0 + int(np.searchsorted(agents, spec.ego))
-        if e >= r1 or tracks.agent[e] != spec.ego:
-            raise RuntimeError(f"ego {tracks.agent_ids[spec.ego]} missing at step {s}")
-        ex, ey, eyaw = float(tracks.x[e]), float(tracks.y[e]), float(tracks.yaw[e])
-        ego_xy.append((ex, ey))
-        ts = t0 + k * SAMPLE_US
-        tables.sample.append(
-            {
-                "token": sample_toks[k],
-                "timestamp": ts,
-                "prev": sample_toks[k - 1] if k else "",
-                "next": sample_toks[k + 1] if k + 1 < SAMPLES_PER_SCENE else "",
-                "scene_token": scene_tok,
-            }
-        )
-        ego_tok = t.token("ego_pose", spec.name, k)
-        tables.ego_pose.append(
-            {
-                "token": ego_tok,
-                "timestamp": ts,
-                "rotation": quaternion(eyaw),
-                "translation": [round(ex, 3), round(ey, 3), 0.0],
-            }
-        )
-        sd_tok = t.token("sample_data", spec.name, k)
-        tables.sample_data.append(
-            {
-                "token": sd_tok,
-                "sample_token": sample_toks[k],
-                "ego_pose_token": ego_tok,
-                "calibrated_sensor_token": tables.calib_token,
-                "timestamp": ts,
-                "fileformat": "pcd",
-                "is_key_frame": True,
-                "height": 0,
-                "width": 0,
-                "filename": f"samples/LIDAR_TOP/{spec.name}__LIDAR_TOP__{ts}.pcd.bin",
-                "prev": t.token("sample_data", spec.name, k - 1) if k else "",
-                "next": t.token("sample_data", spec.name, k + 1) if k + 1 < SAMPLES_PER_SCENE else "",
-            }
-        )
-        d = np.hypot(tracks.x[r0:r1] - ex, tracks.y[r0:r1] - ey)
-        for j in np.nonzero((d <= radius) & (agents != spec.ego))[0].tolist():
-            seen.setdefault(int(agents[j]), []).append((k, r0 + j))
-    tables.scene.append(
-        {
-            "token": scene_tok,
-            "log_token": log_token,
-            "nbr_samples": SAMPLES_PER_SCENE,
-            "first_sample_token": sample_toks[0],
-            "last_sample_token": sample_toks[-1],
-            "name": spec.name,
-            "description": f"SUMO {spec.location}, ego {tracks.agent_ids[spec.ego]}, "
-            f"t={spec.start_step * 0.5:.1f}s",
-        }
-    )
+    ego_xy, seen = _add_samples(tables, spec, tracks, t0, radius, sample_toks)
+    tables.scene.append({
+        "token": t.token("scene", spec.name), "log_token": log_token, "nbr_samples": SAMPLES_PER_SCENE,
+        "first_sample_token": sample_toks[0], "last_sample_token": sample_toks[-1], "name": spec.name,
+        "description": f"SUMO {spec.location}, ego {tracks.agent_ids[spec.ego]}, "
+        f"t={spec.start_step * 0.5:.1f}s"})
     challenge: list[tuple[int, str]] = []
     for a in sorted(seen):
-        obs = seen[a]
-        kind = tracks.agent_types[a]
-        category, _vc, length, width, height = VTYPES[kind][:5]
-        inst_tok = t.token("instance", spec.name, tracks.agent_ids[a])
-        ann_toks = [t.token("ann", spec.name, tracks.agent_ids[a], k) for k, _ in obs]
-        parked_flags = []
-        for i, (k, row) in enumerate(obs):
-            x, y, yaw, v = (
-                float(tracks.x[row]),
-                float(tracks.y[row]),
-                float(tracks.yaw[row]),
-                float(tracks.speed[row]),
-            )
-            is_parked = bool(parked[row])
-            parked_flags.append(is_parked)
-            dist = math.hypot(x - ego_xy[k][0], y - ego_xy[k][1])
-            tables.sample_annotation.append(
-                {
-                    "token": ann_toks[i],
-                    "sample_token": sample_toks[k],
-                    "instance_token": inst_tok,
-                    "visibility_token": _visibility(dist),
-                    "attribute_tokens": [tables.attribute_token[_attribute(kind, v, is_parked)]],
-                    "translation": [round(x, 3), round(y, 3), round(height / 2.0, 3)],
-                    "size": [width, length, height],
-                    "rotation": quaternion(yaw),
-                    "prev": ann_toks[i - 1] if i else "",
-                    "next": ann_toks[i + 1] if i + 1 < len(obs) else "",
-                    "num_lidar_pts": int(max(1.0, 4000.0 * length * height / (1.0 + dist * dist))),
-                    "num_radar_pts": int(max(0.0, 12.0 - dist / 5.0)) if kind != "ped" else 0,
-                }
-            )
-        tables.instance.append(
-            {
-                "token": inst_tok,
-                "category_token": tables.category_token[category],
-                "nbr_annotations": len(obs),
-                "first_annotation_token": ann_toks[0],
-                "last_annotation_token": ann_toks[-1],
-            }
-        )
-        if kind not in CHALLENGE_TYPES:
-            continue
-        ks = [k for k, _ in obs]
-        rows = [r for _, r in obs]
-        for i in range(PAST, len(obs) - FUTURE):
-            if ks[i + FUTURE] - ks[i - PAST] != PAST + FUTURE or parked_flags[i]:
-                continue
-            window = rows[i - PAST : i + FUTURE + 1]
-            path = float(np.hypot(np.diff(tracks.x[window]), np.diff(tracks.y[window])).sum())
-            if path >= MIN_CHALLENGE_PATH_M:
-                challenge.append((ks[i], f"{inst_tok}_{sample_toks[ks[i]]}"))
+        inst_tok = _add_instance(tables, spec, tracks, a, seen[a], ego_xy, sample_toks, parked)
+        if tracks.agent_types[a] in CHALLENGE_TYPES:
+            challenge += _challenge_pairs(tracks, seen[a], parked, inst_tok, sample_toks)
     challenge.sort()
     tables.prediction_scenes[spec.name] = [c for _, c in challenge]
     return len(challenge)
