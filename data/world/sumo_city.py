@@ -10,7 +10,7 @@ import csv
 import math
 import random
 from array import array
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -161,53 +161,18 @@ def _destination(
     return z if z is not origin else edges[(edges.index(origin) + 1) % len(edges)]
 
 
-def write_demand(
-    city: CityNetwork, preset: WorldPreset, seed: int, sim_end: float, out: Path, parking_out: Path
-) -> tuple[set[str], list[ParkingBay]]:
-    """Seeded trips (cars, trucks, buses, bicycles, some ending in a road-side parking bay) and pedestrian
-    trips, sorted by departure; the parking bays go to ``parking_out`` (a SUMO additional file).
-
-    :return: (SUMO ids of the vehicles that park, the parking bays).
-    """
-    import sumolib
-
-    net = sumolib.net.readNet(str(city.net_file))
-    rng = random.Random(f"{seed}/{city.spec.location}/demand")
-    core = vehicle_connectivity(net).core
-    trip_edges = [e for e in vehicle_edges(net) if e.getID() in core]
-    ped_edges = sorted(
-        (
-            e
-            for e in net.getEdges()
-            if e.getFunction() == ""
-            and any(lane.allows("pedestrian") and not lane.allows("passenger") for lane in e.getLanes())
-        ),
-        key=lambda e: e.getID(),
-    )
-    bays = plan_parking(
-        net, trip_edges, city.spec.lefthand, random.Random(f"{seed}/{city.spec.location}/bays")
-    )
-    write_parking(bays, parking_out)
-    # Demand scales with the road length (not the area), so every city kind gets similar densities.
-    lane_km = sum(ln.getLength() for e in trip_edges for ln in e.getLanes() if ln.allows("passenger")) / 1e3
-    walk_km = sum(e.getLength() for e in ped_edges) / 1e3
-    veh_period = 1.0 / (preset.vehicles_per_s_per_lane_km * max(lane_km, 0.5))
-    ped_period = 1.0 / (preset.pedestrians_per_s_per_km * max(walk_km, 0.5))
+def _vehicle_trips(
+    net: Any, trip_edges: list[Any], bays: list[ParkingBay], period: float, preset: WorldPreset,
+    sim_end: float, rng: random.Random,
+) -> tuple[list[tuple[float, int, str]], set[str]]:
+    """(depart, 0, ``<trip>``) of every vehicle, an early burst filling the city before the warm-up ends
+    then a steady stream; returns them and the SUMO ids of the vehicles that park."""
     centres = {e.getID(): _midpoint(e) for e in trip_edges}
-    ped_centres = {e.getID(): _midpoint(e) for e in ped_edges}
-
-    lines = ["<routes>"]
-    for vid, (_cat, vclass, length, width, height, speed_factor, extra) in VTYPES.items():
-        lines.append(
-            f'  <vType id="{vid}" vClass="{vclass}" length="{length}" width="{width}" '
-            f'height="{height}" speedFactor="{speed_factor}" {extra}/>'
-        )
-    events: list[tuple[float, int, str]] = []
     kinds = [k for k, _ in VEHICLE_MIX]
     weights = [w for _, w in VEHICLE_MIX]
+    events: list[tuple[float, int, str]] = []
     parking: set[str] = set()
     t, i = 0.0, 0
-    # Early burst fills the city before the warm-up ends; then a steady stream.
     while t < sim_end - 30.0:
         kind = rng.choices(kinds, weights)[0]
         a = rng.choice(trip_edges)
@@ -227,22 +192,64 @@ def write_demand(
         )
         events.append((t, 0, body + (f">{stop}</trip>" if stop else "/>")))
         i += 1
-        t += rng.expovariate(1.0 / veh_period) * (0.5 if t < preset.warmup_s * 0.5 else 1.0)
-    if len(ped_edges) >= 2:
-        t, i = 0.0, 0
-        while t < sim_end - 30.0:
-            a = rng.choice(ped_edges)
-            z = _destination(a, ped_edges, ped_centres, rng)
-            events.append(
-                (
-                    t,
-                    1,
-                    f'<person id="p{i}" type="ped" depart="{t:.1f}" departPos="random">'
-                    f'<personTrip from="{a.getID()}" to="{z.getID()}"/></person>',
-                )
-            )
-            i += 1
-            t += rng.expovariate(1.0 / ped_period)
+        t += rng.expovariate(1.0 / period) * (0.5 if t < preset.warmup_s * 0.5 else 1.0)
+    return events, parking
+
+
+def _person_trips(ped_edges: list[Any], period: float, sim_end: float,
+                  rng: random.Random) -> list[tuple[float, int, str]]:
+    """(depart, 1, ``<person>``) of every pedestrian (none with fewer than two walkable edges)."""
+    if len(ped_edges) < 2:
+        return []
+    centres = {e.getID(): _midpoint(e) for e in ped_edges}
+    events = []
+    t, i = 0.0, 0
+    while t < sim_end - 30.0:
+        a = rng.choice(ped_edges)
+        z = _destination(a, ped_edges, centres, rng)
+        events.append((t, 1, f'<person id="p{i}" type="ped" depart="{t:.1f}" departPos="random">'
+                             f'<personTrip from="{a.getID()}" to="{z.getID()}"/></person>'))
+        i += 1
+        t += rng.expovariate(1.0 / period)
+    return events
+
+
+def write_demand(
+    city: CityNetwork, preset: WorldPreset, seed: int, sim_end: float, out: Path, parking_out: Path
+) -> tuple[set[str], list[ParkingBay]]:
+    """Seeded trips (cars, trucks, buses, bicycles, some ending in a road-side parking bay) and pedestrian
+    trips, sorted by departure; the parking bays go to ``parking_out`` (a SUMO additional file).
+
+    :return: (SUMO ids of the vehicles that park, the parking bays).
+    """
+    import sumolib
+
+    net = sumolib.net.readNet(str(city.net_file))
+    rng = random.Random(f"{seed}/{city.spec.location}/demand")
+    core = vehicle_connectivity(net).core
+    trip_edges = [e for e in vehicle_edges(net) if e.getID() in core]
+    ped_edges = sorted(
+        (e for e in net.getEdges() if e.getFunction() == ""
+         and any(lane.allows("pedestrian") and not lane.allows("passenger") for lane in e.getLanes())),
+        key=lambda e: e.getID(),
+    )
+    bays = plan_parking(
+        net, trip_edges, city.spec.lefthand, random.Random(f"{seed}/{city.spec.location}/bays")
+    )
+    write_parking(bays, parking_out)
+    # Demand scales with the road length (not the area), so every city kind gets similar densities.
+    lane_km = sum(ln.getLength() for e in trip_edges for ln in e.getLanes() if ln.allows("passenger")) / 1e3
+    walk_km = sum(e.getLength() for e in ped_edges) / 1e3
+    veh_period = 1.0 / (preset.vehicles_per_s_per_lane_km * max(lane_km, 0.5))
+    ped_period = 1.0 / (preset.pedestrians_per_s_per_km * max(walk_km, 0.5))
+    lines = ["<routes>"]
+    for vid, (_cat, vclass, length, width, height, speed_factor, extra) in VTYPES.items():
+        lines.append(
+            f'  <vType id="{vid}" vClass="{vclass}" length="{length}" width="{width}" '
+            f'height="{height}" speedFactor="{speed_factor}" {extra}/>'
+        )
+    events, parking = _vehicle_trips(net, trip_edges, bays, veh_period, preset, sim_end, rng)
+    events += _person_trips(ped_edges, ped_period, sim_end, rng)
     events.sort(key=lambda e: (e[0], e[1]))
     lines += ["  " + e[2] for e in events]
     lines.append("</routes>")
@@ -276,6 +283,90 @@ class Tracks:
         return np.searchsorted(self.step, np.arange(n_steps + 1), side="left")
 
 
+def _sumo_command(city: CityNetwork, routes: Path, parking: Path, seed: int, sim_end: float,
+                  fcd: Path) -> list[str]:
+    """The ``sumo`` command line of one city run, writing its floating-car data to ``fcd`` (CSV)."""
+    return [
+        sumo_binary("sumo"), "-n", str(city.net_file), "-r", str(routes), "-a", str(parking),
+        "--step-length", str(STEP_S), "--begin", "0", "--end", f"{sim_end:.1f}",
+        "--seed", str(seed % (2**31)),
+        "--no-step-log", "--no-warnings", "--ignore-route-errors", "--time-to-teleport", "90",
+        "--max-depart-delay", "20", "--pedestrian.model", "striping", "--threads", "1", *LANE_CHANGE_ARGS,
+        "--fcd-output", str(fcd), "--fcd-output.attributes", "x,y,angle,speed,lane,type",
+    ]
+
+
+@dataclass
+class _FcdRows:
+    """SUMO's floating-car rows, gathered into typed arrays (8 bytes a value instead of ~32 for lists: a
+    full-preset city has ~10 M rows), each track split into agents at its gaps and jumps."""
+
+    agent_ids: list[str] = field(default_factory=list)
+    agent_types: list[str] = field(default_factory=list)
+    lanes: list[str] = field(default_factory=list)
+    agent_index: dict[str, int] = field(default_factory=dict)
+    lane_index: dict[str, int] = field(default_factory=dict)
+    last: dict[str, tuple[int, float, float, float]] = field(default_factory=dict)  # sid -> (step, x, y, v)
+    segment: dict[str, int] = field(default_factory=dict)
+    step: array = field(default_factory=lambda: array("i"))
+    agent: array = field(default_factory=lambda: array("i"))
+    lane: array = field(default_factory=lambda: array("i"))
+    x: array = field(default_factory=lambda: array("d"))
+    y: array = field(default_factory=lambda: array("d"))
+    angle: array = field(default_factory=lambda: array("d"))
+    speed: array = field(default_factory=lambda: array("f"))
+
+    def _agent(self, sid: str, step: int, fx: float, fy: float, speed: float, vtype: str) -> int:
+        prev = self.last.get(sid)
+        # A gap (teleport off the network) or a jump no speed explains (a teleport to the next free
+        # lane after a jam) ends the track: what follows is a new agent.
+        if prev is not None and (
+            step != prev[0] + 1 or math.hypot(fx - prev[1], fy - prev[2]) > STEP_S * max(prev[3], speed) + 4.0
+        ):
+            self.segment[sid] = self.segment.get(sid, 0) + 1
+        self.last[sid] = (step, fx, fy, speed)
+        key = f"{sid}#{self.segment.get(sid, 0)}"
+        if key not in self.agent_index:
+            self.agent_index[key] = len(self.agent_ids)
+            self.agent_ids.append(key)
+            self.agent_types.append(vtype)
+        return self.agent_index[key]
+
+    def add(self, sid: str, step: int, fx: float, fy: float, angle: float, speed: float, vtype: str,
+            lane_name: str) -> None:
+        ai = self._agent(sid, step, fx, fy, speed, vtype)
+        li = -1
+        if lane_name:
+            if lane_name not in self.lane_index:
+                self.lane_index[lane_name] = len(self.lanes)
+                self.lanes.append(lane_name)
+            li = self.lane_index[lane_name]
+        self.step.append(step)
+        self.agent.append(ai)
+        self.x.append(fx)
+        self.y.append(fy)
+        self.angle.append(angle)
+        self.speed.append(speed)
+        self.lane.append(li)
+
+
+def _read_fcd(fcd: Path) -> _FcdRows:
+    """Every vehicle row of SUMO's CSV floating-car output, in file order."""
+    rows = _FcdRows()
+    with fcd.open(newline="") as fh:
+        reader = csv.reader(fh, delimiter=";")
+        col = {name: i for i, name in enumerate(next(reader))}
+        ci, cx, cy = col["vehicle_id"], col["vehicle_x"], col["vehicle_y"]
+        ca, ct, cv, cl = col["vehicle_angle"], col["vehicle_type"], col["vehicle_speed"], col["vehicle_lane"]
+        ctime = col["timestep_time"]
+        for r in reader:
+            if len(r) <= cl or not r[ci]:
+                continue
+            step = int(round(float(r[ctime]) / STEP_S))
+            rows.add(r[ci], step, float(r[cx]), float(r[cy]), float(r[ca]), float(r[cv]), r[ct], r[cl])
+    return rows
+
+
 def run_sumo(
     city: CityNetwork, routes: Path, parking: Path, seed: int, sim_end: float, workdir: Path
 ) -> Tracks:
@@ -286,119 +377,23 @@ def run_sumo(
     a jam), is split into separate agents.
     """
     fcd = workdir / "fcd.csv"
-    run_tool(
-        [
-            sumo_binary("sumo"),
-            "-n",
-            str(city.net_file),
-            "-r",
-            str(routes),
-            "-a",
-            str(parking),
-            "--step-length",
-            str(STEP_S),
-            "--begin",
-            "0",
-            "--end",
-            f"{sim_end:.1f}",
-            "--seed",
-            str(seed % (2**31)),
-            "--no-step-log",
-            "--no-warnings",
-            "--ignore-route-errors",
-            "--time-to-teleport",
-            "90",
-            "--max-depart-delay",
-            "20",
-            "--pedestrian.model",
-            "striping",
-            "--threads",
-            "1",
-            *LANE_CHANGE_ARGS,
-            "--fcd-output",
-            str(fcd),
-            "--fcd-output.attributes",
-            "x,y,angle,speed,lane,type",
-        ],
-        workdir,
-        f"sumo for {city.spec.location}",
-    )
+    command = _sumo_command(city, routes, parking, seed, sim_end, fcd)
+    run_tool(command, workdir, f"sumo for {city.spec.location}")
+    rows = _read_fcd(fcd)
     lengths = {k: v[2] for k, v in VTYPES.items()}
-    agent_index: dict[str, int] = {}
-    agent_ids: list[str] = []
-    agent_types: list[str] = []
-    last_step: dict[str, int] = {}
-    last_state: dict[str, tuple[float, float, float]] = {}
-    segment: dict[str, int] = {}
-    lane_index: dict[str, int] = {}
-    lanes: list[str] = []
-    # Typed arrays, not lists: 8 bytes a value instead of ~32 (a full-preset city has ~10 M rows).
-    rows_step, rows_agent, rows_l = array("i"), array("i"), array("i")
-    rows_x, rows_y, rows_a, rows_v = array("d"), array("d"), array("d"), array("f")
-    with fcd.open(newline="") as fh:
-        reader = csv.reader(fh, delimiter=";")
-        header = next(reader)
-        col = {name: i for i, name in enumerate(header)}
-        ci, cx, cy = col["vehicle_id"], col["vehicle_x"], col["vehicle_y"]
-        ca, ct, cv, cl = col["vehicle_angle"], col["vehicle_type"], col["vehicle_speed"], col["vehicle_lane"]
-        ctime = col["timestep_time"]
-        for r in reader:
-            if len(r) <= cl or not r[ci]:
-                continue
-            sid = r[ci]
-            step = int(round(float(r[ctime]) / STEP_S))
-            fx, fy, speed = float(r[cx]), float(r[cy]), float(r[cv])
-            prev = last_step.get(sid)
-            if prev is not None:
-                px, py, pv = last_state[sid]
-                # A gap (teleport off the network) or a jump no speed explains (a teleport to the next
-                # free lane after a jam) ends the track: what follows is a new agent.
-                if step != prev + 1 or math.hypot(fx - px, fy - py) > STEP_S * max(pv, speed) + 4.0:
-                    segment[sid] = segment.get(sid, 0) + 1
-            last_step[sid] = step
-            last_state[sid] = (fx, fy, speed)
-            key = f"{sid}#{segment.get(sid, 0)}"
-            ai = agent_index.get(key)
-            if ai is None:
-                ai = agent_index[key] = len(agent_ids)
-                agent_ids.append(key)
-                agent_types.append(r[ct])
-            lane_name = r[cl]
-            if lane_name:
-                li = lane_index.get(lane_name)
-                if li is None:
-                    li = lane_index[lane_name] = len(lanes)
-                    lanes.append(lane_name)
-            else:
-                li = -1
-            rows_step.append(step)
-            rows_agent.append(ai)
-            rows_x.append(fx)
-            rows_y.append(fy)
-            rows_a.append(float(r[ca]))
-            rows_v.append(speed)
-            rows_l.append(li)
-    step = np.frombuffer(rows_step, np.int32)
-    agent = np.frombuffer(rows_agent, np.int32)
-    angle = np.radians(np.frombuffer(rows_a, np.float64))
+    step = np.frombuffer(rows.step, np.int32)
+    agent = np.frombuffer(rows.agent, np.int32)
+    angle = np.radians(np.frombuffer(rows.angle, np.float64))
     half = (
-        np.asarray([lengths.get(t, 4.6) / 2.0 for t in agent_types], np.float64)[agent]
+        np.asarray([lengths.get(t, 4.6) / 2.0 for t in rows.agent_types], np.float64)[agent]
         if len(agent)
         else np.zeros(0)
     )
-    x = np.frombuffer(rows_x, np.float64) - half * np.sin(angle)
-    y = np.frombuffer(rows_y, np.float64) - half * np.cos(angle)
+    x = np.frombuffer(rows.x, np.float64) - half * np.sin(angle)
+    y = np.frombuffer(rows.y, np.float64) - half * np.cos(angle)
     yaw = np.mod(math.pi / 2 - angle + math.pi, 2 * math.pi) - math.pi  # radians(90 - angle) in [-pi, pi)
     order = np.lexsort((agent, step))
     return Tracks(
-        agent_ids,
-        agent_types,
-        lanes,
-        step[order],
-        agent[order],
-        x[order],
-        y[order],
-        yaw[order],
-        np.frombuffer(rows_v, np.float32)[order],
-        np.frombuffer(rows_l, np.int32)[order],
+        rows.agent_ids, rows.agent_types, rows.lanes, step[order], agent[order], x[order], y[order],
+        yaw[order], np.frombuffer(rows.speed, np.float32)[order], np.frombuffer(rows.lane, np.int32)[order],
     )
