@@ -172,6 +172,96 @@ def build_world(
     return info
 
 
+def _simulate(location: str, n_scenes: int, cfg: WorldPreset, seed: int, wdir: Path,
+              say: Callable[[str], None], timings: dict[str, float],
+              ) -> tuple[Any, float, set[str], list, Any]:
+    """Generate one city's network and demand and run SUMO long enough for ``n_scenes`` scenes.
+
+    :return: (city network, simulated seconds, ids of the parking vehicles, parking bays, tracks).
+    """
+    spec = CITIES[location]
+    say(f"{location}: netgenerate --{spec.kind}")
+    city = generate_network(spec, cfg, seed, wdir)
+    sim_end = (
+        cfg.warmup_s
+        + max(cfg.min_sim_s, n_scenes * SAMPLES_PER_SCENE * STEP_S / CONCURRENT_SCENES)
+        + 30.0
+    )
+    parking, bays = write_demand(city, cfg, seed, sim_end, wdir / "demand.rou.xml", wdir / "parking.add.xml")
+    say(f"{location}: sumo {sim_end:.0f} s")
+    t0 = time.perf_counter()
+    tracks = run_sumo(city, wdir / "demand.rou.xml", wdir / "parking.add.xml", seed, sim_end, wdir)
+    timings[f"sumo:{location}"] = time.perf_counter() - t0
+    return city, sim_end, parking, bays, tracks
+
+
+def _write_map(root: Path, location: str, city: Any, bays: list, tokens: TokenFactory,
+               say: Callable[[str], None], timings: dict[str, float]) -> dict[str, Any]:
+    """One city's map expansion and semantic prior; returns the geometry summary of ``export_map``."""
+    say(f"{location}: map expansion")
+    t0 = time.perf_counter()
+    map_json, geo = export_map(
+        city.net_file,
+        location,
+        MAP_EXTENTS[location],
+        tokens,
+        parking_bays=[b.polygon for b in bays],
+        vehicle_lengths=longest_vehicles(),
+    )
+    _write_json(root / "maps" / "expansion" / f"{location}.json", map_json)
+    cv2.imwrite(
+        str(root / "maps" / f"{MAP_TOKENS[location]}.png"),
+        render_prior(geo["drivable"], MAP_EXTENTS[location]),
+    )
+    timings[f"map:{location}"] = time.perf_counter() - t0
+    return geo
+
+
+def _build_city(root: Path, location: str, mine: list[tuple[str, str]], scene_index: dict[str, int],
+                cfg: WorldPreset, seed: int, radius: float, tables: Tables,
+                challenge_per_scene: dict[str, int], say: Callable[[str], None],
+                timings: dict[str, float]) -> dict[str, Any]:
+    """Simulate one city, write its maps and add its scenes ``mine`` [(name, split)] to ``tables``
+    (their challenge counts to ``challenge_per_scene``); returns the city's ``world.json`` entry."""
+    t_city = time.perf_counter()
+    wdir = root / "_sumo" / location
+    wdir.mkdir()
+    city, sim_end, parking, bays, tracks = _simulate(location, len(mine), cfg, seed, wdir, say, timings)
+    geo = _write_map(root, location, city, bays, tables.tokens, say, timings)
+    log_token = tables.add_log(location, MAP_TOKENS[location], seed)
+    t0 = time.perf_counter()
+    rng = random.Random(f"{seed}/{location}/egos")
+    egos = select_egos(tracks, location, len(mine), int(cfg.warmup_s / STEP_S), radius, rng)
+    parked = parked_rows(tracks, parking, [b.polygon for b in bays])
+    for (name, split), (ego, start) in zip(mine, egos, strict=True):
+        sc = SceneSpec(name, split, location, ego, start)
+        challenge_per_scene[name] = add_scene(tables, sc, tracks, log_token, scene_index[name], radius,
+                                              parked)
+    timings[f"scenes:{location}"] = time.perf_counter() - t0
+    kinds: dict[str, int] = {}
+    for t in tracks.agent_types:
+        kinds[t] = kinds.get(t, 0) + 1
+    spec = CITIES[location]
+    entry = {
+        "kind": spec.kind,
+        "max_lanes": spec.max_lanes,
+        "lefthand": spec.lefthand,
+        "offset": [round(city.offset[0], 3), round(city.offset[1], 3)],
+        "bounds": [round(v, 3) for v in city.bounds],
+        "simulated_s": sim_end,
+        "sumo_agents": dict(sorted(kinds.items())),
+        "scenes": len(mine),
+        "map_records": {k: v for k, v in geo["counts"].items() if v},
+        "network": city.summary(),
+        "repairs": geo["repairs"],
+        "challenge_agents": sum(challenge_per_scene[name] for name, _ in mine),
+    }
+    shutil.copyfile(city.net_file, root / "maps" / f"sumo-{location}.net.xml")
+    shutil.rmtree(wdir)
+    timings[f"city:{location}"] = time.perf_counter() - t_city
+    return entry
+
+
 def _build_into(
     root: Path,
     cfg: WorldPreset,
@@ -180,95 +270,22 @@ def _build_into(
     say: Callable[[str], None],
     timings: dict[str, float],
 ) -> dict:
-    tokens = TokenFactory(seed)
-    tables = Tables(tokens)
-    version_dir = root / cfg.version
+    tables = Tables(TokenFactory(seed))
     (root / "maps" / "expansion").mkdir(parents=True)
     (root / "maps" / "prediction").mkdir(parents=True)
-    work = root / "_sumo"
-    work.mkdir()
+    (root / "_sumo").mkdir()
     allocation = _allocate(cfg.scenes, seed)
     scene_index = {name: i for i, (name, _, _) in enumerate(allocation)}
-    cities: dict[str, Any] = {}
     challenge_per_scene: dict[str, int] = {}
-    for location in LOCATIONS:
-        t_city = time.perf_counter()
-        spec = CITIES[location]
-        mine = [(n, s) for n, s, loc in allocation if loc == location]
-        wdir = work / location
-        wdir.mkdir()
-        say(f"{location}: netgenerate --{spec.kind}")
-        city = generate_network(spec, cfg, seed, wdir)
-        sim_end = (
-            cfg.warmup_s
-            + max(cfg.min_sim_s, len(mine) * SAMPLES_PER_SCENE * STEP_S / CONCURRENT_SCENES)
-            + 30.0
-        )
-        parking, bays = write_demand(
-            city, cfg, seed, sim_end, wdir / "demand.rou.xml", wdir / "parking.add.xml"
-        )
-        say(f"{location}: sumo {sim_end:.0f} s")
-        t0 = time.perf_counter()
-        tracks = run_sumo(city, wdir / "demand.rou.xml", wdir / "parking.add.xml", seed, sim_end, wdir)
-        timings[f"sumo:{location}"] = time.perf_counter() - t0
-        say(f"{location}: map expansion")
-        t0 = time.perf_counter()
-        map_json, geo = export_map(
-            city.net_file,
-            location,
-            MAP_EXTENTS[location],
-            tokens,
-            parking_bays=[b.polygon for b in bays],
-            vehicle_lengths=longest_vehicles(),
-        )
-        _write_json(root / "maps" / "expansion" / f"{location}.json", map_json)
-        cv2.imwrite(
-            str(root / "maps" / f"{MAP_TOKENS[location]}.png"),
-            render_prior(geo["drivable"], MAP_EXTENTS[location]),
-        )
-        timings[f"map:{location}"] = time.perf_counter() - t0
-        log_token = tables.add_log(location, MAP_TOKENS[location], seed)
-        t0 = time.perf_counter()
-        egos = select_egos(
-            tracks,
-            location,
-            len(mine),
-            int(cfg.warmup_s / STEP_S),
-            radius,
-            random.Random(f"{seed}/{location}/egos"),
-        )
-        parked = parked_rows(tracks, parking, [b.polygon for b in bays])
-        for (name, split), (ego, start) in zip(mine, egos, strict=True):
-            sc = SceneSpec(name, split, location, ego, start)
-            challenge_per_scene[name] = add_scene(
-                tables, sc, tracks, log_token, scene_index[name], radius, parked
-            )
-        timings[f"scenes:{location}"] = time.perf_counter() - t0
-        kinds: dict[str, int] = {}
-        for t in tracks.agent_types:
-            kinds[t] = kinds.get(t, 0) + 1
-        cities[location] = {
-            "kind": spec.kind,
-            "max_lanes": spec.max_lanes,
-            "lefthand": spec.lefthand,
-            "offset": [round(city.offset[0], 3), round(city.offset[1], 3)],
-            "bounds": [round(v, 3) for v in city.bounds],
-            "simulated_s": sim_end,
-            "sumo_agents": dict(sorted(kinds.items())),
-            "scenes": len(mine),
-            "map_records": {k: v for k, v in geo["counts"].items() if v},
-            "network": city.summary(),
-            "repairs": geo["repairs"],
-            "challenge_agents": sum(challenge_per_scene[name] for name, _ in mine),
-        }
-        shutil.copyfile(city.net_file, root / "maps" / f"sumo-{location}.net.xml")
-        shutil.rmtree(wdir)
-        del tracks
-        timings[f"city:{location}"] = time.perf_counter() - t_city
-    shutil.rmtree(work)
+    cities = {
+        location: _build_city(root, location, [(n, s) for n, s, loc in allocation if loc == location],
+                              scene_index, cfg, seed, radius, tables, challenge_per_scene, say, timings)
+        for location in LOCATIONS
+    }
+    shutil.rmtree(root / "_sumo")
     # Scenes, samples and their children in scene-name order within a split, like the devkit's tables.
     for name, obj in tables.as_json().items():
-        _write_json(version_dir / f"{name}.json", obj)
+        _write_json(root / cfg.version / f"{name}.json", obj)
     ordered = {name: tables.prediction_scenes.get(name, []) for name, _, _ in allocation}
     _write_json(root / "maps" / "prediction" / "prediction_scenes.json", ordered)
     splits: dict[str, dict[str, int]] = {}
