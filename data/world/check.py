@@ -49,6 +49,15 @@ def detect_version(dataroot: Path) -> str:
 
 
 def _check_tables(nusc: Any, report: CheckReport, world: bool) -> None:
+    """The table invariants: tokens, sample and annotation chains, records, extents."""
+    _check_tokens(nusc, report)
+    _check_sample_chains(nusc, report, world)
+    _check_annotation_chains(nusc, report)
+    _check_records(nusc, report)
+    _check_extents(nusc, report)
+
+
+def _check_tokens(nusc: Any, report: CheckReport) -> None:
     bad_tokens = []
     for table in nusc.table_names:
         for rec in getattr(nusc, table):
@@ -61,7 +70,9 @@ def _check_tables(nusc: Any, report: CheckReport, world: bool) -> None:
         listed(bad_tokens) or f"{sum(len(getattr(nusc, t)) for t in nusc.table_names)} records",
     )
 
-    # Sample chains per scene.
+
+def _check_sample_chains(nusc: Any, report: CheckReport, world: bool) -> None:
+    """Sample chains per scene (and, in an embedded world, 40 samples 500 000 us apart)."""
     bad = []
     for scene in nusc.scene:
         chain, tok, prev = [], scene["first_sample_token"], ""
@@ -88,7 +99,9 @@ def _check_tables(nusc: Any, report: CheckReport, world: bool) -> None:
     names = [s["name"] for s in nusc.scene]
     report.add("scenes: unique names", len(set(names)) == len(names), f"{len(names)} names")
 
-    # Annotation chains per instance.
+
+def _check_annotation_chains(nusc: Any, report: CheckReport) -> None:
+    """Annotation chains per instance: links, counts, increasing timestamps, one scene."""
     bad = []
     for inst in nusc.instance:
         chain, tok, prev = [], inst["first_annotation_token"], ""
@@ -113,7 +126,9 @@ def _check_tables(nusc: Any, report: CheckReport, world: bool) -> None:
         "instances: annotation chains and counts", not bad, listed(bad) or f"{len(nusc.instance)} instances"
     )
 
-    # Categories, logs, maps, sample data.
+
+def _check_records(nusc: Any, report: CheckReport) -> None:
+    """Categories, logs, maps, sample data."""
     cats = [
         c["name"]
         for c in nusc.category
@@ -136,7 +151,9 @@ def _check_tables(nusc: Any, report: CheckReport, world: bool) -> None:
         listed(lidar_missing) or f"{len(nusc.sample)} samples",
     )
 
-    # Extents: every annotation inside its map's hard-coded extent.
+
+def _check_extents(nusc: Any, report: CheckReport) -> None:
+    """Every annotation inside its map's hard-coded extent."""
     out = []
     for a in nusc.sample_annotation:
         loc = nusc.get(
@@ -214,6 +231,33 @@ def _check_maps(dataroot: Path, report: CheckReport) -> dict[str, Any]:
     return maps
 
 
+def _check_splits(root: Path, version: str, helper: Any, report: CheckReport,
+                  say: Callable[[str], None]) -> dict[str, list[str]] | None:
+    """Each challenge split's agents annotated at their samples, and its statistics; returns the known
+    agents of each split, ``None`` when ``prediction_scenes.json`` is missing."""
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    splits = ("mini_train", "mini_val") if version == "v1.0-mini" else ("train", "train_val", "val")
+    tokens_by_split: dict[str, list[str]] = {}
+    for split in splits:
+        try:
+            toks = get_prediction_challenge_split(split, dataroot=str(root))
+        except FileNotFoundError as err:
+            report.add("prediction_scenes.json exists", False, str(err))
+            return None
+        unknown = [t for t in toks if tuple(t.split("_")[::-1]) not in helper.inst_sample_to_ann]
+        report.add(
+            f"split {split}: agents are annotated at their samples in this version",
+            not unknown,
+            listed(unknown) or f"{len(toks)} agents",
+        )
+        tokens_by_split[split] = [t for t in toks if t not in unknown]
+        say(f"statistics for {split} ({len(toks)} agents)")
+        known = tokens_by_split[split]
+        report.splits[split] = split_stats(helper, known, report.embedded_world, report, split)
+    return tokens_by_split
+
+
 def check_world(
     dataroot: Path | str,
     version: str | None = None,
@@ -227,8 +271,6 @@ def check_world(
     :param max_agents: score the baselines on at most this many (evenly spaced) val agents.
     :return: the report; ``report.ok`` is False when any invariant fails (or the devkit cannot load it).
     """
-    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
-
     from data.nuscenes_io import DatarootError, default_splits, open_nuscenes
 
     say = progress or (lambda _m: None)
@@ -252,24 +294,9 @@ def check_world(
     _check_tables(nusc, report, world)
     say("checking maps")
     _check_maps(root, report)
-
-    splits = ("mini_train", "mini_val") if version == "v1.0-mini" else ("train", "train_val", "val")
-    tokens_by_split: dict[str, list[str]] = {}
-    for split in splits:
-        try:
-            toks = get_prediction_challenge_split(split, dataroot=str(root))
-        except FileNotFoundError as err:
-            report.add("prediction_scenes.json exists", False, str(err))
-            return report
-        unknown = [t for t in toks if tuple(t.split("_")[::-1]) not in helper.inst_sample_to_ann]
-        report.add(
-            f"split {split}: agents are annotated at their samples in this version",
-            not unknown,
-            listed(unknown) or f"{len(toks)} agents",
-        )
-        tokens_by_split[split] = [t for t in toks if t not in unknown]
-        say(f"statistics for {split} ({len(toks)} agents)")
-        report.splits[split] = split_stats(helper, tokens_by_split[split], world, report, split)
+    tokens_by_split = _check_splits(root, version, helper, report, say)
+    if tokens_by_split is None:
+        return report
     eval_split = default_splits(version)[1]
     report.eval_split = eval_split
     tokens = tokens_by_split.get(eval_split, [])

@@ -76,6 +76,51 @@ def listed(items: list[str], n: int = 3) -> str:
     return ", ".join(items[:n]) + (f" (+{len(items) - n} more)" if len(items) > n else "")
 
 
+SPLIT_COLUMNS = ("split", "scenes", "samples", "agents", "challenge agents", "speed m/s p10/p50/p90",
+                 "|heading change 6 s| deg p10/p50/p90", "turning (>30 deg)")
+BASELINE_KEYS = ("MinADEK_1", "MinFDEK_1", "MissRateTopK_2_1", "OffRoadRate")
+
+
+def _splits_table(report: CheckReport) -> Any:
+    from rich.table import Table
+
+    s = Table(title="splits")
+    for col in SPLIT_COLUMNS:
+        s.add_column(col, overflow="fold")
+    for name, st in report.splits.items():
+        s.add_row(
+            name, str(st["scenes"]), str(st["samples"]), str(st["agents"]), str(st["challenge_agents"]),
+            "/".join(map(str, st["speed_mps_p10_p50_p90"])),
+            "/".join(map(str, st["heading_change_6s_deg_p10_p50_p90"])),
+            f"{st['turning_fraction']:.1%}",
+        )
+    return s
+
+
+def _print_baselines(report: CheckReport, console: Any) -> None:
+    from rich.table import Table
+
+    b = Table(title=f"devkit baselines on {report.eval_split} (predict_2020_icra, lean OffRoadRate)")
+    b.add_column("model")
+    for k in BASELINE_KEYS:
+        b.add_column(k)
+    for name, m in report.baselines.items():
+        b.add_row(name, *(f"{m[k]:.3f}" for k in BASELINE_KEYS))
+    console.print(b)
+    if len(report.baselines_by_location) > 1:
+        c = Table(title=f"per map location on {report.eval_split}")
+        for col in ("location", "agents", "ground truth OffRoadRate", "PhysicsOracle MissRateTopK_2_1"):
+            c.add_column(col)
+        for loc, entry in report.baselines_by_location.items():
+            c.add_row(loc, str(entry["agents"]), f"{entry['ground_truth']['OffRoadRate']:.3f}",
+                      f"{entry['PhysicsOracle']['MissRateTopK_2_1']:.3f}")
+        console.print(c)
+    console.print(
+        f"physics oracle MissRateTopK_2_1: {report.baselines['PhysicsOracle']['MissRateTopK_2_1']:.3f} "
+        f"(paper, real nuScenes val: {PAPER_PHYSICS_ORACLE_MISSRATE_2_1})"
+    )
+
+
 def print_report(report: CheckReport, console: Any) -> None:
     """Rich tables: invariants, per-split statistics, baseline metrics."""
     from rich.table import Table
@@ -88,58 +133,11 @@ def print_report(report: CheckReport, console: Any) -> None:
         t.add_row(c.name, "[green]yes[/green]" if c.ok else "[red]NO[/red]", c.detail)
     console.print(t)
     if report.splits:
-        s = Table(title="splits")
-        for col in (
-            "split",
-            "scenes",
-            "samples",
-            "agents",
-            "challenge agents",
-            "speed m/s p10/p50/p90",
-            "|heading change 6 s| deg p10/p50/p90",
-            "turning (>30 deg)",
-        ):
-            s.add_column(col, overflow="fold")
-        for name, st in report.splits.items():
-            s.add_row(
-                name,
-                str(st["scenes"]),
-                str(st["samples"]),
-                str(st["agents"]),
-                str(st["challenge_agents"]),
-                "/".join(map(str, st["speed_mps_p10_p50_p90"])),
-                "/".join(map(str, st["heading_change_6s_deg_p10_p50_p90"])),
-                f"{st['turning_fraction']:.1%}",
-            )
-        console.print(s)
+        console.print(_splits_table(report))
     if report.baselines:
-        b = Table(title=f"devkit baselines on {report.eval_split} (predict_2020_icra, lean OffRoadRate)")
-        keys = ("MinADEK_1", "MinFDEK_1", "MissRateTopK_2_1", "OffRoadRate")
-        b.add_column("model")
-        for k in keys:
-            b.add_column(k)
-        for name, m in report.baselines.items():
-            b.add_row(name, *(f"{m[k]:.3f}" for k in keys))
-        console.print(b)
-        if len(report.baselines_by_location) > 1:
-            c = Table(title=f"per map location on {report.eval_split}")
-            for col in ("location", "agents", "ground truth OffRoadRate", "PhysicsOracle MissRateTopK_2_1"):
-                c.add_column(col)
-            for loc, entry in report.baselines_by_location.items():
-                c.add_row(
-                    loc,
-                    str(entry["agents"]),
-                    f"{entry['ground_truth']['OffRoadRate']:.3f}",
-                    f"{entry['PhysicsOracle']['MissRateTopK_2_1']:.3f}",
-                )
-            console.print(c)
-        console.print(
-            f"physics oracle MissRateTopK_2_1: {report.baselines['PhysicsOracle']['MissRateTopK_2_1']:.3f} "
-            f"(paper, real nuScenes val: {PAPER_PHYSICS_ORACLE_MISSRATE_2_1})"
-        )
+        _print_baselines(report, console)
     console.print(
         "[green]all invariants hold[/green]"
         if report.ok
         else f"[red]{len(report.failures)} invariant(s) failed[/red]"
     )
-
