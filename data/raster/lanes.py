@@ -118,11 +118,6 @@ class LaneLayers:
         segment's output box (everything it can change, for the block windows). Without ``rots`` every
         segment of the member lanes is drawn.
         """
-        thick = self.config.lane_thickness
-        H, W, B = self._H, self._W, len(poses)
-        center = float(int(self._P / 2))
-        m = float(thick + 4)
-        n_poses = len(lanes.poses)
         if rots is None:
             if member is None:
                 raise ValueError("_lane_runs without rotations needs the member lanes")
@@ -131,50 +126,74 @@ class LaneLayers:
             seg = ranges(lanes.start[lane], np.maximum(lens - 1, 0))
             which = np.repeat(k, np.maximum(lens - 1, 0))
         else:
-            # per pose, the segments near the crop (its corners, the cull margin and 2 px of truncation,
-            # mapped to global metres, widened by the longest segment), then those of the member lanes
-            res = self.config.resolution
-            corner = np.array(
-                [[-m - 2, -m - 2], [W + m + 1, -m - 2], [-m - 2, H + m + 1], [W + m + 1, H + m + 1]]
-            )
-            # output -> canvas: the rotation's inverse is its transpose (no LAPACK, whose threads would spin)
-            d = corner[None] - rots[:, None, :, 2]  # [B, 4, 2]
-            can = np.stack(
-                [
-                    rots[:, None, 0, 0] * d[..., 0] + rots[:, None, 1, 0] * d[..., 1],
-                    rots[:, None, 0, 1] * d[..., 0] + rots[:, None, 1, 1] * d[..., 1],
-                ],
-                -1,
-            )
-            gx = poses[:, None, 0] + (can[..., 0] - center) * res
-            gy = poses[:, None, 1] - (can[..., 1] - center) * res
-            pad = lanes.max_step + 1e-6
-            seg, which = lanes.segments_near(
-                gx.min(1) - pad, gy.min(1) - pad, gx.max(1) + pad, gy.max(1) + pad, maps
-            )
-            # the grid's cells overshoot the crop: keep the segments whose first pose (before truncation)
-            # lies within the cull margin plus one segment and 2 px of the crop, in output pixels (first:
-            # it is cheaper than the lane selection and leaves it fewer segments)
-            rot = rots[which]
-            pxy = lanes.poses[seg]
-            cols = center + (pxy[:, 0] - poses[which, 0]) / res
-            rows = center - (pxy[:, 1] - poses[which, 1]) / res
-            ox = rot[:, 0, 0] * cols + rot[:, 0, 1] * rows + rot[:, 0, 2]
-            oy = rot[:, 1, 0] * cols + rot[:, 1, 1] * rows + rot[:, 1, 2]
-            lim = m + lanes.max_step / res + 2.0
-            keep = (ox >= -lim) & (ox <= W - 1 + lim) & (oy >= -lim) & (oy <= H - 1 + lim)
-            seg, which = seg[keep], which[keep]
-            lane = lanes.pose_lane[seg]
-            if member is not None:
-                keep = member[which, lane]
-            else:  # the devkit's lane selection, asked once per (pose, lane) pair (lanes run in order)
-                new_pair = np.ones(len(seg), bool)
-                new_pair[1:] = (which[1:] != which[:-1]) | (lane[1:] != lane[:-1])
-                first = np.flatnonzero(new_pair)
-                hits = self._lane_hits(lanes, poses, which[first], lane[first], seg[first])
-                keep = np.repeat(hits, np.diff(np.append(first, len(seg))))
-            seg, which = seg[keep], which[keep]
-        key = which * n_poses + seg  # sorted: sample by sample, devkit order within a sample
+            seg, which = self._segments_near_crop(lanes, poses, rots, maps)
+            seg, which = self._selected_segments(lanes, member, poses, seg, which)
+        return self._runs_of(lanes, poses, rots, which * len(lanes.poses) + seg, which)
+
+    def _segments_near_crop(
+        self, lanes: LaneLayer, poses: np.ndarray, rots: np.ndarray, maps: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(segment, pose) pairs of the segments near each pose's output crop [B, 2, 3]: its corners, the
+        cull margin and 2 px of truncation, mapped to global metres, widened by the longest segment."""
+        H, W = self._H, self._W
+        center = float(int(self._P / 2))
+        m = float(self.config.lane_thickness + 4)
+        res = self.config.resolution
+        corner = np.array(
+            [[-m - 2, -m - 2], [W + m + 1, -m - 2], [-m - 2, H + m + 1], [W + m + 1, H + m + 1]]
+        )
+        # output -> canvas: the rotation's inverse is its transpose (no LAPACK, whose threads would spin)
+        d = corner[None] - rots[:, None, :, 2]  # [B, 4, 2]
+        can = np.stack(
+            [
+                rots[:, None, 0, 0] * d[..., 0] + rots[:, None, 1, 0] * d[..., 1],
+                rots[:, None, 0, 1] * d[..., 0] + rots[:, None, 1, 1] * d[..., 1],
+            ],
+            -1,
+        )
+        gx = poses[:, None, 0] + (can[..., 0] - center) * res
+        gy = poses[:, None, 1] - (can[..., 1] - center) * res
+        pad = lanes.max_step + 1e-6
+        seg, which = lanes.segments_near(
+            gx.min(1) - pad, gy.min(1) - pad, gx.max(1) + pad, gy.max(1) + pad, maps
+        )
+        # the grid's cells overshoot the crop: keep the segments whose first pose (before truncation)
+        # lies within the cull margin plus one segment and 2 px of the crop, in output pixels (first:
+        # it is cheaper than the lane selection and leaves it fewer segments)
+        rot = rots[which]
+        pxy = lanes.poses[seg]
+        cols = center + (pxy[:, 0] - poses[which, 0]) / res
+        rows = center - (pxy[:, 1] - poses[which, 1]) / res
+        ox = rot[:, 0, 0] * cols + rot[:, 0, 1] * rows + rot[:, 0, 2]
+        oy = rot[:, 1, 0] * cols + rot[:, 1, 1] * rows + rot[:, 1, 2]
+        lim = m + lanes.max_step / res + 2.0
+        keep = (ox >= -lim) & (ox <= W - 1 + lim) & (oy >= -lim) & (oy <= H - 1 + lim)
+        return seg[keep], which[keep]
+
+    def _selected_segments(
+        self, lanes: LaneLayer, member: np.ndarray | None, poses: np.ndarray, seg: np.ndarray,
+        which: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The pairs whose lane is a member of the pose's lanes: ``member`` [B, L], or the devkit's lane
+        selection, asked once per (pose, lane) pair (lanes run in order)."""
+        lane = lanes.pose_lane[seg]
+        if member is not None:
+            keep = member[which, lane]
+        else:
+            new_pair = np.ones(len(seg), bool)
+            new_pair[1:] = (which[1:] != which[:-1]) | (lane[1:] != lane[:-1])
+            first = np.flatnonzero(new_pair)
+            hits = self._lane_hits(lanes, poses, which[first], lane[first], seg[first])
+            keep = np.repeat(hits, np.diff(np.append(first, len(seg))))
+        return seg[keep], which[keep]
+
+    def _runs_of(
+        self, lanes: LaneLayer, poses: np.ndarray, rots: np.ndarray | None, key: np.ndarray, which: np.ndarray
+    ) -> _LaneRuns:
+        """The polylines of the segments ``key`` (pose * n_poses + segment, sorted: sample by sample,
+        devkit order within a sample), culled to the output crop with ``rots``."""
+        n_poses = len(lanes.poses)
+        center = float(int(self._P / 2))
         # every segment's two poses, sorted and once each (key is sorted: a segment's end pose is the next
         # segment's start unless that one starts elsewhere); segment i runs from used pose a[i] to a[i] + 1
         end_new = np.ones(len(key), bool)
@@ -190,21 +209,8 @@ class LaneLayers:
         pts = np.stack([cols, rows], -1).astype(np.int32)
         boxes = np.zeros((0, 4))
         if rots is not None:
-            rot = rots[used_k]
-            p = pts.astype(np.float64)
-            o = np.stack(
-                [
-                    p[:, 0] * rot[:, 0, 0] + p[:, 1] * rot[:, 0, 1] + rot[:, 0, 2],
-                    p[:, 0] * rot[:, 1, 0] + p[:, 1] * rot[:, 1, 1] + rot[:, 1, 2],
-                ],
-                -1,
-            )  # pose -> output (col, row)
-            lo = np.minimum(o[a], o[a + 1])
-            hi = np.maximum(o[a], o[a + 1])
-            valid = (hi[:, 0] >= -m) & (lo[:, 0] <= W - 1 + m) & (hi[:, 1] >= -m) & (lo[:, 1] <= H - 1 + m)
-            key, a, which, lo, hi = key[valid], a[valid], which[valid], lo[valid], hi[valid]
-            reach = thick / 2.0 + 3.0  # a thick line's pixels and the bilinear read around them
-            boxes = np.concatenate([lo - reach, hi + reach], axis=1)
+            valid, boxes = self._output_boxes(pts, rots[used_k], a)
+            key, a, which = key[valid], a[valid], which[valid]
         colors = np.floor(lane_colors(poses[which, 2], xy[a, 2])).astype(np.int32)  # segment from pose a
         # a segment continues the previous one's polyline when it starts where that one ends, same colour
         cont = np.zeros(len(key), bool)
@@ -212,6 +218,27 @@ class LaneLayers:
         run_start = np.flatnonzero(~cont)
         run_stop = a[np.append(run_start[1:], len(key)) - 1] + 2  # past the last run segment's end pose
         run_colors = colors[run_start]
-        first = np.searchsorted(which[run_start], np.arange(B + 1))
+        first = np.searchsorted(which[run_start], np.arange(len(poses) + 1))
         box_sample = which if rots is not None else which[:0]
         return _LaneRuns(pts, a[run_start], run_stop, run_colors, first, boxes, box_sample)
+
+    def _output_boxes(
+        self, pts: np.ndarray, rot: np.ndarray, a: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Which segments (from pose ``a[i]`` to ``a[i] + 1`` of ``pts`` [U, 2], rotated by ``rot`` [U, 2, 3])
+        come within the cull margin of the output, and the output box [S, 4] each of those can change."""
+        H, W = self._H, self._W
+        m = float(self.config.lane_thickness + 4)
+        p = pts.astype(np.float64)
+        o = np.stack(
+            [
+                p[:, 0] * rot[:, 0, 0] + p[:, 1] * rot[:, 0, 1] + rot[:, 0, 2],
+                p[:, 0] * rot[:, 1, 0] + p[:, 1] * rot[:, 1, 1] + rot[:, 1, 2],
+            ],
+            -1,
+        )  # pose -> output (col, row)
+        lo = np.minimum(o[a], o[a + 1])
+        hi = np.maximum(o[a], o[a + 1])
+        valid = (hi[:, 0] >= -m) & (lo[:, 0] <= W - 1 + m) & (hi[:, 1] >= -m) & (lo[:, 1] <= H - 1 + m)
+        reach = self.config.lane_thickness / 2.0 + 3.0  # a thick line's pixels and the bilinear read by them
+        return valid, np.concatenate([lo[valid] - reach, hi[valid] + reach], axis=1)
