@@ -29,63 +29,11 @@ class AgentLayers:
 
         :param dst: per target, the (H, W, 3) uint8 image to write.
         """
-        t = self.annotations
         P, H, W, B = self._P, self._H, self._W, len(anns)
-        seconds = self.config.seconds_of_history
-        res = self.config.resolution
-        # every annotation of each sample, culled to those that can reach the canvas (half diagonal plus a
-        # generous box and history margin)
-        counts = t.count[samples]
-        cand = ranges(t.start[samples], counts)
-        which = np.repeat(np.arange(B), counts)
-        reach = P * res / 2 * math.sqrt(2.0) + 20.0 + (seconds * 40.0)
-        near = np.max(np.abs(t.xy[cand] - t.xy[anns[which]]), axis=1) <= reach
-        cand, which = cand[near], which[near]
-        track_len = np.ones(len(cand), np.int64)
-        if seconds > 0 and len(cand):
-            tracks = [np.asarray([*t.past(a, seconds)[::-1], a], np.int64) for a in cand.tolist()]
-            track_len = np.array([len(tr) for tr in tracks], np.int64)
-            cand, which = np.concatenate(tracks), np.repeat(which, track_len)
-        center = t.xy[anns[which]]
-        rows, cols = self._to_pixels(t.xy[cand], center[:, 0], center[:, 1], P / 2)
-        wl = t.size_wl[cand] / res
-        corners = box_corners(cols, rows, wl[:, 1], wl[:, 0], t.yaw[cand])
-        corners = corners.astype(np.intp)  # np.intp(box): truncation toward zero
-        # the output window of every box (its rotated corners, two pixels of bilinear margin)
-        rot = rots[which]
-        cf = corners.astype(np.float64)
-        out_xy = np.stack(
-            [
-                rot[:, None, 0, 0] * cf[..., 0] + rot[:, None, 0, 1] * cf[..., 1] + rot[:, None, 0, 2],
-                rot[:, None, 1, 0] * cf[..., 0] + rot[:, None, 1, 1] * cf[..., 1] + rot[:, None, 1, 2],
-            ],
-            -1,
-        )
-        lo_xy = np.floor(out_xy.min(axis=1)).astype(np.int64) - 2
-        hi_xy = np.ceil(out_xy.max(axis=1)).astype(np.int64) + 3
-        c0, c1 = np.clip(lo_xy[:, 0], 0, W), np.clip(hi_xy[:, 0], 0, W)
-        r0, r1 = np.clip(lo_xy[:, 1], 0, H), np.clip(hi_xy[:, 1], 0, H)
-        keep = (c1 > c0) & (r1 > r0)
-        # colours: target red, others by category; faded along each track when there is history
-        is_target = t.instance[cand] == t.instance[anns[which]]
-        codes = t.category[cand]
-        bad = keep & ~is_target & (codes < 0)
-        if bad.any():
-            name = t.category_names[int(cand[np.flatnonzero(bad)[0]])]
-            raise ValueError(
-                f"cannot colour category {name!r}: the devkit's agent colours need 'vehicle', 'object', "
-                f"'human' or 'animal' in the category name"
-            )
-        base = np.asarray(CATEGORY_COLORS, np.float64)[np.maximum(codes, 0)]
-        base[is_target] = TARGET_COLOR
-        if seconds > 0:
-            k = 0
-            for num in track_len.tolist():
-                if num > 1:
-                    for i in range(num):
-                        base[k + i] = fade(tuple(base[k + i]), i, num - 1)
-                k += num
-        colors = base.astype(np.int64)  # int(): truncation, as the devkit's tuple -> cv2 colour
+        cand, which, track_len = self._agent_candidates(anns, samples)
+        corners = self._box_corners(anns, cand, which)
+        keep, (r0, r1, c0, c1) = self._output_windows(corners, rots[which])
+        colors = self._box_colors(anns, cand, which, track_len, keep)
         polys = corners.reshape(-1, 4, 1, 2)
         idx = np.flatnonzero(keep)
         windows = block_windows(
@@ -112,3 +60,77 @@ class AgentLayers:
                 lo = corners[mine].min(axis=(0, 1))  # fillPoly sets pixels inside the corners' box only
                 hi = corners[mine].max(axis=(0, 1))
                 clear_box(canvas, (int(lo[1]) - 1, int(hi[1]) + 2, int(lo[0]) - 1, int(hi[0]) + 2))
+
+    def _agent_candidates(
+        self, anns: np.ndarray, samples: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(annotation, target) pairs to draw: every annotation of each sample that can reach the canvas
+        (half diagonal plus a generous box and history margin), each expanded to its track (oldest first,
+        the annotation last); returns them with each track's length."""
+        t = self.annotations
+        seconds = self.config.seconds_of_history
+        counts = t.count[samples]
+        cand = ranges(t.start[samples], counts)
+        which = np.repeat(np.arange(len(anns)), counts)
+        reach = self._P * self.config.resolution / 2 * math.sqrt(2.0) + 20.0 + (seconds * 40.0)
+        near = np.max(np.abs(t.xy[cand] - t.xy[anns[which]]), axis=1) <= reach
+        cand, which = cand[near], which[near]
+        track_len = np.ones(len(cand), np.int64)
+        if seconds > 0 and len(cand):
+            tracks = [np.asarray([*t.past(a, seconds)[::-1], a], np.int64) for a in cand.tolist()]
+            track_len = np.array([len(tr) for tr in tracks], np.int64)
+            cand, which = np.concatenate(tracks), np.repeat(which, track_len)
+        return cand, which, track_len
+
+    def _box_corners(self, anns: np.ndarray, cand: np.ndarray, which: np.ndarray) -> np.ndarray:
+        """The [N, 4, 2] canvas corners of each box, truncated toward zero as ``np.intp(boxPoints)``."""
+        t = self.annotations
+        res = self.config.resolution
+        center = t.xy[anns[which]]
+        rows, cols = self._to_pixels(t.xy[cand], center[:, 0], center[:, 1], self._P / 2)
+        wl = t.size_wl[cand] / res
+        return box_corners(cols, rows, wl[:, 1], wl[:, 0], t.yaw[cand]).astype(np.intp)
+
+    def _output_windows(
+        self, corners: np.ndarray, rot: np.ndarray
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """The output window (r0, r1, c0, c1) of every box (its rotated corners, two pixels of bilinear
+        margin, clipped to the crop) and whether it is non-empty."""
+        cf = corners.astype(np.float64)
+        out_xy = np.stack(
+            [
+                rot[:, None, 0, 0] * cf[..., 0] + rot[:, None, 0, 1] * cf[..., 1] + rot[:, None, 0, 2],
+                rot[:, None, 1, 0] * cf[..., 0] + rot[:, None, 1, 1] * cf[..., 1] + rot[:, None, 1, 2],
+            ],
+            -1,
+        )
+        lo_xy = np.floor(out_xy.min(axis=1)).astype(np.int64) - 2
+        hi_xy = np.ceil(out_xy.max(axis=1)).astype(np.int64) + 3
+        c0, c1 = np.clip(lo_xy[:, 0], 0, self._W), np.clip(hi_xy[:, 0], 0, self._W)
+        r0, r1 = np.clip(lo_xy[:, 1], 0, self._H), np.clip(hi_xy[:, 1], 0, self._H)
+        return (c1 > c0) & (r1 > r0), (r0, r1, c0, c1)
+
+    def _box_colors(self, anns: np.ndarray, cand: np.ndarray, which: np.ndarray, track_len: np.ndarray,
+                    keep: np.ndarray) -> np.ndarray:
+        """[N, 3] int colours: target red, others by category; faded along each track with history.
+        ``ValueError`` for a drawn box whose category the devkit cannot colour."""
+        t = self.annotations
+        is_target = t.instance[cand] == t.instance[anns[which]]
+        codes = t.category[cand]
+        bad = keep & ~is_target & (codes < 0)
+        if bad.any():
+            name = t.category_names[int(cand[np.flatnonzero(bad)[0]])]
+            raise ValueError(
+                f"cannot colour category {name!r}: the devkit's agent colours need 'vehicle', 'object', "
+                f"'human' or 'animal' in the category name"
+            )
+        base = np.asarray(CATEGORY_COLORS, np.float64)[np.maximum(codes, 0)]
+        base[is_target] = TARGET_COLOR
+        if self.config.seconds_of_history > 0:
+            k = 0
+            for num in track_len.tolist():
+                if num > 1:
+                    for i in range(num):
+                        base[k + i] = fade(tuple(base[k + i]), i, num - 1)
+                k += num
+        return base.astype(np.int64)  # int(): truncation, as the devkit's tuple -> cv2 colour

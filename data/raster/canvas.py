@@ -109,10 +109,9 @@ class MapCanvas:
 
     def render_tile(self, ti: int, tj: int) -> _Tile | None:
         """Draw tile (row ``ti``, column ``tj``); ``None`` when nothing of the map falls on it."""
-        T, res = self.tile, self.res
+        T = self.tile
         r0, c0 = ti * T, tj * T
         m = self.thickness + 3.0
-        scale = float(1 << _SUBPIXEL_BITS)
 
         def hits(bb: np.ndarray, margin: float) -> np.ndarray:
             return np.flatnonzero(
@@ -128,27 +127,40 @@ class MapCanvas:
             return None
         static = np.zeros((T, T), np.uint8)
         for name, cand in poly_cand.items():
-            if not cand.size:
+            if cand.size:
+                static |= self._polygon_tile(name, cand, r0, c0) & STATIC_BITS[name]
+        lane = self._lane_tile(lane_cand, r0, c0)
+        if not static.any() and not lane.any():
+            return None
+        return _Tile(static=static, lane=lane)
+
+    def _polygon_tile(self, name: str, cand: np.ndarray, r0: int, c0: int) -> np.ndarray:
+        """The (T, T) mask (255 inside) of polygons ``cand`` of layer ``name`` on the tile at (r0, c0)."""
+        T, res, layer = self.tile, self.res, self.layers[name]
+        scale = float(1 << _SUBPIXEL_BITS)
+        canvas = np.zeros((T, T), np.uint8)
+        for p in cand.tolist():
+            first, count = layer.poly_rings[p]
+            rings = []
+            for r in range(first, first + count):
+                v = layer.verts[layer.ring_start[r] : layer.ring_start[r] + layer.ring_len[r]]
+                px = np.stack([v[:, 0] / res - c0, -v[:, 1] / res - r0], -1)
+                rings.append(np.round(px * scale).astype(np.int32))
+            if len(rings[0]) < 3:
                 continue
-            layer = self.layers[name]
-            canvas = np.zeros((T, T), np.uint8)
-            for p in cand.tolist():
-                first, count = layer.poly_rings[p]
-                rings = []
-                for r in range(first, first + count):
-                    v = layer.verts[layer.ring_start[r] : layer.ring_start[r] + layer.ring_len[r]]
-                    px = np.stack([v[:, 0] / res - c0, -v[:, 1] / res - r0], -1)
-                    rings.append(np.round(px * scale).astype(np.int32))
-                if len(rings[0]) < 3:
-                    continue
-                # cv2.fillPoly on integer vertices (the devkit) also sets the pixels its edges pass through:
-                # the outline reproduces that at sub-pixel precision, for the exterior and for the holes
-                cv2.fillPoly(canvas, rings[:1], 255, shift=_SUBPIXEL_BITS)
-                cv2.polylines(canvas, rings[:1], True, 255, 1, shift=_SUBPIXEL_BITS)
-                holes = [h for h in rings[1:] if len(h) >= 3]
-                if holes:
-                    cv2.fillPoly(canvas, holes, 0, shift=_SUBPIXEL_BITS)
-            static |= canvas & STATIC_BITS[name]
+            # cv2.fillPoly on integer vertices (the devkit) also sets the pixels its edges pass through:
+            # the outline reproduces that at sub-pixel precision, for the exterior and for the holes
+            cv2.fillPoly(canvas, rings[:1], 255, shift=_SUBPIXEL_BITS)
+            cv2.polylines(canvas, rings[:1], True, 255, 1, shift=_SUBPIXEL_BITS)
+            holes = [h for h in rings[1:] if len(h) >= 3]
+            if holes:
+                cv2.fillPoly(canvas, holes, 0, shift=_SUBPIXEL_BITS)
+        return canvas
+
+    def _lane_tile(self, lane_cand: np.ndarray, r0: int, c0: int) -> np.ndarray:
+        """The (T, T) heading codes of lanes ``lane_cand`` on the tile at (r0, c0), with their fringe."""
+        T = self.tile
+        scale = float(1 << _SUBPIXEL_BITS)
         lane = np.zeros((T + 2, T + 2), np.uint8)  # a margin for the fringe
         off = np.array([c0 - 1, r0 - 1], np.float64)
         for k in lane_cand.tolist():
@@ -164,10 +176,7 @@ class MapCanvas:
             anchor=(-1, -1) if self.supersample > 1 else (0, 0),
             borderType=cv2.BORDER_CONSTANT,
         )
-        lane = np.where(lane > 0, lane, grown)[1 : T + 1, 1 : T + 1].copy()
-        if not static.any() and not lane.any():
-            return None
-        return _Tile(static=static, lane=lane)
+        return np.where(lane > 0, lane, grown)[1 : T + 1, 1 : T + 1].copy()
 
 
 class CanvasCache:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -80,6 +81,52 @@ def hue_deg(rgb: np.ndarray) -> np.ndarray:
     return h * 60.0
 
 
+@dataclass
+class _ParityTally:
+    """Sums over the compared samples of ``parity_report``, layer by layer."""
+
+    inter: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BASE_LAYERS, 0))
+    union: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BASE_LAYERS, 0))
+    same: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BASE_LAYERS, 0))
+    worst: dict[str, float | None] = field(default_factory=lambda: dict.fromkeys(BASE_LAYERS, None))
+    measured: dict[str, int] = field(default_factory=lambda: dict.fromkeys(BASE_LAYERS, 0))  # drew a pixel
+    hue_sum: float = 0.0
+    hue_n: int = 0
+    pixels: int = 0
+
+    def add(self, ours: dict[str, np.ndarray], ref: dict[str, np.ndarray]) -> None:
+        for name in BASE_LAYERS:
+            a, b = ours[name], ref[name]
+            ma, mb = a.any(-1), b.any(-1)
+            i, u = int((ma & mb).sum()), int((ma | mb).sum())
+            self.inter[name] += i
+            self.union[name] += u
+            self.same[name] += int((a == b).all(-1).sum())
+            if u:
+                self.measured[name] += 1
+                worst = self.worst[name]
+                self.worst[name] = i / u if worst is None else min(worst, i / u)
+            if name == "lane" and (both := ma & mb).any():
+                d = np.abs(hue_deg(a[both]) - hue_deg(b[both])) % 360
+                self.hue_sum += float(np.minimum(d, 360 - d).sum())
+                self.hue_n += int(both.sum())
+        self.pixels += ours["drivable"].shape[0] * ours["drivable"].shape[1]
+
+    def layers(self) -> dict[str, dict[str, Any]]:
+        out: dict[str, dict[str, Any]] = {}
+        for name in BASE_LAYERS:
+            out[name] = {
+                "iou": self.inter[name] / self.union[name] if self.union[name] else None,
+                "worst_sample_iou": self.worst[name],
+                "identical_pixels": self.same[name] / self.pixels if self.pixels else None,
+                "drawn_pixels": self.union[name],
+                "measured_samples": self.measured[name],
+            }
+        out["lane"]["mean_hue_diff_deg"] = self.hue_sum / self.hue_n if self.hue_n else None
+        out["lane"]["hue_pixels"] = self.hue_n
+        return out
+
+
 def parity_report(
     rasterizer: LayerRasterizer, helper: Any, tokens: list[str], *, progress: bool = False
 ) -> dict[str, Any]:
@@ -104,14 +151,9 @@ def parity_report(
     from data.nuscenes_io import open_map
 
     maps: dict[str, Any] = {}
-    inter = dict.fromkeys(BASE_LAYERS, 0)
-    union = dict.fromkeys(BASE_LAYERS, 0)
-    same = dict.fromkeys(BASE_LAYERS, 0)
-    worst: dict[str, float | None] = dict.fromkeys(BASE_LAYERS, None)
-    measured = dict.fromkeys(BASE_LAYERS, 0)  # samples where the layer drew a pixel in either rendering
-    hue_sum, hue_n, pixels, done, failures = 0.0, 0, 0, 0, []
-    it = track(tokens, description="parity") if progress else tokens
-    for tok in it:
+    tally = _ParityTally()
+    done, failures = 0, []
+    for tok in track(tokens, description="parity") if progress else tokens:
         inst, samp = tok.split("_")
         map_name = helper.get_map_name_from_sample_token(samp)
         if map_name not in maps:
@@ -121,41 +163,13 @@ def parity_report(
         except (AttributeError, ValueError) as exc:  # the devkit's own crashes on edge-touching polygons
             failures.append(f"{tok}: {type(exc).__name__}: {exc}")
             continue
-        ours = rasterizer.base_layers(inst, samp)
+        tally.add(rasterizer.base_layers(inst, samp), ref)
         done += 1
-        for name in BASE_LAYERS:
-            a, b = ours[name], ref[name]
-            ma, mb = a.any(-1), b.any(-1)
-            i, u = int((ma & mb).sum()), int((ma | mb).sum())
-            inter[name] += i
-            union[name] += u
-            same[name] += int((a == b).all(-1).sum())
-            if u:
-                measured[name] += 1
-                worst[name] = i / u if worst[name] is None else min(worst[name], i / u)
-            if name == "lane":
-                both = ma & mb
-                if both.any():
-                    d = np.abs(hue_deg(a[both]) - hue_deg(b[both])) % 360
-                    hue_sum += float(np.minimum(d, 360 - d).sum())
-                    hue_n += int(both.sum())
-        pixels += ours["drivable"].shape[0] * ours["drivable"].shape[1]
-    layers = {}
-    for name in BASE_LAYERS:
-        layers[name] = {
-            "iou": inter[name] / union[name] if union[name] else None,
-            "worst_sample_iou": worst[name],
-            "identical_pixels": same[name] / pixels if pixels else None,
-            "drawn_pixels": union[name],
-            "measured_samples": measured[name],
-        }
-    layers["lane"]["mean_hue_diff_deg"] = hue_sum / hue_n if hue_n else None
-    layers["lane"]["hue_pixels"] = hue_n
     return {
         "samples": done,
         "devkit_failures": failures,
         "config": rasterizer.config.to_dict(),
-        "layers": layers,
+        "layers": tally.layers(),
     }
 
 

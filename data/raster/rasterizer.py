@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -259,7 +260,6 @@ class LayerRasterizer(StaticLayers, LaneLayers, AgentLayers, CanvasLayers, Warpi
             a.shape != shape or a.dtype != np.uint8 or not a.flags.c_contiguous for a in stacks
         ):  # OpenCV would write a non-contiguous destination into a new array of its own, silently
             raise ValueError(f"_render needs one C-contiguous uint8 {shape} array per pair")
-        slot = {name: k for k, name in enumerate(BASE_LAYERS)}
         t = self.annotations
         anns = np.array([t.annotation_id(inst, samp) for inst, samp in pairs], np.int64)
         samples = np.array([t.sample_id(samp) for _, samp in pairs], np.int64)
@@ -267,23 +267,37 @@ class LayerRasterizer(StaticLayers, LaneLayers, AgentLayers, CanvasLayers, Warpi
             return
         poses = np.concatenate([t.xy[anns], t.yaw[anns, None]], axis=1).reshape(-1, 3)  # [B, 3] x, y, yaw
         rots = np.stack([self._rotation(float(yaw)) for yaw in poses[:, 2]]).reshape(-1, 2, 3)
+        if self.config.engine == "direct":  # one pass of array work over the batch, whatever its maps
+            self._render_direct(anns, samples, poses, rots, stacks, lap)
+        else:
+            self._render_from_canvas(samples, poses, rots, stacks, lap)
+        self._agent_layers(anns, samples, rots, [st[BASE_LAYERS.index("agents")] for st in stacks])
+        lap("agents")
+
+    def _render_direct(self, anns: np.ndarray, samples: np.ndarray, poses: np.ndarray, rots: np.ndarray,
+                       stacks: list[np.ndarray], lap: Callable[[str], None]) -> None:
+        """The lane and static layers of the ``direct`` engine, every map at once (``WorldTables``)."""
+        slot = {name: k for k, name in enumerate(BASE_LAYERS)}
+        drawn = tuple(n for n in STATIC_ORDER if n not in CANVAS_STATIC[self.config.engine])
+        map_of = [self.annotations.sample_map[s] for s in samples.tolist()]
+        world = self._world_tables(set(map_of))
+        maps = np.array([world.names.index(n) for n in map_of], np.int64)
+        self._lane_layers(world.lanes, poses, rots, [st[slot["lane"]] for st in stacks], maps)
+        lap("lane")
+        dst = {n: [st[slot[n]] for st in stacks] for n in drawn}
+        self._static_layers(world, poses, drawn, dst, maps)
+        lap("static")
+
+    def _render_from_canvas(self, samples: np.ndarray, poses: np.ndarray, rots: np.ndarray,
+                            stacks: list[np.ndarray], lap: Callable[[str], None]) -> None:
+        """The lane and static layers of the canvas engines, map by map: the layers the engine reads from
+        its map canvas (``CANVAS_STATIC``) cut out of it, the others drawn."""
+        slot = {name: k for k, name in enumerate(BASE_LAYERS)}
         from_canvas = CANVAS_STATIC[self.config.engine]
         drawn = tuple(n for n in STATIC_ORDER if n not in from_canvas)
-        if self.config.engine == "direct":  # one pass of array work over the batch, whatever its maps
-            map_of = [t.sample_map[s] for s in samples.tolist()]
-            world = self._world_tables(set(map_of))
-            maps = np.array([world.names.index(n) for n in map_of], np.int64)
-            self._lane_layers(world.lanes, poses, rots, [st[slot["lane"]] for st in stacks], maps)
-            lap("lane")
-            dst = {n: [st[slot[n]] for st in stacks] for n in drawn}
-            self._static_layers(world, poses, drawn, dst, maps)
-            lap("static")
-            self._agent_layers(anns, samples, rots, [st[slot["agents"]] for st in stacks])
-            lap("agents")
-            return
         groups: dict[str, list[int]] = {}
         for i, s in enumerate(samples.tolist()):
-            groups.setdefault(t.sample_map[s], []).append(i)
+            groups.setdefault(self.annotations.sample_map[s], []).append(i)
         for map_name, members in groups.items():
             tables = self.map_tables(map_name)
             idx = np.asarray(members, np.int64)
@@ -297,8 +311,6 @@ class LayerRasterizer(StaticLayers, LaneLayers, AgentLayers, CanvasLayers, Warpi
                 dst = {n: [stacks[i][slot[n]] for i in members] for n in drawn}
                 self._static_layers(tables, poses[idx], drawn, dst)
                 lap("static")
-        self._agent_layers(anns, samples, rots, [stacks[i][slot["agents"]] for i in range(len(pairs))])
-        lap("agents")
 
     def branch_images(self, instance: str, sample: str, names: list[str] | tuple[str, ...]) -> np.ndarray:
         """Images for the branches named ``names`` (base names or ``a+b[+c]`` composites).

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import cv2
 import numpy as np
@@ -85,17 +86,7 @@ class StaticLayers:
         ``images[which[i]][layer_of[i]]`` in the patch frame of ``get_map_mask`` for pose
         ``poses[which[i]]``: rotated by the devkit's patch angle, clipped to the patch, rounded to pixels,
         row-flipped. ``which`` is sorted: each sample's images are zeroed before its first polygon."""
-        # per pose: the devkit's patch angle angle_of_rotation(correct_yaw(yaw)) and shapely's rotation
-        # about (x, y) by -patch_angle, with Python floats as shapely.affinity computes them
-        coef = np.zeros((len(poses), 6))
-        for k, (x, y, yaw) in enumerate(poses.tolist()):
-            yc = -np.pi - yaw if yaw <= 0 else np.pi - yaw
-            patch_angle = ((np.pi / 2) + np.sign(-yc) * np.abs(yc)) * 180 / np.pi
-            ang = -patch_angle * math.pi / 180.0
-            cosp, sinp = math.cos(ang), math.sin(ang)
-            cosp = 0.0 if abs(cosp) < 2.5e-16 else cosp
-            sinp = 0.0 if abs(sinp) < 2.5e-16 else sinp
-            coef[k] = (cosp, sinp, x - x * cosp + y * sinp, y - x * sinp - y * cosp, x, y)
+        coef = patch_rotations(poses)
         counts = layer.poly_count[cand]
         ring_ids = ranges(layer.poly_first[cand], counts)
         pair = np.repeat(np.arange(len(cand)), counts)  # the (sample, polygon) pair of every ring
@@ -112,6 +103,25 @@ class StaticLayers:
         near |= ring_ids == layer.poly_first[layer.ring_poly[ring_ids]]  # exteriors always stay
         ring_ids, pair, c = ring_ids[near], pair[near], c[near]
         n_rings_of = np.bincount(pair, minlength=len(cand))
+        pts, lens, clipped = self._ring_pixels(layer, ring_ids, c)
+        offs = np.concatenate([[0], np.cumsum(lens)]).tolist()
+        r, current = 0, -1
+        for n_rings, k, lay in zip(n_rings_of.tolist(), which.tolist(), layer_of.tolist(), strict=True):
+            if k != current:  # a new sample: zero its images before its first polygon
+                current = k
+                for img in images[k]:
+                    if img is not None:
+                        img.fill(0)
+            canvas = images[k][lay]
+            assert canvas is not None
+            r0, r = r, r + n_rings
+            _fill_polygon(canvas, STATIC_COLORS[STATIC_ORDER[lay]], pts, offs, clipped, r0, r)
+
+    def _ring_pixels(
+        self, layer: PolygonLayer, ring_ids: np.ndarray, c: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rings ``ring_ids`` rotated by their pose's ``c`` (``patch_rotations``), clipped to the patch,
+        as int32 pixels (col, row) at flipped rows; returns them, each ring's length, and which were cut."""
         lens = layer.ring_len[ring_ids]
         idx = ranges(layer.ring_start[ring_ids], lens)
         v = layer.verts[idx]
@@ -132,32 +142,38 @@ class StaticLayers:
         # over every layer saved; the same pixels as flipping the drawn mask but for OpenCV's edge
         # tie-breaks, a few pixels in hundreds of samples by a one-off check on the embedded worlds)
         pts[:, 1] = (self._H - 1) - pts[:, 1]
-        offs = np.concatenate([[0], np.cumsum(lens)]).tolist()
-        colors = [STATIC_COLORS[n] for n in STATIC_ORDER]
-        r, current = 0, -1
-        for n_rings, k, lay in zip(n_rings_of.tolist(), which.tolist(), layer_of.tolist(), strict=True):
-            if k != current:  # a new sample: zero its images before its first polygon
-                current = k
-                for img in images[k]:
-                    if img is not None:
-                        img.fill(0)
-            canvas = images[k][lay]
-            assert canvas is not None
-            color = colors[lay]
-            r0, r = r, r + n_rings
-            if offs[r0 + 1] - offs[r0] < 3:  # exterior clipped away: nothing of this polygon in the patch
-                continue
-            cv2.fillPoly(canvas, [pts[offs[r0] : offs[r0 + 1]]], color)
-            if n_rings == 1:
-                continue
-            holes = [pts[offs[q] : offs[q + 1]] for q in range(r0 + 1, r) if offs[q + 1] - offs[q] >= 3]
-            if holes:
-                cv2.fillPoly(canvas, holes, 0)
-                # a hole cut by the patch border becomes part of GEOS's exterior ring: its edge is filled
-                cut = [
-                    pts[offs[q] : offs[q + 1]]
-                    for q in range(r0 + 1, r)
-                    if clipped[q] and offs[q + 1] - offs[q] >= 3
-                ]
-                if cut:
-                    cv2.polylines(canvas, cut, True, color, thickness=1)
+        return pts, lens, clipped
+
+
+def patch_rotations(poses: np.ndarray) -> np.ndarray:
+    """[B, 6] per pose (x, y, yaw): the devkit's patch angle ``angle_of_rotation(correct_yaw(yaw))`` as
+    shapely's rotation about (x, y) by -patch_angle, with Python floats as ``shapely.affinity`` computes
+    them: (cos, sin, x offset, y offset, x, y)."""
+    coef = np.zeros((len(poses), 6))
+    for k, (x, y, yaw) in enumerate(poses.tolist()):
+        yc = -np.pi - yaw if yaw <= 0 else np.pi - yaw
+        patch_angle = ((np.pi / 2) + np.sign(-yc) * np.abs(yc)) * 180 / np.pi
+        ang = -patch_angle * math.pi / 180.0
+        cosp, sinp = math.cos(ang), math.sin(ang)
+        cosp = 0.0 if abs(cosp) < 2.5e-16 else cosp
+        sinp = 0.0 if abs(sinp) < 2.5e-16 else sinp
+        coef[k] = (cosp, sinp, x - x * cosp + y * sinp, y - x * sinp - y * cosp, x, y)
+    return coef
+
+
+def _fill_polygon(canvas: np.ndarray, color: Any, pts: np.ndarray, offs: list[int], clipped: np.ndarray,
+                  r0: int, r: int) -> None:
+    """Fill the polygon of rings ``r0:r`` (exterior first; ring q is ``pts[offs[q]:offs[q + 1]]``)."""
+    if offs[r0 + 1] - offs[r0] < 3:  # exterior clipped away: nothing of this polygon in the patch
+        return
+    cv2.fillPoly(canvas, [pts[offs[r0] : offs[r0 + 1]]], color)
+    if r - r0 == 1:
+        return
+    holes = [pts[offs[q] : offs[q + 1]] for q in range(r0 + 1, r) if offs[q + 1] - offs[q] >= 3]
+    if holes:
+        cv2.fillPoly(canvas, holes, 0)
+        # a hole cut by the patch border becomes part of GEOS's exterior ring: its edge is filled
+        cut = [pts[offs[q] : offs[q + 1]] for q in range(r0 + 1, r)
+               if clipped[q] and offs[q + 1] - offs[q] >= 3]
+        if cut:
+            cv2.polylines(canvas, cut, True, color, thickness=1)

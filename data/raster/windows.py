@@ -31,24 +31,9 @@ def block_windows(
     (a vertical lane is one tall window, not one a row). ``None`` for an image with more than
     ``full_above`` of its blocks marked (one window over everything is then cheaper)."""
     bh, bw = (block, block) if isinstance(block, int) else block
-    nby, nbx = -(-H // bh), -(-W // bw)
-    w, per = nbx + 1, (nby + 1) * (nbx + 1)
-    b = np.asarray(boxes, np.float64).reshape(-1, 4)
-    bx0 = np.clip(np.floor(b[:, 0] / bw).astype(np.int64), 0, nbx)
-    by0 = np.clip(np.floor(b[:, 1] / bh).astype(np.int64), 0, nby)
-    bx1 = np.clip(np.floor(b[:, 2] / bw).astype(np.int64) + 1, 0, nbx)
-    by1 = np.clip(np.floor(b[:, 3] / bh).astype(np.int64) + 1, 0, nby)
-    ok = (bx1 > bx0) & (by1 > by0)
-    bx0, by0, bx1, by1, base = bx0[ok], by0[ok], bx1[ok], by1[ok], np.asarray(which)[ok] * per
-    # a 2-D difference array per image (one rectangle per box), built with one bincount, summed up
-    flat = np.concatenate(
-        [base + by0 * w + bx0, base + by0 * w + bx1, base + by1 * w + bx0, base + by1 * w + bx1]
-    )
-    sign = np.repeat(np.array([1.0, -1.0, -1.0, 1.0]), len(bx0))
-    diff = np.bincount(flat, weights=sign, minlength=count * per).reshape(count, nby + 1, w)
-    marked = diff.cumsum(1).cumsum(2)[:, :nby, :nbx] > 0.5
+    marked = _marked_blocks(boxes, -(-H // bh), -(-W // bw), bh, bw, which, count)
     full = marked.mean(axis=(1, 2)) > full_above
-    edge = np.zeros((count, nby, nbx + 2), np.int8)
+    edge = np.zeros((count, marked.shape[1], marked.shape[2] + 2), np.int8)
     edge[:, :, 1:-1] = marked & ~full[:, None, None]
     d = np.diff(edge, axis=2)
     img, rows, starts = np.nonzero(d == 1)
@@ -75,6 +60,26 @@ def block_windows(
     )
     bounds = np.searchsorted(img, np.arange(count + 1)).tolist()
     return [None if full[k] else windows[bounds[k] : bounds[k + 1]] for k in range(count)]
+
+
+def _marked_blocks(boxes: np.ndarray, nby: int, nbx: int, bh: int, bw: int, which: np.ndarray,
+                   count: int) -> np.ndarray:
+    """[count, nby, nbx] bool: the blocks each image's boxes touch, by a 2-D difference array per image
+    (one rectangle per box), built with one bincount, summed up."""
+    w, per = nbx + 1, (nby + 1) * (nbx + 1)
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    bx0 = np.clip(np.floor(b[:, 0] / bw).astype(np.int64), 0, nbx)
+    by0 = np.clip(np.floor(b[:, 1] / bh).astype(np.int64), 0, nby)
+    bx1 = np.clip(np.floor(b[:, 2] / bw).astype(np.int64) + 1, 0, nbx)
+    by1 = np.clip(np.floor(b[:, 3] / bh).astype(np.int64) + 1, 0, nby)
+    ok = (bx1 > bx0) & (by1 > by0)
+    bx0, by0, bx1, by1, base = bx0[ok], by0[ok], bx1[ok], by1[ok], np.asarray(which)[ok] * per
+    flat = np.concatenate(
+        [base + by0 * w + bx0, base + by0 * w + bx1, base + by1 * w + bx0, base + by1 * w + bx1]
+    )
+    sign = np.repeat(np.array([1.0, -1.0, -1.0, 1.0]), len(bx0))
+    diff = np.bincount(flat, weights=sign, minlength=count * per).reshape(count, nby + 1, w)
+    return diff.cumsum(1).cumsum(2)[:, :nby, :nbx] > 0.5
 
 
 def cheaper_windows(
