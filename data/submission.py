@@ -1,5 +1,5 @@
 """The prediction challenge's submission format: build it from agent-frame model output, validate it the
-way the challenge server would (plus the mistakes it scores silently), read it back.
+way the challenge server would (plus the mistakes it scores silently).
 
 A submission is a JSON list of the devkit's ``Prediction(...).serialize()`` dicts in global coordinates;
 ``data.devkit_eval.score_submission`` scores it with the devkit's ``compute_metrics``.
@@ -7,9 +7,7 @@ A submission is a JSON list of the devkit's ``Prediction(...).serialize()`` dict
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -103,33 +101,12 @@ def validate_submission(
     :param helper: the devkit's ``PredictHelper`` of the dataset the submission is for.
     :raises SubmissionError: naming the first problem and its fix.
     """
-    from nuscenes.eval.prediction.data_classes import Prediction
-
     if not isinstance(predictions, (list, tuple)) or not predictions:
         raise SubmissionError("a submission is a non-empty JSON list of Prediction(...).serialize() dicts")
     seen: set[tuple[str, str]] = set()
-    starts = np.empty(len(predictions))
-    pred_lo = np.full(2, np.inf)
-    pred_hi = np.full(2, -np.inf)
-    n_in_extent = 0
-    gt_lo = np.full(2, np.inf)
-    gt_hi = np.full(2, -np.inf)
     parsed = []
     for i, entry in enumerate(predictions):
-        missing = {"instance", "sample", "prediction", "probabilities"} - set(entry)
-        if missing:
-            raise SubmissionError(f"entry {i} lacks {sorted(missing)}; write Prediction(...).serialize()")
-        try:
-            pred = Prediction.deserialize(entry)
-        except ValueError as err:  # the devkit's is_valid
-            raise SubmissionError(f"entry {i} ({entry['instance']}_{entry['sample']}): {err}") from err
-        if pred.prediction.shape[1:] != (NUM_STEPS, 2):
-            raise SubmissionError(
-                f"entry {i} ({pred.instance}_{pred.sample}): prediction has shape "
-                f"{tuple(pred.prediction.shape)}; each mode must be [{NUM_STEPS}, 2] (6 s at 2 Hz, x/y)"
-            )
-        if not (np.all(np.isfinite(pred.prediction)) and np.all(np.isfinite(pred.probabilities))):
-            raise SubmissionError(f"entry {i} ({pred.instance}_{pred.sample}): non-finite values")
+        pred = _parsed_entry(i, entry)
         key = (pred.instance, pred.sample)
         if key in seen:
             raise SubmissionError(f"entry {i}: agent {pred.instance}_{pred.sample} is predicted twice")
@@ -142,16 +119,44 @@ def validate_submission(
         parsed.append(pred)
     if expected_tokens is not None:
         expected = {tuple(t.split("_")) for t in expected_tokens}
-        got = set(seen)
-        if got != expected:
-            lack, extra = expected - got, got - expected
+        if seen != expected:
+            lack, extra = expected - seen, seen - expected
             raise SubmissionError(
                 f"the submission does not cover the split: {len(lack)} agents missing, {len(extra)} not in "
                 f"it (e.g. {'_'.join(next(iter(lack or extra)))}); predict every '<instance>_<sample>' "
                 "of get_prediction_challenge_split"
             )
-    if not check_frame:
-        return
+    if check_frame:
+        _check_global_frame(parsed, helper)
+
+
+def _parsed_entry(i: int, entry: dict[str, Any]) -> Any:
+    """Entry ``i`` as the devkit's ``Prediction``, with 12 finite steps a mode; ``SubmissionError`` else."""
+    from nuscenes.eval.prediction.data_classes import Prediction
+
+    missing = {"instance", "sample", "prediction", "probabilities"} - set(entry)
+    if missing:
+        raise SubmissionError(f"entry {i} lacks {sorted(missing)}; write Prediction(...).serialize()")
+    try:
+        pred = Prediction.deserialize(entry)
+    except ValueError as err:  # the devkit's is_valid
+        raise SubmissionError(f"entry {i} ({entry['instance']}_{entry['sample']}): {err}") from err
+    if pred.prediction.shape[1:] != (NUM_STEPS, 2):
+        raise SubmissionError(
+            f"entry {i} ({pred.instance}_{pred.sample}): prediction has shape "
+            f"{tuple(pred.prediction.shape)}; each mode must be [{NUM_STEPS}, 2] (6 s at 2 Hz, x/y)"
+        )
+    if not (np.all(np.isfinite(pred.prediction)) and np.all(np.isfinite(pred.probabilities))):
+        raise SubmissionError(f"entry {i} ({pred.instance}_{pred.sample}): non-finite values")
+    return pred
+
+
+def _check_global_frame(parsed: list[Any], helper: Any) -> None:
+    """Refuse predictions that look agent-frame: the first point a median of more than
+    ``FRAME_CHECK_MAX_START_OFFSET_M`` from the agent, or fewer than half inside the ground truth's extent."""
+    starts = np.empty(len(parsed))
+    pred_lo, pred_hi = np.full(2, np.inf), np.full(2, -np.inf)
+    gt_lo, gt_hi = np.full(2, np.inf), np.full(2, -np.inf)
     for i, pred in enumerate(parsed):
         ann = helper.get_sample_annotation(pred.instance, pred.sample)
         position = np.asarray(ann["translation"][:2], dtype=np.float64)
@@ -162,9 +167,8 @@ def validate_submission(
         flat = pred.prediction.reshape(-1, 2)
         pred_lo, pred_hi = np.minimum(pred_lo, flat.min(0)), np.maximum(pred_hi, flat.max(0))
     lo, hi = gt_lo - FRAME_CHECK_EXTENT_MARGIN_M, gt_hi + FRAME_CHECK_EXTENT_MARGIN_M
-    for pred in parsed:
-        flat = pred.prediction.reshape(-1, 2)
-        n_in_extent += int(np.all((flat >= lo) & (flat <= hi)))
+    n_in_extent = sum(int(np.all((p.prediction.reshape(-1, 2) >= lo) & (p.prediction.reshape(-1, 2) <= hi)))
+                      for p in parsed)
     median_start = float(np.median(starts))
     frac_in = n_in_extent / len(parsed)
     if median_start > FRAME_CHECK_MAX_START_OFFSET_M or frac_in < 0.5:
@@ -178,11 +182,3 @@ def validate_submission(
             "Agent-frame trajectories must be mapped with "
             "nuscenes.prediction.helper.convert_local_coords_to_global(coords, translation, rotation)."
         )
-
-
-
-def load_submission(path: Path) -> list[dict[str, Any]]:
-    """Read a submission JSON list (``parallelnet evaluate`` writes one; so does any challenge entry)."""
-    with open(path) as f:
-        return json.load(f)
-
