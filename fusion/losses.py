@@ -1,53 +1,20 @@
-"""Multi-mode trajectory losses, vectorised over the batch.
+"""Multi-mode trajectory losses, vectorised over the batch (options and rationale: docs/model.md, Losses).
 
-``mtp_loss`` reproduces the nuScenes devkit's ``MTPLoss`` (``nuscenes.prediction.models.mtp``) without
-its per-sample Python loop:
-
-1. best mode: among the modes whose final point is within ``angle_threshold_deg`` (default 5 degrees) of
-   the ground-truth final point's direction (angle between the two end-point vectors, in [0, 180)), the
-   one with the lowest mean L2 distance to the ground truth; ties go to the lower mode index; a zero
-   end-point vector makes every angle 0, a NaN one makes it 180 - 1e-5, exactly as the devkit.
-2. when no mode qualifies the devkit picks a mode uniformly at random. ``fallback="random"`` does the
-   same (torch RNG, so seeded runs are reproducible); ``fallback="closest"`` - the **default** - picks
-   the mode with the lowest mean L2 distance over all modes, which is deterministic and always gives a
-   useful regression target (random assignment is one reason MTP trains poorly, devkit issue #561).
-3. loss per sample = cross_entropy(logits, best) + regression_weight * regression(best trajectory),
-   averaged over the batch. ``regression="smooth_l1"`` (devkit, default; mean over the 12 x 2 values),
-   ``"l2"`` (the paper's formula: mean over time of the Euclidean displacement) or ``"mse"``.
-
-With the defaults the value equals the devkit's on every batch where the devkit makes no random choice.
-
-Angle-scaled loss (ParallelNet paper, section "loss function"): each sample's MTP loss is multiplied by
-a weight that grows with the ground-truth steering angle.
-
-- ``angle_scaling="described"`` (what the paper's text describes): ``alpha = atan2(x_T, y_T)`` in
-  degrees - the angle of the ground-truth end point from the agent's heading (+y in the devkit agent
-  frame) - and ``w = min(exp(|alpha| / T), max_weight)`` with temperature ``T = 20`` degrees: 1 for
-  straight ahead, about 4.5 at 30 degrees, 90 at 90 degrees (the default cap). Samples whose end point
-  is closer than ``angle_min_displacement`` metres to the start (standing agents, whose "steering
-  angle" is noise) get weight 1.
-- ``angle_scaling="literal"``: the paper's printed formula ``w = exp(tanh(y_T / x_T) / 20)``, which
-  only ranges over [0.951, 1.051] (kept for reproducing the paper literally; 0/0 gives weight 1).
-- ``angle_scaling="none"`` (default of ``mtp_loss``): weight 1, the devkit loss.
-
-``total_loss`` adds optional auxiliary MTP losses on each branch's own hypotheses (``aux_classification``
-false: their regression terms only), and can give the fused
-term another classification target (``fused_target``):
-
-- ``"best"`` (default): the best mode above, as the devkit.
-- ``"hit"``: among the modes that *hit* the ground truth (every point within ``hit_radius`` metres, the
-  devkit's miss criterion at 2 m), the one the model already scores highest; the best mode when none
-  hits. The regression term still pulls the best mode. Cross entropy against the best mode makes the
-  probabilities P(mode i is the closest), which near-duplicate modes (the ``select`` fusion's 20
-  hypotheses, four branches proposing the same fan) share, so the K most probable are copies of one
-  future; against the highest-scored hit, only one copy of each future is rewarded, the others are
-  pushed down, and the K most probable are K different futures (docs/model.md, point 10).
-- ``"soft"``: a distribution, not one mode: ``q_i`` proportional to ``exp(-ADE_i / soft_temperature)``
-  (ADE_i = mode i's mean L2 distance to the ground truth, metres), cross entropy ``-sum_i q_i log p_i``.
-  Near-duplicates of the future that happened share the target instead of one of them taking it at
-  random, so the fused probabilities become a smoothed density over the hypotheses - what the
-  ``minade`` readout, which treats them as the model's belief about the future, assumes
-  (docs/model.md, point 13). The regression term still pulls the best mode.
+- ``mtp_loss(trajectories [B, K, T, 2], logits [B, K], target [B, T, 2], ...) -> (loss, best_mode [B])``:
+  the nuScenes devkit's ``MTPLoss`` without its per-sample loop. Best mode: among the modes whose end point
+  is within ``angle_threshold_deg`` of the ground truth's end-point direction, the lowest mean L2 (ties:
+  lower index; zero and NaN end points as the devkit). None qualifying: ``fallback="closest"`` (default,
+  deterministic: the lowest mean L2 of all) or ``"random"`` (the devkit's, torch RNG). Loss = cross
+  entropy + ``regression_weight`` x ``regression`` (``smooth_l1`` as the devkit, ``l2``, ``mse``) of the
+  best mode, batch mean: equal to the devkit's wherever the devkit makes no random choice.
+- ``angle_scaling``: each sample's loss times a weight growing with the ground-truth steering angle
+  (the paper): ``"described"`` ``min(exp(|atan2(x_T, y_T)| / T), max_weight)`` in degrees (weight 1 for
+  end points within ``angle_min_displacement`` of the start), ``"literal"`` the printed
+  ``exp(tanh(y_T / x_T) / 20)``, ``"none"`` (default) weight 1.
+- ``total_loss``: the fused modes' MTP loss + ``aux_weight`` x each branch's own (``aux_classification``
+  false: their regression terms only); ``fused_target`` is the fused term's classification target:
+  ``"best"`` (the best mode), ``"hit"`` (the highest-scored mode within ``hit_radius`` of the ground truth
+  at every step, else the best) or ``"soft"`` (``softmax(-ADE / soft_temperature)`` over the modes).
 """
 
 from __future__ import annotations
