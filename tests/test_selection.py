@@ -324,9 +324,19 @@ def test_the_branch_table_shares_the_reference_runs_and_gives_history_its_own_ca
 
     jobs = study_jobs("study", tmp_path / "runs", tmp_path / "results")
     branch = [j for j in jobs if j.table == "branch"]
-    assert sorted({j.row.name for j in branch}) == ["mtp", "mtp-history", "mtp-width", "parallelnet",
-                                                    "parallelnet-history", "parallelnet-width"]
-    assert {j.seed for j in branch} == {0, 1}
+    assert sorted({j.row.name for j in branch}) == [
+        "mtp", "mtp-history", "mtp-state-history", "mtp-width", "parallelnet", "parallelnet-history",
+        "parallelnet-history-branch", "parallelnet-width"]
+    seeds = {name: {j.seed for j in branch if j.row.name == name} for name in {j.row.name for j in branch}}
+    assert seeds.pop("parallelnet-history-branch") == seeds.pop("mtp-state-history") == {0, 1, 2}
+    assert set(map(frozenset, seeds.values())) == {frozenset({0, 1})}  # the rows' own seeds, else the table's
+    hb = next(j for j in branch if j.row.name == "parallelnet-history-branch").row
+    assert hb.overrides == [  # the study config's layers plus the history branch
+        'model.branch_layers=["drivable+lane","lane+agents","drivable","agents","history"]']
+    from launch.experiments.study import study_plans, study_table
+
+    _, md = study_table(next(p for p, _ in study_plans("study") if p.name == "branch"), tmp_path / "results")
+    assert "| ParallelNet (history branch) | not run |" in md  # no result file yet
     by = {(j.table, j.row.name, j.seed): j.run_dir for j in jobs}
     assert by[("branch", "parallelnet", 0)] == by[("baselines", "parallelnet", 0)]  # one run, two tables
     history = next(j for j in branch if j.row.name == "parallelnet-history")

@@ -30,7 +30,8 @@ class PlanRow:
     """One row of a plan: a training config (preset or TOML path + ``--set`` overrides) or a physics
     baseline; ``name`` is its run folder under the plan's root. ``readout``: ``evaluate --set`` overrides
     (readout settings, e.g. ``model.fusion_readout=coverage``) that score the trained weights another way
-    (``RUN/eval/SPLIT+...``); rows that differ only in them share one training."""
+    (``RUN/eval/SPLIT+...``); rows that differ only in them share one training. ``seeds``: the study's
+    seeds of this row, when not its table's."""
 
     label: str
     name: str
@@ -38,6 +39,7 @@ class PlanRow:
     overrides: list[str] = field(default_factory=list)
     baseline: str | None = None
     readout: list[str] = field(default_factory=list)
+    seeds: tuple[int, ...] = ()
 
 
 @dataclass

@@ -1,5 +1,6 @@
-"""The seeded study (``parallelnet compare --plan study``): the paper's three tables, each row trained with
-several seeds, resumable anywhere (docs/evaluation.md, "The seeded study").
+"""The seeded study (``parallelnet compare --plan study``): the tables of ``launch/plans/study.toml`` (the
+paper's three and the branch side), each row trained with several seeds, resumable anywhere
+(docs/evaluation.md, "The seeded study").
 
     code = run_study(StudyOptions(config="study", root=Path("runs/study"), dataroot="worlds/small",
                                   version="v1.0-trainval", execute=True))
@@ -17,6 +18,7 @@ import math
 import re
 import shlex
 import statistics
+import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +27,7 @@ from typing import Any
 from rich.table import Table
 
 from data.atomic import atomic_write_json, atomic_write_text
-from launch.config import load_config
+from launch.config import ConfigError, load_config
 from launch.console import fail, stdout
 from launch.evaluation.tables import PAPER_COLUMNS, scalar_metrics
 from launch.experiments.plans import Plan, PlanRow, builtin_plan, row_train_args, run_cli
@@ -39,20 +41,6 @@ from launch.runs import (
     training_finished,
 )
 
-STUDY_TABLES = (("baselines", (0, 1, 2)), ("layers", (0, 1)), ("loss", (0, 1)), ("branch", (0, 1)))
-# the branch side (docs/evaluation.md): more capacity (MobileNetV2 at width 0.5) and 1 s of faded agent
-# history (the devkit's representation), each for ParallelNet and MTP, beside both at the config's setting
-BRANCH_VARIANTS = (("width 0.5", "width", ["model.width_mult=0.5"]),
-                   ("1 s history", "history", ["raster.seconds_of_history=1"]))
-# the original fusion (PMA seeds decoded afresh, default head initialisation) as one named variant
-ORIGINAL_FUSION = ["model.fusion_decoder=pma", "model.head_init=default"]
-# readouts scored on the chosen row's own runs (rows with no training of their own); ``minade`` also on
-# MTP's runs, so the table shows what the readout alone gains (docs/evaluation.md, the study's tables)
-CHOSEN_READOUT = ["model.fusion_readout=coverage", "model.fusion_radius=1"]
-MINADE_READOUT = ["model.fusion_readout=minade"]
-# the soft fused classification target, a row of its own (trained, and scored with both readouts)
-SOFT_TARGET = ["loss.fused_target=soft"]
-
 
 @dataclass
 class Job:
@@ -65,68 +53,70 @@ class Job:
     result: Path
 
 
-def study_plans(config: str) -> list[tuple[Plan, tuple[int, ...]]]:
-    """The study's tables as (``Plan``, seeds) over ``config``."""
-    out = []
-    for name, seeds in STUDY_TABLES:
-        if name == "branch":
-            out.append((branch_plan(config), seeds))
-            continue
-        plan = builtin_plan(name, config)
-        if name == "baselines":
-            learned = [r for r in plan.rows if not r.baseline and r.name != "parallelnet"]
-            chosen = next(r for r in plan.rows if r.name == "parallelnet")
-            chosen.label = f"ParallelNet ({load_config(config).model.fusion_decoder} fusion)"
-            original = PlanRow("ParallelNet (original PMA fusion)", "parallelnet-pma", config,
-                               list(ORIGINAL_FUSION))
-            readout = PlanRow(chosen.label[:-1] + ", coverage readout 1 m)", "parallelnet-coverage", config,
-                              list(chosen.overrides), readout=list(CHOSEN_READOUT))
-            minade = PlanRow(chosen.label[:-1] + ", minADE readout)", "parallelnet-minade", config,
-                             list(chosen.overrides), readout=list(MINADE_READOUT))
-            mtp = next(r for r in learned if r.name == "mtp")
-            mtp_minade = PlanRow("MTP (minADE readout)", "mtp-minade", config, list(mtp.overrides),
-                                 readout=list(MINADE_READOUT))
-            controls = equal_candidate_rows(config, learned)
-            soft = PlanRow(chosen.label[:-1] + ", soft target)", "parallelnet-soft", config,
-                           [*chosen.overrides, *SOFT_TARGET])
-            soft_minade = PlanRow(chosen.label[:-1] + ", soft target, minADE readout)",
-                                  "parallelnet-soft-minade", config, [*chosen.overrides, *SOFT_TARGET],
-                                  readout=list(MINADE_READOUT))
-            plan.rows = [chosen, *learned, original, readout, minade, mtp_minade, soft, soft_minade,
-                         *controls, *(r for r in plan.rows if r.baseline)]
-        out.append((plan, seeds))
-    return out
+STUDY_FILE = Path(__file__).resolve().parent.parent / "plans" / "study.toml"  # the study's tables, as data
+TABLE_KEYS = {"name", "title", "caption", "seeds", "plan", "row"}
+ROW_KEYS = {"label", "name", "base", "set", "readout", "baseline", "seeds"}
 
 
-def equal_candidate_rows(config: str, learned: list[PlanRow]) -> list[PlanRow]:
-    """The controls of the readouts: MTP and CoverNet choosing their K modes from as many candidates as
-    ``config``'s ParallelNet union (N x K_b), each with the ``top`` and the ``minade`` readout. MTP trains
-    that many modes (winner-takes-all over all of them) and returns K; CoverNet's readout considers that
-    many of its most likely set members (its training is the same as the CoverNet row's)."""
+def study_fields(config: str) -> dict[str, str]:
+    """What the study file's strings may name (``{decoder}``, ``{union}``, ``{layers}``), from ``config``."""
     m = load_config(config).model
-    union = len(m.branch_layers) * m.num_branch_modes
-    rows = []
-    for base in (r for r in learned if r.name in ("mtp", "covernet")):
-        overrides = [*base.overrides, f"model.num_candidates={union}"]
-        label = f"{base.label} ({union} candidates"
-        rows.append(PlanRow(label + ")", f"{base.name}-c{union}", config, overrides))
-        rows.append(PlanRow(label + ", minADE readout)", f"{base.name}-c{union}-minade", config,
-                            list(overrides), readout=list(MINADE_READOUT)))
-    return rows
+    return {"decoder": m.fusion_decoder, "union": str(len(m.branch_layers) * m.num_branch_modes),
+            "layers": ",".join(json.dumps(name) for name in m.branch_layers)}
 
 
-def branch_plan(config: str) -> Plan:
-    """The branch-side table: ParallelNet and MTP at ``config``'s setting (the baselines rows' runs) and
-    with each of ``BRANCH_VARIANTS``."""
-    base = builtin_plan("baselines", config)
-    pn, mtp = (next(r for r in base.rows if r.name == n) for n in ("parallelnet", "mtp"))
-    pn.label = "ParallelNet"
-    rows = [pn, mtp]
-    for label, tag, sets in BRANCH_VARIANTS:
-        rows += [PlanRow(f"ParallelNet ({label})", f"parallelnet-{tag}", config, [*pn.overrides, *sets]),
-                 PlanRow(f"MTP ({label})", f"mtp-{tag}", config, [*mtp.overrides, *sets])]
-    return Plan("branch", "The branch side: capacity and agent history, ParallelNet and MTP alike", rows,
-                "width: MobileNetV2 width multiplier (the config's 0.25); history: raster.seconds_of_history")
+def _study_tables(path: Path) -> list[dict[str, Any]]:
+    """The ``[[table]]``s of a study file; ``ValueError`` naming the file and the bad key."""
+    with open(path, "rb") as f:
+        tables = tomllib.load(f).get("table", [])
+    for i, t in enumerate(tables):
+        bad = set(t) - TABLE_KEYS
+        rows = t.get("row", [])
+        bad |= {f"row {j}: {k}" for j, r in enumerate(rows) for k in set(r) - ROW_KEYS}
+        if bad or "name" not in t or not t.get("seeds") or ("plan" in t) == bool(rows):
+            raise ValueError(f"{path}: table {i} ({t.get('name', '?')}) needs a name, seeds and either a "
+                             f"built-in plan or rows (keys {sorted(TABLE_KEYS)}; a row's {sorted(ROW_KEYS)})"
+                             + (f"; unknown: {sorted(bad)}" if bad else ""))
+    return tables
+
+
+def study_table_names(path: Path = STUDY_FILE) -> list[str]:
+    return [t["name"] for t in _study_tables(path)]
+
+
+def _study_row(raw: dict[str, Any], earlier: dict[str, PlanRow], config: str,
+               fields: dict[str, str]) -> PlanRow:
+    """One ``[[table.row]]`` as a ``PlanRow`` over ``config``, its strings filled from ``fields``."""
+    def fill(items: list[str]) -> list[str]:
+        return [s.format_map(fields) for s in items]
+
+    if raw.get("baseline"):
+        return PlanRow(raw["label"], raw["name"], baseline=raw["baseline"])
+    base = raw.get("base")
+    if base is not None and base not in earlier:
+        raise ValueError(f"{STUDY_FILE}: row {raw['name']!r} has base {base!r}, which is no earlier row of "
+                         f"its table ({', '.join(earlier) or 'none'})")
+    overrides = [*(earlier[base].overrides if base else []), *fill(raw.get("set", []))]
+    return PlanRow(raw["label"].format_map(fields), raw["name"].format_map(fields), config, overrides,
+                   readout=fill(raw.get("readout", [])), seeds=tuple(raw.get("seeds", ())))
+
+
+def study_plans(config: str, path: Path = STUDY_FILE) -> list[tuple[Plan, tuple[int, ...]]]:
+    """The study's tables (``launch/plans/study.toml``) as (``Plan``, seeds) over ``config``."""
+    fields = study_fields(config)
+    out = []
+    for t in _study_tables(path):
+        if "plan" in t:
+            plan = builtin_plan(t["plan"], config)
+            plan.name = t["name"]
+        else:
+            earlier: dict[str, PlanRow] = {}
+            for raw in t["row"]:
+                row = _study_row(raw, earlier, config, fields)
+                earlier[row.name] = row
+            plan = Plan(t["name"], t["title"], list(earlier.values()), t.get("caption", ""))
+        out.append((plan, tuple(t["seeds"])))
+    return out
 
 
 def row_cache(row: PlanRow, train_args: list[str]) -> tuple[list[str], str | None]:
@@ -157,8 +147,12 @@ def rasterize_command(row: PlanRow, cache: str, dataroot: str | None, version: s
 
 def _run_key(row: PlanRow) -> str:
     """Rows that train the same thing share a run: the resolved config of the row (seed and readout
-    aside)."""
-    return json.dumps(load_config(str(row.config), row.overrides).to_dict(), sort_keys=True)
+    aside). A row whose settings this code does not know yet trains its own run (listing it works; its
+    training stops on the config's own error)."""
+    try:
+        return json.dumps(load_config(str(row.config), row.overrides).to_dict(), sort_keys=True)
+    except ConfigError:
+        return f"row {row.name}"
 
 
 def study_jobs(config: str, root: Path, results: Path) -> list[Job]:
@@ -172,7 +166,7 @@ def study_jobs(config: str, root: Path, results: Path) -> list[Job]:
                 jobs.append((-1, t, Job(plan.name, pr, None, root / pr.name, result)))
                 continue
             base = names.setdefault(_run_key(pr), pr.name)
-            for s in seeds:
+            for s in pr.seeds or seeds:
                 run = root / f"{base}-s{s}"
                 jobs.append((s, t, Job(plan.name, pr, s, run, results / plan.name / f"{pr.name}-s{s}.json")))
     jobs.sort(key=lambda j: (j[0], j[1]))
@@ -361,6 +355,9 @@ def study_table(plan: Plan, results: Path) -> tuple[list[dict[str, Any]], str]:
              "backward, counted (`parallel_backbones.cost`).",
              "", head, "|" + "---|" * (len(PAPER_COLUMNS) + 6)]
     for r in rows:
+        if not r["n"]:  # no result file yet
+            lines.append(f"| {r['label']} | not run | " + " | ".join(["-"] * (len(PAPER_COLUMNS) + 4)) + " |")
+            continue
         cells = [_cell(r.get(key), r["n"]) for _, key in PAPER_COLUMNS] + _cost_cells(r["cost"])
         wall = f"{r['train_min']:.1f}" if r["train_min"] else "-"
         lines.append(f"| {r['label']} | {r['n']} | " + " | ".join(cells) + f" | {wall} |")
@@ -382,7 +379,8 @@ def write_study_tables(config: str, results: Path) -> list[tuple[str, Table]]:
         for h, _ in PAPER_COLUMNS:
             t.add_column(h, justify="right")
         for r in rows:
-            t.add_row(r["label"], str(r["n"]), *(_cell(r.get(k), r["n"]) for _, k in PAPER_COLUMNS))
+            t.add_row(r["label"], str(r["n"]) if r["n"] else "not run",
+                      *(_cell(r.get(k), r["n"]) if r["n"] else "-" for _, k in PAPER_COLUMNS))
         shown.append((plan.name, t))
     return shown
 
@@ -418,7 +416,7 @@ def _wanted(spec: str, known: list[str], flag: str, what: str) -> list[str]:
 def selected_jobs(jobs: list[Job], options: StudyOptions) -> list[Job]:
     """The jobs of ``--tables`` and ``--rows`` (all when not given); ``ValueError`` for unknown names."""
     if options.tables:
-        tables = _wanted(str(options.tables), [name for name, _ in STUDY_TABLES], "--tables", "table")
+        tables = _wanted(str(options.tables), study_table_names(), "--tables", "table")
         jobs = [j for j in jobs if j.table in tables]
     if options.rows:
         rows = _wanted(str(options.rows), sorted({j.row.name for j in jobs}), "--rows", "row")
