@@ -63,7 +63,7 @@ class HypothesisFusion(nn.Module):
         return super().__new__(cls)
 
     def __init__(self, num_branches: int, num_modes: int, feature_dim: int, dim: int = 128, heads: int = 4,
-                 layers: int = 2, inducing: int = 0, use_feature: bool = True, layer_norm: bool = False,
+                 layers: int = 2, inducing: int = 0, use_feature: bool = True, layer_norm: bool = False, *,
                  horizon: int = 12, traj_scale: float = 10.0, decoder: str = "pma",
                  num_branch_modes: int = 0, readout: str = "top", radius: float = 2.0) -> None:
         super().__init__()

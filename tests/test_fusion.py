@@ -124,6 +124,29 @@ def test_refine_needs_enough_hypotheses_and_decoders_are_named() -> None:
         HypothesisFusion(2, 3, D, decoder="attention")
 
 
+# the state_dict modules of each decoder beside the shared encoder's: what every checkpoint written so far
+# holds (the four decoders were one class until the decoders became classes), so each still loads
+ENCODER_KEYS = {"embed", "branch_embedding", "feature_proj", "encoder"}
+DECODER_KEYS = {"pma": {"pool", "decoder", "traj_head", "logit_head"},
+                "mixture": {"pool", "decoder", "traj_head", "logit_head", "mix_q", "mix_k"},
+                "refine": {"pool", "decoder", "traj_head", "logit_head"}, "select": {"score_head"}}
+
+
+@pytest.mark.parametrize("decoder", FUSION_DECODERS)
+def test_each_decoder_is_a_class_chosen_by_name_with_the_checkpoints_keys(decoder: str) -> None:
+    f = _fusion(decoder)
+    assert type(f) is HypothesisFusion.decoders[decoder] and isinstance(f, HypothesisFusion)
+    assert f.decoder_kind == decoder
+    assert {k.split(".")[0] for k in f.state_dict()} == ENCODER_KEYS | DECODER_KEYS[decoder]
+    saved = {k: v + 1 for k, v in f.state_dict().items()}  # a checkpoint of this decoder loads strictly
+    g = _fusion(decoder)
+    g.load_state_dict(saved)
+    assert all(torch.equal(g.state_dict()[k], v) for k, v in saved.items())
+    other = next(d for d in FUSION_DECODERS if DECODER_KEYS[d] != DECODER_KEYS[decoder])
+    with pytest.raises(RuntimeError, match="Missing key|Unexpected key"):  # another decoder's does not
+        _fusion(other).load_state_dict(saved)
+
+
 def test_scaled_head_init_divides_the_initial_trajectories_only() -> None:
     img = torch.randint(0, 256, (4, 3, 40, 40), dtype=torch.uint8)
     state = torch.randn(4, 3)
