@@ -66,16 +66,18 @@ def study_fields(config: str) -> dict[str, str]:
 
 
 def _study_tables(path: Path) -> list[dict[str, Any]]:
-    """The ``[[table]]``s of a study file; ``ValueError`` naming the file and the bad key."""
+    """The ``[[table]]``s of a study file; ``ValueError`` naming the file and the bad table or row."""
     with open(path, "rb") as f:
         tables = tomllib.load(f).get("table", [])
     for i, t in enumerate(tables):
-        bad = set(t) - TABLE_KEYS
         rows = t.get("row", [])
-        bad |= {f"row {j}: {k}" for j, r in enumerate(rows) for k in set(r) - ROW_KEYS}
-        if bad or "name" not in t or not t.get("seeds") or ("plan" in t) == bool(rows):
+        bad = set(t) - TABLE_KEYS | {f"row {j}: {k}" for j, r in enumerate(rows) for k in set(r) - ROW_KEYS}
+        names = [r.get("name") for r in rows]
+        if (bad or "name" not in t or not t.get("seeds") or ("plan" in t) == bool(rows)
+                or not all(r.get("label") and r.get("name") for r in rows) or len(set(names)) < len(names)):
             raise ValueError(f"{path}: table {i} ({t.get('name', '?')}) needs a name, seeds and either a "
-                             f"built-in plan or rows (keys {sorted(TABLE_KEYS)}; a row's {sorted(ROW_KEYS)})"
+                             "built-in plan or rows, each with a label and a name of its own (keys "
+                             f"{sorted(TABLE_KEYS)}; a row's {sorted(ROW_KEYS)})"
                              + (f"; unknown: {sorted(bad)}" if bad else ""))
     return tables
 
@@ -86,19 +88,25 @@ def study_table_names(path: Path = STUDY_FILE) -> list[str]:
 
 def _study_row(raw: dict[str, Any], earlier: dict[str, PlanRow], config: str,
                fields: dict[str, str]) -> PlanRow:
-    """One ``[[table.row]]`` as a ``PlanRow`` over ``config``, its strings filled from ``fields``."""
+    """One ``[[table.row]]`` as a ``PlanRow`` over ``config``, its strings filled from ``fields``;
+    ``ValueError`` for a ``base`` that is no earlier row of its table or an unknown ``{field}``."""
     def fill(items: list[str]) -> list[str]:
-        return [s.format_map(fields) for s in items]
+        try:
+            return [s.format_map(fields) for s in items]
+        except KeyError as err:
+            raise ValueError(f"study row {raw['name']!r}: unknown field {{{err.args[0]}}}; the study file's "
+                             f"strings may name {', '.join('{' + k + '}' for k in fields)}") from None
 
     if raw.get("baseline"):
         return PlanRow(raw["label"], raw["name"], baseline=raw["baseline"])
     base = raw.get("base")
     if base is not None and base not in earlier:
-        raise ValueError(f"{STUDY_FILE}: row {raw['name']!r} has base {base!r}, which is no earlier row of "
-                         f"its table ({', '.join(earlier) or 'none'})")
+        raise ValueError(f"study row {raw['name']!r} has base {base!r}, which is no earlier row of its "
+                         f"table ({', '.join(earlier) or 'none'})")
     overrides = [*(earlier[base].overrides if base else []), *fill(raw.get("set", []))]
-    return PlanRow(raw["label"].format_map(fields), raw["name"].format_map(fields), config, overrides,
-                   readout=fill(raw.get("readout", [])), seeds=tuple(raw.get("seeds", ())))
+    label, name = fill([raw["label"], raw["name"]])
+    return PlanRow(label, name, config, overrides, readout=fill(raw.get("readout", [])),
+                   seeds=tuple(raw.get("seeds", ())))
 
 
 def study_plans(config: str, path: Path = STUDY_FILE) -> list[tuple[Plan, tuple[int, ...]]]:
