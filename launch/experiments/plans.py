@@ -1,9 +1,10 @@
 """Plans: a table's rows (a training config, or a physics baseline) with the run folders they live in
-and the commands that train and evaluate the missing ones. Built-in plans are the paper's tables:
-``baselines`` (ParallelNet, MTP, CoverNet, physics oracle, constant velocity), ``loss`` (MTP vs angle-scaled
-loss at 3 and 12 modes) and ``layers`` (branch sets {2,3,4}, {1,2,4}, {1,2,3}, {1,2,3,4} with 1
-drivable+lane, 2 lane+agents, 3 drivable, 4 agents); a TOML file with ``[[row]]`` tables (``label``,
-``config``, ``set``, or ``baseline``) defines others.
+and the commands that train and evaluate the missing ones. Built-in plans are the paper's tables
+(``launch/plans/paper.toml``): ``baselines`` (ParallelNet, MTP, CoverNet, physics oracle, constant
+velocity), ``loss`` (MTP vs angle-scaled loss at 3 and 12 modes) and ``layers`` (branch sets {2,3,4},
+{1,2,4}, {1,2,3}, {1,2,3,4} with 1 drivable+lane, 2 lane+agents, 3 drivable, 4 agents); a TOML file with
+``[[row]]`` tables (``label``, ``config``, ``set``, or ``baseline``) defines others. ``read_tables`` /
+``table_plan`` read the ``[[table]]`` files (the paper's and the study's).
 """
 
 from __future__ import annotations
@@ -14,13 +15,13 @@ import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from data.physics_baselines import BASELINES
 from launch.console import stdout
 from launch.evaluation.tables import Row, TableError, row_from_folder
 from launch.runs import checkpoint_file, find_summary, folder_evaluate_command, train_command
 
-PAPER_LAYERS = {1: "drivable+lane", 2: "lane+agents", 3: "drivable", 4: "agents"}
 FULL_RASTER = "drivable+lane+ped_crossing+walkway+agents"  # the single-image baselines' input
 FULL_RASTER_OVERRIDE = f'model.branch_layers=["{FULL_RASTER}"]'
 
@@ -52,64 +53,74 @@ class Plan:
     caption: str = ""
 
 
-def _layers(ids: tuple[int, ...]) -> str:
-    names = ",".join(f'"{PAPER_LAYERS[i]}"' for i in ids)
-    return f"model.branch_layers=[{names}]"
+PLANS_DIR = Path(__file__).resolve().parent.parent / "plans"
+PAPER_FILE = PLANS_DIR / "paper.toml"  # the paper's tables, as data
+TABLE_KEYS = {"name", "title", "caption", "seeds", "plan", "row"}
+ROW_KEYS = {"label", "name", "base", "set", "readout", "baseline", "seeds"}
+
+
+def read_tables(path: Path) -> list[dict[str, Any]]:
+    """The ``[[table]]``s of a table file (``launch/plans/paper.toml``, ``study.toml``); ``ValueError``
+    naming the file and the bad table or row."""
+    with open(path, "rb") as f:
+        tables = tomllib.load(f).get("table", [])
+    for i, t in enumerate(tables):
+        rows = t.get("row", [])
+        bad = set(t) - TABLE_KEYS | {f"row {j}: {k}" for j, r in enumerate(rows) for k in set(r) - ROW_KEYS}
+        names = [r.get("name") for r in rows]
+        if (bad or "name" not in t or ("plan" in t) == bool(rows)
+                or not all(r.get("label") and r.get("name") for r in rows) or len(set(names)) < len(names)):
+            raise ValueError(f"{path}: table {i} ({t.get('name', '?')}) needs a name and either a built-in "
+                             "plan or rows, each with a label and a name of its own (keys "
+                             f"{sorted(TABLE_KEYS)}; a row's {sorted(ROW_KEYS)})"
+                             + (f"; unknown: {sorted(bad)}" if bad else ""))
+    return tables
+
+
+def _table_row(raw: dict[str, Any], earlier: dict[str, PlanRow], config: str,
+               fields: dict[str, str]) -> PlanRow:
+    """One ``[[table.row]]`` as a ``PlanRow`` over ``config``, its strings filled from ``fields``;
+    ``ValueError`` for a ``base`` that is no earlier row of its table or an unknown ``{field}``."""
+    def fill(items: list[str]) -> list[str]:
+        try:
+            return [s.format_map(fields) for s in items]
+        except KeyError as err:
+            known = ", ".join("{" + k + "}" for k in fields) or "none"
+            raise ValueError(f"plan row {raw['name']!r}: unknown field {{{err.args[0]}}} (known: {known})"
+                             ) from None
+
+    if raw.get("baseline"):
+        return PlanRow(raw["label"], raw["name"], baseline=raw["baseline"])
+    base = raw.get("base")
+    if base is not None and base not in earlier:
+        raise ValueError(f"plan row {raw['name']!r} has base {base!r}, which is no earlier row of its "
+                         f"table ({', '.join(earlier) or 'none'})")
+    overrides = [*(earlier[base].overrides if base else []), *fill(raw.get("set", []))]
+    label, name = fill([raw["label"], raw["name"]])
+    return PlanRow(label, name, config, overrides, readout=fill(raw.get("readout", [])),
+                   seeds=tuple(raw.get("seeds", ())))
+
+
+def table_plan(table: dict[str, Any], config: str, fields: dict[str, str] | None = None) -> Plan:
+    """A ``[[table]]`` of ``read_tables`` as a ``Plan`` over ``config`` (``plan = NAME``: that built-in
+    plan's rows under the table's name)."""
+    if "plan" in table:
+        plan = builtin_plan(table["plan"], config)
+        plan.name = table["name"]
+        return plan
+    earlier: dict[str, PlanRow] = {}
+    for raw in table["row"]:
+        row = _table_row(raw, earlier, config, fields or {})
+        earlier[row.name] = row
+    return Plan(table["name"], table["title"], list(earlier.values()), table.get("caption", ""))
 
 
 def builtin_plan(name: str, config: str = "paper") -> Plan:
-    """The paper's three tables as plans over ``config`` (``paper`` or ``quick``, or a TOML path).
-
-    Override keys follow ``launch/config.py``: ``model.arch``, ``model.num_modes``,
-    ``model.num_branch_modes``, ``model.branch_layers``, ``loss.angle_scaling``. MTP and CoverNet take one
-    image, the full raster (:data:`FULL_RASTER`), as the devkit's ``InputRepresentation`` draws it.
-    """
-    if name == "baselines":
-        return Plan(
-            "baselines",
-            "Comparison with the baselines (paper Table 3 layout)",
-            [
-                PlanRow("MTP", "mtp", config, ["model.arch=mtp", FULL_RASTER_OVERRIDE]),
-                PlanRow("CoverNet", "covernet", config, ["model.arch=covernet", FULL_RASTER_OVERRIDE]),
-                PlanRow("Physics oracle", "physics_oracle", baseline="physics_oracle"),
-                PlanRow("Constant velocity", "constant_velocity", baseline="constant_velocity"),
-                PlanRow("ParallelNet", "parallelnet", config, []),
-            ],
-        )
-    if name == "loss":
-        # "K modes" is the whole model's mode count, as in the paper, where every branch is an MTP model
-        # of K modes: the branches' hypotheses (K_b) follow K, so the 3-mode rows are sparse models and
-        # the 12-mode rows dense ones, not one model read out at two lengths (with the ``select`` fusion,
-        # K alone only changes how many of the same hypotheses are returned)
-        rows = []
-        for modes in (12, 3):
-            rows.append(
-                PlanRow(
-                    f"Angle scaled loss {modes} modes",
-                    f"loss-angle-{modes}",
-                    config,
-                    [f"model.num_modes={modes}", f"model.num_branch_modes={modes}",
-                     "loss.angle_scaling=described"],
-                )
-            )
-            rows.append(
-                PlanRow(
-                    f"MTP loss {modes} modes",
-                    f"loss-mtp-{modes}",
-                    config,
-                    [f"model.num_modes={modes}", f"model.num_branch_modes={modes}",
-                     "loss.angle_scaling=none"],
-                )
-            )
-        return Plan("loss", "Loss function ablation (paper Table 1 layout)", rows)
-    if name == "layers":
-        sets = ((2, 3, 4), (1, 2, 4), (1, 2, 3), (1, 2, 3, 4))
-        rows = [
-            PlanRow(", ".join(map(str, ids)), "layers-" + "".join(map(str, ids)), config, [_layers(ids)])
-            for ids in sets
-        ]
-        caption = "rasterized layer ablation, " + ", ".join(f"{i}: {n}" for i, n in PAPER_LAYERS.items())
-        return Plan("layers", "Rasterized layer ablation (paper Table 2 layout)", rows, caption)
+    """The paper's three tables (``launch/plans/paper.toml``) as plans over ``config`` (a preset name or a
+    TOML path): ``baselines``, ``loss``, ``layers``; ``ValueError`` for another name."""
+    for table in read_tables(PAPER_FILE):
+        if table["name"] == name and "plan" not in table:
+            return table_plan(table, config)
     raise ValueError(f"unknown plan {name!r}; built-in plans are baselines, loss, layers (or a TOML path)")
 
 

@@ -18,7 +18,6 @@ import math
 import re
 import shlex
 import statistics
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +29,15 @@ from data.atomic import atomic_write_json, atomic_write_text
 from launch.config import ConfigError, load_config
 from launch.console import fail, stdout
 from launch.evaluation.tables import PAPER_COLUMNS, scalar_metrics
-from launch.experiments.plans import Plan, PlanRow, builtin_plan, row_train_args, run_cli
+from launch.experiments.plans import (
+    PLANS_DIR,
+    Plan,
+    PlanRow,
+    read_tables,
+    row_train_args,
+    run_cli,
+    table_plan,
+)
 from launch.runs import (
     checkpoint_file,
     config_file,
@@ -53,9 +60,7 @@ class Job:
     result: Path
 
 
-STUDY_FILE = Path(__file__).resolve().parent.parent / "plans" / "study.toml"  # the study's tables, as data
-TABLE_KEYS = {"name", "title", "caption", "seeds", "plan", "row"}
-ROW_KEYS = {"label", "name", "base", "set", "readout", "baseline", "seeds"}
+STUDY_FILE = PLANS_DIR / "study.toml"  # the study's tables, as data
 
 
 def study_fields(config: str) -> dict[str, str]:
@@ -65,65 +70,19 @@ def study_fields(config: str) -> dict[str, str]:
             "layers": ",".join(json.dumps(name) for name in m.branch_layers)}
 
 
-def _study_tables(path: Path) -> list[dict[str, Any]]:
-    """The ``[[table]]``s of a study file; ``ValueError`` naming the file and the bad table or row."""
-    with open(path, "rb") as f:
-        tables = tomllib.load(f).get("table", [])
-    for i, t in enumerate(tables):
-        rows = t.get("row", [])
-        bad = set(t) - TABLE_KEYS | {f"row {j}: {k}" for j, r in enumerate(rows) for k in set(r) - ROW_KEYS}
-        names = [r.get("name") for r in rows]
-        if (bad or "name" not in t or not t.get("seeds") or ("plan" in t) == bool(rows)
-                or not all(r.get("label") and r.get("name") for r in rows) or len(set(names)) < len(names)):
-            raise ValueError(f"{path}: table {i} ({t.get('name', '?')}) needs a name, seeds and either a "
-                             "built-in plan or rows, each with a label and a name of its own (keys "
-                             f"{sorted(TABLE_KEYS)}; a row's {sorted(ROW_KEYS)})"
-                             + (f"; unknown: {sorted(bad)}" if bad else ""))
-    return tables
-
-
 def study_table_names(path: Path = STUDY_FILE) -> list[str]:
-    return [t["name"] for t in _study_tables(path)]
-
-
-def _study_row(raw: dict[str, Any], earlier: dict[str, PlanRow], config: str,
-               fields: dict[str, str]) -> PlanRow:
-    """One ``[[table.row]]`` as a ``PlanRow`` over ``config``, its strings filled from ``fields``;
-    ``ValueError`` for a ``base`` that is no earlier row of its table or an unknown ``{field}``."""
-    def fill(items: list[str]) -> list[str]:
-        try:
-            return [s.format_map(fields) for s in items]
-        except KeyError as err:
-            raise ValueError(f"study row {raw['name']!r}: unknown field {{{err.args[0]}}}; the study file's "
-                             f"strings may name {', '.join('{' + k + '}' for k in fields)}") from None
-
-    if raw.get("baseline"):
-        return PlanRow(raw["label"], raw["name"], baseline=raw["baseline"])
-    base = raw.get("base")
-    if base is not None and base not in earlier:
-        raise ValueError(f"study row {raw['name']!r} has base {base!r}, which is no earlier row of its "
-                         f"table ({', '.join(earlier) or 'none'})")
-    overrides = [*(earlier[base].overrides if base else []), *fill(raw.get("set", []))]
-    label, name = fill([raw["label"], raw["name"]])
-    return PlanRow(label, name, config, overrides, readout=fill(raw.get("readout", [])),
-                   seeds=tuple(raw.get("seeds", ())))
+    return [t["name"] for t in read_tables(path)]
 
 
 def study_plans(config: str, path: Path = STUDY_FILE) -> list[tuple[Plan, tuple[int, ...]]]:
-    """The study's tables (``launch/plans/study.toml``) as (``Plan``, seeds) over ``config``."""
+    """The study's tables (``launch/plans/study.toml``) as (``Plan``, seeds) over ``config``; ``ValueError``
+    for a table without seeds (and as ``table_plan``)."""
     fields = study_fields(config)
     out = []
-    for t in _study_tables(path):
-        if "plan" in t:
-            plan = builtin_plan(t["plan"], config)
-            plan.name = t["name"]
-        else:
-            earlier: dict[str, PlanRow] = {}
-            for raw in t["row"]:
-                row = _study_row(raw, earlier, config, fields)
-                earlier[row.name] = row
-            plan = Plan(t["name"], t["title"], list(earlier.values()), t.get("caption", ""))
-        out.append((plan, tuple(t["seeds"])))
+    for t in read_tables(path):
+        if not t.get("seeds"):
+            raise ValueError(f"{path}: study table {t['name']!r} needs its seeds (seeds = [0, 1])")
+        out.append((table_plan(t, config, fields), tuple(t["seeds"])))
     return out
 
 
