@@ -130,6 +130,22 @@ def time_steps(
     return out
 
 
+def trace_steps(spec: BenchSpec, model: nn.Module, step: Callable[[], None], device: torch.device,
+                barrier: Callable[[], None] | None) -> Path:
+    """``spec.extra["trace_steps"]`` (default 3) more steps of ``step`` under ``launch.training.trace``,
+    each started after ``barrier``; -> this rank's ``trace-rank{r}.json`` in ``spec.extra["trace"]``."""
+    import torch.distributed as dist
+
+    from launch.training.trace import Tracer
+
+    tracer = Tracer(dist.get_rank() if barrier is not None else 0, device)
+    with tracer.attached(model):
+        for i in range(int(spec.extra.get("trace_steps", 3))):
+            with tracer.step(i + 1, barrier):
+                step()
+    return tracer.write(Path(spec.extra["trace"]))
+
+
 class _WithHypotheses(nn.Module):
     """``forward`` returning ``forward_with_hypotheses`` so DDP sees the full training graph."""
 
@@ -161,7 +177,10 @@ def _run_spec(spec: BenchSpec, device: torch.device, distributed: bool) -> list[
             step_fn = _local_step(spec, model, loss_fn, batch, device)
         else:
             step_fn = _fan_in_step(spec, model, loss_fn, data, device)
-        return time_steps(step_fn, spec.warmup, spec.steps, spec.repeats, device, barrier)
+        times = time_steps(step_fn, spec.warmup, spec.steps, spec.repeats, device, barrier)
+        if spec.extra.get("trace"):
+            trace_steps(spec, model, step_fn, device, barrier)
+        return times
     finally:
         torch.set_num_threads(threads)
 

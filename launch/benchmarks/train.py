@@ -173,9 +173,14 @@ def _scaling_table(rows: list[dict[str, Any]], batch: int) -> Any:
     from rich.table import Table
 
     table = Table(title=f"training strong scaling (global batch {batch})")
-    for col in ("layout", "cores", "samples/s", "spread", "step ms", "speedup", "efficiency", "fan-in bound"):
+    for col in ("layout", "cores", "samples/s", "spread", "step ms", "speedup", "efficiency", "fan-in bound",
+                "capacity", "of capacity", "of bound"):
         table.add_column(col, justify="right" if col != "layout" else "left")
     for r in rows:
+        cap = ["", "", ""]
+        if "capacity" in r:
+            cap = [f"{r['capacity']:.2f}x", f"{r['of_capacity']:.2f}",
+                   "" if math.isnan(r["of_bound"]) else f"{r['of_bound']:.2f}"]
         table.add_row(
             r["label"],
             str(r["world"] * r["threads"]),
@@ -185,8 +190,59 @@ def _scaling_table(rows: list[dict[str, Any]], batch: int) -> Any:
             f"{r['speedup']:.2f}x",
             f"{r['efficiency']:.2f}",
             "" if math.isnan(r["bound"]) else f"{r['bound']:.2f}x",
+            *cap,
         )
     return table
+
+
+def slug(lay: Layout) -> str:
+    """A folder name for a layout: ``single-1t``, ``ddp-x2``, ``branch-x2-m1``, ``hybrid-x4-dp2-m1``."""
+    if lay.name == "single":
+        return f"single-{lay.threads}t"
+    if lay.name == "ddp":
+        return f"ddp-x{lay.world}"
+    dp = f"-dp{lay.dp}" if lay.name == "hybrid" else ""
+    return f"{lay.name}-x{lay.world}{dp}-m{lay.micro_batches}"
+
+
+def _capacity(args: Any, sw: _Sweep, rows: list[dict[str, Any]], console: Any) -> dict[str, Any] | None:
+    """The machine's capacity at every core count the rows use (``launch.benchmarks.capacity``), added
+    to each row as ``capacity``, ``of_capacity`` (speed-up / capacity) and ``of_bound``."""
+    if args.skip_capacity or sw.gpus:
+        return None
+    from launch.benchmarks.capacity import machine_capacity
+
+    worlds = sorted({r["world"] * r["threads"] for r in rows})
+    cap = machine_capacity(sw.cfg, sw.batch, worlds, sw.warmup, max(sw.steps, 3))
+    for r in rows:
+        c = cap[r["world"] * r["threads"]]["capacity"]
+        r["capacity"] = c
+        r["of_capacity"] = r["speedup"] / c
+        r["of_bound"] = r["speedup"] / r["bound"] if not math.isnan(r["bound"]) else float("nan")
+    console.print("machine capacity (W single-thread processes, one branch fwd+bwd each): " + ", ".join(
+        f"W={w}: {c['capacity']:.2f}x" for w, c in sorted(cap.items())))
+    return {str(w): c for w, c in cap.items()}
+
+
+def _traces(args: Any, sw: _Sweep, console: Any) -> dict[str, Any] | None:
+    """Gantt charts of the last traced step of every layout traced under ``--trace``, and each rank's
+    breakdown of it."""
+    if not args.trace:
+        return None
+    from launch.training.gantt import draw_gantt, load_trace, step_summary
+
+    out: dict[str, Any] = {}
+    for lay in sw.todo:
+        folder = Path(args.trace) / slug(lay)
+        traces = [load_trace(p) for p in sorted(folder.glob("trace-rank*.json"))]
+        if not traces:
+            continue
+        step = args.trace_steps
+        draw_gantt(traces, step, folder / "step.png", f"{lay.label}: step {step} of every rank "
+                   f"(global batch {sw.batch}, {sw.cores} cores)")
+        out[slug(lay)] = {"label": lay.label, "step": step, "ranks": step_summary(traces, step)}
+        console.print(f"trace of {lay.label}: {folder}/trace-rank*.json, {folder / 'step.png'}")
+    return out
 
 
 @dataclass
@@ -242,14 +298,18 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
     )
     stages = stage_times(cfg, batch, sw.warmup, max(2, sw.steps // 2))
     loads: list[float] = []
+    extra = {"trace": "", "trace_steps": args.trace_steps}
     all_times = run_layouts(
-        [BenchSpec(cfg, lay, batch, sw.warmup, sw.steps, sw.repeats) for lay in sw.todo],
+        [BenchSpec(cfg, lay, batch, sw.warmup, sw.steps, sw.repeats,
+                   extra={**extra, "trace": str(Path(args.trace) / slug(lay)) if args.trace else ""})
+         for lay in sw.todo],
         lambda msg: (
             loads.append(os.getloadavg()[0]),
             console.print(f"  {msg}  (load average {loads[-1]:.1f})"),
         ),
     )
     rows = _rows(sw.todo, all_times, batch, n, stages, loads)
+    capacity = _capacity(args, sw, rows, console)
     console.print(_scaling_table(rows, batch))
     bound_n = (n * stages["T_b"] + stages["T_f"]) / (stages["T_b"] + stages["T_f"])
     console.print(
@@ -260,8 +320,8 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
         "benchmark": "train", "machine": machine(), "config": cfg.to_dict(), "batch": batch,
         "warmup": sw.warmup, "steps": sw.steps, "repeats": sw.repeats, "stages": stages,
         "bound_at_N": bound_n,
-        "rows": rows, "executors": None, "gpu_settings": dataclasses.asdict(cfg.gpu),
-        "quick": bool(args.quick),
+        "rows": rows, "capacity": capacity, "executors": None, "gpu_settings": dataclasses.asdict(cfg.gpu),
+        "quick": bool(args.quick), "trace": _traces(args, sw, console),
     }
     write_json(result, out / "train.json")  # the layouts are on disk before the executors run
     _plot(rows, out / "train.png", f"{n} branches, {cfg.raster.image_size} px, batch {batch}, "
@@ -288,6 +348,13 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--max-world", type=int, default=0, help="largest W (0: the cores or GPUs available)")
     parser.add_argument("--micro-batches", default="1,2,4", help="m values of the branch-parallel layouts")
     add_device_arguments(parser)
+    parser.add_argument("--trace", default="", metavar="DIR",
+                        help="also record --trace-steps steps of every layout on every rank: DIR/<layout>/"
+                        "trace-rank{r}.json (Chrome trace: Perfetto, chrome://tracing) and step.png")
+    parser.add_argument("--trace-steps", type=int, default=3,
+                        help="steps traced per layout (the last is drawn)")
+    parser.add_argument("--skip-capacity", action="store_true",
+                        help="do not measure the machine's capacity (W independent single-thread processes)")
     parser.add_argument(
         "--only",
         default="",

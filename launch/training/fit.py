@@ -41,6 +41,7 @@ from launch.settings import OptimConfig
 from launch.training import TrainError, TrainResult
 from launch.training.predict import validate
 from launch.training.runlog import RunLog
+from launch.training.trace import RunTrace
 from parallel_backbones.checkpoint import (
     CheckpointError,
     atomic_torch_save,
@@ -154,6 +155,7 @@ class _Fit:
         self.stopped = (bool(t.max_steps) and self.st.step >= t.max_steps) or self.st.stopped_early
         self.skipped_warned = False
         self.window = (time.perf_counter(), 0)  # (start, samples) of the throughput window
+        self.trace = RunTrace.of(t.trace_steps, engine, out / "trace")  # i37: train.trace_steps
 
     # -------------------------------------------------------------------------------------- the loop
     def run(self) -> None:
@@ -226,6 +228,7 @@ class _Fit:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.optimizer.zero_grad(set_to_none=True)
+        self.trace.start(st.step + 1)  # i37: the timeline of train.trace_steps (a no-op on other steps)
         terms = self.engine.train_step(batch["images"], batch["state"], batch["target"],
                                        global_batch=global_batch)
         if not math.isfinite(terms["loss"]):
@@ -237,6 +240,7 @@ class _Fit:
         if optim.grad_clip > 0:
             self.engine.clip_grad_norm(optim.grad_clip)
         self.optimizer.step()
+        self.trace.stop()
         st.step += 1
         self.window = (self.window[0], self.window[1] + global_batch)
         self.log_step(terms, lr)
