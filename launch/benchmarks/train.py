@@ -10,8 +10,9 @@ or the single process at 1 thread and at all cores). After ``--warmup`` steps, e
 ``--repeats`` x ``--steps`` is timed on rank 0; samples/s is the global batch over the median step
 time of a repeat, reported as the median over repeats with the min..max spread.
 
-Also measured in this process (1 thread): ``T_b``, one branch's forward+backward on the global batch,
-and ``T_f``, the fusion + loss forward+backward, giving the ideal bound of the fan-in for ``W`` ranks,
+Also measured in this process (1 thread, ``launch.benchmarks.costs``): each branch's forward+backward
+(``T_b`` their mean) on the global batch and the fusion + loss's (``T_f``), the inputs of ``bench plan``
+and of the ideal bound of the fan-in for ``W`` ranks,
 ``(N T_b + T_f) / (ceil(N / W) T_b + T_f)`` (for ``W = N`` the issue's ``(N T_b + T_f) / (T_b + T_f)``).
 
 Last, the branch-executor comparison (``executor_comparison``: sequential / streams / batched in one
@@ -24,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import statistics
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,23 +32,19 @@ from typing import Any
 import torch
 
 from data.atomic import atomic_path
+from launch.benchmarks.costs import measure_costs, stages_of
 from launch.benchmarks.executors import executor_comparison, print_executor_table
 from launch.benchmarks.harness import (
     BenchSpec,
     Layout,
     add_device_arguments,
-    device_of,
     machine,
     make_config,
     run_layouts,
     summarize,
-    synthetic_batch,
-    time_steps,
     write_json,
 )
-from launch.training.build import model_for_data, seed_everything
 from parallel_backbones.distributed import available_cores
-from parallel_backbones.engine import ModelLoss
 
 
 def _family(lay: Layout) -> str:
@@ -56,36 +52,6 @@ def _family(lay: Layout) -> str:
     if lay.name == "single":
         return "single1" if lay.threads == 1 else "singleN"
     return lay.name
-
-
-def stage_times(cfg: Any, batch: int, warmup: int, steps: int) -> dict[str, float]:
-    """``T_b`` (one branch fwd+bwd) and ``T_f`` (fusion + loss fwd+bwd) at 1 thread, in seconds."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        seed_everything(cfg.train.seed)
-        dev = device_of(cfg)  # the CPU at 1 thread, or the GPU
-        model = model_for_data(cfg, None).to(dev)
-        loss_fn = ModelLoss.of(model, cfg.loss)
-        data = {k: v.to(dev) for k, v in synthetic_batch(cfg, batch).items()}
-        branch = model.branches[0]
-        with torch.no_grad():
-            hyps = [b(data["images"][:, i], data["state"]) for i, b in enumerate(model.branches)]
-
-        def branch_step() -> None:
-            out = branch(data["images"][:, 0], data["state"])
-            torch.autograd.backward(list(out), [torch.ones_like(f) for f in out])
-
-        def fusion_step() -> None:
-            leaves = [type(h)(*[f.detach().requires_grad_() for f in h]) for h in hyps]
-            loss, _ = loss_fn.fan_in(model.fuse(leaves), leaves, data["target"])
-            loss.backward()
-
-        tb = statistics.median(statistics.median(r) for r in time_steps(branch_step, warmup, steps, 1, dev))
-        tf = statistics.median(statistics.median(r) for r in time_steps(fusion_step, warmup, steps, 1, dev))
-    finally:
-        torch.set_num_threads(threads)
-    return {"T_b": tb, "T_f": tf}
 
 
 def layouts(n_branches: int, max_world: int, cores: int, micro: list[int], gpus: int = 0) -> list[Layout]:
@@ -296,7 +262,8 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
         f"{cfg.model.width_mult}, global batch {batch}; {sw.warmup} warm-up + {sw.repeats} x {sw.steps} "
         f"timed steps; {sw.cores} core(s){f', {sw.gpus} GPU(s)' if sw.gpus else ''}"
     )
-    stages = stage_times(cfg, batch, sw.warmup, max(2, sw.steps // 2))
+    costs = measure_costs(cfg, batch, sw.warmup, max(2, sw.steps // 2))
+    stages = stages_of(costs)
     loads: list[float] = []
     extra = {"trace": "", "trace_steps": args.trace_steps}
     all_times = run_layouts(
@@ -319,7 +286,7 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
     result = {
         "benchmark": "train", "machine": machine(), "config": cfg.to_dict(), "batch": batch,
         "warmup": sw.warmup, "steps": sw.steps, "repeats": sw.repeats, "stages": stages,
-        "bound_at_N": bound_n,
+        "bound_at_N": bound_n, "costs": costs,
         "rows": rows, "capacity": capacity, "executors": None, "gpu_settings": dataclasses.asdict(cfg.gpu),
         "quick": bool(args.quick), "trace": _traces(args, sw, console),
     }

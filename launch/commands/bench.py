@@ -5,6 +5,7 @@
     parallelnet bench raster --dataroot worlds/mini
     parallelnet bench loss
     parallelnet bench memory-format       # what gpu.channels_last=auto measures, per image size
+    parallelnet bench plan --gpus 64 --from report/bench/train.json   # layouts to 64 GPUs, validated
     parallelnet bench all --dataroot worlds/mini --quick   # every benchmark, a step or two of each
 
 Each benchmark prints a table and writes JSON (and a PNG plot) under ``--out``. Timings on a shared
@@ -36,6 +37,11 @@ BENCHMARKS: dict[str, tuple[str, str, str]] = {
     ),
     "raster": ("launch.benchmarks.raster", "run_raster_command", "our rasterizer vs the devkit's"),
     "loss": ("launch.benchmarks.loss", "run_loss_benchmark", "the vectorised loss vs the devkit's"),
+    "plan": (
+        "launch.benchmarks.plan",
+        "run_plan_command",
+        "predicted samples/s of every layout at W = 1..--gpus from measured costs (--from train.json)",
+    ),
     "memory-format": (
         "launch.benchmarks.memory_format",
         "run_memory_format_benchmark",

@@ -1,0 +1,103 @@
+"""``bench plan`` (launch/benchmarks/plan.py, plan_model.py): the model's formulas on costs whose answer is
+known by hand, the layouts the placement accepts, link overrides, and the command on a real ``bench train``
+result (its validation rows are the measured layouts)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from launch.benchmarks.plan import link_of
+from launch.benchmarks.plan_model import Affine, Costs, LayoutPlan, LinkModel, layouts_at, step_s
+from parallel_backbones.placement import Placement, PlacementError
+
+# 4 branches of 10 ms at any batch size (a = 0.01, k = 0: makes the arithmetic exact), forward a third
+FLAT = Costs(branches=(Affine(0.01, 0.0),) * 4, forward_share=(0.25,) * 4, fusion=Affine(0.002, 0.0),
+             branch_params=(1000,) * 4, fusion_params=0, widths=(10,) * 4, optimizer_s=0.004)
+FREE = LinkModel(float("inf"), 0.0, float("inf"), 0.0, 8)
+
+
+def test_single_and_ddp_are_the_sum_of_the_work() -> None:
+    assert step_s(LayoutPlan(0, 1), FLAT, FREE, 8) == pytest.approx(0.04 + 0.002 + 0.004)
+    slow = LinkModel.named("loopback", "loopback")
+    ar = 2 * (2 - 1) * (slow.intra_lat + 4 * 4000 / (2 * slow.intra_bw))
+    assert step_s(LayoutPlan(0, 2), FLAT, slow, 8) == pytest.approx(0.046 + ar)
+    per_sample = Costs(**{**FLAT.__dict__, "branches": (Affine(0.0, 0.01),) * 4})
+    assert step_s(LayoutPlan(0, 2), per_sample, FREE, 8) == pytest.approx(0.16 + 0.002 + 0.004)
+
+
+def test_fan_in_over_free_links_is_the_busiest_row_plus_the_fusion() -> None:
+    # 2 rows of 2 branches: 20 ms a row + the fusion's 2 ms; each rank steps half the parameters
+    assert step_s(LayoutPlan(2, 1, 1), FLAT, FREE, 8) == pytest.approx(0.02 + 0.002 + 0.002)
+    # 4 rows: one branch a rank, 10 ms + 2 ms + a quarter of the optimizer
+    assert step_s(LayoutPlan(4, 1, 1), FLAT, FREE, 8) == pytest.approx(0.01 + 0.002 + 0.001)
+    # a fixed cost a call: 2 micro-batches pay every call twice and hide nothing on the fusion rank
+    assert step_s(LayoutPlan(2, 1, 2), FLAT, FREE, 8) > step_s(LayoutPlan(2, 1, 1), FLAT, FREE, 8)
+    # the machine's slowdown stretches the computation, not the links
+    assert step_s(LayoutPlan(2, 1, 1), FLAT, FREE, 8, slowdown=2.0) == pytest.approx(2 * 0.024)
+
+
+def test_micro_batches_hide_the_remote_rows_behind_a_per_sample_cost() -> None:
+    per_sample = Costs(**{**FLAT.__dict__, "branches": (Affine(0.0, 0.01 / 8),) * 4,
+                          "fusion": Affine(0.0, 0.008 / 8)})
+    dedicated = [step_s(LayoutPlan(4, 1, m, True), per_sample, FREE, 8) for m in (1, 2, 4)]
+    assert dedicated[0] > dedicated[1] > dedicated[2]  # the fusion of i overlaps the forward of i + 1
+
+
+def test_messages_cross_nodes_at_the_inter_node_link() -> None:
+    link = LinkModel.named("nvlink", "infiniband", gpus_per_node=2)
+    assert link.message(1e6, 0, 1) == pytest.approx(4e-6 + 1e6 / 300e9)
+    assert link.message(1e6, 0, 2) == pytest.approx(6e-6 + 1e6 / 23e9)
+    assert link.all_reduce(1e6, [0, 1, 2, 3]) == pytest.approx(6 * (6e-6 + 1e6 / (4 * 23e9)))
+
+
+def test_layouts_are_the_ones_the_placement_accepts() -> None:
+    for w in range(1, 17):
+        for p in layouts_at(w, 4):
+            assert p.world == w
+            if p.rows:
+                placed = Placement.from_world(4, w, dp=p.dp, dedicated_fusion=p.dedicated)
+                assert (placed.branch_degree, placed.dp) == (p.rows, p.dp)
+    assert {p.name for p in layouts_at(5, 4, micro=(1,))} == {
+        "ddp x5", "1 branch row x dp 5, m=1", "4 branch rows + fusion rank, m=1"}
+    with pytest.raises(PlacementError):
+        Placement.from_world(4, 7)  # 7 ranks: no branch rows x dp but one row replicated 7 times
+    assert [p.name for p in layouts_at(7, 4, micro=(1,))] == ["ddp x7", "1 branch row x dp 7, m=1"]
+    assert [p.name for p in layouts_at(7, 4, micro=(1,), batch=4)] == []  # a replica needs a sample
+
+
+def test_link_settings_override_and_refuse() -> None:
+    link = link_of(["link.intra=pcie", "link.inter_gbps=50", "link.gpus_per_node=4"], cpu=False, cores=2)
+    assert (link.names, link.inter_bw, link.gpus_per_node) == (("pcie", "infiniband"), 50e9, 4)
+    assert link_of([], cpu=True, cores=2).names == ("loopback", "ethernet")
+    for bad, match in (("model.width=1", "link.KEY"), ("link.intra=carrier-pigeon", "not one of"),
+                       ("link.inter_gbps=fast", "not a number"), ("link.speed=3", "unknown link")):
+        with pytest.raises(ValueError, match=match):
+            link_of([bad], cpu=False, cores=2)
+
+
+def test_plan_command_predicts_every_w_and_validates_the_measured_rows(tmp_path: Path) -> None:
+    """On a real ``bench train --quick`` result (test_trace's fixture is not shared across modules, so a
+    minimal one: the single process and branch-parallel x2, costs and capacity)."""
+    from launch.cli import main
+
+    bench = tmp_path / "bench"
+    assert main(["bench", "train", "--quick", "--only", "single1,branch", "--micro-batches", "1",
+                 "--skip-executors", "--out", str(bench)]) == 0
+    train = json.loads((bench / "train.json").read_text())
+    assert set(train["capacity"]) == {"1", "2"} and train["capacity"]["1"]["capacity"] == pytest.approx(1.0)
+    assert len(train["costs"]["branches"]) == 4 and train["costs"]["param_bytes"] > 0
+    out = tmp_path / "plan"
+    assert main(["bench", "plan", "--gpus", "8", "--from", str(bench / "train.json"), "--out", str(out),
+                 "--set", "link.intra=pcie"]) == 0
+    plan = json.loads((out / "plan.json").read_text())
+    worlds = {r["world_size"] for r in plan["rows"]}
+    assert set(range(1, 7)) <= worlds and 7 not in worlds  # batch 4: 7 replicas of anything need 7 samples
+    assert {b["world_size"] for b in plan["best"]} == worlds and all(b["why"] for b in plan["best"])
+    assert all(r["predicted_samples_per_s"] > 0 for r in plan["rows"])
+    assert {v["label"] for v in plan["validation"]} == {"single process, 1 thread", "branch-parallel x2, m=1"}
+    assert all(v["measured_samples_per_s"] > 0 for v in plan["validation"])
+    assert (out / "plan.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(["bench", "plan", "--from", str(tmp_path / "missing.json"), "--out", str(out)]) == 1
