@@ -222,7 +222,7 @@ def run_plan_command(args: Any) -> dict[str, Any]:
         raise BenchmarkError(str(e)) from None
     costs, batch = Costs.of(result["costs"]), int(args.batch or result["batch"])
     micro = tuple(int(m) for m in args.micro_batches.split(","))
-    slow = _slowdown(result, cpu)
+    slow = _slowdown(result, cpu and not args.independent_ranks)
     rows, best = predict(costs, link, batch, args.gpus, micro, slow)
     validation = validate(result, costs, link, slow) if batch == result["batch"] else []
     doc = {"benchmark": "plan", "machine": machine(), "inputs_machine": result.get("machine"),
@@ -250,5 +250,7 @@ def add_arguments(parser: Any) -> None:
                         "link.intra_gbps, link.intra_latency_us, link.inter_gbps, link.inter_latency_us")
     parser.add_argument("--batch", type=int, default=0, help="global batch (0: the measured one)")
     parser.add_argument("--micro-batches", default="1,2,4", help="m values of the fan-in layouts")
+    parser.add_argument("--independent-ranks", action="store_true",
+                        help="every rank a device of its own (no CPU capacity slowdown): GPUs from CPU costs")
     parser.add_argument("--preset", default="quick", help="without --from: the config preset to measure")
     parser.add_argument("--device", default="", help="without --from: cpu | cuda | auto")

@@ -6,13 +6,15 @@
     parallelnet bench loss
     parallelnet bench memory-format       # what gpu.channels_last=auto measures, per image size
     parallelnet bench plan --gpus 64 --from report/bench/train.json   # layouts to 64 GPUs, validated
+    parallelnet bench scaling --out docs/results/bench   # trace + efficiency + plan (about 10 minutes)
     parallelnet bench all --dataroot worlds/mini --quick   # every benchmark, a step or two of each
 
 Each benchmark prints a table and writes JSON (and a PNG plot) under ``--out``. Timings on a shared
 machine are noisy: every table shows the spread over repeats, and the JSON records the machine, its
 load average and the date. A benchmark that cannot measure a figure it reports (``BenchmarkError``: nothing
 timed, or the two implementations it compares disagree) fails with one line saying why and exit code 1;
-``bench all`` runs every benchmark (the raster one needs ``--dataroot``: without it nothing runs, exit 2).
+``bench all`` runs every benchmark but ``plan`` and ``scaling`` (which read or rerun ``train``; the raster
+one needs ``--dataroot``: without it nothing runs, exit 2).
 """
 
 from __future__ import annotations
@@ -42,12 +44,18 @@ BENCHMARKS: dict[str, tuple[str, str, str]] = {
         "run_plan_command",
         "predicted samples/s of every layout at W = 1..--gpus from measured costs (--from train.json)",
     ),
+    "scaling": (
+        "launch.benchmarks.report",
+        "run_scaling_report",
+        "the README's scaling figures in one run: trace, efficiency against capacity and bound, plan",
+    ),
     "memory-format": (
         "launch.benchmarks.memory_format",
         "run_memory_format_benchmark",
         "channels_last vs contiguous per image size (what gpu.channels_last=auto measures)",
     ),
 }
+NOT_IN_ALL = ("plan", "scaling")  # they read (plan) or rerun (scaling) the train benchmark
 
 
 def _add_sub(sub: Any, name: str) -> None:
@@ -92,7 +100,7 @@ def _sub_args(name: str, args: argparse.Namespace) -> argparse.Namespace:
 def _run_all(args: argparse.Namespace) -> int:
     """``bench all``: every benchmark, each failure reported; -> 1 when any failed."""
     failed = []
-    for name in BENCHMARKS:
+    for name in (n for n in BENCHMARKS if n not in NOT_IN_ALL):
         try:
             _run_one(name, _sub_args(name, args))
         except Exception as e:  # report every benchmark, then fail
