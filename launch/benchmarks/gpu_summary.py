@@ -22,6 +22,15 @@ from data.atomic import atomic_write_json
 
 INFER_GOAL_MS = 1.0
 TRAIN_GOAL = 1000.0
+# what the figures are (launch/gpu_check.sh --dry-run prints the same)
+NOTES = [
+    "ms / scene and samples/s are compute only: synthetic batches on the GPU, no data loading or "
+    "rasterization (bench raster and a training run's data wait measure those)",
+    "bf16 rows: autocast bf16, loss in fp32; fp32 rows: matmuls strict fp32, convolutions TF32 "
+    "(cudnn.allow_tf32, torch's default; env.json records both flags)",
+    "one GPU cannot show NCCL point-to-point between ranks (needs 2 GPUs) nor a multi-GPU speed-up: "
+    "the runner's ranks here share one GPU, so their step times are not a scaling figure",
+]
 
 
 def _load(path: Path) -> dict[str, Any] | None:
@@ -113,8 +122,12 @@ def summarize(out: Path) -> dict[str, Any]:
     if r is not None:
         more, goals["training"] = train_rows(r)
         rows += more
+    plan = _load(out / "plan" / "plan.json")
+    for v in (plan or {}).get("validation", []):
+        rows.append((f"plan: {v['label']}", f"{v['predicted_samples_per_s']:.0f} predicted",
+                     f"{v['measured_samples_per_s']:.0f} measured", f"{100 * v['relative_error']:+.0f}%"))
     return {"env": _load(out / "env.json"), "steps": steps, "tests": tests, "goals": goals,
-            "rows": [list(x) for x in rows]}
+            "rows": [list(x) for x in rows], "notes": NOTES}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -132,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     env = record["env"] or {}
     console.print(f"machine: {env.get('gpu', '?')} x{env.get('gpus', '?')}, torch {env.get('torch', '?')} "
                   f"(CUDA {env.get('cuda', '?')}), {env.get('date', '?')}")
+    for note in NOTES:
+        console.print(f"note: {note}")
     missed = [k for k, v in record["goals"].items() if v is False]
     unmeasured = [k for k, v in record["goals"].items() if v is None]
     if missed:
