@@ -88,8 +88,13 @@ def test_paper_script_plans_the_epochs_that_fit_and_refuses_without_a_gpu(capsys
     from launch.experiments.gpu_paper import PAPER_EPOCHS, Plan, main
 
     plan = Plan("w", "v1.0-trainval", 12000, 480.0, rates={"parallelnet": 1000.0, "mtp": 3000.0})
-    plan.fit_epochs()  # 210 s of training: 12 s + 4 s an epoch
-    assert plan.epochs == {"parallelnet": 13, "mtp": 13} and plan.train_s("parallelnet") == 156.0
+    plan.fit_epochs()  # 210 s less 2 x 15 s of start-up: 12 s + 4 s an epoch, each + 3 s of validation
+    assert plan.epochs == {"parallelnet": 8, "mtp": 8} and plan.train_s("parallelnet") == 8 * 15 + 15
+    # the step budget of the time a training is given: exactly its epochs' steps for its planned time,
+    # fewer when it is given less (start-up, validation and checkpoints are not steps)
+    assert plan.step_budget("parallelnet", plan.train_s("parallelnet")) == 8 * 12000 // 100
+    assert plan.step_budget("parallelnet", 60.0) == (60 - 15 - 24) * 1000 // 100
+    assert plan.step_budget("mtp", 1.0) == 1
     plan.rates = {"parallelnet": 10.0, "mtp": 30.0}
     plan.fit_epochs()
     assert plan.epochs["parallelnet"] == 1  # never none
@@ -99,6 +104,8 @@ def test_paper_script_plans_the_epochs_that_fit_and_refuses_without_a_gpu(capsys
     assert main(["--dry-run", "--world", "/nonexistent", "--train-samples", "12000"]) == 0
     assert "of 20 epochs" in capsys.readouterr().out
     assert main(["--world", "/nonexistent"]) == 2  # no GPU here
+    script = (ROOT / "launch" / "gpu_paper.sh").read_text()
+    assert '--scratch "${SCRATCH:-/tmp/parallelnet-gpu-paper}"' in script  # checkpoints never under OUT
     assert "no CUDA device" in capsys.readouterr().err
 
 
