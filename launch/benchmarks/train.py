@@ -171,22 +171,33 @@ def slug(lay: Layout) -> str:
     return f"{lay.name}-x{lay.world}{dp}-m{lay.micro_batches}"
 
 
-def _capacity(args: Any, sw: _Sweep, rows: list[dict[str, Any]], console: Any) -> dict[str, Any] | None:
-    """The machine's capacity at every core count the rows use (``launch.benchmarks.capacity``), added
-    to each row as ``capacity``, ``of_capacity`` (speed-up / capacity) and ``of_bound``."""
+def _measure_capacity(args: Any, sw: _Sweep) -> dict[int, dict[str, Any]] | None:
+    """The machine's capacity at every core count of the sweep (``launch.benchmarks.capacity``)."""
     if args.skip_capacity or sw.gpus:
         return None
     from launch.benchmarks.capacity import machine_capacity
 
-    worlds = sorted({r["world"] * r["threads"] for r in rows})
-    cap = machine_capacity(sw.cfg, sw.batch, worlds, sw.warmup, max(sw.steps, 3))
+    worlds = sorted({lay.world * lay.threads for lay in sw.todo})
+    return machine_capacity(sw.cfg, sw.batch, worlds, sw.warmup, max(sw.steps, 3))
+
+
+def _capacity(before: dict[int, dict[str, Any]] | None, after: dict[int, dict[str, Any]] | None,
+              rows: list[dict[str, Any]], console: Any) -> dict[str, Any] | None:
+    """The capacity measured before and after the layouts (their mean: the load may drift while they
+    run), added to each row as ``capacity``, ``of_capacity`` (speed-up / capacity) and ``of_bound``."""
+    if before is None or after is None:
+        return None
+    cap = {w: {"capacity": (before[w]["capacity"] + after[w]["capacity"]) / 2, "before": before[w],
+               "after": after[w]} for w in before}
     for r in rows:
         c = cap[r["world"] * r["threads"]]["capacity"]
         r["capacity"] = c
         r["of_capacity"] = r["speedup"] / c
         r["of_bound"] = r["speedup"] / r["bound"] if not math.isnan(r["bound"]) else float("nan")
-    console.print("machine capacity (W single-thread processes, one branch fwd+bwd each): " + ", ".join(
-        f"W={w}: {c['capacity']:.2f}x" for w, c in sorted(cap.items())))
+    said = ", ".join(f"W={w}: {c['before']['capacity']:.2f}x / {c['after']['capacity']:.2f}x"
+                     for w, c in sorted(cap.items()))
+    console.print(f"machine capacity (W single-thread processes, one branch fwd+bwd each; before / after the "
+                  f"layouts): {said}")
     return {str(w): c for w, c in cap.items()}
 
 
@@ -265,6 +276,7 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
     costs = measure_costs(cfg, batch, sw.warmup, max(2, sw.steps // 2))
     stages = stages_of(costs)
     loads: list[float] = []
+    before = _measure_capacity(args, sw)
     extra = {"trace": "", "trace_steps": args.trace_steps}
     all_times = run_layouts(
         [BenchSpec(cfg, lay, batch, sw.warmup, sw.steps, sw.repeats,
@@ -276,7 +288,7 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
         ),
     )
     rows = _rows(sw.todo, all_times, batch, n, stages, loads)
-    capacity = _capacity(args, sw, rows, console)
+    capacity = _capacity(before, _measure_capacity(args, sw), rows, console)
     console.print(_scaling_table(rows, batch))
     bound_n = (n * stages["T_b"] + stages["T_f"]) / (stages["T_b"] + stages["T_f"])
     console.print(
