@@ -1,6 +1,6 @@
 """``bench scaling``: every figure of the README's scaling paragraph from one run, into one folder.
 
-    parallelnet bench scaling --out docs/results/bench      # about 10 minutes on an idle 2-core machine
+    parallelnet bench scaling --out docs/results/bench      # about 5 minutes on an idle 2-core machine
     parallelnet bench scaling --quick --out /tmp/scaling    # a step or two of each (tests)
 
 1. ``bench train --trace`` (the quick preset at its batch; every layout, the machine's capacity, the

@@ -6,7 +6,7 @@
     parallelnet bench loss
     parallelnet bench memory-format       # what gpu.channels_last=auto measures, per image size
     parallelnet bench plan --gpus 64 --from report/bench/train.json   # layouts to 64 GPUs, validated
-    parallelnet bench scaling --out docs/results/bench   # trace + efficiency + plan (about 10 minutes)
+    parallelnet bench scaling --out docs/results/bench   # trace + efficiency + plan (about 5 minutes idle)
     parallelnet bench all --dataroot worlds/mini --quick   # every benchmark, a step or two of each
 
 Each benchmark prints a table and writes JSON (and a PNG plot) under ``--out``. Timings on a shared
