@@ -1,11 +1,8 @@
 """``bench plan`` (launch/benchmarks/plan.py, plan_model.py): the model's formulas on costs whose answer is
-known by hand, the layouts the placement accepts, link overrides, and the command on a real ``bench train``
-result (its validation rows are the measured layouts)."""
+known by hand, the layouts the placement accepts, link overrides. The command on a real ``bench train``
+result is tested in tests/test_trace.py, on the traced benchmark's own train.json."""
 
 from __future__ import annotations
-
-import json
-from pathlib import Path
 
 import pytest
 
@@ -76,28 +73,3 @@ def test_link_settings_override_and_refuse() -> None:
                        ("link.inter_gbps=fast", "not a number"), ("link.speed=3", "unknown link")):
         with pytest.raises(ValueError, match=match):
             link_of([bad], cpu=False, cores=2)
-
-
-def test_plan_command_predicts_every_w_and_validates_the_measured_rows(tmp_path: Path) -> None:
-    """On a real ``bench train --quick`` result (test_trace's fixture is not shared across modules, so a
-    minimal one: the single process and branch-parallel x2, costs and capacity)."""
-    from launch.cli import main
-
-    bench = tmp_path / "bench"
-    assert main(["bench", "train", "--quick", "--only", "single1,branch", "--micro-batches", "1",
-                 "--skip-executors", "--out", str(bench)]) == 0
-    train = json.loads((bench / "train.json").read_text())
-    assert set(train["capacity"]) == {"1", "2"} and train["capacity"]["1"]["capacity"] == pytest.approx(1.0)
-    assert len(train["costs"]["branches"]) == 4 and train["costs"]["param_bytes"] > 0
-    out = tmp_path / "plan"
-    assert main(["bench", "plan", "--gpus", "8", "--from", str(bench / "train.json"), "--out", str(out),
-                 "--set", "link.intra=pcie"]) == 0
-    plan = json.loads((out / "plan.json").read_text())
-    worlds = {r["world_size"] for r in plan["rows"]}
-    assert set(range(1, 7)) <= worlds and 7 not in worlds  # batch 4: 7 replicas of anything need 7 samples
-    assert {b["world_size"] for b in plan["best"]} == worlds and all(b["why"] for b in plan["best"])
-    assert all(r["predicted_samples_per_s"] > 0 for r in plan["rows"])
-    assert {v["label"] for v in plan["validation"]} == {"single process, 1 thread", "branch-parallel x2, m=1"}
-    assert all(v["measured_samples_per_s"] > 0 for v in plan["validation"])
-    assert (out / "plan.png").read_bytes()[:4] == b"\x89PNG"
-    assert main(["bench", "plan", "--from", str(tmp_path / "missing.json"), "--out", str(out)]) == 1

@@ -1,5 +1,6 @@
 """The per-rank timeline (launch/training/trace.py, launch/training/gantt.py): ``bench train --trace`` over
-two real gloo ranks, the backward-span rule on the real tiny model, ``train.trace_steps`` in a real run."""
+two real gloo ranks, the backward-span rule on the real tiny model, ``train.trace_steps`` in a real run;
+and ``bench plan`` on that benchmark's train.json (its capacity, costs and measured rows)."""
 
 from __future__ import annotations
 
@@ -29,8 +30,8 @@ def _spans(path: Path, step: int) -> dict[str, list[tuple[float, float]]]:
 @pytest.fixture(scope="module")
 def bench_trace(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("bench-trace")
-    cmd = [sys.executable, str(ROOT / "launch" / "bench.py"), "train", "--quick", "--only", "branch",
-           "--micro-batches", "1", "--skip-executors", "--skip-capacity", "--trace-steps", "2",
+    cmd = [sys.executable, str(ROOT / "launch" / "bench.py"), "train", "--quick", "--only", "single1,branch",
+           "--micro-batches", "1", "--skip-executors", "--trace-steps", "2",
            "--out", str(out), "--trace", str(out / "trace")]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=BENCH_TIMEOUT_S, env=subprocess_env())
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
@@ -120,3 +121,25 @@ def test_a_training_run_traces_its_trace_steps(mini_world: Path, quick_cache: Pa
     bd = breakdown(trace, 3)
     assert bd["data_ms"] > 0 and bd["forward_ms"] > 0 and bd["busy_ms"] <= bd["step_ms"]
     assert (out / "trace" / "step.png").stat().st_size > 10_000
+
+
+def test_plan_command_predicts_every_w_and_validates_the_measured_rows(bench_trace: Path,
+                                                                       tmp_path: Path) -> None:
+    from launch.cli import main
+
+    bench = bench_trace
+    train = json.loads((bench / "train.json").read_text())
+    assert set(train["capacity"]) == {"1", "2"} and train["capacity"]["1"]["capacity"] == pytest.approx(1.0)
+    assert len(train["costs"]["branches"]) == 4 and train["costs"]["param_bytes"] > 0
+    out = tmp_path / "plan"
+    assert main(["bench", "plan", "--gpus", "8", "--from", str(bench / "train.json"), "--out", str(out),
+                 "--set", "link.intra=pcie"]) == 0
+    plan = json.loads((out / "plan.json").read_text())
+    worlds = {r["world_size"] for r in plan["rows"]}
+    assert set(range(1, 7)) <= worlds and 7 not in worlds  # batch 4: 7 replicas of anything need 7 samples
+    assert {b["world_size"] for b in plan["best"]} == worlds and all(b["why"] for b in plan["best"])
+    assert all(r["predicted_samples_per_s"] > 0 for r in plan["rows"])
+    assert {v["label"] for v in plan["validation"]} == {"single process, 1 thread", "branch-parallel x2, m=1"}
+    assert all(v["measured_samples_per_s"] > 0 for v in plan["validation"])
+    assert (out / "plan.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(["bench", "plan", "--from", str(tmp_path / "missing.json"), "--out", str(out)]) == 1

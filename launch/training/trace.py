@@ -345,8 +345,10 @@ class RunTrace:
         """From ``train.trace_steps`` and the run's engine (its ``model``, ``device``, ``synchronize``).
 
         :raises ValueError: ``text`` is not a list of steps (``parse_trace_steps``)."""
-        return cls(parse_trace_steps(text), getattr(engine, "model", None), engine.device, folder,
-                   engine.synchronize)
+        steps = parse_trace_steps(text)
+        if not steps:  # untraced: the engine is not looked at
+            return cls([], None, torch.device("cpu"), folder, None)
+        return cls(steps, getattr(engine, "model", None), engine.device, folder, engine.synchronize)
 
     def start(self, index: int) -> None:
         """Step ``index`` (1-based) begins: traced when listed (hooks on until :meth:`stop`)."""
