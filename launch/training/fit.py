@@ -179,7 +179,7 @@ class _Fit:
         kept = self.batches_to_train(batches)
         loader = make_loader(self.train_set, [rows for _, rows in kept], self.cfg.data.num_workers,
                              t.seed * 7919 + st.epoch, pin_memory=self.engine.device.type == "cuda")
-        for (bi, _), batch in zip(kept, loader, strict=True):
+        for (bi, _), batch in zip(kept, self.trace.batches(loader), strict=True):  # i37: data waits traced
             self.train_step(batch, bi, len(batches[bi]))
             if t.max_steps and st.step >= t.max_steps and bi + 1 < len(batches):
                 self.validate(partial=True)

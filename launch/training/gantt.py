@@ -5,7 +5,8 @@
     breakdown(traces[0], step)   # {"step_ms":..., "forward_ms":..., "wait_ms":..., "idle_ms":...}
 
 Colours are the span categories of ``launch.training.trace``; the white gaps inside a step are time the
-tracer did not see (Python between spans, allocator, the autograd engine's own work).
+tracer did not see (Python between spans, allocator, the autograd engine's own work); a data wait (the
+loader, between two traced steps) is drawn before its step.
 """
 
 from __future__ import annotations
@@ -99,8 +100,6 @@ def draw_gantt(traces: list[StepTrace], step: int, path: Path, title: str) -> No
                 ax.broken_barh([(1000 * (a - t0), 1000 * (b - a))], (y - 0.42, 0.84), facecolors="none",
                                edgecolors="black", linewidth=0.8)
                 continue
-            if cat == "data":
-                continue
             lane = (y - 0.35, 0.7) if cat not in ("send", "collective") else (y - 0.42, 0.2)
             ax.broken_barh([(1000 * (a - t0), 1000 * (b - a))], lane, facecolors=COLOURS[cat],
                            edgecolors="white", linewidth=0.3)
@@ -113,7 +112,7 @@ def draw_gantt(traces: list[StepTrace], step: int, path: Path, title: str) -> No
                 f" busy {bd['busy_ms']:.0f} / wait {bd['wait_ms']:.0f} / untraced {bd['idle_ms']:.0f} ms",
                 fontsize=7, va="center")
     ax.set_yticks(range(len(traces)), [f"rank {t.rank}" for t in reversed(traces)])
-    ax.set_xlabel(f"ms since step {step} began (earliest rank)")
+    ax.set_xlabel(f"ms since step {step} began (earliest rank; a data wait comes before its step)")
     ax.set_title(title, fontsize=9)
     ax.grid(axis="x", alpha=0.3)
     used = {c for t in traces for _, c, *_ in _step_spans(t, step)}

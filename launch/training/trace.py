@@ -9,9 +9,9 @@
 
 Spans: each branch's forward and backward, the fusion's forward and the fusion + loss backward, the loss,
 every point-to-point message (the post of a send, the wait of a send or receive, with its peer), the
-collectives of ``parallel_backbones.wire.Link``, the optimizer step and the data wait (the time between
-two traced steps' ends and starts, what the loop spent getting the next batch). A backward span runs from
-the first gradient reaching the module's output to the last gradient accumulated into its parameters.
+collectives of ``parallel_backbones.wire.Link``, the optimizer step and, in a training run
+(:class:`RunTrace`), the data wait (the loop's wait on the loader for the step's batch). A backward span
+runs from the first gradient at the module's output to the last gradient accumulated into its parameters.
 Times are host clocks on CPU and CUDA events on a CUDA device (resolved once, when written); the host
 clock is ``CLOCK_MONOTONIC``, shared by the ranks of one machine. The JSON loads in Perfetto and
 ``chrome://tracing``; ``launch.training.gantt`` draws one step of every rank. docs/distributed.md.
@@ -22,7 +22,7 @@ from __future__ import annotations
 import contextlib
 import json
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -122,11 +122,8 @@ class Tracer:
 
     @contextlib.contextmanager
     def step(self, index: int, barrier: Callable[[], None] | None = None) -> Iterator[None]:
-        """Trace step ``index``; the time since the previous traced step ended is its ``data wait``;
-        ``barrier`` (every rank's) then aligns the ranks' step starts."""
+        """Trace step ``index``; ``barrier`` (every rank's) first aligns the ranks' step starts."""
         self.current = index
-        if self.last_end is not None:
-            self.spans.append(Span("data wait", "data", index, self.last_end, self.now()))
         if barrier is not None:  # ranks start the step together (outside the step's span)
             barrier()
         span = self.begin(f"step {index}", "step")
@@ -339,6 +336,23 @@ class RunTrace:
         self.tracer = Tracer(self.rank, device) if steps else None
         self._stack: contextlib.ExitStack | None = None
         self._index = 0
+        self._data: tuple[Any, Any] | None = None  # the last batch's wait on the loader
+
+    def batches(self, loader: Iterable[Any]) -> Iterator[Any]:
+        """``loader``'s batches; when tracing, the wait for each one becomes the ``data wait`` span of the
+        step that follows it."""
+        if self.tracer is None:
+            yield from loader
+            return
+        it = iter(loader)
+        while True:
+            t0 = self.tracer.now()
+            try:
+                batch = next(it)
+            except StopIteration:
+                return
+            self._data = (t0, self.tracer.now())
+            yield batch
 
     @classmethod
     def of(cls, text: str | Sequence[int], engine: Any, folder: Path) -> RunTrace:
@@ -358,6 +372,8 @@ class RunTrace:
         self._stack.enter_context(self.tracer.attached(self.model))
         self._stack.enter_context(self.tracer.step(index, self.barrier))
         self._index = index
+        if self._data is not None:
+            self.tracer.spans.append(Span("data wait", "data", index, *self._data))
 
     def stop(self) -> None:
         """The step that :meth:`start` began has ended (its optimizer step done)."""
