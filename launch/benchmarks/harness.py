@@ -146,6 +146,18 @@ def trace_steps(spec: BenchSpec, model: nn.Module, step: Callable[[], None], dev
     return tracer.write(Path(spec.extra["trace"]))
 
 
+def _trace_or_note(spec: BenchSpec, model: nn.Module, step: Callable[[], None], device: torch.device,
+                   barrier: Callable[[], None] | None) -> None:
+    """:func:`trace_steps`; a tracing failure costs only the trace (its reason in ``trace-error.txt``),
+    never the timings already measured."""
+    try:
+        trace_steps(spec, model, step, device, barrier)
+    except Exception as e:  # noqa: BLE001 - the benchmark's figures stand without the timeline
+        folder = Path(spec.extra["trace"])
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "trace-error.txt").write_text(f"{type(e).__name__}: {e}\n")
+
+
 class _WithHypotheses(nn.Module):
     """``forward`` returning ``forward_with_hypotheses`` so DDP sees the full training graph."""
 
@@ -179,7 +191,7 @@ def _run_spec(spec: BenchSpec, device: torch.device, distributed: bool) -> list[
             step_fn = _fan_in_step(spec, model, loss_fn, data, device)
         times = time_steps(step_fn, spec.warmup, spec.steps, spec.repeats, device, barrier)
         if spec.extra.get("trace"):
-            trace_steps(spec, model, step_fn, device, barrier)
+            _trace_or_note(spec, model, step_fn, device, barrier)
         return times
     finally:
         torch.set_num_threads(threads)
