@@ -215,9 +215,13 @@ def _traces(args: Any, sw: _Sweep, console: Any) -> dict[str, Any] | None:
         if not traces:
             continue
         step = args.trace_steps
-        draw_gantt(traces, step, folder / "step.png", f"{lay.label}: step {step} of every rank "
-                   f"(global batch {sw.batch}, {sw.cores} cores)")
-        out[slug(lay)] = {"label": lay.label, "step": step, "ranks": step_summary(traces, step)}
+        try:
+            draw_gantt(traces, step, folder / "step.png", f"{lay.label}: step {step} of every rank "
+                       f"(global batch {sw.batch}, {sw.cores} cores)")
+            out[slug(lay)] = {"label": lay.label, "step": step, "ranks": step_summary(traces, step)}
+        except (ValueError, KeyError) as e:  # a rank's trace short of the step: the timings stand
+            out[slug(lay)] = {"label": lay.label, "error": f"{type(e).__name__}: {e}"}
+            continue
         console.print(f"trace of {lay.label}: {folder}/trace-rank*.json, {folder / 'step.png'}")
     return out
 
