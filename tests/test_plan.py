@@ -73,3 +73,36 @@ def test_link_settings_override_and_refuse() -> None:
                        ("link.inter_gbps=fast", "not a number"), ("link.speed=3", "unknown link")):
         with pytest.raises(ValueError, match=match):
             link_of([bad], cpu=False, cores=2)
+
+
+def _row(label: str, layout: str, sps: float, **extra: float) -> dict:
+    return {"label": label, "layout": layout, "world": 2, "threads": 1, "samples_per_s": sps, "min": sps,
+            "max": sps, "speedup": sps / 10, "bound": extra.pop("bound", float("nan")), **extra}
+
+
+def test_the_goal_verdict_reads_capacity_and_the_rivals_of_the_same_run() -> None:
+    from launch.benchmarks.report import efficiency_markdown, goal
+
+    rows = [_row("DDP x2", "ddp", 15.0, capacity=1.8, of_capacity=0.83),
+            _row("single process, 2 threads", "single", 14.0, capacity=1.8, of_capacity=0.78),
+            _row("branch-parallel x2, m=1", "branch", 17.0, capacity=1.8, of_capacity=0.94, bound=1.9,
+                 of_bound=0.89),
+            _row("branch-parallel x2, m=2", "branch", 16.0, capacity=1.8, of_capacity=0.89, bound=1.9,
+                 of_bound=0.84)]
+    assert goal(rows).startswith("goal met: branch-parallel x2, m=1 at 0.94")
+    rows[0]["samples_per_s"] = 18.0  # DDP ahead: not met, whatever the capacity says
+    assert goal(rows).startswith("goal NOT met") and "not ahead of DDP x2 (18.0/s)" in goal(rows)
+    rows[0]["samples_per_s"], rows[2]["of_capacity"] = 15.0, 0.85
+    assert goal(rows).startswith("goal NOT met")
+    assert goal([r for r in rows if r["layout"] != "branch"]).startswith("goal not measured")
+    train = {"machine": {"date": "d", "processor": "cpu", "cores": 2, "torch": "t", "load_avg": 0.1},
+             "batch": 32, "rows": rows}
+    plan = {"validation": [{"label": "DDP x2", "predicted_samples_per_s": 16.0,
+                            "measured_samples_per_s": 15.0, "relative_error": 1 / 15}]}
+    best = {"best": [{"world_size": w, "layout": "x", "predicted_samples_per_s": 10.0 * w, "why": "y"}
+                     for w in range(1, 65)]}
+    text = efficiency_markdown(train, plan, best)
+    assert "| branch-parallel x2, m=1 | 2 | 17.0 (17.0..17.0) | 1.70x | 1.80x | 0.85 | 1.90 | 0.89 |" in text
+    assert "| DDP x2 | 16.0 | 15.0 | +7% |" in text
+    assert [line.split("|")[1].strip() for line in text.splitlines() if line.startswith("| ") and
+            line.endswith("| y |")] == ["1", "4", "8", "16", "64"]
