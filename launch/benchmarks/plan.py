@@ -206,6 +206,21 @@ def _print(console: Any, best: list[dict[str, Any]], validation: list[dict[str, 
         console.print(table)
 
 
+def _notes(result: dict[str, Any], cpu: bool, args: Any) -> list[str]:
+    """What the predictions assume that a reader could miss."""
+    notes = []
+    if cpu and not args.independent_ranks and not result.get("capacity"):
+        notes.append("costs measured on a CPU without its capacity: every rank is counted as a core of its "
+                     "own (run bench train and plan --from its train.json for this machine's capacity)")
+    if cpu and args.independent_ranks:
+        notes.append("CPU costs on independent ranks: the shape of the curves, not any GPU's samples/s")
+    if cpu and not args.independent_ranks and result.get("capacity"):
+        top = max(int(w) for w in result["capacity"])
+        notes.append(f"capacity measured up to W = {top}; beyond it taken as flat (more ranks than cores "
+                     "give nothing)")
+    return notes
+
+
 def run_plan_command(args: Any) -> dict[str, Any]:
     """``bench plan``: -> the ``plan.json`` document (also written to ``--out``).
 
@@ -227,7 +242,8 @@ def run_plan_command(args: Any) -> dict[str, Any]:
     validation = validate(result, costs, link, slow) if batch == result["batch"] else []
     doc = {"benchmark": "plan", "machine": machine(), "inputs_machine": result.get("machine"),
            "batch": batch, "link": link.as_dict(),
-           "costs_device": result["costs"]["device"], "rows": rows, "best": best, "validation": validation}
+           "costs_device": result["costs"]["device"], "rows": rows, "best": best, "validation": validation,
+           "notes": _notes(result, cpu, args)}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(doc, out / "plan.json")
@@ -237,6 +253,8 @@ def run_plan_command(args: Any) -> dict[str, Any]:
     _plot(rows, validation, out / "plan.png", title, len(costs.branches))
     console = Console(width=max(120, Console().width))
     _print(console, best, validation)
+    for note in doc["notes"]:
+        console.print(f"note: {note}")
     console.print(f"wrote {out / 'plan.json'} and {out / 'plan.png'}")
     return doc
 
