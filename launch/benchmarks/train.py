@@ -183,12 +183,14 @@ def _measure_capacity(args: Any, sw: _Sweep) -> dict[int, dict[str, Any]] | None
 
 def _capacity(before: dict[int, dict[str, Any]] | None, after: dict[int, dict[str, Any]] | None,
               rows: list[dict[str, Any]], console: Any) -> dict[str, Any] | None:
-    """The capacity measured before and after the layouts (their mean: the load may drift while they
-    run), added to each row as ``capacity``, ``of_capacity`` (speed-up / capacity) and ``of_bound``."""
-    if before is None or after is None:
+    """The capacity measured before (``None``: not measured) and after the layouts (their mean: the load
+    may drift while they run), added to each row as ``capacity``, ``of_capacity`` (speed-up / capacity)
+    and ``of_bound``."""
+    if after is None:
         return None
+    before = before or after
     cap = {w: {"capacity": (before[w]["capacity"] + after[w]["capacity"]) / 2, "before": before[w],
-               "after": after[w]} for w in before}
+               "after": after[w]} for w in after}
     for r in rows:
         c = cap[r["world"] * r["threads"]]["capacity"]
         r["capacity"] = c
@@ -280,7 +282,7 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
     costs = measure_costs(cfg, batch, sw.warmup, max(2, sw.steps // 2))
     stages = stages_of(costs)
     loads: list[float] = []
-    before = _measure_capacity(args, sw)
+    before = None if args.quick else _measure_capacity(args, sw)  # --quick: once, after the layouts
     extra = {"trace": "", "trace_steps": args.trace_steps}
     all_times = run_layouts(
         [BenchSpec(cfg, lay, batch, sw.warmup, sw.steps, sw.repeats,
