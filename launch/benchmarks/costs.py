@@ -27,18 +27,19 @@ def _median(fn: Callable[[], None], warmup: int, steps: int, dev: torch.device) 
 
 
 def _branch_costs(model: Any, data: dict[str, torch.Tensor], half: int, warmup: int, steps: int,
-                  dev: torch.device) -> list[dict[str, Any]]:
+                  dev: torch.device, amp: Callable[[], Any]) -> list[dict[str, Any]]:
     from parallel_backbones.wire import Layout
 
     out = []
     full = data["images"].shape[0]
     for i, branch in enumerate(model.branches):
         def step(b: int, i: int = i, branch: Any = branch) -> None:
-            res = branch(data["images"][:b, i], data["state"][:b])
+            with amp():
+                res = branch(data["images"][:b, i], data["state"][:b])
             torch.autograd.backward(list(res), [torch.ones_like(f) for f in res])
 
         def forward(i: int = i, branch: Any = branch) -> None:
-            with torch.no_grad():
+            with torch.no_grad(), amp():
                 branch(data["images"][:, i], data["state"])
 
         with torch.no_grad():
@@ -54,13 +55,15 @@ def _branch_costs(model: Any, data: dict[str, torch.Tensor], half: int, warmup: 
 
 
 def _fusion_costs(model: Any, loss_fn: Any, data: dict[str, torch.Tensor], half: int, warmup: int,
-                  steps: int, dev: torch.device) -> dict[str, Any]:
+                  steps: int, dev: torch.device, amp: Callable[[], Any]) -> dict[str, Any]:
     with torch.no_grad():
         hyps = [b(data["images"][:, i], data["state"]) for i, b in enumerate(model.branches)]
 
     def step(b: int) -> None:
         leaves = [type(h)(*[f[:b].detach().requires_grad_() for f in h]) for h in hyps]
-        loss, _ = loss_fn.fan_in(model.fuse(leaves), leaves, data["target"][:b])
+        with amp():
+            fused = model.fuse(leaves)
+        loss, _ = loss_fn.fan_in(fused, leaves, data["target"][:b])  # float32 (ModelLoss)
         loss.backward()
 
     full = data["images"].shape[0]
@@ -83,8 +86,10 @@ def _optimizer_cost(model: Any, cfg: Any, warmup: int, steps: int, dev: torch.de
 
 def measure_costs(cfg: Any, batch: int, warmup: int, steps: int) -> dict[str, Any]:
     """Per-branch and fusion forward + backward times, the optimizer step and the sizes, at 1 thread
-    (the CPU) or on the GPU; the RNG is reseeded, the model thrown away. -> a JSON-able dict."""
+    (the CPU) or on the GPU, under the ``[gpu]`` settings the layouts run with (memory format, bf16
+    autocast); the RNG is reseeded, the model thrown away. -> a JSON-able dict."""
     from launch.training.build import model_for_data, seed_everything
+    from launch.training.gpu import autocast_factory, prepare_model
     from parallel_backbones.engine import ModelLoss
 
     threads = torch.get_num_threads()
@@ -92,13 +97,14 @@ def measure_costs(cfg: Any, batch: int, warmup: int, steps: int) -> dict[str, An
     try:
         seed_everything(cfg.train.seed)
         dev = device_of(cfg)
-        model = model_for_data(cfg, None).to(dev)
+        model = prepare_model(model_for_data(cfg, None).to(dev), cfg.gpu, dev, compiled=False)
         data = {k: v.to(dev) for k, v in synthetic_batch(cfg, batch).items()}
-        half = max(1, batch // 2)
+        half, amp = max(1, batch // 2), autocast_factory(cfg.gpu, dev)
+        loss_fn = ModelLoss.of(model, cfg.loss)
         return {
-            "batch": batch, "half_batch": half, "device": str(dev),
-            "branches": _branch_costs(model, data, half, warmup, steps, dev),
-            "fusion": _fusion_costs(model, ModelLoss.of(model, cfg.loss), data, half, warmup, steps, dev),
+            "batch": batch, "half_batch": half, "device": str(dev), "autocast": cfg.gpu.autocast,
+            "branches": _branch_costs(model, data, half, warmup, steps, dev, amp),
+            "fusion": _fusion_costs(model, loss_fn, data, half, warmup, steps, dev, amp),
             "optimizer_s": _optimizer_cost(model, cfg, warmup, steps, dev),
             "param_bytes": 4 * sum(p.numel() for p in model.parameters() if p.requires_grad),
         }
