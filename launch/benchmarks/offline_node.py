@@ -185,7 +185,12 @@ def main(argv: list[str] | None = None) -> int:
     if cmd == "wheels" and len(args) == 2:
         lines = os.environ.get("OFFLINE_NOT_CARRIED", "").splitlines()
         not_carried = dict(line.split("\t", 1) for line in lines if line)
-        bad = unmet_requirements(Path(args[0]), args[1], _env_set("OFFLINE_IMAGE_PACKAGES"), not_carried)
+        try:
+            bad = unmet_requirements(Path(args[0]), args[1], _env_set("OFFLINE_IMAGE_PACKAGES"), not_carried)
+        except ModuleNotFoundError as e:
+            print(f"offline_node: the wheels check needs {e.name!r}: pip install packaging, or set "
+                  "PIP_PYTHON to a Python that has it (e.g. .venv/bin/python)", file=sys.stderr)
+            return 1
         return _report(bad, "unmet requirements")
     if cmd == "world" and len(args) == 1:
         problem = world_problem(Path(args[0]))
