@@ -106,3 +106,15 @@ def test_the_goal_verdict_reads_capacity_and_the_rivals_of_the_same_run() -> Non
     assert "| DDP x2 | 16.0 | 15.0 | +7% |" in text
     assert [line.split("|")[1].strip() for line in text.splitlines() if line.startswith("| ") and
             line.endswith("| y |")] == ["1", "4", "8", "16", "64"]
+
+
+def test_on_gpus_the_gradient_all_reduce_hides_behind_the_backward_but_its_last_bucket() -> None:
+    heavy = Costs(**{**FLAT.__dict__, "branch_params": (20_000_000,) * 4})  # 320 MB of gradients
+    slow_link = LinkModel.named("pcie", "pcie")
+    hidden = LinkModel.named("pcie", "pcie", overlap=True)
+    full = slow_link.all_reduce(4 * heavy.params, [0, 1])
+    backward = 4 * 0.01 * 0.75
+    assert step_s(LayoutPlan(0, 2), heavy, slow_link, 8) == pytest.approx(0.046 + full)
+    exposed = max(full - backward, hidden.all_reduce(25 * 2**20, [0, 1]))
+    assert step_s(LayoutPlan(0, 2), heavy, hidden, 8) == pytest.approx(0.046 + exposed)
+    assert link_of([], cpu=False, cores=2).overlap and not link_of([], cpu=True, cores=2).overlap

@@ -53,7 +53,7 @@ def link_of(sets: list[str], cpu: bool, cores: int) -> LinkModel:
                 numbers[key] = float(value)
             except ValueError:
                 raise ValueError(f"--set {item!r}: {value!r} is not a number") from None
-    return LinkModel.named(named["intra"], named["inter"], per_node, **numbers)
+    return LinkModel.named(named["intra"], named["inter"], per_node, not cpu, **numbers)
 
 
 def _slowdown(result: dict[str, Any], cpu: bool) -> Any:

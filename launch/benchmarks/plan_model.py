@@ -27,6 +27,9 @@ LINKS: dict[str, tuple[float, float]] = {
 }
 
 
+DDP_BUCKET_BYTES = 25 * 2**20  # DistributedDataParallel's default bucket_cap_mb
+
+
 @dataclass(frozen=True)
 class Affine:
     """Seconds of one call on ``b`` samples: ``a + k b``."""
@@ -87,9 +90,11 @@ class LinkModel:
     inter_lat: float
     gpus_per_node: int = 8
     names: tuple[str, str] = ("", "")
+    overlap: bool = False  # gradient all-reduces overlap the backward (NCCL on GPUs; not gloo on busy CPUs)
 
     @classmethod
-    def named(cls, intra: str, inter: str, gpus_per_node: int = 8, **override: float) -> LinkModel:
+    def named(cls, intra: str, inter: str, gpus_per_node: int = 8, overlap: bool = False,
+              **override: float) -> LinkModel:
         """``LINKS[intra]`` / ``LINKS[inter]``, then ``intra_gbps``, ``intra_latency_us``, ``inter_gbps``,
         ``inter_latency_us`` overrides.
 
@@ -106,12 +111,21 @@ class LinkModel:
         (ib, il), (xb, xl) = LINKS[intra], LINKS[inter]
         g = override.get
         return cls(1e9 * g("intra_gbps", ib), 1e-6 * g("intra_latency_us", il), 1e9 * g("inter_gbps", xb),
-                   1e-6 * g("inter_latency_us", xl), gpus_per_node, (intra, inter))
+                   1e-6 * g("inter_latency_us", xl), gpus_per_node, (intra, inter), overlap)
 
     def as_dict(self) -> dict[str, Any]:
         return {"intra": self.names[0], "inter": self.names[1], "intra_gbps": self.intra_bw / 1e9,
                 "intra_latency_us": self.intra_lat * 1e6, "inter_gbps": self.inter_bw / 1e9,
-                "inter_latency_us": self.inter_lat * 1e6, "gpus_per_node": self.gpus_per_node}
+                "inter_latency_us": self.inter_lat * 1e6, "gpus_per_node": self.gpus_per_node,
+                "overlap": self.overlap}
+
+    def gradient_sync(self, nbytes: float, ranks: list[int], backward_s: float) -> float:
+        """The exposed part of a DDP gradient all-reduce of ``nbytes``: all of it, or with ``overlap`` what
+        the backward (``backward_s``) does not hide, at least the last bucket's."""
+        full = self.all_reduce(nbytes, ranks)
+        if not self.overlap:
+            return full
+        return max(full - backward_s, self.all_reduce(min(nbytes, DDP_BUCKET_BYTES), ranks))
 
     def _between(self, ranks: list[int]) -> tuple[float, float]:
         nodes = {r // self.gpus_per_node for r in ranks}
@@ -164,7 +178,9 @@ def row_blocks(n: int, rows: int) -> list[list[int]]:
 def _ddp_step(p: LayoutPlan, c: Costs, link: LinkModel, batch: int, slow: float) -> float:
     b = batch / p.dp
     compute = sum(f(b) for f in c.branches) + c.fusion(b)
-    return slow * (compute + c.optimizer(c.params)) + link.all_reduce(4 * c.params, list(range(p.dp)))
+    backward = slow * sum(f(b) * (1 - phi) for f, phi in zip(c.branches, c.forward_share, strict=True))
+    return slow * (compute + c.optimizer(c.params)) + link.gradient_sync(4 * c.params, list(range(p.dp)),
+                                                                         backward)
 
 
 @dataclass
@@ -219,7 +235,7 @@ def _fan_in_step(p: LayoutPlan, c: Costs, link: LinkModel, batch: int, slow: flo
         r.done = bt
     ranks = [r.rank + d for r in rows for d in range(p.dp)]
     end = max(r.done for r in rows) + link.all_reduce(16, ranks)
-    grads = max(link.all_reduce(4 * r.params, [r.rank + d for d in range(p.dp)]) for r in rows)
+    grads = max(link.gradient_sync(4 * r.params, [r.rank + d for d in range(p.dp)], m * r.bwd) for r in rows)
     return end + grads + slow * max(c.optimizer(r.params) for r in rows)
 
 
