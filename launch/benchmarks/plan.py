@@ -166,8 +166,8 @@ def _plot(rows: list[dict[str, Any]], validation: list[dict[str, Any]], path: Pa
     best: dict[int, float] = {}
     for r in rows:
         best[r["world_size"]] = max(best.get(r["world_size"], 0.0), r["predicted_samples_per_s"])
-    ax.plot(sorted(best), [best[w] for w in sorted(best)], color="black", lw=2.5, alpha=0.35,
-            label="best layout at each W")
+    ax.scatter(sorted(best), [best[w] for w in sorted(best)], color="black", s=40, alpha=0.25, zorder=1,
+               label="best layout at each W (any rows x dp)")
     for key, cur in sorted(curves.items()):
         ax.plot(sorted(cur), [cur[w] for w in sorted(cur)], marker="o", ms=3, label=key)
     for v in validation:
