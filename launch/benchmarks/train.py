@@ -225,7 +225,24 @@ def _traces(args: Any, sw: _Sweep, console: Any) -> dict[str, Any] | None:
             out[slug(lay)] = {"label": lay.label, "error": f"{type(e).__name__}: {e}"}
             continue
         console.print(f"trace of {lay.label}: {folder}/trace-rank*.json, {folder / 'step.png'}")
+    console.print(_trace_table(out))
     return out
+
+
+def _trace_table(traces: dict[str, Any]) -> Any:
+    """Where a traced step's time went, a rank a row (ms)."""
+    from rich.table import Table
+
+    cols = ("step", "forward", "backward", "fusion", "loss", "wait", "send", "collective", "optimizer",
+            "idle")
+    table = Table(title="one traced step, ms a rank (idle: inside the step, no span)")
+    table.add_column("layout / rank")
+    for col in cols:
+        table.add_column(col, justify="right")
+    for rec in traces.values():
+        for r in rec.get("ranks", []):
+            table.add_row(f"{rec['label']} / {r['rank']}", *(f"{r[f'{c}_ms']:.1f}" for c in cols))
+    return table
 
 
 @dataclass
