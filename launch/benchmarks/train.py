@@ -10,8 +10,9 @@ or the single process at 1 thread and at all cores). After ``--warmup`` steps, e
 ``--repeats`` x ``--steps`` is timed on rank 0; samples/s is the global batch over the median step
 time of a repeat, reported as the median over repeats with the min..max spread.
 
-Also measured in this process (1 thread): ``T_b``, one branch's forward+backward on the global batch,
-and ``T_f``, the fusion + loss forward+backward, giving the ideal bound of the fan-in for ``W`` ranks,
+Also measured in this process (1 thread, ``launch.benchmarks.costs``): each branch's forward+backward
+(``T_b`` their mean) on the global batch and the fusion + loss's (``T_f``), the inputs of ``bench plan``
+and of the ideal bound of the fan-in for ``W`` ranks,
 ``(N T_b + T_f) / (ceil(N / W) T_b + T_f)`` (for ``W = N`` the issue's ``(N T_b + T_f) / (T_b + T_f)``).
 
 Last, the branch-executor comparison (``executor_comparison``: sequential / streams / batched in one
@@ -24,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import statistics
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,23 +32,19 @@ from typing import Any
 import torch
 
 from data.atomic import atomic_path
+from launch.benchmarks.costs import measure_costs, stages_of
 from launch.benchmarks.executors import executor_comparison, print_executor_table
 from launch.benchmarks.harness import (
     BenchSpec,
     Layout,
     add_device_arguments,
-    device_of,
     machine,
     make_config,
     run_layouts,
     summarize,
-    synthetic_batch,
-    time_steps,
     write_json,
 )
-from launch.training.build import model_for_data, seed_everything
 from parallel_backbones.distributed import available_cores
-from parallel_backbones.engine import ModelLoss
 
 
 def _family(lay: Layout) -> str:
@@ -56,36 +52,6 @@ def _family(lay: Layout) -> str:
     if lay.name == "single":
         return "single1" if lay.threads == 1 else "singleN"
     return lay.name
-
-
-def stage_times(cfg: Any, batch: int, warmup: int, steps: int) -> dict[str, float]:
-    """``T_b`` (one branch fwd+bwd) and ``T_f`` (fusion + loss fwd+bwd) at 1 thread, in seconds."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        seed_everything(cfg.train.seed)
-        dev = device_of(cfg)  # the CPU at 1 thread, or the GPU
-        model = model_for_data(cfg, None).to(dev)
-        loss_fn = ModelLoss.of(model, cfg.loss)
-        data = {k: v.to(dev) for k, v in synthetic_batch(cfg, batch).items()}
-        branch = model.branches[0]
-        with torch.no_grad():
-            hyps = [b(data["images"][:, i], data["state"]) for i, b in enumerate(model.branches)]
-
-        def branch_step() -> None:
-            out = branch(data["images"][:, 0], data["state"])
-            torch.autograd.backward(list(out), [torch.ones_like(f) for f in out])
-
-        def fusion_step() -> None:
-            leaves = [type(h)(*[f.detach().requires_grad_() for f in h]) for h in hyps]
-            loss, _ = loss_fn.fan_in(model.fuse(leaves), leaves, data["target"])
-            loss.backward()
-
-        tb = statistics.median(statistics.median(r) for r in time_steps(branch_step, warmup, steps, 1, dev))
-        tf = statistics.median(statistics.median(r) for r in time_steps(fusion_step, warmup, steps, 1, dev))
-    finally:
-        torch.set_num_threads(threads)
-    return {"T_b": tb, "T_f": tf}
 
 
 def layouts(n_branches: int, max_world: int, cores: int, micro: list[int], gpus: int = 0) -> list[Layout]:
@@ -173,9 +139,14 @@ def _scaling_table(rows: list[dict[str, Any]], batch: int) -> Any:
     from rich.table import Table
 
     table = Table(title=f"training strong scaling (global batch {batch})")
-    for col in ("layout", "cores", "samples/s", "spread", "step ms", "speedup", "efficiency", "fan-in bound"):
+    for col in ("layout", "cores", "samples/s", "spread", "step ms", "speedup", "efficiency", "fan-in bound",
+                "capacity", "of capacity", "of bound"):
         table.add_column(col, justify="right" if col != "layout" else "left")
     for r in rows:
+        cap = ["", "", ""]
+        if "capacity" in r:
+            cap = [f"{r['capacity']:.2f}x", f"{r['of_capacity']:.2f}",
+                   "" if math.isnan(r["of_bound"]) else f"{r['of_bound']:.2f}"]
         table.add_row(
             r["label"],
             str(r["world"] * r["threads"]),
@@ -185,7 +156,92 @@ def _scaling_table(rows: list[dict[str, Any]], batch: int) -> Any:
             f"{r['speedup']:.2f}x",
             f"{r['efficiency']:.2f}",
             "" if math.isnan(r["bound"]) else f"{r['bound']:.2f}x",
+            *cap,
         )
+    return table
+
+
+def slug(lay: Layout) -> str:
+    """A folder name for a layout: ``single-1t``, ``ddp-x2``, ``branch-x2-m1``, ``hybrid-x4-dp2-m1``."""
+    if lay.name == "single":
+        return f"single-{lay.threads}t"
+    if lay.name == "ddp":
+        return f"ddp-x{lay.world}"
+    dp = f"-dp{lay.dp}" if lay.name == "hybrid" else ""
+    return f"{lay.name}-x{lay.world}{dp}-m{lay.micro_batches}"
+
+
+def _measure_capacity(args: Any, sw: _Sweep) -> dict[int, dict[str, Any]] | None:
+    """The machine's capacity at every core count of the sweep (``launch.benchmarks.capacity``)."""
+    if args.skip_capacity or sw.gpus:
+        return None
+    from launch.benchmarks.capacity import machine_capacity
+
+    worlds = sorted({lay.world * lay.threads for lay in sw.todo})
+    return machine_capacity(sw.cfg, sw.batch, worlds, sw.warmup, max(sw.steps, 3))
+
+
+def _capacity(before: dict[int, dict[str, Any]] | None, after: dict[int, dict[str, Any]] | None,
+              rows: list[dict[str, Any]], console: Any) -> dict[str, Any] | None:
+    """The capacity measured before (``None``: not measured) and after the layouts (their mean: the load
+    may drift while they run), added to each row as ``capacity``, ``of_capacity`` (speed-up / capacity)
+    and ``of_bound``."""
+    if after is None:
+        return None
+    before = before or after
+    cap = {w: {"capacity": (before[w]["capacity"] + after[w]["capacity"]) / 2, "before": before[w],
+               "after": after[w]} for w in after}
+    for r in rows:
+        c = cap[r["world"] * r["threads"]]["capacity"]
+        r["capacity"] = c
+        r["of_capacity"] = r["speedup"] / c
+        r["of_bound"] = r["speedup"] / r["bound"] if not math.isnan(r["bound"]) else float("nan")
+    said = ", ".join(f"W={w}: {c['before']['capacity']:.2f}x / {c['after']['capacity']:.2f}x"
+                     for w, c in sorted(cap.items()))
+    console.print(f"machine capacity (W single-thread processes, one branch fwd+bwd each; before / after the "
+                  f"layouts): {said}")
+    return {str(w): c for w, c in cap.items()}
+
+
+def _traces(args: Any, sw: _Sweep, console: Any) -> dict[str, Any] | None:
+    """Gantt charts of the last traced step of every layout traced under ``--trace``, and each rank's
+    breakdown of it."""
+    if not args.trace:
+        return None
+    from launch.training.gantt import draw_gantt, load_trace, step_summary
+
+    out: dict[str, Any] = {}
+    for lay in sw.todo:
+        folder = Path(args.trace) / slug(lay)
+        traces = [load_trace(p) for p in sorted(folder.glob("trace-rank*.json"))]
+        if not traces:
+            continue
+        step = args.trace_steps
+        try:
+            draw_gantt(traces, step, folder / "step.png", f"{lay.label}: step {step} of every rank "
+                       f"(global batch {sw.batch}, {sw.cores} cores)")
+            out[slug(lay)] = {"label": lay.label, "step": step, "ranks": step_summary(traces, step)}
+        except (ValueError, KeyError) as e:  # a rank's trace short of the step: the timings stand
+            out[slug(lay)] = {"label": lay.label, "error": f"{type(e).__name__}: {e}"}
+            continue
+        console.print(f"trace of {lay.label}: {folder}/trace-rank*.json, {folder / 'step.png'}")
+    console.print(_trace_table(out))
+    return out
+
+
+def _trace_table(traces: dict[str, Any]) -> Any:
+    """Where a traced step's time went, a rank a row (ms)."""
+    from rich.table import Table
+
+    cols = ("step", "forward", "backward", "fusion", "loss", "wait", "send", "collective", "optimizer",
+            "idle")
+    table = Table(title="one traced step, ms a rank (idle: inside the step, no span)")
+    table.add_column("layout / rank")
+    for col in cols:
+        table.add_column(col, justify="right")
+    for rec in traces.values():
+        for r in rec.get("ranks", []):
+            table.add_row(f"{rec['label']} / {r['rank']}", *(f"{r[f'{c}_ms']:.1f}" for c in cols))
     return table
 
 
@@ -240,16 +296,22 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
         f"{cfg.model.width_mult}, global batch {batch}; {sw.warmup} warm-up + {sw.repeats} x {sw.steps} "
         f"timed steps; {sw.cores} core(s){f', {sw.gpus} GPU(s)' if sw.gpus else ''}"
     )
-    stages = stage_times(cfg, batch, sw.warmup, max(2, sw.steps // 2))
+    costs = measure_costs(cfg, batch, sw.warmup, max(2, sw.steps // 2))
+    stages = stages_of(costs)
     loads: list[float] = []
+    before = None if args.quick else _measure_capacity(args, sw)  # --quick: once, after the layouts
+    extra = {"trace": "", "trace_steps": args.trace_steps}
     all_times = run_layouts(
-        [BenchSpec(cfg, lay, batch, sw.warmup, sw.steps, sw.repeats) for lay in sw.todo],
+        [BenchSpec(cfg, lay, batch, sw.warmup, sw.steps, sw.repeats,
+                   extra={**extra, "trace": str(Path(args.trace) / slug(lay)) if args.trace else ""})
+         for lay in sw.todo],
         lambda msg: (
             loads.append(os.getloadavg()[0]),
             console.print(f"  {msg}  (load average {loads[-1]:.1f})"),
         ),
     )
     rows = _rows(sw.todo, all_times, batch, n, stages, loads)
+    capacity = _capacity(before, _measure_capacity(args, sw), rows, console)
     console.print(_scaling_table(rows, batch))
     bound_n = (n * stages["T_b"] + stages["T_f"]) / (stages["T_b"] + stages["T_f"])
     console.print(
@@ -259,9 +321,9 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
     result = {
         "benchmark": "train", "machine": machine(), "config": cfg.to_dict(), "batch": batch,
         "warmup": sw.warmup, "steps": sw.steps, "repeats": sw.repeats, "stages": stages,
-        "bound_at_N": bound_n,
-        "rows": rows, "executors": None, "gpu_settings": dataclasses.asdict(cfg.gpu),
-        "quick": bool(args.quick),
+        "bound_at_N": bound_n, "costs": costs,
+        "rows": rows, "capacity": capacity, "executors": None, "gpu_settings": dataclasses.asdict(cfg.gpu),
+        "quick": bool(args.quick), "trace": _traces(args, sw, console),
     }
     write_json(result, out / "train.json")  # the layouts are on disk before the executors run
     _plot(rows, out / "train.png", f"{n} branches, {cfg.raster.image_size} px, batch {batch}, "
@@ -288,6 +350,13 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--max-world", type=int, default=0, help="largest W (0: the cores or GPUs available)")
     parser.add_argument("--micro-batches", default="1,2,4", help="m values of the branch-parallel layouts")
     add_device_arguments(parser)
+    parser.add_argument("--trace", default="", metavar="DIR",
+                        help="also record --trace-steps steps of every layout on every rank: DIR/<layout>/"
+                        "trace-rank{r}.json (Chrome trace: Perfetto, chrome://tracing) and step.png")
+    parser.add_argument("--trace-steps", type=int, default=3,
+                        help="steps traced per layout (the last is drawn)")
+    parser.add_argument("--skip-capacity", action="store_true",
+                        help="do not measure the machine's capacity (W independent single-thread processes)")
     parser.add_argument(
         "--only",
         default="",
