@@ -11,12 +11,14 @@ A file is written under a temporary name in its own folder, flushed to disk (``f
 ``path`` only when complete (``os.replace``, atomic on POSIX), so a crash or an error never leaves a
 half-written file under the final name; on an error the temporary file is removed. ``atomic_dir`` does the
 same for a folder of files that must appear together; ``append_jsonl`` / ``read_jsonl`` keep an append-only
-log whose last line, cut short by a kill, is never read as a record.
+log whose last line, cut short by a kill, is never read as a record; ``describe_write_error`` says in one
+line why a write failed and what to do.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -141,3 +143,29 @@ def remove_temporaries(folder: str | Path, names: list[str]) -> list[Path]:
             tmp.unlink(missing_ok=True)
             removed.append(tmp)
     return removed
+
+
+# ------------------------------------------------------------------------------------- failed writes
+_WRITE_FIXES = {
+    errno.ENOSPC: "the disk is full: free space on it or write to another disk",
+    errno.EDQUOT: "the disk quota is spent: free space or write to another disk",
+    errno.EFBIG: "the file size limit is reached (`ulimit -f`): raise it or write elsewhere",
+    errno.EROFS: "the file system is read-only: write to a writable folder",
+    errno.EACCES: "no permission to write there: make the folder writable or write elsewhere",
+    errno.EPERM: "no permission to write there: make the folder writable or write elsewhere",
+}
+
+
+class WriteFailed(OSError):
+    """A file that could not be written; the message is one line naming the file, the error and the fix
+    (``describe_write_error``). What was under the file's name before is intact."""
+
+
+def describe_write_error(err: OSError, path: str | Path, then: str = "") -> WriteFailed:
+    """``err`` (raised writing ``path``) as a :class:`WriteFailed` of one line: ``cannot write PATH: the
+    error (ERRNO NAME); the fix``, and ``then`` (what the caller's user does next) after it."""
+    name = errno.errorcode.get(err.errno or 0, "")
+    what = " ".join((err.strerror or str(err) or type(err).__name__).split())
+    fix = _WRITE_FIXES.get(err.errno or 0, "check the disk and the folder")
+    return WriteFailed(f"cannot write {path}: {what}{f' ({name})' if name else ''}; {fix}"
+                       + (f"; {then}" if then else ""))

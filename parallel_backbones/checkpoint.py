@@ -13,14 +13,18 @@ A checkpoint is one ``torch.save`` file holding a dict:
   and ``extra`` (anything else the trainer keeps, e.g. the best validation value).
 
 Files are written to a temporary name in the same folder, flushed, and renamed, so a crash never leaves
-a half-written file under the final name. ``load_checkpoint`` uses ``torch.load(weights_only=True)``.
+a half-written file under the final name; ``save_keeping_previous`` keeps the file it replaces as an older
+one, and ``read_newest`` reads the newest of several that is complete. ``load_checkpoint`` uses
+``torch.load(weights_only=True)``.
 """
 
 from __future__ import annotations
 
 import contextlib
+import io
+import os
 import random
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from data.atomic import atomic_open
+from data.atomic import atomic_open, atomic_path
 
 CHECKPOINT_FORMAT = "parallelnet-checkpoint/1"
 # model-config fields that checkpoints of older versions carry in ``arch`` and that are no architecture
@@ -133,11 +137,50 @@ def cuda_rng_state_for_this_device(saved: Any) -> torch.Tensor:
 
 # ---------------------------------------------------------------------------------------------- save/load
 def atomic_torch_save(obj: Any, path: str | Path) -> Path:
-    """``torch.save`` to a temporary file next to ``path``, fsync, then rename onto ``path``."""
+    """``torch.save`` to a temporary file next to ``path``, fsync, then rename onto ``path``. The object is
+    serialized in memory first and written with plain writes, so that a full disk, a file size limit or a
+    read-only folder raises ``OSError`` with its ``errno`` (not torch's writer's ``RuntimeError``)."""
     path = Path(path)
+    data = _serialized(obj)
     with atomic_open(path, "wb") as fh:
-        torch.save(obj, fh)
+        fh.write(data)
     return path
+
+
+def save_keeping_previous(obj: Any, path: str | Path, previous: str | Path) -> Path:
+    """Write ``obj`` to ``path`` as :func:`atomic_torch_save` does, keeping the file ``path`` held before as
+    ``previous`` (replacing an older one): both complete at every moment, since the old file is linked to
+    ``previous`` before the new one, fully written and fsynced, is renamed onto ``path``. A failed write
+    leaves both as they were."""
+    path, previous = Path(path), Path(previous)
+    data = _serialized(obj)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        if path.is_file():
+            _keep_as(path, previous)
+    return path
+
+
+def _serialized(obj: Any) -> memoryview:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    return buffer.getbuffer()
+
+
+def _keep_as(path: Path, previous: Path) -> None:
+    """``previous`` becomes ``path``'s file (a hard link, renamed into place: ``path`` stays); where the file
+    system has no hard links, ``path`` is renamed (until the caller's rename, only ``previous`` exists)."""
+    link = previous.with_name(f".{previous.name}.link.tmp")
+    link.unlink(missing_ok=True)
+    try:
+        os.link(path, link)
+    except OSError:
+        os.replace(path, previous)
+        return
+    os.replace(link, previous)
 
 
 def make_checkpoint(model: nn.Module | None, arch: Mapping[str, Any],
@@ -160,13 +203,6 @@ def make_checkpoint(model: nn.Module | None, arch: Mapping[str, Any],
             "sampler": dict(sampler or {}), "extra": dict(extra or {})}
 
 
-def save_checkpoint(path: str | Path, model: nn.Module, arch: Mapping[str, Any],
-                    optimizer: torch.optim.Optimizer | None = None, step: int = 0, epoch: int = 0,
-                    sampler: Mapping[str, Any] | None = None, extra: Mapping[str, Any] | None = None) -> Path:
-    """Write a checkpoint atomically (see the module docstring)."""
-    return atomic_torch_save(make_checkpoint(model, arch, optimizer, step, epoch, sampler, extra), path)
-
-
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load and format-check a checkpoint file with ``torch.load(weights_only=True)`` onto the CPU."""
     path = Path(path)
@@ -187,6 +223,22 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     for key, value in ADDED_ARCH_FIELDS.items():  # older versions did not write it: they had this value
         ckpt["arch"].setdefault(key, value)
     return ckpt
+
+
+def read_newest(paths: Sequence[str | Path]) -> tuple[dict[str, Any], Path, list[str]]:
+    """The first of ``paths`` (newest first) that :func:`read_checkpoint` reads -> (the checkpoint, its
+    path, why each path before it could not be read, one line each). When none reads, the first path's
+    error (``FileNotFoundError`` or ``CheckpointError``) is raised."""
+    skipped: list[str] = []
+    first: Exception | None = None
+    for path in paths:
+        try:
+            return read_checkpoint(path), Path(path), skipped
+        except (FileNotFoundError, CheckpointError) as e:
+            skipped.append(str(e))
+            first = first or e
+    assert first is not None, "read_newest needs at least one path"
+    raise first
 
 
 def check_arch(saved: Mapping[str, Any], expected: Mapping[str, Any],

@@ -6,7 +6,8 @@
   processes (forked from a clean forkserver that imported torch once, or spawned), gives each the
   launcher's environment and working folder plus what torchrun would set (a free localhost port, or a
   ``FileStore`` file with ``init="file"``), and calls ``fn(*args)`` in each. If any rank raises or
-  dies, the others are terminated and :class:`DistributedRunError` carries the first error.
+  dies, the others are killed and :class:`DistributedRunError` carries the first error; SIGTERM / SIGUSR1
+  are forwarded to the ranks, and ranks die with their launcher (``parallel_backbones.ranks``).
 
 Ranks that wait on a dead peer leave by the process-group timeout (``timeout_s``), never hang.
 
@@ -31,7 +32,15 @@ from typing import Any
 
 import torch
 
-from data.atomic import atomic_open, atomic_write_json
+# PREEMPTED_EXIT, DistributedRunError and JobPreempted: what launch's callers import from here
+from parallel_backbones.ranks import (  # noqa: F401
+    PREEMPTED_EXIT,
+    DistributedRunError,
+    JobPreempted,
+    Supervisor,
+    die_with,
+    record_failure,
+)
 
 FILE_INIT_ENV = "PARALLELNET_INIT_FILE"
 SPAWNED_ENV = "PARALLELNET_SPAWNED"  # set in the ranks :func:`launch` starts (they all see the same GPUs)
@@ -41,23 +50,6 @@ START_METHODS = ("forkserver", "spawn")
 FORKSERVER_PRELOAD = ("torch", "torchvision", "parallel_backbones", "fusion", "data")
 
 log = logging.getLogger("parallelnet.dist")
-
-
-class DistributedRunError(RuntimeError):
-    """A rank of a spawned job failed. The message is one line (the rank and its error's last line);
-    ``cause`` is the rank's exception itself where it could be carried back (``None`` when the rank died
-    without one), ``details`` its traceback."""
-
-    def __init__(self, message: str, cause: BaseException | None = None, details: str = "") -> None:
-        super().__init__(message)
-        self.cause = cause
-        self.details = details
-
-
-def _one_line(err: BaseException) -> str:
-    """``Type: message`` of an exception on one line."""
-    text = " ".join(str(err).split())
-    return f"{type(err).__name__}: {text}" if text else type(err).__name__
 
 
 @dataclass(frozen=True)
@@ -290,20 +282,30 @@ def _spawned(
     args: tuple[Any, ...],
     error_dir: str | None = None,
     parent_env: dict[str, str] | None = None,
+    launcher_pid: int | None = None,
 ) -> None:
+    if launcher_pid is not None:
+        die_with(launcher_pid)
     if parent_env is not None:  # a forkserver's child has the server's environment, not the launcher's
         os.environ.clear()
         os.environ.update(parent_env)
-    os.environ.update(
-        {
-            "RANK": str(local_rank),
-            "LOCAL_RANK": str(local_rank),
-            "WORLD_SIZE": str(nproc),
-            "LOCAL_WORLD_SIZE": str(nproc),
-            "GROUP_RANK": "0",
-            SPAWNED_ENV: "1",
-        }
-    )
+    _rank_environment(local_rank, nproc, init, address, cores)
+    try:
+        fn(*args)
+    except BaseException as err:
+        status = getattr(err, "exit_status", None)
+        if isinstance(status, int) and not isinstance(status, bool):  # a rank that stopped on purpose
+            raise SystemExit(status) from None
+        if error_dir is None:
+            raise
+        record_failure(error_dir, local_rank, err)
+        raise
+
+
+def _rank_environment(local_rank: int, nproc: int, init: str, address: str, cores: int | None) -> None:
+    """What torchrun would set in rank ``local_rank`` of ``nproc`` (and the store of ``init``)."""
+    os.environ.update({"RANK": str(local_rank), "LOCAL_RANK": str(local_rank), "WORLD_SIZE": str(nproc),
+                       "LOCAL_WORLD_SIZE": str(nproc), "GROUP_RANK": "0", SPAWNED_ENV: "1"})
     if init == "file":
         os.environ[FILE_INIT_ENV] = address
     else:
@@ -313,57 +315,19 @@ def _spawned(
     if cores is not None:
         os.environ[THREADS_ENV] = str(cores)
     os.environ.setdefault("OMP_NUM_THREADS", str(threads_per_rank(nproc, cores)))
-    try:
-        fn(*args)
-    except BaseException as err:
-        if error_dir is None:
-            raise
-        # Record when this rank failed: peers of a failed rank fail too (connection closed, timeouts),
-        # and the launcher reports the earliest failure, the cause, not whichever exit it saw first.
-        import pickle
-        import time
-        import traceback
-
-        try:  # the exception itself, so that the launcher can report it as one process would
-            with atomic_open(Path(error_dir) / f"rank{local_rank}.pickle", "wb") as f:
-                pickle.dump(err, f)
-        except Exception:  # noqa: BLE001 - an exception that does not pickle: the text below suffices
-            pass
-        record = {"time": time.time(), "rank": local_rank, "traceback": traceback.format_exc(),
-                  "error": _one_line(err)}
-        atomic_write_json(Path(error_dir) / f"rank{local_rank}.json", record)
-        raise
 
 
-@dataclass(frozen=True)
-class _Failure:
-    rank: int
-    error: str  # one line
-    traceback: str
-    exception: BaseException | None
+def agreed_max(value: int) -> int:
+    """The largest ``value`` of every rank of the default process group (collective; ``value`` itself
+    outside one): a decision any rank can ask for (a stop signal one rank received) taken by all."""
+    import torch.distributed as dist
 
-
-def _first_failure(error_dir: str) -> _Failure | None:
-    """The earliest failure recorded by :func:`_spawned`, if any."""
-    import json
-    import pickle
-
-    records = []
-    for f in Path(error_dir).glob("rank*.json"):
-        try:
-            records.append(json.loads(f.read_text()))
-        except (OSError, ValueError):
-            continue
-    if not records:
-        return None
-    first = min(records, key=lambda r: r["time"])
-    rank = int(first["rank"])
-    try:
-        with open(Path(error_dir) / f"rank{rank}.pickle", "rb") as fh:
-            exception = pickle.load(fh)  # written by this job's own ranks, in this job's temporary folder
-    except Exception:  # noqa: BLE001 - not written or not readable: the text still says what happened
-        exception = None
-    return _Failure(rank, str(first.get("error", "")), str(first["traceback"]), exception)
+    if not dist.is_initialized() or dist.get_world_size() == 1:
+        return value
+    device = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu"
+    box = torch.tensor([value], dtype=torch.int64, device=device)
+    dist.all_reduce(box, op=dist.ReduceOp.MAX)
+    return int(box.item())
 
 
 def launch(
@@ -384,76 +348,34 @@ def launch(
         args: positional arguments for ``fn``.
         init: ``"tcp"`` (a free localhost port) or ``"file"`` (a ``FileStore`` in a temp dir).
         cores: core budget shared by the ranks (default: this process's affinity mask).
-        join_timeout_s: outer guard: terminate everything if the job runs longer than this.
+        join_timeout_s: outer guard: kill everything if the job runs longer than this.
         start_method: ``"forkserver"`` (ranks forked from one clean server process per launcher that
             imported ``FORKSERVER_PRELOAD`` once, imports that do not initialise CUDA) or ``"spawn"``
             (each rank a fresh interpreter). Either way a rank sees the launcher's ``os.environ``,
             ``sys.path`` and working folder as they are at this call.
 
+    SIGTERM and SIGUSR1 to the launcher are forwarded to every rank; ranks end (SIGKILL) when the
+    launcher is gone (:func:`die_with`). A rank whose exception has an ``int`` ``exit_status`` exits with it.
+
     Raises:
+        JobPreempted: the ranks stopped at a forwarded stop signal or exited ``PREEMPTED_EXIT``.
         DistributedRunError: a rank raised or died; the one-line message names the rank and its error,
             ``cause`` is that exception (as the rank raised it) and ``details`` its traceback.
     """
     import torch.multiprocessing as mp
 
-    if nproc < 1:
-        raise ValueError(f"nproc must be >= 1, got {nproc}")
-    if init not in ("tcp", "file"):
-        raise ValueError(f"init must be 'tcp' or 'file', got {init!r}")
-    if start_method not in START_METHODS:
-        raise ValueError(f"start_method must be one of {START_METHODS}, got {start_method!r}")
+    if nproc < 1 or init not in ("tcp", "file") or start_method not in START_METHODS:
+        raise ValueError(f"launch needs nproc >= 1 (got {nproc}), init 'tcp' or 'file' (got {init!r}) and "
+                         f"start_method one of {START_METHODS} (got {start_method!r})")
     if start_method == "forkserver":
         import multiprocessing
 
         multiprocessing.set_forkserver_preload(list(FORKSERVER_PRELOAD))  # no effect once the server runs
-    # torch warns for each peer it terminates after a rank failed; the DistributedRunError says what failed
-    logging.getLogger("torch.multiprocessing.spawn").setLevel(logging.ERROR)
-    tmp = tempfile.TemporaryDirectory(prefix="parallelnet-launch-")
-    error_dir = str(Path(tmp.name) / "errors")
-    os.makedirs(error_dir)
-    address = str(Path(tmp.name) / "store") if init == "file" else str(free_port())
-    try:
-        ctx = mp.start_processes(
-            _spawned,
-            args=(fn, nproc, init, address, cores, tuple(args), error_dir, dict(os.environ)),
-            nprocs=nproc,
-            join=False,
-            start_method=start_method,
-        )
-        import time
-
-        deadline = None if join_timeout_s is None else time.monotonic() + join_timeout_s
-        try:
-            while not ctx.join(timeout=1.0):
-                if deadline is not None and time.monotonic() > deadline:
-                    for p in ctx.processes:
-                        if p.is_alive():
-                            p.terminate()
-                    raise DistributedRunError(
-                        f"the {nproc}-rank job exceeded {join_timeout_s:.0f} s; terminated"
-                    )
-        except mp.ProcessRaisedException as e:
-            first = _first_failure(error_dir)
-            if first is not None:
-                raise DistributedRunError(
-                    f"rank {first.rank} of {nproc} failed first: {first.error}",
-                    first.exception,
-                    first.traceback,
-                ) from None
-            last = (str(e).strip().splitlines() or [""])[-1]
-            raise DistributedRunError(
-                f"rank {e.error_index} of {nproc} failed: {last}", None, str(e)
-            ) from None
-        except mp.ProcessExitedException as e:
-            first = _first_failure(error_dir)
-            if first is not None and first.rank != e.error_index:
-                raise DistributedRunError(
-                    f"rank {e.error_index} of {nproc} exited with code {e.exit_code}; the first error was "
-                    f"on rank {first.rank}: {first.error}", first.exception, first.traceback
-                ) from None
-            raise DistributedRunError(
-                f"rank {e.error_index} of {nproc} exited with code {e.exit_code}"
-                + (f" (signal {e.signal_name})" if getattr(e, "signal_name", None) else "")
-            ) from None
-    finally:
-        tmp.cleanup()
+    with tempfile.TemporaryDirectory(prefix="parallelnet-launch-") as tmp:
+        error_dir = str(Path(tmp) / "errors")
+        os.makedirs(error_dir)
+        address = str(Path(tmp) / "store") if init == "file" else str(free_port())
+        spawn_args = (fn, nproc, init, address, cores, tuple(args), error_dir, dict(os.environ), os.getpid())
+        ctx = mp.start_processes(_spawned, args=spawn_args, nprocs=nproc, join=False,
+                                 start_method=start_method)
+        Supervisor(ctx.processes, error_dir, join_timeout_s).run()

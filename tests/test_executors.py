@@ -16,7 +16,13 @@ from torch import nn
 from launch.config import ConfigError, load_config, save_config
 from launch.training.gpu import autocast_context, prepare_model
 from parallel_backbones.branch import Branch
-from parallel_backbones.checkpoint import CheckpointError, check_arch, read_checkpoint, save_checkpoint
+from parallel_backbones.checkpoint import (
+    CheckpointError,
+    atomic_torch_save,
+    check_arch,
+    make_checkpoint,
+    read_checkpoint,
+)
 from parallel_backbones.executors import (
     ExecutorError,
     resolve_executor,
@@ -169,7 +175,8 @@ def test_checkpoints_from_before_the_executor_moved_load(tmp_path: Path) -> None
     arch = dataclasses.asdict(ModelConfig(image_size=64))
     assert "branch_executor" not in arch
     model = nn.Linear(2, 2)
-    save_checkpoint(tmp_path / "old.pt", model, {**arch, "branch_executor": "batched"})  # an older version's
+    old = make_checkpoint(model, {**arch, "branch_executor": "batched"})  # an older version's
+    atomic_torch_save(old, tmp_path / "old.pt")
     ckpt = read_checkpoint(tmp_path / "old.pt")
     assert ckpt["arch"] == arch
     check_arch(ckpt["arch"], arch)

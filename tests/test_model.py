@@ -22,10 +22,11 @@ from parallel_backbones.baselines import (
 from parallel_backbones.branch import Branch, BranchOutput
 from parallel_backbones.checkpoint import (
     CheckpointError,
+    atomic_torch_save,
     load_checkpoint,
     load_optimizer_state_by_name,
+    make_checkpoint,
     optimizer_state_by_name,
-    save_checkpoint,
 )
 from parallel_backbones.config import ModelConfig
 from parallel_backbones.model import ParallelNet, build_model
@@ -260,7 +261,7 @@ def test_checkpoint_roundtrip_and_name_keyed_optimizer(tmp_path: Path) -> None:
         model(img, state)[0].square().mean().backward()
         opt.step()
     arch = dataclasses.asdict(cfg)
-    path = save_checkpoint(tmp_path / "c.pt", model, arch, opt, step=2, epoch=0)
+    path = atomic_torch_save(make_checkpoint(model, arch, opt, step=2, epoch=0), tmp_path / "c.pt")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.pt"], "no temporary file left behind"
     raw = torch.load(path, weights_only=True)
     assert raw["step"] == 2 and raw["format"] and raw["arch"] == arch
@@ -289,7 +290,7 @@ def test_checkpoint_roundtrip_and_name_keyed_optimizer(tmp_path: Path) -> None:
 def test_checkpoint_errors(tmp_path: Path) -> None:
     cfg = _cfg()
     model = ParallelNet(cfg)
-    path = save_checkpoint(tmp_path / "c.pt", model, dataclasses.asdict(cfg))
+    path = atomic_torch_save(make_checkpoint(model, dataclasses.asdict(cfg)), tmp_path / "c.pt")
     other = _cfg(num_modes=6)
     with pytest.raises(CheckpointError, match="num_modes: checkpoint 5 vs model 6"):
         load_checkpoint(path, ParallelNet(other), dataclasses.asdict(other))
