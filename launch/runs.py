@@ -5,6 +5,7 @@ commands that reproduce it, and the checks a command makes before it uses a fold
     RUN/metrics.jsonl                one JSON record a line (launch.training.runlog.RunLog)
     RUN/events.out.tfevents.*        the same records as TensorBoard scalars (train.tensorboard)
     RUN/best.pt, RUN/last.pt         checkpoints (parallel_backbones.checkpoint)
+    RUN/last.prev.pt                 the last.pt before the newest one (resume falls back to it)
     RUN/eval/SPLIT[+key=value...]/   submission.json, metrics.json, summary.json (parallelnet evaluate)
 
 This is the only module that builds a path inside a run folder; it imports nothing else of ``launch/``.
@@ -22,7 +23,8 @@ CONFIG = "config.toml"
 METRICS = "metrics.jsonl"
 BEST = "best.pt"
 LAST = "last.pt"
-RUN_FILES = (CONFIG, METRICS, BEST, LAST)
+LAST_PREVIOUS = "last.prev.pt"
+RUN_FILES = (CONFIG, METRICS, BEST, LAST, LAST_PREVIOUS)
 EVENTS_GLOB = "events.out.tfevents.*"  # TensorBoard's file names
 EVAL = "eval"
 SUBMISSION, EVAL_METRICS, SUMMARY = "submission.json", "metrics.json", "summary.json"
@@ -63,6 +65,11 @@ def metrics_file(run_dir: str | Path) -> Path:
 def checkpoint_file(run_dir: str | Path, which: str = "best") -> Path:
     """``RUN/best.pt``, ``RUN/last.pt`` or ``RUN/<which>`` for a file name ending in ``.pt``."""
     return Path(run_dir) / (which if which.endswith(".pt") else f"{which}.pt")
+
+
+def resume_checkpoints(run_dir: str | Path) -> list[Path]:
+    """What a resumed run may continue from, newest first: ``RUN/last.pt``, ``RUN/last.prev.pt``."""
+    return [Path(run_dir) / LAST, Path(run_dir) / LAST_PREVIOUS]
 
 
 def event_files(run_dir: str | Path) -> list[Path]:
@@ -144,28 +151,28 @@ def last_step(run_dir: str | Path) -> int | None:
 
 def training_finished(run_dir: str | Path, epochs: int) -> bool:
     """Whether the run's loop ended: its last epoch (of ``epochs``) was validated in full, or a ``stop``
-    record (``train.patience``) ended it."""
+    record (``train.patience``) ended it; a resumable stop (a preemption) did not."""
     recs = records(run_dir)
     last_epoch = [r for r in recs if r.get("kind") == "val" and not r.get("partial_epoch")
                   and r.get("epoch") == epochs - 1]
-    return bool(last_epoch) or any(r.get("kind") == "stop" for r in recs)
+    return bool(last_epoch) or any(r.get("kind") == "stop" and not r.get("resumable") for r in recs)
 
 
 # ----------------------------------------------------------------------------------------------- checks
 def check_trainable(out: str | Path, resume: bool) -> None:
-    """A new run needs a folder without a checkpointed run in it (no ``last.pt``; what a run that stopped
-    before its first checkpoint left is replaced); ``resume`` needs its ``last.pt``.
+    """A new run needs a folder without a checkpointed run in it (no ``last.pt`` or ``last.prev.pt``; what
+    a run that stopped before its first checkpoint left is replaced); ``resume`` needs one of them.
 
     :raises RunFolderError: naming what to pass instead."""
     last = checkpoint_file(out, "last")
     if resume:
-        if not last.is_file():
+        if not any(p.is_file() for p in resume_checkpoints(out)):
             stopped = " (the run stopped before its first checkpoint)" if metrics_file(out).exists() else ""
             raise RunFolderError(
                 f"cannot resume: {last} does not exist{stopped}; start the run again without "
                 "--resume (a folder without last.pt is reused)"
             )
-    elif last.exists():
+    elif any(p.exists() for p in resume_checkpoints(out)):
         raise RunFolderError(
             f"run folder {out} already holds a run; pass --resume to continue it or choose another --out"
         )

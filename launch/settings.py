@@ -68,6 +68,7 @@ class TrainConfig:
     max_steps: int = 0  # 0 = no limit (stop after `epochs`)
     seed: int = 0
     log_every: int = 10
+    checkpoint_every: int = 100  # also write last.pt every N optimizer steps mid-epoch (0 = at epoch ends)
     best_metric: str = "val_loss"  # val_loss or a validation metric (minADE_5, MissRate_5, ...); lower wins
     selection: str = "auto"  # auto | best | last: how best.pt is chosen
     patience: int = 0  # stop after this many epochs without a better best_metric (0 = off; selection only)
@@ -85,6 +86,9 @@ class TrainConfig:
             raise ValueError(f"train.patience={self.patience} must be >= 0 (0 = no early stopping)")
         if self.log_every < 1:
             raise ValueError(f"train.log_every={self.log_every} must be >= 1 (steps between train records)")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"train.checkpoint_every={self.checkpoint_every} must be >= 0 (steps between "
+                             "step checkpoints; 0 = at epoch ends only)")
         if self.eval_batch_size < 0:
             raise ValueError(
                 f"train.eval_batch_size={self.eval_batch_size} must be >= 1, or 0 for train.batch_size"

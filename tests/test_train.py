@@ -92,8 +92,8 @@ def test_run_folder_and_best_checkpoint(tmp_path: Path) -> None:
     run = tmp_path / "run"
     files = sorted(p.name for p in run.iterdir())
     assert [f for f in files if not f.startswith("events.out.tfevents.")] == [
-        "best.pt", "config.toml", "last.pt", "metrics.jsonl"]
-    assert len(files) == 5, "one TensorBoard event file beside metrics.jsonl"
+        "best.pt", "config.toml", "last.prev.pt", "last.pt", "metrics.jsonl"]
+    assert len(files) == 6, "one TensorBoard event file beside metrics.jsonl"
     assert load_config(str(run / "config.toml")) == cfg
     tr, va = _lines(run, "train"), _lines(run, "val")
     assert [r["step"] for r in tr] == list(range(1, 7)) and res.step == 6 and res.epoch == 2

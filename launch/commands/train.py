@@ -111,27 +111,34 @@ def _fail(label: str, err: BaseException, same_on_every_rank: bool = False) -> i
 
 
 def _train(cfg: Any, args: argparse.Namespace, out: Path) -> int:
-    """``train`` with the command's one-line errors: 0, 2 (an error with its fix) or 130 (interrupted)."""
+    """``train`` with the command's one-line errors: 0, 2 (an error with its fix), ``PREEMPTED_EXIT`` (75:
+    stopped by a signal, resumable) or 130 (interrupted)."""
     from rich.markup import escape
 
+    from data.atomic import WriteFailed
     from launch.config import ConfigError
     from launch.runs import RunFolderError
-    from launch.training import TrainError
+    from launch.training import Preempted, TrainError
     from launch.training.trainer import train
     from parallel_backbones.distributed import DistributedRunError
     from parallel_backbones.placement import PlacementError
 
+    known = (TrainError, RunFolderError, WriteFailed, ValueError, LookupError, FileNotFoundError)
     try:
         result = train(cfg, out, resume=args.resume, nproc=args.nproc, console=stderr)
     except (ConfigError, PlacementError) as e:
         return _fail("error", e, same_on_every_rank=True)
+    except Preempted as e:
+        stderr.print(f"stopped: {' '.join(str(e).split())}", highlight=False)
+        return Preempted.exit_status
     except DistributedRunError as e:
-        if isinstance(e.cause, (TrainError, RunFolderError, ValueError, LookupError, FileNotFoundError)):
+        if isinstance(e.cause, known):
             return _fail("error", e.cause)  # an error with its fix: the line one process prints
         _fail("error", e)
-        stderr.print(f"[dim]the rank's traceback:\n{escape(e.details)}[/dim]", highlight=False)
+        if e.details.strip():
+            stderr.print(f"[dim]the rank's traceback:\n{escape(e.details)}[/dim]", highlight=False)
         return 2
-    except (TrainError, RunFolderError, FileNotFoundError, ValueError) as e:
+    except known as e:
         return _fail("error", e)
     except KeyboardInterrupt:
         stderr.print(f"interrupted; continue with `parallelnet train --out {out} --resume` (from its last "
@@ -150,7 +157,8 @@ def _train(cfg: Any, args: argparse.Namespace, out: Path) -> int:
 
 def run(args: argparse.Namespace) -> int:
     """Entry of ``parallelnet train``: 0 when the run trained, 2 with a one-line error (on stderr) when it
-    cannot start or continue, 130 when interrupted."""
+    cannot start or continue (a failed write included), 75 when SIGTERM or SIGUSR1 stopped it with its
+    state saved (resume it with ``--resume``), 130 when interrupted."""
     from launch.config import ConfigError, to_toml
 
     try:

@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-
 from parallel_backbones.ranks import PREEMPTED_EXIT
 
 

@@ -13,11 +13,12 @@ numbers are in docs/training.md.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -35,18 +36,21 @@ from rich.progress import (
 from torch import nn
 from torch.utils.data import Dataset
 
+from data.atomic import describe_write_error
 from data.dataset import epoch_batches, make_loader
 from launch import runs
 from launch.settings import OptimConfig
-from launch.training import TrainError, TrainResult
+from launch.training import Preempted, TrainError, TrainResult
 from launch.training.predict import validate
+from launch.training.preemption import agreed_signal, signal_name, stop_signals
 from launch.training.runlog import RunLog
 from parallel_backbones.checkpoint import (
     CheckpointError,
     atomic_torch_save,
     check_arch,
     make_checkpoint,
-    read_checkpoint,
+    read_newest,
+    save_keeping_previous,
     set_rng_state,
 )
 from parallel_backbones.engine import Engine, ModelLoss
@@ -69,11 +73,18 @@ def make_optimizer(
     return torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
 
 
-def read_resume_checkpoint(out: Path, arch: dict[str, Any]) -> dict[str, Any]:
-    """``out/last.pt``, checked against the model config ``arch`` (``CheckpointError`` with the fix)."""
-    path = runs.checkpoint_file(out, "last")
-    ckpt = read_checkpoint(path)
+def read_resume_checkpoint(out: Path, arch: dict[str, Any],
+                           say: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """The newest complete checkpoint of ``out`` (``last.pt``, else the older ``last.prev.pt``: ``say`` gets
+    the one-line warning naming both), checked against the model config ``arch`` (``CheckpointError``
+    with the fix). Its path is under the key ``"loaded_from"``."""
+    newest, older = runs.resume_checkpoints(out)
+    ckpt, path, skipped = read_newest([newest, older])
     check_arch(ckpt["arch"], arch, path)
+    if skipped and say is not None:
+        why = skipped[0].removeprefix(f"{newest} ").split(";")[0]
+        say(f"{newest} cannot be read ({why}); resuming from the older {older} (step {ckpt['step']})")
+    ckpt["loaded_from"] = str(path)
     return ckpt
 
 
@@ -88,6 +99,7 @@ class RunState:
     best_epoch: int = -1  # the epoch whose validation gave ``best``
     stopped_early: bool = False  # train.patience ended the run
     elapsed_s: float = 0.0  # wall seconds of fit before this process started it (earlier attempts)
+    signum: int = 0  # the stop signal every process agreed on (0: none)
     started: float = field(default_factory=time.perf_counter)
     last_val: dict[str, float] = field(default_factory=dict)
 
@@ -102,7 +114,7 @@ class RunState:
         try:
             engine.load_checkpoint_state(ckpt["model"], optimizer, ckpt["optimizer"])
         except CheckpointError as e:
-            raise CheckpointError(f"{path}: {e}") from None
+            raise CheckpointError(f"{ckpt.get('loaded_from', path)}: {e}") from None
         set_rng_state(ckpt["rng"])
         extra = ckpt["extra"]
         return cls(
@@ -113,6 +125,7 @@ class RunState:
             best_epoch=int(extra.get("best_epoch", -1)),
             stopped_early=bool(extra.get("stopped_early", False)),
             elapsed_s=float(extra.get("elapsed_s", 0.0)),
+            last_val=dict(extra.get("last_val", {})),
         )
 
 
@@ -142,7 +155,11 @@ class _Fit:
         self.st = (RunState() if checkpoint is None else
                    RunState.restored(engine, optimizer, checkpoint, runs.checkpoint_file(out, "last")))
         resume_step = None if checkpoint is None else self.st.step
-        self.log = RunLog(out, resume_step, t.tensorboard) if engine.is_writer else None
+        self.saved_step = resume_step  # the step last.pt holds
+        self.log: RunLog | None = None
+        if engine.is_writer:
+            with self.writing(runs.metrics_file(out)):
+                self.log = RunLog(out, resume_step, t.tensorboard)
         self.arch = dataclasses.asdict(cfg.model)
         self.selects = t.selects(cfg.data)
         n_batches = len(epoch_batches(len(train_set), t.batch_size, t.seed, 0))
@@ -165,6 +182,8 @@ class _Fit:
             )
             self.engine.train()
             self.window = (time.perf_counter(), 0)
+            if not self.stopped and self.st.epoch < self.cfg.train.epochs:
+                self.stop_if_asked(self.st.batch)  # a signal while the run started
             while self.st.epoch < self.cfg.train.epochs and not self.stopped:
                 if self.train_epoch() or self.end_of_epoch():
                     break
@@ -184,7 +203,40 @@ class _Fit:
                 self.save_last(st.epoch, bi + 1)
                 self.stopped = True
                 return True
+            self.stop_if_asked(bi + 1)
+            if t.checkpoint_every and st.step % t.checkpoint_every == 0 and bi + 1 < len(batches):
+                self.save_last(st.epoch, bi + 1)  # a step checkpoint (the epoch's end writes its own)
         return False
+
+    def stop_if_asked(self, next_batch: int | None) -> None:
+        """A stop signal that any process received, agreed by all (one collective): ``last.pt`` at batch
+        ``next_batch`` of this epoch (``None``: the one just written is it), a ``stop`` record, then
+        ``Preempted``."""
+        st = self.st
+        st.signum = agreed_signal()
+        if not st.signum:
+            return
+        if next_batch is not None:
+            self.save_last(st.epoch, next_batch)
+        name = signal_name(st.signum)
+        if self.log is not None:
+            with self.writing(self.log.path):
+                self.log.write({"kind": "stop", "step": st.step, "epoch": st.epoch, "reason": "preempted",
+                                "signal": name, "resumable": True, "elapsed_s": st.wall_s()})
+        raise Preempted(f"preempted by {name} at step {st.step}: {runs.checkpoint_file(self.out, 'last')} "
+                        f"holds it; continue with `parallelnet train --out {self.out} --resume`")
+
+    @contextlib.contextmanager
+    def writing(self, path: Path) -> Iterator[None]:
+        """A write into the run folder: an ``OSError`` ends the run as ``WriteFailed`` (one line, the fix)."""
+        try:
+            yield
+        except OSError as e:
+            last = runs.checkpoint_file(self.out, "last")
+            then = (f"{last} (step {self.saved_step}) is intact: `parallelnet train --out {self.out} "
+                    "--resume` continues from it" if self.saved_step is not None else
+                    "nothing to resume: start the run again")
+            raise describe_write_error(e, getattr(e, "filename", None) or path, then) from e
 
     def end_of_epoch(self) -> bool:
         """Validate the finished epoch, select ``best.pt``, checkpoint ``last.pt``; -> True when the run
@@ -200,11 +252,16 @@ class _Fit:
         self.progress.update(self.task, info=f"val minADE_5 {st.last_val.get('minADE_5', float('nan')):.3f}")
         if st.stopped_early:
             if self.log is not None:
-                self.log.write({"kind": "stop", "step": st.step, "epoch": st.epoch - 1,
-                                "reason": f"no better {t.best_metric} for {t.patience} epochs",
-                                "best_epoch": st.best_epoch, "elapsed_s": st.wall_s()})
+                with self.writing(self.log.path):
+                    self.log.write({"kind": "stop", "step": st.step, "epoch": st.epoch - 1,
+                                    "reason": f"no better {t.best_metric} for {t.patience} epochs",
+                                    "best_epoch": st.best_epoch, "elapsed_s": st.wall_s()})
             return True
-        return bool(t.max_steps and st.step >= t.max_steps)
+        if t.max_steps and st.step >= t.max_steps:
+            return True
+        if st.epoch < t.epochs:
+            self.stop_if_asked(None)  # the last.pt just written is where it stops
+        return False
 
     # ------------------------------------------------------------------------------------------ steps
     def batches_to_train(self, batches: list[list[int]]) -> list[tuple[int, list[int]]]:
@@ -251,8 +308,9 @@ class _Fit:
         now = time.perf_counter()
         sps = self.window[1] / max(now - self.window[0], 1e-9)
         self.window = (now, 0)
-        self.log.write({"kind": "train", "step": st.step, "epoch": st.epoch, **terms, "lr": lr,
-                        "samples_per_s": sps})
+        with self.writing(self.log.path):
+            self.log.write({"kind": "train", "step": st.step, "epoch": st.epoch, **terms, "lr": lr,
+                            "samples_per_s": sps})
         self.progress.update(self.task, info=f"loss {terms['loss']:.3f}  {sps:.1f} samples/s")
 
     def validate(self, partial: bool) -> None:
@@ -265,8 +323,9 @@ class _Fit:
         if metrics is None or state is None or self.log is None:
             return
         st.last_val = metrics
-        self.log.write({"kind": "val", "step": st.step, "epoch": st.epoch, "partial_epoch": partial,
-                        **metrics, "elapsed_s": st.wall_s()})
+        with self.writing(self.log.path):
+            self.log.write({"kind": "val", "step": st.step, "epoch": st.epoch, "partial_epoch": partial,
+                            **metrics, "elapsed_s": st.wall_s()})
         value = metrics.get(t.best_metric)
         if value is None:
             raise TrainError(
@@ -286,7 +345,8 @@ class _Fit:
                  "selected_on": self.cfg.data.splits()[1] if self.selects else None}
         ckpt = make_checkpoint(None, self.arch, step=st.step, epoch=st.epoch, model_state=model_state,
                                extra=extra)
-        atomic_torch_save(ckpt, best)
+        with self.writing(best):
+            atomic_torch_save(ckpt, best)
 
     def save_last(self, next_epoch: int, next_batch: int) -> None:
         """``last.pt``: everything needed to continue at batch ``next_batch`` of epoch ``next_epoch``."""
@@ -301,11 +361,14 @@ class _Fit:
             epoch=next_epoch,
             sampler={"epoch": next_epoch, "batch": next_batch, "seed": self.cfg.train.seed},
             extra={"best_value": st.best, "best_epoch": st.best_epoch, "stopped_early": st.stopped_early,
-                   "elapsed_s": st.wall_s()},
+                   "elapsed_s": st.wall_s(), "last_val": st.last_val},
             model_state=state[0],
             optimizer_state=state[1],
         )
-        atomic_torch_save(ckpt, runs.checkpoint_file(self.out, "last"))
+        last, previous = runs.resume_checkpoints(self.out)
+        with self.writing(last):
+            save_keeping_previous(ckpt, last, previous)
+        self.saved_step = st.step
 
     def patience_spent(self, epoch: int) -> bool:
         """Early stopping: ``train.patience`` epochs since the best validation (selecting runs only)."""
@@ -335,23 +398,32 @@ def fit(
     val_loss: ModelLoss,
     checkpoint: dict[str, Any] | None = None,
     console: Console | None = None,
+    launched: dict[str, Any] | None = None,
 ) -> TrainResult | None:
     """Train with ``engine`` for ``cfg.train.epochs`` (or ``max_steps``), validating on ``val_set`` each
     epoch with ``val_loss`` (``ModelLoss.for_validation``), writing the run folder ``out`` (its
     ``config.toml`` is the caller's); ``checkpoint`` (``read_resume_checkpoint``) is the ``last.pt`` to
-    continue from. Every process of the job calls it with the same arguments (``engine.shard`` picks its
-    share of each batch). -> the result on the writer, ``None`` elsewhere.
+    continue from; ``launched`` is logged as this start's ``launch`` record. Every process of the job calls
+    it with the same arguments (``engine.shard`` picks its share of each batch). SIGTERM / SIGUSR1 stop it
+    at the next step with ``last.pt`` written (``Preempted``). -> the result on the writer, ``None``
+    elsewhere.
 
     :raises TrainError: a non-finite loss (``last.pt`` holds the state before that step) or a
         ``train.best_metric`` that validation does not produce.
+    :raises Preempted: a stop signal; ``WriteFailed``: a write into ``out`` failed (``last.pt`` intact).
     """
     run = _Fit(engine, optimizer, cfg, out, train_set, val_set, val_loss, checkpoint,
                console or Console(stderr=True))
+    if run.log is not None and launched is not None:
+        with run.writing(run.log.path):
+            run.log.write({**launched, "step": run.st.step})
     try:
-        run.run()
+        with stop_signals():
+            run.run()
     finally:
         if run.log is not None:
-            run.log.close()
+            with run.writing(run.log.path.parent):
+                run.log.close()
     if not engine.is_writer:
         return None
     st = run.st

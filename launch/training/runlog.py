@@ -8,8 +8,10 @@ Records: ``{"kind": "train", "step", "epoch", "loss", <loss terms>, "lr", "sampl
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -36,19 +38,37 @@ class RunLog:
         self.events = _events(Path(run_dir), resume_step) if tensorboard else None
 
     def write(self, record: dict[str, Any]) -> None:
-        """Append ``record`` to ``metrics.jsonl`` (one write) and its numbers to the TensorBoard events."""
-        append_jsonl(self.path, record)
+        """Append ``record`` to ``metrics.jsonl`` (one write) and its numbers to the TensorBoard events.
+
+        :raises OSError: a failed write, its ``filename`` the file that failed (the event file's errors
+            surface at a later write or at :meth:`close`: TensorBoard writes from a thread)."""
+        try:
+            append_jsonl(self.path, record)
+        except OSError as e:
+            e.filename = e.filename or str(self.path)
+            raise
         if self.events is not None and record.get("kind") in ("train", "val"):
             step = int(record["step"])
-            for key, value in record.items():
-                if key not in NOT_SCALARS and _is_scalar(value):
-                    self.events.add_scalar(f"{record['kind']}/{key}", float(value), step)
+            with self._events_writing():
+                for key, value in record.items():
+                    if key not in NOT_SCALARS and _is_scalar(value):
+                        self.events.add_scalar(f"{record['kind']}/{key}", float(value), step)
 
     def close(self) -> None:
         """Flush and close the event file (the JSON lines are written as they come)."""
         if self.events is not None:
-            self.events.close()
-            self.events = None
+            events, self.events = self.events, None
+            with self._events_writing():
+                events.close()
+
+    @contextlib.contextmanager
+    def _events_writing(self) -> Iterator[None]:
+        try:
+            yield
+        except OSError as e:
+            found = runs.event_files(self.path.parent)
+            e.filename = e.filename or str(found[-1] if found else self.path.parent / runs.EVENTS_GLOB)
+            raise
 
     @staticmethod
     def read(path: Path) -> list[dict[str, Any]]:

@@ -16,6 +16,10 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shlex
+import socket
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -25,10 +29,10 @@ from rich.console import Console
 from torch import nn
 from torch.utils.data import Dataset
 
-from data.atomic import remove_temporaries
+from data.atomic import describe_write_error, remove_temporaries
 from launch import runs
 from launch.config import RunConfig, load_config, save_config
-from launch.training import TrainError, TrainResult
+from launch.training import Preempted, TrainError, TrainResult
 from launch.training.build import (
     check_data,
     local_engine,
@@ -45,8 +49,12 @@ from launch.training.gpu import (
     prepare_model,
     resolve_channels_last,
 )
+from launch.training.preemption import stop_signals
+from launch.training.resources import check_resources
 from parallel_backbones.checkpoint import read_checkpoint
 from parallel_backbones.distributed import (
+    SPAWNED_ENV,
+    JobPreempted,
     env_world_size,
     init_distributed,
     launch,
@@ -85,26 +93,41 @@ def train(
     :raises TrainError, RunFolderError, PlacementError, CheckpointError: refused before any work (or a
         training that cannot continue, ``TrainError``)."""
     out = Path(out)
-    resolve_channels_last(cfg.gpu)  # a rule: the same on every rank; recorded in config.toml
     if env_world_size() > 1:
-        return run_rank(cfg, out, train_set, val_set, resume)
+        with stop_signals():
+            return run_rank(cfg, out, train_set, val_set, resume)
     checkpoint = _refuse_before_start(cfg, out, resume, nproc, console)
     if nproc == 1:
-        if cfg.train.threads > 0:
-            torch.set_num_threads(cfg.train.threads)
-        device = resolve_device(cfg.train.device)
-        train_set, val_set = run_datasets(cfg, train_set, val_set, cfg.model.branch_layers)
-        seed_everything(cfg.train.seed)
-        model = model_for_data(cfg, train_set)
-        engine = local_engine(cfg, model, device)
-        return fit_in_folder(engine, model, cfg, out, train_set, val_set, checkpoint, console)
+        with stop_signals():  # from here: a signal while the data loads stops the run at its first step
+            return _train_here(cfg, out, train_set, val_set, checkpoint, console)
     # what every rank would refuse, refused here once (the ranks check it again); not a CUDA context
     if rank_device(cfg.train.device, cfg.dist.backend) != "cpu":
         resolve_device(cfg.train.device)
     if train_set is None or val_set is None:
         check_data(cfg)
-    launch(_rank_entry, nproc, (cfg, str(out), train_set, val_set, resume), cores=cfg.dist.cores or None)
+    check_resources(cfg, nproc, console)
+    launched = launch_record(f"--nproc {nproc}", nproc)
+    try:
+        launch(_rank_entry, nproc, (cfg, str(out), train_set, val_set, resume, launched),
+               cores=cfg.dist.cores or None)
+    except JobPreempted as e:
+        raise Preempted(f"{e}: continue with `parallelnet train --out {out} --resume`") from None
     return result_from_run(out)
+
+
+def _train_here(cfg: RunConfig, out: Path, train_set: Dataset | None, val_set: Dataset | None,
+                checkpoint: dict[str, Any] | None, console: Console | None) -> TrainResult | None:
+    """The run in this one process."""
+    resolve_channels_last(cfg.gpu)  # a rule: the same on every rank; recorded in config.toml
+    if cfg.train.threads > 0:
+        torch.set_num_threads(cfg.train.threads)
+    device = resolve_device(cfg.train.device)
+    train_set, val_set = run_datasets(cfg, train_set, val_set, cfg.model.branch_layers)
+    seed_everything(cfg.train.seed)
+    model = model_for_data(cfg, train_set)
+    engine = local_engine(cfg, model, device)
+    launched = launch_record("one process", 1)
+    return fit_in_folder(engine, model, cfg, out, train_set, val_set, checkpoint, console, launched)
 
 
 def _refuse_before_start(
@@ -127,7 +150,8 @@ def _refuse_before_start(
         if changes and console is not None:
             console.print(f"resuming {out} with changed settings: {'; '.join(changes)}", highlight=False)
     # a damaged or foreign last.pt: the same error in every layout, before any rank starts
-    return read_resume_checkpoint(out, dataclasses.asdict(cfg.model)) if resume else None
+    say = None if console is None else (lambda line: console.print(f"warning: {line}", highlight=False))
+    return read_resume_checkpoint(out, dataclasses.asdict(cfg.model), say) if resume else None
 
 
 def run_rank(
@@ -136,11 +160,13 @@ def run_rank(
     train_set: Dataset | None = None,
     val_set: Dataset | None = None,
     resume: bool = False,
+    launched: dict[str, Any] | None = None,
 ) -> TrainResult | None:
     """One rank of a branch-parallel run; the environment (torchrun or ``launch``) names the rank.
 
     A restart by ``torchrun --max-restarts`` (``TORCHELASTIC_RESTART_COUNT > 0``) resumes from
-    ``out/last.pt`` when it exists. Roles come from the device mesh at every start.
+    ``out/last.pt`` (or ``last.prev.pt``) when it exists. Roles come from the device mesh at every start.
+    ``launched``: the run's ``launch`` record (default: this torchrun job's).
     """
     out = Path(out)
     resolve_channels_last(cfg.gpu)
@@ -149,7 +175,7 @@ def run_rank(
     d = cfg.dist
     placement = d.placement_for(len(cfg.model.branch_layers), env_world_size())  # before any work
     restarted = int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0")) > 0
-    if restarted and runs.checkpoint_file(out, "last").is_file():
+    if restarted and any(p.is_file() for p in runs.resume_checkpoints(out)):
         resume = True
     runs.check_trainable(out, resume)
     env = init_distributed(d.timeout_s, device=cfg.train.device, cores=d.cores or None, backend=d.backend)
@@ -173,8 +199,10 @@ def run_rank(
         engine = FanInEngine(model, placement, role, loss, env.device, d.micro_batches, dp_group=dp_group,
                              autocast=autocast_factory(cfg.gpu, env.device),
                              compile_mode=compile_mode(cfg.gpu))
-        checkpoint = read_resume_checkpoint(out, dataclasses.asdict(cfg.model)) if resume else None
-        return fit_in_folder(engine, model, cfg, out, train_set, val_set, checkpoint, None)
+        say = logger.warning if env.rank == 0 and os.environ.get(SPAWNED_ENV) != "1" else None  # once
+        checkpoint = read_resume_checkpoint(out, dataclasses.asdict(cfg.model), say) if resume else None
+        launched = {**(launched or launch_record("torchrun", env.world_size)), "layout": placement.describe()}
+        return fit_in_folder(engine, model, cfg, out, train_set, val_set, checkpoint, None, launched)
     finally:
         shutdown_distributed()
 
@@ -211,21 +239,53 @@ def fit_in_folder(
     val_set: Dataset,
     checkpoint: dict[str, Any] | None,
     console: Console | None,
+    launched: dict[str, Any] | None = None,
 ) -> TrainResult | None:
-    """The optimizer over the engine's parameters, the run folder's config, then the loop."""
+    """The optimizer over the engine's parameters, the run folder's config, then the loop (``launched``:
+    the ``launch`` record it logs)."""
     optimizer = make_optimizer(engine.named_parameters(), cfg.optim)
     if engine.is_writer:  # after the checkpoint check: a refused resume leaves config.toml as it was
-        out.mkdir(parents=True, exist_ok=True)
-        remove_temporaries(out, list(runs.RUN_FILES))  # what a killed writer of this folder left
-        if checkpoint is None:  # a new run into a folder that a run left before its first last.pt
-            runs.checkpoint_file(out, "best").unlink(missing_ok=True)
-        save_config(cfg, runs.config_file(out))
+        try:
+            _prepare_folder(cfg, out, checkpoint)
+        except OSError as e:
+            raise describe_write_error(e, getattr(e, "filename", None) or out) from e
     val_loss = ModelLoss.for_validation(model, cfg.loss)
-    return fit(engine, optimizer, cfg, out, train_set, val_set, val_loss, checkpoint, console)
+    return fit(engine, optimizer, cfg, out, train_set, val_set, val_loss, checkpoint, console, launched)
 
 
-def _rank_entry(cfg: RunConfig, out: str, train_set: Any, val_set: Any, resume: bool) -> None:
-    run_rank(cfg, Path(out), train_set, val_set, resume)
+def _prepare_folder(cfg: RunConfig, out: Path, checkpoint: dict[str, Any] | None) -> None:
+    """The writer's folder before the loop: temporaries of a killed writer removed, a damaged ``last.pt``
+    that the run fell back from moved aside (so that the next checkpoint keeps the good older one), the
+    config written."""
+    out.mkdir(parents=True, exist_ok=True)
+    remove_temporaries(out, list(runs.RUN_FILES))  # what a killed writer of this folder left
+    last = runs.checkpoint_file(out, "last")
+    if checkpoint is None:  # a new run into a folder that a run left before its first last.pt
+        runs.checkpoint_file(out, "best").unlink(missing_ok=True)
+    elif checkpoint.get("loaded_from", str(last)) != str(last) and last.exists():
+        os.replace(last, last.with_name(last.name + ".damaged"))
+    save_config(cfg, runs.config_file(out))
+
+
+def launch_record(launcher: str, world_size: int) -> dict[str, Any]:
+    """The ``launch`` record of this start of a run: how (``one process``, ``--nproc N``, ``torchrun``),
+    the world size, the host, the command line (and torchrun's restart count and run id)."""
+    record: dict[str, Any] = {"kind": "launch", "launcher": launcher, "world_size": world_size,
+                              "layout": "one process" if world_size == 1 else "",
+                              "host": socket.gethostname(), "command": shlex.join(sys.argv),
+                              "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    if "TORCHELASTIC_RUN_ID" in os.environ:
+        record.update(restart=int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0")),
+                      max_restarts=int(os.environ.get("TORCHELASTIC_MAX_RESTARTS", "0")),
+                      run_id=os.environ["TORCHELASTIC_RUN_ID"],
+                      local_world_size=int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    return record
+
+
+def _rank_entry(cfg: RunConfig, out: str, train_set: Any, val_set: Any, resume: bool,
+                launched: dict[str, Any]) -> None:
+    with stop_signals():
+        run_rank(cfg, Path(out), train_set, val_set, resume, launched)
 
 
 def result_from_run(out: Path) -> TrainResult:
