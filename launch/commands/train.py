@@ -129,7 +129,8 @@ def _train(cfg: Any, args: argparse.Namespace, out: Path) -> int:
     except (ConfigError, PlacementError) as e:
         return _fail("error", e, same_on_every_rank=True)
     except Preempted as e:
-        stderr.print(f"stopped: {' '.join(str(e).split())}", highlight=False)
+        if not _quiet_copy():  # under torchrun: the first rank of a node says it
+            stderr.print(f"stopped: {' '.join(str(e).split())}", highlight=False)
         return Preempted.exit_status
     except DistributedRunError as e:
         if isinstance(e.cause, known):
