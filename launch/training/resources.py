@@ -20,8 +20,8 @@ if TYPE_CHECKING:  # pragma: no cover
 
     from launch.config import RunConfig
 
-BASE_MB = 330.0  # RSS of a rank before its model and data (python, torch, the project)
-ACTIVATION_BYTES = 60.0  # bytes kept for backward per input pixel (3 channels x H x W) of a branch image
+BASE_MB = 430.0  # a rank before its model and data (python, torch, the project), proportional set size
+ACTIVATION_BYTES = 150.0  # bytes kept for backward per input pixel (3 channels x H x W) of a branch image
 
 
 def rank_memory_mb(cfg: RunConfig, nproc: int) -> float:
@@ -68,3 +68,55 @@ def check_resources(cfg: RunConfig, nproc: int, console: Console | None) -> None
             f"{nproc * need / 1024:.1f} GB, but {available / 1024:.1f} GB is available; give --nproc "
             f"{max(1, fits)} or fewer, or lower train.batch_size / raster.image_size (docs/training.md, "
             "Resources before ranks)")
+
+
+def measure_ranks(train_args: list[str], poll_s: float = 0.05) -> list[tuple[float, float]]:
+    """Run ``parallelnet train TRAIN_ARGS`` (``--nproc N`` among them) and -> (peak resident memory, peak
+    proportional set size: shared pages split between their holders), MB, of each rank, read from
+    ``/proc`` while they run: ``python -m launch.training.resources TRAIN_ARGS`` (docs/training.md)."""
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "launch.cli", "train", *train_args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    peaks: dict[int, tuple[float, float]] = {}
+    while proc.poll() is None:
+        for pid in _ranks(proc.pid):
+            try:
+                rss = _kb(Path(f"/proc/{pid}/status"), "VmHWM:")
+                pss = _kb(Path(f"/proc/{pid}/smaps_rollup"), "Pss:")
+            except OSError:
+                continue
+            old = peaks.get(pid, (0.0, 0.0))
+            peaks[pid] = (max(old[0], rss / 1024), max(old[1], pss / 1024))
+        time.sleep(poll_s)
+    return sorted(peaks.values(), reverse=True)
+
+
+def _kb(path: Path, key: str) -> int:
+    for line in path.read_text().splitlines():
+        if line.startswith(key):
+            return int(line.split()[1])
+    return 0
+
+
+def _ranks(launcher: int) -> list[int]:
+    """The ranks under ``launcher``: its children's children (forked by the forkserver), else its children."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(stat.parent.name))
+    direct = children.get(launcher, [])
+    forked = [g for c in direct for g in children.get(c, [])]
+    return forked or direct
+
+
+if __name__ == "__main__":  # python -m launch.training.resources <parallelnet train arguments>
+    import sys
+
+    for rss, pss in measure_ranks(sys.argv[1:]):
+        print(f"rank: peak RSS {rss:.0f} MB, peak PSS {pss:.0f} MB")
