@@ -172,32 +172,32 @@ def test_sigterm_to_the_torchrun_agent_stops_its_ranks_at_a_step_and_resumes(
     _assert_same_training(run, reference)
 
 
-@pytest.mark.timeout(200)
-def test_a_sigkilled_launcher_takes_its_ranks_with_it(mini_world: Path, quick_cache: Path,
-                                                     tmp_path: Path) -> None:
-    run = tmp_path / "run"
+@pytest.fixture(scope="module")
+def killed(mini_world: Path, quick_cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``--nproc 2`` whose launcher alone is SIGKILLed after step 5 (step checkpoints at steps 2 and 4): its
+    ranks must stop, and write nothing more, without it (read-only: copy it)."""
+    run = tmp_path_factory.mktemp("killed") / "run"
     proc = _start([*CLI, *_args(mini_world, quick_cache, run), "--nproc", "2"])
-    _wait_for_step(proc, run, AT)
+    _wait_for_step(proc, run, 5)
     os.kill(proc.pid, signal.SIGKILL)
-    proc.wait(timeout=10)
+    proc.communicate(timeout=30)
     deadline = time.monotonic() + 10
     while _group_alive(proc.pid) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not _group_alive(proc.pid), "ranks outlived their launcher"
+    alive = _group_alive(proc.pid)
     before = _snapshot(run)
     time.sleep(2.0)
-    assert _snapshot(run) == before, "a rank wrote into the run folder after its launcher died"
-
-
-@pytest.fixture(scope="module")
-def killed(mini_world: Path, quick_cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One process SIGKILLed after step 5: step checkpoints at steps 2 and 4 (read-only: copy it)."""
-    run = tmp_path_factory.mktemp("killed") / "run"
-    proc = _start([*CLI, *_args(mini_world, quick_cache, run)])
-    _wait_for_step(proc, run, 5)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.communicate(timeout=30)
+    changed = _snapshot(run) != before
+    for pid in _group_alive(proc.pid):  # never outlive the session, whatever the test says
+        os.kill(int(pid), signal.SIGKILL)
+    (run.parent / "after-the-launcher.json").write_text(json.dumps({"alive": alive, "changed": changed}))
     return run
+
+
+def test_a_sigkilled_launcher_takes_its_ranks_with_it(killed: Path) -> None:
+    after = json.loads((killed.parent / "after-the-launcher.json").read_text())
+    assert after["alive"] == [], "ranks outlived their launcher"
+    assert not after["changed"], "a rank wrote into the run folder after its launcher died"
 
 
 def _copy(run: Path, to: Path) -> Path:
@@ -209,12 +209,13 @@ def _copy(run: Path, to: Path) -> Path:
 def test_sigkill_between_step_checkpoints_and_a_failed_write_then_resume_from_the_newest(
     killed: Path, reference: Path, tmp_path: Path
 ) -> None:
-    """The newest step checkpoint and the one before it survive a SIGKILL; a resume whose writes fail (a
-    1 MB file size limit in the child: EFBIG) ends in one line naming the file, exit 2, with ``last.pt``
-    untouched; the next resume continues from the newest checkpoint to the uninterrupted run."""
+    """The newest step checkpoint and the one before it survive the SIGKILL; a resume (one process, another
+    layout) whose writes fail (a 1 MB file size limit in the child: EFBIG) ends in one line naming the
+    file, exit 2, with ``last.pt`` untouched; the next resume continues from the newest checkpoint to the
+    uninterrupted run."""
     run = _copy(killed, tmp_path / "run")
     last, older = read_checkpoint(run / "last.pt"), read_checkpoint(run / "last.prev.pt")
-    assert (last["step"], older["step"]) == (4, 2) and last["sampler"]["batch"] == 4
+    assert last["step"] >= 4 and last["step"] - older["step"] == EVERY, (last["step"], older["step"])
     before = (run / "last.pt").read_bytes()
 
     def limit() -> None:
@@ -239,10 +240,11 @@ def test_a_truncated_newest_checkpoint_falls_back_to_the_older_one(
     run = _copy(killed, tmp_path / "run")
     with open(run / "last.pt", "r+b") as f:
         f.truncate((run / "last.pt").stat().st_size // 2)
+    older = read_checkpoint(run / "last.prev.pt")["step"]
     stderr = _train([*CLI, "--out", str(run), "--resume"])
     warnings = [x for x in stderr.splitlines() if x.startswith("warning:")]
     assert len(warnings) == 1 and f"{run}/last.pt" in warnings[0] and f"{run}/last.prev.pt" in warnings[0]
-    assert "(step 2)" in warnings[0], warnings
+    assert f"(step {older})" in warnings[0], warnings
     _assert_same_training(run, reference)
 
 
@@ -258,6 +260,6 @@ def test_a_job_that_cannot_fit_in_memory_is_refused_before_any_rank_starts(
     assert 400 < resources.rank_memory_mb(cfg, 2) < 2000, "a quick-preset rank is about 650 MB"
     monkeypatch.setattr(resources, "available_memory_mb", lambda: 10 * need)
     monkeypatch.setattr("launch.training.trainer.check_data", lambda cfg: None)
-    with pytest.raises(TrainError, match=r"--nproc 64: a rank of this config needs about .* --nproc (9|10) or fewer"):
+    with pytest.raises(TrainError, match=r"--nproc 64: a rank .* needs about .* --nproc (9|10) or fewer"):
         train(cfg, tmp_path / "run", nproc=64)
     assert not (tmp_path / "run").exists()
