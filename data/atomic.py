@@ -169,3 +169,12 @@ def describe_write_error(err: OSError, path: str | Path, then: str = "") -> Writ
     fix = _WRITE_FIXES.get(err.errno or 0, "check the disk and the folder")
     return WriteFailed(f"cannot write {path}: {what}{f' ({name})' if name else ''}; {fix}"
                        + (f"; {then}" if then else ""))
+
+
+def final_name(path: str | Path) -> Path:
+    """The file or folder a temporary path of :func:`atomic_path` / :func:`atomic_dir` stands for (the
+    path itself when it is none): ``RUN/.last.pt.k2j4_x9a.tmp`` -> ``RUN/last.pt``."""
+    import re
+
+    parts = [re.sub(r"^\.(.+?)\.[a-z0-9_]{8}(\.[^/]*)?$", r"\1", p) for p in Path(path).parts]
+    return Path(*parts)

@@ -68,7 +68,7 @@ class TrainConfig:
     max_steps: int = 0  # 0 = no limit (stop after `epochs`)
     seed: int = 0
     log_every: int = 10
-    checkpoint_every: int = 100  # also write last.pt every N optimizer steps mid-epoch (0 = at epoch ends)
+    checkpoint_every: int = 500  # also write last.pt every N optimizer steps mid-epoch (0 = at epoch ends)
     best_metric: str = "val_loss"  # val_loss or a validation metric (minADE_5, MissRate_5, ...); lower wins
     selection: str = "auto"  # auto | best | last: how best.pt is chosen
     patience: int = 0  # stop after this many epochs without a better best_metric (0 = off; selection only)

@@ -185,7 +185,9 @@ class Placement:
         what = f"{world_size} rank{'s' if world_size != 1 else ''}"
         asked = f" with dp={dp}" if dp is not None else ""
         asked += " and a dedicated fusion rank" if dedicated else ""
-        lines = [f"cannot place {n} branch{'es' if n != 1 else ''} on {what}{asked}. Layouts that fit:"]
+        why = (f": without dist.dp, {n} branches take at most {n} ranks or a multiple of {n} ({n} x dp)"
+               if dp is None and not dedicated else "")
+        lines = [f"cannot place {n} branch{'es' if n != 1 else ''} on {what}{asked}{why}. Layouts that fit:"]
         lines.append(
             f"  - {', '.join(map(str, range(1, n + 1)))} ranks: "
             + (
@@ -207,9 +209,10 @@ class Placement:
         if dp is None:
             divisors = [d for d in range(2, world_size + 1) if world_size % d == 0 and world_size // d <= n]
             if divisors and not dedicated:
+                d = divisors[0]
                 lines.append(
-                    f"  - or set dist.dp explicitly: {world_size} = b x dp with b <= {n}, "
-                    f"e.g. dp={divisors[0]}"
+                    f"  - {world_size} ranks fit with dp={d} set: {world_size // d} branch rows x dp={d} "
+                    f"(--set 'dist.placement=\"dp={d}\"')"
                 )
         else:
             lines.append(

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -367,12 +368,17 @@ def _rasterize(args: argparse.Namespace) -> int:
 def run(args: argparse.Namespace) -> int:
     """Entry of ``parallelnet rasterize``: 0; 2 for flags that do not go together or a bad config; 1 for a
     cache, split, dataroot or token that cannot be used, or a parity goal not shown (one line each)."""
+    from data.atomic import describe_write_error, final_name
     from data.cache import CacheError
     from launch.config import ConfigError
 
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # past `ulimit -f` a write fails (EFBIG), reported
     try:
         return _rasterize(args)
     except (UsageError, ConfigError) as exc:
         return fail("error", exc, 2)
     except (CacheError, ValueError, FileNotFoundError) as exc:  # bad split / dataroot / token / cache
         return fail("error", exc, 1)
+    except OSError as exc:  # a failed write (no space, file size limit, read-only): the shards done are kept
+        return fail("error", describe_write_error(exc, final_name(exc.filename or args.cache),
+                                                  "rerun the command: it resumes"), 1)

@@ -126,7 +126,12 @@ def _train(cfg: Any, args: argparse.Namespace, out: Path) -> int:
     known = (TrainError, RunFolderError, WriteFailed, ValueError, LookupError, FileNotFoundError)
     try:
         result = train(cfg, out, resume=args.resume, nproc=args.nproc, console=stderr)
-    except (ConfigError, PlacementError) as e:
+    except PlacementError as e:  # its list of the layouts that fit, as a list
+        if _quiet_copy():
+            return _fail("error", e, same_on_every_rank=True)
+        stderr.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False)
+        return 2
+    except ConfigError as e:
         return _fail("error", e, same_on_every_rank=True)
     except Preempted as e:
         if not _quiet_copy():  # under torchrun: the first rank of a node says it

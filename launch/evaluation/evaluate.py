@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from data.atomic import atomic_dir, atomic_path
+from data.atomic import atomic_dir, atomic_path, describe_write_error
 from data.nuscenes_io import default_splits
 from data.physics_baselines import BASELINES, physics_predictions
 from data.submission import to_global_predictions, validate_submission
@@ -78,11 +78,15 @@ def write_evaluation(
     out_dir: Path, predictions: list[dict[str, Any]], metrics: dict[str, Any], summary: dict[str, Any]
 ) -> Path:
     """Write ``submission.json``, ``metrics.json`` and ``summary.json`` into ``out_dir`` as one unit
-    (``data.atomic.atomic_dir``: the folder appears, or is replaced, only when complete)."""
-    with atomic_dir(out_dir) as tmp:
-        (tmp / runs.SUBMISSION).write_text(json.dumps(predictions))
-        (tmp / runs.EVAL_METRICS).write_text(json.dumps(metrics, indent=2))
-        (tmp / runs.SUMMARY).write_text(json.dumps(summary, indent=2))
+    (``data.atomic.atomic_dir``: the folder appears, or is replaced, only when complete); a failed write
+    is an ``EvaluationError`` of one line naming the folder, the error and the fix."""
+    try:
+        with atomic_dir(out_dir) as tmp:
+            (tmp / runs.SUBMISSION).write_text(json.dumps(predictions))
+            (tmp / runs.EVAL_METRICS).write_text(json.dumps(metrics, indent=2))
+            (tmp / runs.SUMMARY).write_text(json.dumps(summary, indent=2))
+    except OSError as e:
+        raise EvaluationError(str(describe_write_error(e, out_dir, "what it held before is intact"))) from e
     return Path(out_dir)
 
 
