@@ -104,11 +104,11 @@ def _cases(tmp: Path, world: Path, cache: Path, run: Path) -> dict[str, Case]:
         return tmp / "out" / name
 
     cache_flag = f"data.cache={json.dumps(str(cache))}"
-    damaged = copy("damaged")
+    damaged = copy("damaged", "last.prev.pt")  # its only checkpoint damaged (no older one to fall back to)
     (damaged / "last.pt").write_bytes(b"not a checkpoint")
-    damaged_one = copy("damaged-one")
+    damaged_one = copy("damaged-one", "last.prev.pt")
     (damaged_one / "last.pt").write_bytes(b"not a checkpoint")
-    early = copy("early", "last.pt", "best.pt")  # a run that stopped before its first checkpoint
+    early = copy("early", "last.pt", "last.prev.pt", "best.pt")  # stopped before its first checkpoint
     cacheless = copy("cacheless")  # its config names a cache that is gone
     toml = (cacheless / "config.toml").read_text()
     gone = json.dumps(str(tmp / "gone"))
@@ -224,7 +224,9 @@ def test_bad_input_is_one_line_exit_2_and_leaves_nothing(
     if name not in cases:
         pytest.skip("a CUDA device is visible: the case does not apply")
     case, res = cases[name], out[name]
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip() and not ln.startswith("  - ")]
+    if name.startswith("layout that does not fit") and not case.torchrun:  # its layouts, as a list
+        assert "\n  - " in res.stderr, res.stderr
     if case.torchrun:
         # both ranks failed with exit code 2; the error is printed by the node's first rank only
         assert res.rc != 0, res.stderr
@@ -274,6 +276,7 @@ def test_a_folder_a_run_left_before_its_first_checkpoint_is_reused_by_a_new_run(
     folder = tmp_path / "run"
     shutil.copytree(tiny_run, folder)
     (folder / "last.pt").unlink()
+    (folder / "last.prev.pt").unlink()
     (folder / "best.pt").write_bytes(b"stale")
     with open(folder / "metrics.jsonl", "a") as f:
         f.write('{"kind": "train", "step": 7, "lo')  # a line cut short by the kill
@@ -312,7 +315,8 @@ def test_resume_drops_a_line_cut_short_and_says_what_changed(tiny_run: Path, tmp
     result = train(cfg, folder, resume=True, console=Console(file=text, width=200))
     assert result is not None and result.step == TINY_RUN_STEPS + 2
     n = TINY_RUN_STEPS
-    steps = [(r["kind"], r["step"]) for r in before] + [("train", n + 1), ("train", n + 2), ("val", n + 2)]
+    steps = [(r["kind"], r["step"]) for r in before] + [("launch", n), ("train", n + 1), ("train", n + 2),
+                                                        ("val", n + 2)]
     assert [(r["kind"], r["step"]) for r in read_jsonl(folder / "metrics.jsonl")] == steps
     assert f"with changed settings: train.epochs: {epochs} -> {epochs + 1}" in text.getvalue()
     (folder / "metrics.jsonl").write_text('{"step": 1}\n{"step": 2, oops}\n{"step": 3}\n')

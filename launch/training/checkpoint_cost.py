@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from launch import runs
 from launch.config import RunConfig, load_config
 from launch.training.fit import make_optimizer
 from parallel_backbones.checkpoint import make_checkpoint, save_keeping_previous
@@ -59,7 +60,7 @@ def main(argv: list[str] | None = None) -> None:
             t0 = time.perf_counter()
             state = engine.checkpoint_state(optimizer)
             ckpt = make_checkpoint(None, arch, step=1, model_state=state[0], optimizer_state=state[1])
-            path = save_keeping_previous(ckpt, Path(tmp) / "last.pt", Path(tmp) / "last.prev.pt")
+            path = save_keeping_previous(ckpt, *runs.resume_checkpoints(tmp))
             times.append(time.perf_counter() - t0)
         size = path.stat().st_size
     write_s = min(times)
