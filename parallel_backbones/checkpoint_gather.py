@@ -42,20 +42,21 @@ def gather_checkpoint_state(
     """Collective: every branch's and the fusion's weights (and name-keyed optimizer state) on rank 0.
 
     dp column 0 contributes (its replicas are identical); returns ``(model_state, optimizer_state)`` on
-    global rank 0 in the single-process layout (``branches.{i}.*``, ``fusion.*``), ``None`` elsewhere.
+    global rank 0 in the single-process layout (``branches.{i}.*`` from the ranks holding branch ``i``,
+    every other key from the fusion rank), ``None`` elsewhere. Without a process group: this process's.
     """
     role, model = engine.role, engine.model
     mine = None
     if role.dp_coord == 0:
-        state: dict[str, Tensor] = {}
-        for i in role.branches:
-            state.update({f"branches.{i}.{k}": v for k, v in model.branches[i].state_dict().items()})
-        if role.is_fusion:
-            state.update({f"fusion.{k}": v for k, v in model.fusion.state_dict().items()})
+        prefixes = tuple(f"branches.{i}." for i in role.branches)
+        state = {k: v for k, v in model.state_dict().items()
+                 if k.startswith(prefixes) or (role.is_fusion and not k.startswith("branches."))}
         opt = optimizer_state_by_name(optimizer, engine.named_parameters()) if optimizer is not None else None
         mine = _to_cpu((state, opt))
-    parts: list[Any] | None = [None] * dist.get_world_size() if dist.get_rank() == 0 else None
-    dist.gather_object(mine, parts, dst=0)
+    parts: list[Any] | None = [mine]
+    if dist.is_initialized():
+        parts = [None] * dist.get_world_size() if dist.get_rank() == 0 else None
+        dist.gather_object(mine, parts, dst=0)
     if parts is None:
         return None
     model_state: dict[str, Tensor] = {}

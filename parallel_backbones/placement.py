@@ -1,35 +1,14 @@
 """Where each branch and the fusion live: a validated description of the parallel layout.
 
-In the manner of torchtitan's ``ParallelDims``, a :class:`Placement` is a small frozen dataclass
-that is checked once, before any work, and then answers every "who does what" question. It is laid
-out on a 2-D ``DeviceMesh`` with dimension names ``("branch", "dp")`` (row-major, so ``dp`` is the
-innermost dimension and the ranks of one data-parallel group are adjacent)::
-
-    rank = branch_coord * dp + dp_coord
-
-* ``branch`` runs the fan-in: coordinate 0 is the *fusion rank* of its dp column. With a co-located
-  fusion (the default) that rank also holds branches; with ``dedicated_fusion=True`` coordinate 0
-  holds the fusion only and coordinates ``1..branch_degree`` hold the branches.
-* ``dp`` replicates everything along it: the ranks sharing a branch coordinate hold the same modules
-  and average their gradients with DDP over ``mesh["dp"]``; dp column ``j`` trains on shard ``j`` of
-  the global batch.
-
-Supported layouts for ``N`` branches (``W`` = world size):
-
-=====================  ============================================  ==========================
-layout                 world size                                    branch ranks hold
-=====================  ============================================  ==========================
-several branches/rank  ``W < N``                                     ``N / W`` (balanced)
-one branch a rank      ``W == N``                                    one branch
-hybrid branch x dp     ``W = b x dp`` (``b <= N``; auto: ``b == N``)   ``N / b``, DDP over dp
-dedicated fusion       ``W = b x dp + dp``                           as above, fusion on its own
-=====================  ============================================  ==========================
-
-Roles are derived from the mesh coordinates at every start (:meth:`Placement.role_from_mesh`),
-never from stored rank numbers, so an elastic restart that renumbers the ranks is harmless.
-``DistConfig`` (the ``[dist]`` table of a run config) chooses the layout for a world size. This module
-imports ``torch.distributed`` only inside :meth:`Placement.build_mesh` and
-:meth:`Placement.role_from_mesh`.
+A :class:`Placement` (like torchtitan's ``ParallelDims``) is a small frozen dataclass checked once, before
+any work, that answers every "who does what" question on a 2-D ``DeviceMesh`` ``("branch", "dp")``
+(row-major: ``rank = branch_coord * dp + dp_coord``). Row 0 of each dp column is its *fusion rank* (it also
+holds branches unless ``dedicated_fusion``); the ranks of one branch row replicate it with DDP over
+``mesh["dp"]``, dp column ``j`` trains on shard ``j`` of the global batch. Which branches a row holds is
+``rows`` when given (placement by cost, ``parallel_backbones.cost_placement``), else balanced contiguous
+blocks by index. :meth:`Placement.from_world` chooses the geometry for a world size, or refuses listing the
+layouts that fit; ``DistConfig`` is the ``[dist]`` table of a run config. Roles are derived from the mesh
+at every start, never from stored rank numbers. The rules and their rationale: ``docs/runner.md``.
 """
 
 from __future__ import annotations
@@ -101,12 +80,15 @@ class Placement:
         dp: data-parallel degree (number of replicas of each row; ``>= 1``).
         dedicated_fusion: give the fusion its own mesh row (row 0) instead of co-locating it
             with the first branches.
+        rows: the branches of each branch row (``branch_degree`` non-empty tuples that partition
+            ``0..N-1``); ``None``: contiguous blocks by index, the larger ones on the last rows.
     """
 
     num_branches: int
     branch_degree: int
     dp: int = 1
     dedicated_fusion: bool = False
+    rows: tuple[tuple[int, ...], ...] | None = None
     _rows: tuple[tuple[int, ...], ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -119,16 +101,29 @@ class Placement:
                 f"branch_degree {b} exceeds the {n} branches: a rank without a branch would idle. "
                 f"Use branch_degree <= {n} (or dedicated_fusion for a fusion-only rank)."
             )
-        # Balanced contiguous blocks. With a co-located fusion the larger blocks go to the last rows,
-        # so row 0 (which also runs the fusion and the loss) carries the lightest branch load.
+        rows: list[tuple[int, ...]] = [()] if self.dedicated_fusion else []
+        rows.extend(self._checked_rows() if self.rows is not None else self.index_rows(n, b))
+        object.__setattr__(self, "_rows", tuple(rows))
+
+    @staticmethod
+    def index_rows(n: int, b: int) -> list[tuple[int, ...]]:
+        """Balanced contiguous blocks of ``n`` branches over ``b`` rows (``placement="index"``). With a
+        co-located fusion the larger blocks go to the last rows, so row 0 (which also runs the fusion and
+        the loss) carries the lightest branch load."""
         base, extra = divmod(n, b)
         sizes = [base] * (b - extra) + [base + 1] * extra
-        rows: list[tuple[int, ...]] = [()] if self.dedicated_fusion else []
-        start = 0
-        for size in sizes:
-            rows.append(tuple(range(start, start + size)))
-            start += size
-        object.__setattr__(self, "_rows", tuple(rows))
+        starts = [sum(sizes[:i]) for i in range(b)]
+        return [tuple(range(s, s + size)) for s, size in zip(starts, sizes, strict=True)]
+
+    def _checked_rows(self) -> list[tuple[int, ...]]:
+        rows = [tuple(int(i) for i in row) for row in (self.rows or ())]
+        flat = sorted(i for row in rows for i in row)
+        if len(rows) != self.branch_degree or flat != list(range(self.num_branches)) or not all(rows):
+            raise PlacementError(
+                f"placement {[list(r) for r in rows]} does not fit: give {self.branch_degree} non-empty "
+                f"lists that together hold each branch 0..{self.num_branches - 1} once"
+            )
+        return [tuple(sorted(row)) for row in rows]
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -250,13 +245,6 @@ class Placement:
         """Branch indices held by mesh row ``branch_coord``."""
         return self._rows[branch_coord]
 
-    def row_of_branch(self, branch: int) -> int:
-        """Mesh row holding branch ``branch``."""
-        for row, held in enumerate(self._rows):
-            if branch in held:
-                return row
-        raise IndexError(f"branch {branch} outside 0..{self.num_branches - 1}")
-
     def role(self, branch_coord: int, dp_coord: int) -> RankRole:
         """The :class:`RankRole` at a mesh coordinate."""
         rank = self.rank_of(branch_coord, dp_coord)
@@ -275,10 +263,6 @@ class Placement:
     def role_of_rank(self, rank: int) -> RankRole:
         """The :class:`RankRole` of a global rank (row-major mesh)."""
         return self.role(*self.coords_of(rank))
-
-    def roles(self) -> list[RankRole]:
-        """Every rank's role, by global rank."""
-        return [self.role_of_rank(r) for r in range(self.world_size)]
 
     def describe(self) -> str:
         """One line, e.g. ``4 branches on 4 ranks: mesh (branch=4, dp=1), fusion co-located``."""

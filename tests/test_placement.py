@@ -33,7 +33,7 @@ def test_layouts_that_fit(n: int, world: int, dedicated: bool, rows: list[tuple[
     assert p.world_size == world
     assert p.dp == dp
     assert [p.branches_of_row(r) for r in range(p.mesh_rows)] == rows
-    roles = p.roles()
+    roles = [p.role_of_rank(r) for r in range(p.world_size)]
     # every dp column holds every branch exactly once, and has exactly one fusion rank
     for d in range(dp):
         column = [r for r in roles if r.dp_coord == d]
@@ -174,6 +174,7 @@ def test_roles_of_sixteen_rank_meshes_with_the_fake_backend(n: int, world: int, 
 
 
 def test_labels_name_the_role() -> None:
-    roles = Placement.from_world(4, 3).roles()
+    p3 = Placement.from_world(4, 3)
+    roles = [p3.role_of_rank(r) for r in range(p3.world_size)]
     assert "fusion" in roles[0].label and "branch 0" in roles[0].label
     assert "branches 2,3" in roles[2].label and "fusion" not in roles[2].label
