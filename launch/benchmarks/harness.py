@@ -25,13 +25,11 @@ from torch import nn
 
 from data.atomic import atomic_write_json
 from launch.config import RunConfig, load_config
-from launch.training.build import model_for_data, resolve_device, seed_everything
+from launch.training.build import make_engine, model_for_data, resolve_device, seed_everything
 from launch.training.fit import make_optimizer
 from launch.training.gpu import (
     StepTimer,
     autocast_context,
-    autocast_factory,
-    compile_mode,
     prepare_device,
     prepare_model,
 )
@@ -204,19 +202,14 @@ def _local_step(spec: BenchSpec, model: nn.Module, loss_fn: ModelLoss, batch: di
 def _fan_in_step(spec: BenchSpec, model: nn.Module, loss_fn: ModelLoss, batch: dict[str, torch.Tensor],
                  device: torch.device) -> Callable[[], None]:
     """One training (or inference) step of this rank of the branch-parallel or hybrid layout."""
-    from parallel_backbones.placement import Placement
-    from parallel_backbones.runner import FanInEngine
-
-    cfg, lay = spec.cfg, spec.layout
     import torch.distributed as dist
 
+    from parallel_backbones.placement import Placement
+
+    cfg, lay = spec.cfg, spec.layout
     placement = Placement.from_world(len(model.branches), lay.world, dp=lay.dp)
     mesh = placement.build_mesh("cuda" if dist.get_backend() == "nccl" else "cpu")
-    role = placement.role_from_mesh(mesh)
-    dp_group = mesh["dp"].get_group() if placement.dp > 1 else None
-    model = prepare_model(model.to(device), cfg.gpu, device, compiled=False)  # the runner compiles its stages
-    engine = FanInEngine(model, placement, role, loss_fn.fan_in, device, lay.micro_batches, dp_group=dp_group,
-                         autocast=autocast_factory(cfg.gpu, device), compile_mode=compile_mode(cfg.gpu))
+    engine = make_engine(cfg, model, device, placement, mesh, micro_batches=lay.micro_batches)
     opt = make_optimizer(engine.named_parameters(), cfg.optim)
     col = {k: engine.column_shard(v) for k, v in batch.items()}
 

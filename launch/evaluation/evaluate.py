@@ -32,14 +32,13 @@ from data.submission import to_global_predictions, validate_submission
 from launch import runs
 from launch.config import RunConfig
 from launch.evaluation import EvaluationError
-from launch.training.build import build_dataset, load_run_model
+from launch.training.build import build_dataset, load_run_model, make_engine
 from launch.training.predict import ModelOutputs, predict_dataset
 from launch.training.timing import time_inference
 from parallel_backbones.checkpoint import INFERENCE_FIELDS, read_checkpoint
 from parallel_backbones.cost import model_cost
 from parallel_backbones.distributed import env_world_size, init_distributed, launch, shutdown_distributed
 from parallel_backbones.engine import LocalEngine, ModelLoss
-from parallel_backbones.runner import FanInEngine
 
 # model settings an evaluation may change: how the trained weights are read out, not the weights
 # (parallel_backbones.checkpoint.INFERENCE_FIELDS)
@@ -181,9 +180,7 @@ def _infer_rank(
         if str(dataroot) != str(cfg.data.dataroot) or version != cfg.data.version:
             cfg.data.cache = ""
         dataset = build_eval_dataset(cfg, dataroot, version, split, branch_layers=layers)
-        dp_group = mesh["dp"].get_group() if placement.dp > 1 else None
-        engine = FanInEngine(model.to(env.device), placement, role, None, env.device, d.micro_batches,
-                             dp_group=dp_group)
+        engine = make_engine(cfg, model, env.device, placement, mesh, train=False)
         outputs = predict_dataset(engine, dataset, batch_size)
         label = f"{env.device} x {env.world_size} ranks ({placement.describe()})"
         timing = time_inference(engine, dataset, batch_size=100, device_label=label)

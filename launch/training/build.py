@@ -1,6 +1,7 @@
 """What a run is built from: the device, the seeds, its datasets (``data.dataset.build_dataset`` with the
-run's settings), its model (CoverNet's trajectory set from the training futures), the single-process
-engine, a trained run's model read back, and the cheap data checks made before any rank starts."""
+run's settings), its model (CoverNet's trajectory set from the training futures), its engine
+(:func:`make_engine`, the one place an engine is assembled: the trainer, evaluation and the benchmarks use
+it), a trained run's model read back, and the cheap data checks made before any rank starts."""
 
 from __future__ import annotations
 
@@ -17,10 +18,11 @@ from data import dataset as D
 from launch import runs
 from launch.config import RunConfig, load_config
 from launch.training import TrainError
-from launch.training.gpu import autocast_factory, prepare_device, prepare_model
+from launch.training.gpu import autocast_factory, compile_mode, prepare_device, prepare_model
 from parallel_backbones.checkpoint import check_arch, read_checkpoint
-from parallel_backbones.engine import LocalEngine, ModelLoss, load_model_state
+from parallel_backbones.engine import Engine, LocalEngine, ModelLoss, load_model_state
 from parallel_backbones.model import build_model
+from parallel_backbones.placement import Placement
 
 
 def resolve_device(name: str) -> torch.device:
@@ -95,11 +97,36 @@ def model_for_data(cfg: RunConfig, train_set: Dataset | None) -> nn.Module:
     return build_model(cfg.model, lattice)
 
 
-def local_engine(cfg: RunConfig, model: nn.Module, device: torch.device) -> LocalEngine:
-    """``model`` (on ``device``, with the ``[gpu]`` settings applied) as this process's engine."""
+def make_engine(
+    cfg: RunConfig, model: nn.Module, device: torch.device, placement: Placement | None = None,
+    mesh: object | None = None, train: bool = True, micro_batches: int | None = None,
+) -> Engine:
+    """``model`` placed as the run says: the one place an engine is assembled.
+
+    Without ``placement``: the whole model in this process (``LocalEngine``, the ``[gpu]`` settings applied,
+    compiled when ``gpu.compile``). With ``placement`` and its ``mesh`` (``Placement.build_mesh``): this
+    rank's part of the fan-in (``FanInEngine``: ParallelNet's face of ``pb.distribute``'s runner, which
+    compiles its stages itself), ``dist.micro_batches`` (or ``micro_batches``) and the dp group from the
+    mesh. ``train=False``: no loss (inference only)."""
     prepare_device(cfg.gpu, device)
-    model = prepare_model(model.to(device), cfg.gpu, device)  # docs/gpu.md
-    return LocalEngine(model, ModelLoss.of(model, cfg.loss), device, autocast_factory(cfg.gpu, device))
+    loss = ModelLoss.of(model, cfg.loss)
+    autocast = autocast_factory(cfg.gpu, device)
+    if placement is None:
+        model = prepare_model(model.to(device), cfg.gpu, device)  # docs/gpu.md
+        return LocalEngine(model, loss, device, autocast)
+    from parallel_backbones.runner import FanInEngine  # torch.distributed: only where ranks run
+
+    role = placement.role_from_mesh(mesh)
+    dp_group = mesh["dp"].get_group() if placement.dp > 1 else None  # type: ignore[index]
+    model = prepare_model(model.to(device), cfg.gpu, device, compiled=False)
+    m = micro_batches if micro_batches is not None else cfg.dist.micro_batches
+    return FanInEngine(model, placement, role, loss.fan_in if train else None, device, m, dp_group=dp_group,
+                       autocast=autocast, compile_mode=compile_mode(cfg.gpu) if train else None)
+
+
+def local_engine(cfg: RunConfig, model: nn.Module, device: torch.device) -> Engine:
+    """``make_engine`` in one process: ``model`` (on ``device``, the ``[gpu]`` settings applied)."""
+    return make_engine(cfg, model, device)
 
 
 def load_run_model(

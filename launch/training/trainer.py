@@ -32,19 +32,14 @@ from launch.training import TrainError, TrainResult
 from launch.training.build import (
     check_data,
     local_engine,
+    make_engine,
     model_for_data,
     resolve_device,
     run_datasets,
     seed_everything,
 )
 from launch.training.fit import fit, make_optimizer, read_resume_checkpoint
-from launch.training.gpu import (
-    autocast_factory,
-    compile_mode,
-    prepare_device,
-    prepare_model,
-    resolve_channels_last,
-)
+from launch.training.gpu import resolve_channels_last
 from parallel_backbones.checkpoint import read_checkpoint
 from parallel_backbones.distributed import (
     env_world_size,
@@ -55,7 +50,6 @@ from parallel_backbones.distributed import (
     shutdown_distributed,
 )
 from parallel_backbones.engine import Engine, ModelLoss
-from parallel_backbones.runner import FanInEngine
 
 # changing these on --resume changes which samples the remaining steps see (or what they look like), so
 # the resumed run would not be the run that was started: refused
@@ -165,14 +159,8 @@ def run_rank(
         layers = [cfg.model.branch_layers[i] for i in role.branches] or [cfg.model.branch_layers[0]]
         train_set, val_set = run_datasets(cfg, train_set, val_set, layers)
         seed_everything(cfg.train.seed)
-        prepare_device(cfg.gpu, env.device)
-        model = prepare_model(model_for_data(cfg, train_set).to(env.device), cfg.gpu, env.device,
-                              compiled=False)
-        dp_group = mesh["dp"].get_group() if placement.dp > 1 else None
-        loss = ModelLoss.of(model, cfg.loss).fan_in
-        engine = FanInEngine(model, placement, role, loss, env.device, d.micro_batches, dp_group=dp_group,
-                             autocast=autocast_factory(cfg.gpu, env.device),
-                             compile_mode=compile_mode(cfg.gpu))
+        model = model_for_data(cfg, train_set)
+        engine = make_engine(cfg, model, env.device, placement, mesh)
         checkpoint = read_resume_checkpoint(out, dataclasses.asdict(cfg.model)) if resume else None
         return fit_in_folder(engine, model, cfg, out, train_set, val_set, checkpoint, None)
     finally:
