@@ -111,6 +111,34 @@ class SampleIndex:
         return cls(**arrays, meta=meta)
 
 
+def _agent_row(helper: Any, tok: str, split: str, dataroot: str | Path, version: str) -> tuple:
+    """One agent's row of the index from the devkit's ``PredictHelper``: (instance, sample, map name,
+    category, translation [2], rotation [4], state [3] (NaN where undefined), future [12, 2])."""
+    try:
+        instance, sample = tok.split("_")
+    except ValueError:
+        raise ValueError(f"split {split!r} token {tok!r} is not '<instance>_<sample>'") from None
+    if (sample, instance) not in helper.inst_sample_to_ann:
+        raise ValueError(
+            f"split {split!r} lists {tok!r} but {dataroot} ({version}) has no annotation for it; "
+            f"the split file does not belong to this dataset version"
+        )
+    ann = helper.get_sample_annotation(instance, sample)
+    fut = helper.get_future_for_agent(instance, sample, FUTURE_SECONDS, in_agent_frame=True)
+    if fut.shape != (FUTURE_STEPS, 2):
+        raise ValueError(
+            f"agent {tok!r} has {len(fut)} future positions in {FUTURE_SECONDS:g} s, the "
+            f"challenge needs {FUTURE_STEPS}; remove it from the split file"
+        )
+    state = (
+        helper.get_velocity_for_agent(instance, sample),
+        helper.get_acceleration_for_agent(instance, sample),
+        helper.get_heading_change_rate_for_agent(instance, sample),
+    )
+    return (instance, sample, helper.get_map_name_from_sample_token(sample), ann["category_name"],
+            ann["translation"][:2], ann["rotation"], state, fut)
+
+
 def build_index(dataroot: str | Path, version: str, split: str) -> SampleIndex:
     """Build the index of ``split``'s prediction-challenge agents with the devkit.
 
@@ -135,34 +163,8 @@ def build_index(dataroot: str | Path, version: str, split: str) -> SampleIndex:
     state = np.zeros((n, 3), np.float64)
     future = np.zeros((n, FUTURE_STEPS, 2), np.float64)
     for i, tok in enumerate(tokens):
-        try:
-            instance, sample = tok.split("_")
-        except ValueError:
-            raise ValueError(f"split {split!r} token {tok!r} is not '<instance>_<sample>'") from None
-        key = (sample, instance)
-        if key not in helper.inst_sample_to_ann:
-            raise ValueError(
-                f"split {split!r} lists {tok!r} but {dataroot} ({version}) has no annotation for it; "
-                f"the split file does not belong to this dataset version"
-            )
-        ann = helper.get_sample_annotation(instance, sample)
-        fut = helper.get_future_for_agent(instance, sample, FUTURE_SECONDS, in_agent_frame=True)
-        if fut.shape != (FUTURE_STEPS, 2):
-            raise ValueError(
-                f"agent {tok!r} has {len(fut)} future positions in {FUTURE_SECONDS:g} s, the "
-                f"challenge needs {FUTURE_STEPS}; remove it from the split file"
-            )
-        inst[i], samp[i] = instance, sample
-        maps[i] = helper.get_map_name_from_sample_token(sample)
-        cats[i] = ann["category_name"]
-        trans[i] = ann["translation"][:2]
-        rot[i] = ann["rotation"]
-        state[i] = (
-            helper.get_velocity_for_agent(instance, sample),
-            helper.get_acceleration_for_agent(instance, sample),
-            helper.get_heading_change_rate_for_agent(instance, sample),
-        )
-        future[i] = fut
+        inst[i], samp[i], maps[i], cats[i], trans[i], rot[i], state[i], future[i] = _agent_row(
+            helper, tok, split, dataroot, version)
     from data.raster import quaternion_yaw_wxyz
 
     valid = np.isfinite(state)

@@ -46,6 +46,13 @@ class ModelConfig:
     covernet_max_candidates: int = 6000  # training futures considered for the cover (random subset)
 
     def validate(self) -> None:
+        """Check every field; ``ValueError`` naming the field and the fix."""
+        self._check_arch()
+        self._check_sizes()
+        self._check_readout()
+        self._check_candidates()
+
+    def _check_arch(self) -> None:
         if self.arch not in ARCHS:
             raise ValueError(f"model.arch={self.arch!r} is not valid; choose one of {list(ARCHS)}")
         if not self.branch_layers:
@@ -59,6 +66,8 @@ class ModelConfig:
                 f"got branch_layers={self.branch_layers}. Set e.g. "
                 'model.branch_layers=["drivable+lane+ped_crossing+walkway+agents"]'
             )
+
+    def _check_sizes(self) -> None:
         if not 1 <= self.num_modes <= MAX_SUBMISSION_MODES:
             raise ValueError(
                 f"model.num_modes={self.num_modes}: the nuScenes prediction challenge accepts "
@@ -81,6 +90,8 @@ class ModelConfig:
             raise ValueError(f"model.image_size={self.image_size} is too small for MobileNetV2 (>= 32 px)")
         if self.traj_scale <= 0:
             raise ValueError(f"model.traj_scale={self.traj_scale} must be > 0 (metres per output unit)")
+
+    def _check_readout(self) -> None:
         if self.head_init not in HEAD_INITS:
             raise ValueError(
                 f"model.head_init={self.head_init!r} is not valid; choose one of {list(HEAD_INITS)}"
@@ -97,6 +108,8 @@ class ModelConfig:
             raise ValueError(f"model.fusion_readout={self.fusion_readout!r} reads out ParallelNet's select "
                              f"decoder (or MTP's and CoverNet's modes) only; set model.fusion_decoder="
                              f"\"select\" or model.fusion_readout=\"top\"")
+
+    def _check_candidates(self) -> None:
         hypotheses = len(self.branch_layers) * self.num_branch_modes
         if (self.arch == "parallelnet" and self.fusion_decoder in ("refine", "select")
                 and hypotheses < self.num_modes):

@@ -6,32 +6,15 @@
 Executors (``ParallelNet.branch_executor``, set from the run config's ``gpu.branch_executor``):
 
 - ``sequential``: branch after branch (the reference semantics).
-- ``streams``: one CUDA stream a branch, so the GPU may overlap the branches' small kernels; each side
-  stream first waits for the current stream, and the current stream waits for all of them before the
-  outputs are used (autograd runs each backward op on its forward op's stream). Not on CUDA: falls back to
-  ``sequential`` (there are no streams).
-- ``batched``: one batched computation. The branches' parameters and buffers are stacked ([N, ...]) and
-  one branch module is run with ``torch.func.functional_call`` under ``torch.vmap`` over the stack (the
-  convolution batching rule turns the N convolutions into one grouped convolution, the linear layers into
-  one batched matmul), so the GPU sees N times fewer, N times larger kernels.
+- ``streams``: one CUDA stream a branch (each side stream waits for the current one, and the current one
+  for all of them before the outputs are used); ``sequential`` off CUDA.
+- ``batched``: the branches' parameters and buffers stacked ([N, ...]) and one branch module run with
+  ``torch.func.functional_call`` under ``torch.vmap`` over the stack (N grouped kernels instead of N). In
+  training mode BatchNorm's running statistics are updated per branch, exactly as ``sequential``; it
+  raises ``ExecutorError`` under autocast and for branches of different architectures.
 
-BatchNorm in training mode under ``batched``: the parameters are stacked with ``torch.stack`` (a
-differentiable op, so gradients reach each branch's own parameters and the optimizer is unchanged) and the
-running statistics are stacked into fresh tensors that vmap updates in place, one slice a branch (vmap
-supports the in-place ``running_mean``/``running_var``/``num_batches_tracked`` updates when the buffers are
-batched like the input); after the call they are copied back into each branch's buffers. Batch statistics
-are computed per branch over that branch's batch, exactly as in ``sequential``. So training is the same
-computation, not an approximation; ``torch.func.replace_all_batch_norm_modules_`` (which stops tracking
-running statistics and so silently changes training) is deliberately not used. The equivalence is tested
-(``tests/test_executors.py``: outputs, gradients and running statistics; float64 in training mode, where
-float32 rounding is amplified by BatchNorm on tiny test batches).
-
-``auto`` is ``sequential`` on every device (``DEFAULT_EXECUTOR``): measured fastest on CPU (vmap's grouped
-convolutions are slower than separate ones there, see ``bench infer``), and the tested reference on CUDA
-until ``launch/gpu_check.sh`` has measured the three there (``batched`` is the expected winner: fewer, larger
-kernels). ``batched`` does not run under autocast: ``torch.vmap`` leaves parts of the computation in float32
-(the bias adds of linear layers, pytorch#192617) and the BatchNorm batching rules do not take low-precision
-inputs, so it would be neither bf16 nor like the other executors; it raises ``ExecutorError`` instead.
+``auto`` is ``sequential`` on every device (``DEFAULT_EXECUTOR``). Why each works as it does, and what was
+measured: ``docs/runner.md`` ("Executors in one process").
 """
 
 from __future__ import annotations

@@ -70,7 +70,7 @@ def test_the_walk_sees_imports_inside_functions(tmp_path: Path) -> None:
     f.write_text("import os\n\ndef g():\n    from launch import trainer\n    import importlib\n"
                  "    return importlib.import_module('launch.fit')\n")
     assert {"os", "launch", "launch.trainer", "launch.fit"} <= imported_modules(f)
-    assert "torch.distributed" in imported_modules(ROOT / "parallel_backbones" / "runner.py")
+    assert "torch.distributed" in imported_modules(ROOT / "parallel_backbones" / "fanin.py")
 
 
 # ------------------------------------------------------------------------------- the top floor, by rank

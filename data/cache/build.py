@@ -95,10 +95,7 @@ def build_cache(
     :return: a summary with keys ``out, num_samples, num_shards, rendered, reused, complete, manifest``.
     :raises CacheError: ``out`` holds a cache made with other settings (and not ``force``).
     """
-    import shutil
-
     from data.index import build_index
-    from data.nuscenes_io import dataroot_identity
 
     out = Path(out)
     config = config if config is not None else RasterConfig()
@@ -108,8 +105,34 @@ def build_cache(
         raise ValueError(f"rank {rank} is outside world size {world_size}")
     index = build_index(dataroot, version, split)
     tokens = index.tokens
-    num_shards = (len(tokens) + shard_size - 1) // shard_size
-    plan = {
+    plan = _plan(dataroot, version, split, config, shard_size, tokens)
+    _start(out, plan, index, rank, force)
+    num_shards = plan["num_shards"]
+    mine = [i for i in range(num_shards) if i % world_size == rank]
+    todo, reused = _pending_shards(out, tokens, mine, shard_size, config.image_size)
+    if todo:
+        rasterizer = LayerRasterizer(dataroot, version, config)
+        for m in sorted(set(index.map_names.tolist())):
+            rasterizer.map_tables(m)  # prepare maps once here, not in every worker
+        _run_shards(todo, rasterizer, workers, progress, len(tokens))
+    complete = _finish_manifest(out, plan)
+    return {
+        "out": str(out),
+        "num_samples": len(tokens),
+        "num_shards": num_shards,
+        "rendered": len(todo),
+        "reused": reused,
+        "complete": complete,
+        "manifest": str(out / "manifest.json"),
+    }
+
+
+def _plan(dataroot: str | Path, version: str, split: str, config: RasterConfig, shard_size: int,
+          tokens: list[str]) -> dict[str, Any]:
+    """What a cache is made of (``plan.json``): the settings, the data's identity and the samples."""
+    from data.nuscenes_io import dataroot_identity
+
+    return {
         "format": CACHE_FORMAT,
         "config": config.to_dict(),
         "dataroot": str(Path(dataroot).resolve()),
@@ -117,11 +140,18 @@ def build_cache(
         "version": version,
         "split": split,
         "shard_size": shard_size,
-        "num_shards": num_shards,
+        "num_shards": (len(tokens) + shard_size - 1) // shard_size,
         "layers": list(BASE_LAYERS),
         "image_size": list(config.image_size),
         "tokens": tokens,
     }
+
+
+def _start(out: Path, plan: dict[str, Any], index: Any, rank: int, force: bool) -> None:
+    """Refuse a folder holding another cache (unless ``force``: it is removed), then write the plan and the
+    index (rank 0, or whoever finds no plan)."""
+    import shutil
+
     plan_path = out / "plan.json"
     if force:
         if rank == 0 and (plan_path.exists() or (out / "manifest.json").exists()):
@@ -140,8 +170,11 @@ def build_cache(
         if not (out / "index.npz").is_file():
             index.save(out / "index.npz")
 
-    h, w = config.image_size
-    mine = [i for i in range(num_shards) if i % world_size == rank]
+
+def _pending_shards(out: Path, tokens: list[str], mine: list[int], shard_size: int,
+                    image_size: tuple[int, int]) -> tuple[list[tuple[str, int, list[str]]], int]:
+    """(shards of ``mine`` still to render, how many were complete and kept); a damaged one is redone."""
+    h, w = image_size
     todo, reused = [], 0
     for i in mine:
         chunk = tokens[i * shard_size : (i + 1) * shard_size]
@@ -162,22 +195,7 @@ def build_cache(
                 continue
             side.unlink(missing_ok=True)
         todo.append((str(out), i, chunk))
-
-    if todo:
-        rasterizer = LayerRasterizer(dataroot, version, config)
-        for m in sorted(set(index.map_names.tolist())):
-            rasterizer.map_tables(m)  # prepare maps once here, not in every worker
-        _run_shards(todo, rasterizer, workers, progress, len(tokens))
-    complete = _finish_manifest(out, plan)
-    return {
-        "out": str(out),
-        "num_samples": len(tokens),
-        "num_shards": num_shards,
-        "rendered": len(todo),
-        "reused": reused,
-        "complete": complete,
-        "manifest": str(out / "manifest.json"),
-    }
+    return todo, reused
 
 
 def _run_shards(

@@ -194,6 +194,30 @@ def open_cache(
         "split": split,
         "config": config,
     }
+    manifest = _read_manifest(path, asked)
+    wanted: dict[str, Any] = {}
+    if config is not None:
+        wanted["config"] = config.to_dict()
+    if version is not None:
+        wanted["version"] = version
+    if split is not None:
+        wanted["split"] = split
+    diffs = _differences(manifest, wanted)
+    if diffs:
+        raise CacheError(
+            f"the cache {path} was made with other settings ({'; '.join(diffs)}); rasterize to another "
+            f"folder, or rebuild this one: {rebuild_hint(path, {**manifest, **_given(asked)}, force=True)}"
+        )
+    if dataroot is not None:
+        _check_dataroot(path, manifest, dataroot, asked)
+    cache = RasterCache(path, manifest)
+    if verify != "none":
+        verify_shards(cache, full=(verify == "full"))
+    return cache
+
+
+def _read_manifest(path: Path, asked: dict[str, Any]) -> dict[str, Any]:
+    """The manifest of a complete cache of this format, or ``CacheError`` naming the command that fixes it."""
     mpath = path / "manifest.json"
     if not mpath.is_file():
         plan_path = path / "plan.json"
@@ -213,13 +237,11 @@ def open_cache(
             f"{path} has cache format {manifest.get('format')!r}, expected {CACHE_FORMAT!r}; "
             f"rebuild it with {rebuild_hint(path, {**manifest, **_given(asked)}, force=True)}"
         )
-    wanted: dict[str, Any] = {}
-    if config is not None:
-        wanted["config"] = config.to_dict()
-    if version is not None:
-        wanted["version"] = version
-    if split is not None:
-        wanted["split"] = split
+    return manifest
+
+
+def _differences(manifest: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
+    """What the cache was made with that differs from ``wanted`` (one phrase each)."""
     have = {**manifest, "config": normal_config(manifest.get("config"))}
     diffs = []
     for k, v in wanted.items():
@@ -231,17 +253,7 @@ def open_cache(
             ]
         elif have.get(k) != v:
             diffs.append(f"{k}: cache has {have.get(k)!r}, requested {v!r}")
-    if diffs:
-        raise CacheError(
-            f"the cache {path} was made with other settings ({'; '.join(diffs)}); rasterize to another "
-            f"folder, or rebuild this one: {rebuild_hint(path, {**manifest, **_given(asked)}, force=True)}"
-        )
-    if dataroot is not None:
-        _check_dataroot(path, manifest, dataroot, asked)
-    cache = RasterCache(path, manifest)
-    if verify != "none":
-        verify_shards(cache, full=(verify == "full"))
-    return cache
+    return diffs
 
 
 def _given(asked: dict[str, Any]) -> dict[str, Any]:
