@@ -19,7 +19,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from data.cache import CacheError, RasterCache, open_cache
-from data.index import SampleIndex, build_index
+from data.index import HISTORY_BRANCH, SampleIndex, build_index
 from data.raster import BASE_LAYERS, LayerRasterizer, RasterConfig, compose_branches, parse_layer_name
 
 
@@ -79,6 +79,7 @@ class PredictionDataset(Dataset):
         branch_names: list[str],
         rasterizer: LayerRasterizer | None = None,
         cache: RasterCache | str | Path | None = None,
+        history: bool | None = None,
     ) -> None:
         if (rasterizer is None) == (cache is None):
             raise ValueError(
@@ -89,7 +90,8 @@ class PredictionDataset(Dataset):
             raise ValueError(
                 "branch_names is empty; e.g. ['drivable+lane', 'lane+agents', 'drivable', 'agents']"
             )
-        self.branch_names = list(branch_names)
+        self.history = HISTORY_BRANCH in branch_names if history is None else history
+        self.branch_names = [n for n in branch_names if n != HISTORY_BRANCH]  # the ones with an image
         parts = [parse_layer_name(n) for n in self.branch_names]  # raises on unknown names
         self._needed = tuple(dict.fromkeys(p for ps in parts for p in ps))
         self.index = index
@@ -109,6 +111,8 @@ class PredictionDataset(Dataset):
             self._rows = cache.rows_for(index.tokens)
         self._targets = torch.from_numpy(np.ascontiguousarray(index.future, dtype=np.float32))
         self._state = torch.from_numpy(np.ascontiguousarray(index.state, dtype=np.float32))
+        if self.history:
+            self._state = torch.cat([self._state, history_vector(index)], dim=1)
         self._valid = torch.from_numpy(np.ascontiguousarray(index.state_valid, dtype=bool))
         self._trans = torch.from_numpy(np.ascontiguousarray(index.translation, dtype=np.float64))
         self._rot = torch.from_numpy(np.ascontiguousarray(index.rotation, dtype=np.float64))
@@ -133,6 +137,8 @@ class PredictionDataset(Dataset):
     def images_batch(self, rows: list[int]) -> list[np.ndarray]:
         """Branch images of several rows, each [n_branches, 3, H, W] uint8; on the fly they are rendered
         as one batch (``LayerRasterizer.base_stacks``: the same pixels, less time per sample)."""
+        if not self.branch_names:  # only the history branch: nothing to draw
+            return [np.zeros((0, 3, *self.image_size), np.uint8) for _ in rows]
         if self.cache is not None:
             assert self._rows is not None
             return [
@@ -185,6 +191,19 @@ class PredictionDataset(Dataset):
         return [self._item(i, img) for i, img in zip(rows, self.images_batch(rows), strict=True)]
 
 
+def history_vector(index: SampleIndex) -> torch.Tensor:
+    """[N, 4 x HISTORY_STEPS] float32: each row's past (x, y, relative heading, valid), newest first.
+
+    :raises ValueError: an index written before the past was stored (rebuild it, or its cache)."""
+    if not index.meta.get("past", True):
+        raise ValueError("this sample index was built before the agents' past was stored; rebuild it (a "
+                         "cache: `parallelnet rasterize ... --force`) to use the history branch or "
+                         "model.state_history")
+    assert index.past is not None and index.past_valid is not None
+    past = np.concatenate([index.past, index.past_valid[..., None].astype(np.float32)], axis=-1)
+    return torch.from_numpy(np.ascontiguousarray(past.reshape(len(index), -1), dtype=np.float32))
+
+
 # ------------------------------------------------------------------------------------ building, batching
 def build_dataset(
     data: DataConfig,
@@ -194,12 +213,14 @@ def build_dataset(
     dataroot: str | Path | None = None,
     version: str | None = None,
     max_samples: int = 0,
+    history: bool | None = None,
 ) -> Dataset:
     """The ``PredictionDataset`` of ``split`` for ``branch_layers`` at the geometry ``raster``.
 
     With ``data.cache`` set, reads ``<cache>/<split>`` (written by ``parallelnet rasterize --out``; its
     raster settings must match ``raster``), else rasterizes on the fly in the loader workers. ``dataroot``
-    and ``version`` default to ``data``'s; ``max_samples`` > 0 keeps the first rows (a ``Subset``).
+    and ``version`` default to ``data``'s; ``max_samples`` > 0 keeps the first rows (a ``Subset``);
+    ``history``: the agent's past in ``state`` (``PredictionDataset``).
     """
     dataroot = str(dataroot or data.dataroot)
     version = version or data.version
@@ -210,10 +231,12 @@ def build_dataset(
         cache = open_cache(
             folder, config=raster, dataroot=dataroot, version=version, split=split, verify="size"
         )
-        ds: Dataset = PredictionDataset(SampleIndex.load(folder / "index.npz"), layers, cache=cache)
+        ds: Dataset = PredictionDataset(SampleIndex.load(folder / "index.npz"), layers, cache=cache,
+                                        history=history)
     else:
         index = build_index(dataroot, version, split)
-        ds = PredictionDataset(index, layers, rasterizer=LayerRasterizer(dataroot, version, raster))
+        ds = PredictionDataset(index, layers, rasterizer=LayerRasterizer(dataroot, version, raster),
+                               history=history)
     if max_samples and max_samples < len(ds):
         ds = torch.utils.data.Subset(ds, list(range(max_samples)))
     return ds

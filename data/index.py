@@ -10,6 +10,11 @@ workers never hold the ``NuScenes`` object. Per sample (one challenge agent at o
   NaN replaced by 0; ``state_valid``: [N, 3] bool, False where the devkit gave NaN
 - ``future``: [N, 12, 2] float64, exactly ``helper.get_future_for_agent(inst, sample, 6,
   in_agent_frame=True)`` (agent heading +y, right side +x)
+- ``past``: [N, 4, 3] float32, the last 2 s before the keyframe, newest first: x, y exactly
+  ``helper.get_past_for_agent(inst, sample, 2, in_agent_frame=True)``, and the heading relative to the
+  agent's (radians, in (-pi, pi]); ``past_valid``: [N, 4] bool, False beyond the agent's first annotation
+  (those rows are 0). An index of format 1 (written before the past was stored) loads with
+  ``past_valid`` all False and ``meta["past"] = False``.
 """
 
 from __future__ import annotations
@@ -23,9 +28,13 @@ import numpy as np
 
 from data.atomic import atomic_open
 
-INDEX_FORMAT = "parallelnet-sample-index/1"
+INDEX_FORMAT = "parallelnet-sample-index/2"
+OLD_FORMATS = ("parallelnet-sample-index/1",)  # no past: loads with past_valid all False
 FUTURE_SECONDS = 6.0
 FUTURE_STEPS = 12
+HISTORY_SECONDS = 2.0
+HISTORY_STEPS = 4  # at the keyframes' 2 Hz
+HISTORY_BRANCH = "history"  # the branch name of the vector encoder over the agent's past (no image)
 
 
 @dataclass
@@ -42,7 +51,9 @@ class SampleIndex:
     state: np.ndarray
     state_valid: np.ndarray
     future: np.ndarray
-    meta: dict[str, Any] = field(default_factory=dict)  # dataroot, version, split, format
+    past: np.ndarray | None = None  # [N, HISTORY_STEPS, 3]; None: zeros, past_valid all False
+    past_valid: np.ndarray | None = None
+    meta: dict[str, Any] = field(default_factory=dict)  # dataroot, version, split, format, past
 
     _ARRAYS = (
         "instance_tokens",
@@ -55,10 +66,16 @@ class SampleIndex:
         "state",
         "state_valid",
         "future",
+        "past",
+        "past_valid",
     )
 
     def __post_init__(self) -> None:
         n = len(self.instance_tokens)
+        if self.past is None or self.past_valid is None:
+            self.past = np.zeros((n, HISTORY_STEPS, 3), np.float32)
+            self.past_valid = np.zeros((n, HISTORY_STEPS), bool)
+            self.meta = {**self.meta, "past": False}
         for name in self._ARRAYS:
             if len(getattr(self, name)) != n:
                 raise ValueError(f"SampleIndex.{name} has {len(getattr(self, name))} rows, expected {n}")
@@ -99,12 +116,12 @@ class SampleIndex:
         try:
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(str(z["meta"]))
-                arrays = {n: z[n] for n in cls._ARRAYS}
+                arrays = {n: z[n] for n in cls._ARRAYS if n in z.files or n not in ("past", "past_valid")}
         except Exception as exc:  # zipfile/KeyError/ValueError: all mean "not a readable index"
             raise ValueError(
                 f"{path} is not a readable sample index ({exc}); delete it and rebuild it"
             ) from exc
-        if meta.get("format") != INDEX_FORMAT:
+        if meta.get("format") != INDEX_FORMAT and meta.get("format") not in OLD_FORMATS:
             raise ValueError(
                 f"{path} has index format {meta.get('format')!r}, expected {INDEX_FORMAT!r}; rebuild it"
             )
@@ -136,7 +153,25 @@ def _agent_row(helper: Any, tok: str, split: str, dataroot: str | Path, version:
         helper.get_heading_change_rate_for_agent(instance, sample),
     )
     return (instance, sample, helper.get_map_name_from_sample_token(sample), ann["category_name"],
-            ann["translation"][:2], ann["rotation"], state, fut)
+            ann["translation"][:2], ann["rotation"], state, fut, _past(helper, instance, sample, ann))
+
+
+def _past(helper: Any, instance: str, sample: str, ann: dict[str, Any]) -> np.ndarray:
+    """[HISTORY_STEPS, 4]: x, y (agent frame, the devkit's), relative heading, valid; newest first."""
+    from data.raster import quaternion_yaw_wxyz
+
+    xy = np.asarray(helper.get_past_for_agent(instance, sample, HISTORY_SECONDS, in_agent_frame=True))
+    records = helper.get_past_for_agent(instance, sample, HISTORY_SECONDS, in_agent_frame=False,
+                                        just_xy=False)
+    out = np.zeros((HISTORY_STEPS, 4), np.float64)
+    k = min(len(records), HISTORY_STEPS, len(xy))
+    if k:
+        yaws = quaternion_yaw_wxyz(np.asarray([r["rotation"] for r in records[:k]], np.float64))
+        rel = yaws - quaternion_yaw_wxyz(np.asarray([ann["rotation"]], np.float64))[0]
+        out[:k, :2] = xy[:k]
+        out[:k, 2] = np.arctan2(np.sin(rel), np.cos(rel))
+        out[:k, 3] = 1.0
+    return out
 
 
 def build_index(dataroot: str | Path, version: str, split: str) -> SampleIndex:
@@ -162,8 +197,9 @@ def build_index(dataroot: str | Path, version: str, split: str) -> SampleIndex:
     rot = np.zeros((n, 4), np.float64)
     state = np.zeros((n, 3), np.float64)
     future = np.zeros((n, FUTURE_STEPS, 2), np.float64)
+    past = np.zeros((n, HISTORY_STEPS, 4), np.float64)
     for i, tok in enumerate(tokens):
-        inst[i], samp[i], maps[i], cats[i], trans[i], rot[i], state[i], future[i] = _agent_row(
+        inst[i], samp[i], maps[i], cats[i], trans[i], rot[i], state[i], future[i], past[i] = _agent_row(
             helper, tok, split, dataroot, version)
     from data.raster import quaternion_yaw_wxyz
 
@@ -179,10 +215,13 @@ def build_index(dataroot: str | Path, version: str, split: str) -> SampleIndex:
         state=np.where(valid, state, 0.0).astype(np.float32),
         state_valid=valid,
         future=future,
+        past=past[..., :3].astype(np.float32),
+        past_valid=past[..., 3] > 0,
         meta={
             "dataroot": str(Path(dataroot).resolve()),
             "version": version,
             "split": split,
             "format": INDEX_FORMAT,
+            "past": True,
         },
     )

@@ -1,8 +1,10 @@
 """The devkit's MTP and CoverNet behind ParallelNet's interface.
 
 Both adapters take ``forward(images [B, 1, 3, H, W] uint8|float, state [B, 3]) -> (trajectories
-[B, K, 12, 2], logits [B, K])``: one image, the stacked full raster (e.g. the layer
-``drivable+lane+ped_crossing+walkway+agents``), exactly what the devkit models were designed for.
+[B, K, 12, 2], logits [B, K])`` (with ``model.state_history`` the state is [B, 3 + 16], the agent's past
+beside its state, and the devkit layer that takes the state is that much wider): one image, the stacked
+full raster (e.g. the layer ``drivable+lane+ped_crossing+walkway+agents``), exactly what the devkit models
+were designed for.
 
 - ``MTPAdapter`` wraps ``nuscenes.prediction.models.mtp.MTP`` unchanged (its backbone is the devkit's
   ``MobileNetBackbone`` at width 1; other widths use the same torchvision MobileNetV2 features at that
@@ -68,6 +70,9 @@ class MTPAdapter(nn.Module):
         self.num_candidates = cfg.num_candidates or cfg.num_modes
         self.mtp = MTP(_backbone(cfg.width_mult), self.num_candidates, n_hidden_layers=cfg.hidden,
                        input_shape=(3, cfg.image_size, cfg.image_size))
+        if cfg.state_dim != 3:  # model.state_history: the past beside the state, into the same layer
+            fc1 = self.mtp.fc1
+            self.mtp.fc1 = nn.Linear(fc1.in_features - 3 + cfg.state_dim, fc1.out_features)
         self.train()
 
     def forward(self, images: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -104,6 +109,9 @@ class CoverNetAdapter(nn.Module):
         self.register_buffer("lattice", lattice.clone())
         self.covernet = CoverNet(_backbone(cfg.width_mult), lattice.shape[0], n_hidden_layers=[cfg.hidden],
                                  input_shape=(3, cfg.image_size, cfg.image_size))
+        if cfg.state_dim != 3:  # model.state_history: the past beside the state, into the same layer
+            first = self.covernet.head[0]
+            self.covernet.head[0] = nn.Linear(first.in_features - 3 + cfg.state_dim, first.out_features)
         self.train()
 
     def lattice_logits(self, images: torch.Tensor, state: torch.Tensor) -> torch.Tensor:

@@ -34,6 +34,13 @@ def images_to_float(images: torch.Tensor) -> torch.Tensor:
     return images
 
 
+def mobilenet_feature_dim(width_mult: float) -> int:
+    """``MobileNetFeatures(width_mult).out_dim`` without building it (torchvision's rounding of 1280)."""
+    v = 1280 * max(1.0, width_mult)
+    new = max(8, int(v + 4) // 8 * 8)
+    return new + 8 if new < 0.9 * v else new
+
+
 class MobileNetFeatures(nn.Module):
     """torchvision MobileNetV2 (random init) convolutional features, global-average pooled.
 
@@ -68,8 +75,10 @@ class Branch(nn.Module):
     """
 
     def __init__(self, num_modes: int, width_mult: float = 1.0, hidden: int = 4096, horizon: int = HORIZON,
-                 layer_name: str = "", traj_scale: float = 1.0, head_init: str = "default") -> None:
+                 layer_name: str = "", traj_scale: float = 1.0, head_init: str = "default",
+                 state_dim: int = STATE_DIM) -> None:
         super().__init__()
+        self.state_dim = state_dim  # the leading state_dim entries of the state vector are used
         if num_modes < 1:
             raise ValueError(f"num_modes must be >= 1, got {num_modes}")
         self.layer_name = layer_name
@@ -78,7 +87,7 @@ class Branch(nn.Module):
         self.traj_scale = float(traj_scale)
         self.backbone = MobileNetFeatures(width_mult)
         self.feature_dim = self.backbone.out_dim
-        self.fc1 = nn.Linear(self.feature_dim + STATE_DIM, hidden)
+        self.fc1 = nn.Linear(self.feature_dim + state_dim, hidden)
         self.fc2 = nn.Linear(hidden, num_modes * horizon * 2 + num_modes)
         if head_init == "scaled":  # the initial trajectories get the devkit head's sub-metre noise
             with torch.no_grad():
@@ -92,8 +101,42 @@ class Branch(nn.Module):
             raise ValueError(f"branch {self.layer_name!r}: images must be [B, 3, H, W], "
                              f"got {tuple(images.shape)}")
         feature = self.backbone(images_to_float(images))
-        x = torch.relu(self.fc1(torch.cat([feature, state.to(feature.dtype)], dim=1)))
+        st = state[:, : self.state_dim].to(feature.dtype)
+        x = torch.relu(self.fc1(torch.cat([feature, st], dim=1)))
         out = self.fc2(x)
         k = self.num_modes
         traj = out[:, :-k].reshape(out.shape[0], k, self.horizon, 2) * self.traj_scale
         return BranchOutput(traj, out[:, -k:], feature)
+
+
+class HistoryBranch(nn.Module):
+    """The vector branch over the agent's past: an MLP over the state vector (kinematic state and the past
+    (x, y, relative heading, valid) of each of ``steps`` steps, ``data.dataset.PredictionDataset`` with
+    ``history``) -> ``BranchOutput`` like a raster branch's, far cheaper.
+
+    forward(images (ignored, may be None), state [B, 3 + 4 steps]) -> BranchOutput(trajectories
+    [B, num_modes, 12, 2] metres, logits [B, num_modes], feature [B, feature_dim]).
+    """
+
+    def __init__(self, num_modes: int, feature_dim: int, steps: int, width: int = 128,
+                 horizon: int = HORIZON, traj_scale: float = 1.0, layer_name: str = "history") -> None:
+        super().__init__()
+        if num_modes < 1:
+            raise ValueError(f"num_modes must be >= 1, got {num_modes}")
+        self.layer_name, self.num_modes, self.horizon = layer_name, num_modes, horizon
+        self.traj_scale, self.feature_dim = float(traj_scale), feature_dim
+        self.state_dim = STATE_DIM + 4 * steps
+        self.encoder = nn.Sequential(nn.Linear(self.state_dim, width), nn.ReLU(), nn.Linear(width, width),
+                                     nn.ReLU())
+        self.feature = nn.Linear(width, feature_dim)
+        self.head = nn.Linear(width, num_modes * horizon * 2 + num_modes)
+
+    def forward(self, images: torch.Tensor | None, state: torch.Tensor) -> BranchOutput:
+        if state.ndim != 2 or state.shape[1] != self.state_dim:
+            raise ValueError(f"the history branch takes state [B, {self.state_dim}] (the state and the "
+                             f"agent's past; build the dataset with history), got {tuple(state.shape)}")
+        z = self.encoder(state)
+        out = self.head(z)
+        k = self.num_modes
+        traj = out[:, :-k].reshape(out.shape[0], k, self.horizon, 2) * self.traj_scale
+        return BranchOutput(traj, out[:, -k:], self.feature(z))

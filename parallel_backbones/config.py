@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from data.index import HISTORY_BRANCH, HISTORY_STEPS
 from data.raster import parse_layer_name
 from fusion.hypothesis_fusion import FUSION_DECODERS, FUSION_READOUTS
 
@@ -44,6 +45,22 @@ class ModelConfig:
     # most likely set members a readout other than top picks its K from (0 -> 8 K); ParallelNet: 0
     covernet_eps: float = 4.0  # metres; greedy epsilon cover of the training futures
     covernet_max_candidates: int = 6000  # training futures considered for the cover (random subset)
+    state_history: bool = False  # every head's state vector also holds the agent's past (2 s, 4 steps)
+
+    @property
+    def uses_history(self) -> bool:
+        """Whether the inputs hold the agent's past (a ``history`` branch or ``state_history``)."""
+        return self.state_history or HISTORY_BRANCH in self.branch_layers
+
+    @property
+    def state_dim(self) -> int:
+        """Width of the state vector the model takes: 3, or 3 + 4 x 4 with the agent's past."""
+        return 3 + 4 * HISTORY_STEPS if self.uses_history else 3
+
+    @property
+    def raster_layers(self) -> list[str]:
+        """The branch layers that are images (every one but ``history``)."""
+        return [n for n in self.branch_layers if n != HISTORY_BRANCH]
 
     def validate(self) -> None:
         """Check every field; ``ValueError`` naming the field and the fix."""
@@ -59,7 +76,14 @@ class ModelConfig:
             raise ValueError(
                 f"model.branch_layers is empty; give at least one layer name, e.g. {PAPER_BRANCHES}"
             )
-        _check_layer_names(self.branch_layers)
+        _check_layer_names(self.raster_layers)
+        if self.branch_layers.count(HISTORY_BRANCH) > 1 or (HISTORY_BRANCH in self.branch_layers
+                                                            and not self.raster_layers):
+            raise ValueError(f"model.branch_layers={self.branch_layers}: give 'history' at most once, "
+                             "beside at least one raster layer")
+        if self.arch != "parallelnet" and HISTORY_BRANCH in self.branch_layers:
+            raise ValueError(f"model.arch={self.arch!r} has no history branch; give it the past beside its "
+                             "state with model.state_history=true")
         if self.arch in ("mtp", "covernet") and len(self.branch_layers) != 1:
             raise ValueError(
                 f"model.arch={self.arch!r} takes exactly one image (the stacked full raster); "

@@ -59,19 +59,19 @@ def model_cost(model: nn.Module, image_size: int, lattice_size: int | None = Non
     weights, BatchNorm statistics, gradients and mode are left as they were.
 
     ``model`` is any model of this project with a ``config`` (``ModelConfig``); images are
-    ``[2, n_images, 3, image_size, image_size]`` where ``n_images`` is ``len(config.branch_layers)``."""
+    ``[2, n_images, 3, image_size, image_size]`` where ``n_images`` is ``len(config.raster_layers)``."""
     from parallel_backbones.engine import model_output
 
     cfg: ModelConfig = model.config
     was_training = model.training
     buffers = {k: v.clone() for k, v in model.state_dict().items()}
     grads = {n: p.grad for n, p in model.named_parameters()}
-    images = torch.zeros(2, len(cfg.branch_layers), 3, image_size, image_size)
+    images = torch.zeros(2, len(cfg.raster_layers), 3, image_size, image_size)
     dev = next(model.parameters()).device
     model.train()
     try:
         with FlopCounterMode(display=False) as counter:
-            out = model_output(model, images.to(dev), torch.zeros(2, 3, device=dev))
+            out = model_output(model, images.to(dev), torch.zeros(2, cfg.state_dim, device=dev))
             loss = out.trajectories.float().square().mean() + out.logits.float().square().mean()
             if out.scores is not None:
                 loss = loss + out.scores.float().square().mean()

@@ -20,8 +20,9 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from data.index import HISTORY_BRANCH, HISTORY_STEPS
 from fusion.hypothesis_fusion import HypothesisFusion
-from parallel_backbones.branch import Branch, BranchOutput
+from parallel_backbones.branch import Branch, BranchOutput, HistoryBranch, mobilenet_feature_dim
 from parallel_backbones.config import ModelConfig
 from parallel_backbones.executors import run_branches
 
@@ -31,9 +32,11 @@ __all__ = ["ModelConfig", "ParallelNet", "HypothesisFusion", "build_fusion", "bu
 class ParallelNet(nn.Module):
     """Branches (one per ``cfg.branch_layers`` entry) + ``HypothesisFusion``.
 
-    forward(images [B, N, 3, H, W] uint8 (0..255) or float (0..1), state [B, 3])
-    -> (trajectories [B, K, 12, 2] in the agent frame, logits [B, K]).
-    ``branch_executor`` (``parallel_backbones.executors``) is how one process runs the branches.
+    forward(images [B, N_img, 3, H, W] uint8 (0..255) or float (0..1), state [B, cfg.state_dim])
+    -> (trajectories [B, K, 12, 2] in the agent frame, logits [B, K]). ``N_img`` counts the raster
+    branches (``image_branches``); a ``history`` branch (``HistoryBranch``) reads the agent's past from
+    ``state`` instead. ``branch_executor`` (``parallel_backbones.executors``) is how one process runs the
+    raster branches. ``branch_inputs`` / ``fuse(outputs, batch)`` are the ``pb.distribute`` contract.
     """
 
     def __init__(self, cfg: ModelConfig, branch_executor: str = "auto") -> None:
@@ -43,29 +46,54 @@ class ParallelNet(nn.Module):
         self.config = cfg
         self.branch_executor = branch_executor  # how the branches run here (not architecture; docs/gpu.md)
         self.branch_layers = list(cfg.branch_layers)
+        state_dim = cfg.state_dim if cfg.state_history else 3
+        self.image_branches = [i for i, n in enumerate(cfg.branch_layers) if n != HISTORY_BRANCH]
+        feature_dim = mobilenet_feature_dim(cfg.width_mult) if len(self.image_branches) < len(
+            cfg.branch_layers) else 0
         self.branches = nn.ModuleList(
+            HistoryBranch(cfg.num_branch_modes, feature_dim, HISTORY_STEPS, traj_scale=cfg.traj_scale)
+            if name == HISTORY_BRANCH else
             Branch(cfg.num_branch_modes, cfg.width_mult, cfg.hidden, layer_name=name,
-                   traj_scale=cfg.traj_scale, head_init=cfg.head_init) for name in cfg.branch_layers)
-        self.fusion = build_fusion(cfg, self.branches[0].feature_dim)
+                   traj_scale=cfg.traj_scale, head_init=cfg.head_init, state_dim=state_dim)
+            for name in cfg.branch_layers)
+        self.fusion = build_fusion(cfg, self.branches[self.image_branches[0]].feature_dim)
 
     def _check(self, images: torch.Tensor, state: torch.Tensor) -> None:
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be [B, N, 3, H, W], got {tuple(images.shape)}")
-        if images.shape[1] != len(self.branches):
-            raise ValueError(f"images have {images.shape[1]} layers but the model has {len(self.branches)} "
-                             f"branches ({self.branch_layers}); build the dataset with the same branch names")
-        if state.shape != (images.shape[0], 3):
-            raise ValueError(f"state must be [B, 3] = [{images.shape[0]}, 3], got {tuple(state.shape)}")
+        if images.shape[1] != len(self.image_branches):
+            raise ValueError(f"images have {images.shape[1]} layers but the model has "
+                             f"{len(self.image_branches)} raster branches ({self.branch_layers}); build the "
+                             "dataset with the same branch names")
+        dim = self.config.state_dim
+        if state.shape != (images.shape[0], dim):
+            fix = "; build the dataset with the agent's history" if dim > 3 else ""
+            raise ValueError(f"state must be [B, {dim}] = [{images.shape[0]}, {dim}], got "
+                             f"{tuple(state.shape)}{fix}")
 
     def forward_with_hypotheses(self, images: torch.Tensor, state: torch.Tensor
                                 ) -> tuple[torch.Tensor, torch.Tensor, list[BranchOutput]]:
         """-> (trajectories [B, K, 12, 2], logits [B, K], per-branch ``BranchOutput`` list)."""
         self._check(images, state)
-        hyps = run_branches(self.branches, images, state, self.branch_executor)
+        raster = [self.branches[i] for i in self.image_branches]
+        hyps: list[BranchOutput] = [None] * len(self.branches)  # type: ignore[list-item]
+        for i, out in zip(self.image_branches, run_branches(raster, images, state, self.branch_executor),
+                          strict=True):
+            hyps[i] = out
+        for i, branch in enumerate(self.branches):
+            if i not in self.image_branches:
+                hyps[i] = branch(None, state)
         traj, logits = self.fuse(hyps)
         return traj, logits, hyps
 
-    def fuse(self, hypotheses: Sequence[BranchOutput]) -> tuple[torch.Tensor, torch.Tensor]:
+    def branch_inputs(self, batch: dict[str, torch.Tensor]) -> list[tuple[torch.Tensor | None, ...]]:
+        """``batch`` (``images`` [B, N_img, 3, H, W], ``state``) -> each branch's ``(image, state)``."""
+        images, state = batch["images"], batch["state"]
+        planes = {i: k for k, i in enumerate(self.image_branches)}
+        return [(images[:, planes[i]] if i in planes else None, state) for i in range(len(self.branches))]
+
+    def fuse(self, hypotheses: Sequence[BranchOutput], batch: object = None
+             ) -> tuple[torch.Tensor, torch.Tensor]:
         """The fusion alone: N ``BranchOutput`` -> (trajectories [B, K, 12, 2], logits [B, K])."""
         return self.fusion(hypotheses)
 

@@ -3,7 +3,8 @@ as the training loop and the prediction path use it (the ``Engine`` protocol of
 ``parallel_backbones.engine``).
 
 It is the generic fan-in (``parallel_backbones.fanin.FanIn``, what ``pb.distribute`` builds) with the
-image-stack contract filled in: branch ``i`` is called as ``branch(images[:, i], state)`` and returns a
+image-stack contract filled in: branch ``i`` is called as ``branch(images[:, i], state)`` (a branch
+not in ``model.image_branches``, ParallelNet's ``history``, as ``branch(None, state)``) and returns a
 NamedTuple of ``[B, ...]`` tensors, the fusion is ``model.fuse(list of outputs)`` and the loss
 ``loss_fn((trajectories, logits), outputs, target) -> (loss, terms)`` (``ModelLoss.fan_in``). A rank's
 ``images`` may hold every branch's plane ``[B, N, 3, H, W]`` or only its own ``[B, n_local, ...]`` (a
@@ -58,12 +59,14 @@ class FanInEngine:
                           fuse=self._fuse)
         self.is_writer = role.is_writer
         self.min_batch = placement.dp
+        # the branches that take an image plane (ParallelNet's history branch does not)
+        self.imaged = tuple(getattr(model, "image_branches", range(placement.num_branches)))
 
     # ------------------------------------------------------------------ the image-stack contract
     def _branch_inputs(self, batch: Mapping[str, Any]) -> list[Any]:
-        images, held = batch["images"], batch["held"]
-        return [(images[:, held.index(j)], batch["state"]) if j in held else None
-                for j in range(self.placement.num_branches)]
+        images, held, state = batch["images"], batch["held"], batch["state"]
+        return [(images[:, held.index(j)], state) if j in held else (None, state) if j not in self.imaged
+                else None for j in range(self.placement.num_branches)]
 
     def _fuse(self, outputs: list[Any], batch: Any) -> ModelOutput:
         traj, logits = self.model.fuse(outputs)
@@ -76,15 +79,16 @@ class FanInEngine:
 
     def _batch(self, images: Tensor, state: Tensor, target: Tensor | None = None) -> dict[str, Any]:
         """The generic batch: ``held`` names the branches whose planes ``images`` holds."""
-        n, mine = self.placement.num_branches, self.role.branches
-        if images.shape[1] == n:
-            held: tuple[int, ...] = tuple(range(n))
+        every = self.imaged
+        mine = tuple(i for i in self.role.branches if i in every)
+        if images.shape[1] == len(every):
+            held: tuple[int, ...] = every
         elif images.shape[1] == len(mine):
-            held = tuple(mine)
-        elif not mine:  # a dedicated fusion rank: it never looks at images
+            held = mine
+        elif not mine:  # a rank without a raster branch (a dedicated fusion rank): it never looks at images
             held = ()
         else:
-            raise ValueError(f"images have {images.shape[1]} branch planes; expected {n} (all) or "
+            raise ValueError(f"images have {images.shape[1]} branch planes; expected {len(every)} (all) or "
                              f"{len(mine)} (this rank's branches {mine})")
         batch = {"images": images, "state": state, "held": held}
         if target is not None:

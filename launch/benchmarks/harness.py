@@ -91,10 +91,10 @@ def make_config(preset: str, overrides: list[str], quick: bool, device: str = ""
 def synthetic_batch(cfg: Any, batch: int, seed: int = 0) -> dict[str, torch.Tensor]:
     """A fixed batch in the dataset layout: images uint8 [B, N, 3, H, W], state [B, 3], target [B, 12, 2]."""
     g = torch.Generator().manual_seed(seed)
-    n, s = len(cfg.model.branch_layers), cfg.raster.image_size
+    n, s = len(cfg.model.raster_layers), cfg.raster.image_size
     return {
         "images": torch.randint(0, 256, (batch, n, 3, s, s), generator=g, dtype=torch.uint8),
-        "state": torch.randn(batch, 3, generator=g),
+        "state": torch.randn(batch, cfg.model.state_dim, generator=g),
         "target": torch.cumsum(torch.randn(batch, 12, 2, generator=g), dim=1),
     }
 

@@ -52,10 +52,11 @@ def build_dataset(
     branch_layers: list[str] | None = None,
 ) -> Dataset:
     """``data.dataset.build_dataset`` with the run's data, raster settings and branch layers (or
-    ``branch_layers``: a rank's own)."""
+    ``branch_layers``: a rank's own); the state holds the agent's past when the model uses it."""
     layers = list(branch_layers or cfg.model.branch_layers)
     raster = cfg.raster.to_raster_config()
-    return D.build_dataset(cfg.data, raster, layers, split, dataroot, version, max_samples)
+    return D.build_dataset(cfg.data, raster, layers, split, dataroot, version, max_samples,
+                           history=cfg.model.uses_history)
 
 
 def default_datasets(cfg: RunConfig, branch_layers: list[str] | None = None) -> tuple[Dataset, Dataset]:
@@ -147,7 +148,8 @@ def load_run_model(
     cfg = load_config(str(runs.config_file(run_dir)), overrides)
     path = runs.checkpoint_file(run_dir, which)
     ckpt = read_checkpoint(path)
-    check_arch(ckpt["arch"], dataclasses.asdict(cfg.model), path)
+    saved = {"state_history": False, **ckpt["arch"]}  # written before model.state_history existed
+    check_arch(saved, dataclasses.asdict(cfg.model), path)
     lattice = ckpt["model"].get("lattice") if cfg.model.arch == "covernet" else None
     model = build_model(cfg.model, lattice)
     load_model_state(model, ckpt["model"], str(path))
