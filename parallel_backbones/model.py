@@ -112,11 +112,13 @@ def build_fusion(cfg: ModelConfig, feature_dim: int) -> HypothesisFusion:
                             radius=cfg.fusion_radius)
 
 
-def build_model(cfg: ModelConfig, lattice: torch.Tensor | None = None) -> nn.Module:
-    """The model named by ``cfg.arch``. CoverNet needs its trajectory set ``lattice`` [M, 12, 2]."""
+def build_model(cfg: ModelConfig, lattice: torch.Tensor | None = None, branch_executor: str = "auto"
+                ) -> nn.Module:
+    """The model named by ``cfg.arch``. CoverNet needs its trajectory set ``lattice`` [M, 12, 2];
+    ``branch_executor``: how ParallelNet runs its branches in one process (``gpu.branch_executor``)."""
     cfg.validate()
     if cfg.arch == "parallelnet":
-        return ParallelNet(cfg)
+        return ParallelNet(cfg, branch_executor=branch_executor)
     from parallel_backbones.baselines import CoverNetAdapter, MTPAdapter
 
     if cfg.arch == "mtp":

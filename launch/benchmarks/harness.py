@@ -9,6 +9,7 @@ CUDA events on a CUDA device).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -46,6 +47,7 @@ class Layout:
     threads: int = 1  # intra-op threads a rank
     micro_batches: int = 1
     dp: int = 1
+    rows: tuple[tuple[int, ...], ...] | None = None  # branch rows placed by cost (None: by index)
 
     @property
     def label(self) -> str:
@@ -54,7 +56,8 @@ class Layout:
         if self.name == "ddp":
             return f"DDP x{self.world}"
         if self.name == "branch":
-            return f"branch-parallel x{self.world}, m={self.micro_batches}"
+            how = f", by cost {[list(r) for r in self.rows]}" if self.rows else ""
+            return f"branch-parallel x{self.world}, m={self.micro_batches}{how}"
         return f"hybrid {self.world // self.dp} branch ranks x dp {self.dp}, m={self.micro_batches}"
 
 
@@ -208,6 +211,8 @@ def _fan_in_step(spec: BenchSpec, model: nn.Module, loss_fn: ModelLoss, batch: d
 
     cfg, lay = spec.cfg, spec.layout
     placement = Placement.from_world(len(model.branches), lay.world, dp=lay.dp)
+    if lay.rows is not None:  # placed by measured cost (bench train --placement index,auto)
+        placement = dataclasses.replace(placement, rows=lay.rows)
     mesh = placement.build_mesh("cuda" if dist.get_backend() == "nccl" else "cpu")
     engine = make_engine(cfg, model, device, placement, mesh, micro_batches=lay.micro_batches)
     opt = make_optimizer(engine.named_parameters(), cfg.optim)

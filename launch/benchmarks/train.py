@@ -68,9 +68,10 @@ def stage_times(cfg: Any, batch: int, warmup: int, steps: int) -> dict[str, floa
         model = model_for_data(cfg, None).to(dev)
         loss_fn = ModelLoss.of(model, cfg.loss)
         data = {k: v.to(dev) for k, v in synthetic_batch(cfg, batch).items()}
-        branch = model.branches[0]
+        first = getattr(model, "image_branches", [0])[0]  # a raster branch (not ParallelNet's history)
+        branch = model.branches[first]
         with torch.no_grad():
-            hyps = [b(data["images"][:, i], data["state"]) for i, b in enumerate(model.branches)]
+            hyps = model.forward_with_hypotheses(data["images"], data["state"])[2]
 
         def branch_step() -> None:
             out = branch(data["images"][:, 0], data["state"])
@@ -153,6 +154,8 @@ def _rows(todo: list[Layout], all_times: list[list[list[float]]], batch: int, n:
         w_rows = lay.world // lay.dp
         held = math.ceil(n / w_rows) if lay.name in ("branch", "hybrid") else n
         bound = (n * stages["T_b"] + stages["T_f"]) / (held * stages["T_b"] + stages["T_f"])
+        if "costs" in stages and lay.name == "branch":  # unequal branches: the slowest row's load
+            bound = _cost_bound(lay, n, stages["costs"], stages["fusion"])
         rows.append({
             "load_avg_after": loads[len(rows)],
             "layout": lay.name,
@@ -165,8 +168,19 @@ def _rows(todo: list[Layout], all_times: list[list[list[float]]], batch: int, n:
             "speedup": s["samples_per_s"] / base,
             "efficiency": s["samples_per_s"] / (lay.world * lay.threads * base),
             "bound": bound if lay.name in ("branch", "hybrid") else float("nan"),
+            "placement": "cost" if lay.rows else "index",
+            "rows": [list(r) for r in lay.rows] if lay.rows else None,
         })
     return rows
+
+
+def _cost_bound(lay: Layout, n: int, costs: list[float], fusion: float) -> float:
+    """(sum of the branch costs + the fusion's) / the slowest row's load, for ``lay``'s rows."""
+    from parallel_backbones.cost_placement import row_loads
+    from parallel_backbones.placement import Placement
+
+    rows = lay.rows or Placement.index_rows(n, Placement.from_world(n, lay.world).branch_degree)
+    return (sum(costs) + fusion) / max(row_loads(rows, costs, fusion, False))
 
 
 def _scaling_table(rows: list[dict[str, Any]], batch: int) -> Any:
@@ -201,6 +215,7 @@ class _Sweep:
     cores: int
     gpus: int
     todo: list[Layout]
+    costs: tuple[list[float], float] | None = None  # measured per-branch and fusion seconds (--placement)
 
 
 def _sweep(args: Any) -> _Sweep:
@@ -223,7 +238,38 @@ def _sweep(args: Any) -> _Sweep:
         for lay in layouts(len(cfg.model.branch_layers), max_world, cores, micro, gpus)
         if batch >= lay.world and (not only or _family(lay) in only)
     ]
-    return _Sweep(cfg, batch, warmup, steps, repeats, cores, gpus, todo)
+    costs = None
+    if "auto" in {x.strip() for x in getattr(args, "placement", "index").split(",")}:
+        costs, todo = _with_cost_placement(cfg, batch, todo)
+    return _Sweep(cfg, batch, warmup, steps, repeats, cores, gpus, todo, costs)
+
+
+def _with_cost_placement(cfg: Any, batch: int, todo: list[Layout]
+                         ) -> tuple[tuple[list[float], float], list[Layout]]:
+    """Each branch's and the fusion's forward + backward on the benchmark batch (1 thread, measured once
+    here, as ``pb.distribute``'s rank 0 would), and every branch-parallel layout twice: by index and by
+    cost (``parallel_backbones.cost_placement``; docs/runner.md)."""
+    from parallel_backbones.cost_placement import assign_rows, measure_costs
+    from parallel_backbones.placement import Placement
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        seed_everything(cfg.train.seed)
+        model = model_for_data(cfg, None)
+        data = synthetic_batch(cfg, batch)
+        costs = measure_costs(model, {"images": data["images"], "state": data["state"]}, None,
+                              device_of(cfg))
+    finally:
+        torch.set_num_threads(threads)
+    out: list[Layout] = []
+    for lay in todo:
+        out.append(lay)
+        if lay.name == "branch":
+            p = Placement.from_world(len(cfg.model.branch_layers), lay.world)
+            rows = tuple(assign_rows(costs[0], costs[1], p.branch_degree))
+            out.append(dataclasses.replace(lay, rows=rows))
+    return costs, out
 
 
 def run_train_benchmark(args: Any) -> dict[str, Any]:
@@ -240,7 +286,12 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
         f"{cfg.model.width_mult}, global batch {batch}; {sw.warmup} warm-up + {sw.repeats} x {sw.steps} "
         f"timed steps; {sw.cores} core(s){f', {sw.gpus} GPU(s)' if sw.gpus else ''}"
     )
-    stages = stage_times(cfg, batch, sw.warmup, max(2, sw.steps // 2))
+    stages: dict[str, Any] = stage_times(cfg, batch, sw.warmup, max(2, sw.steps // 2))
+    if sw.costs is not None:
+        stages.update(costs=sw.costs[0], fusion=sw.costs[1])
+        console.print("measured forward+backward per branch (ms): " + ", ".join(
+            f"{name} {1e3 * c:.1f}" for name, c in zip(cfg.model.branch_layers, sw.costs[0], strict=True))
+            + f"; fusion {1e3 * sw.costs[1]:.1f}")
     loads: list[float] = []
     all_times = run_layouts(
         [BenchSpec(cfg, lay, batch, sw.warmup, sw.steps, sw.repeats) for lay in sw.todo],
@@ -287,6 +338,10 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--max-world", type=int, default=0, help="largest W (0: the cores or GPUs available)")
     parser.add_argument("--micro-batches", default="1,2,4", help="m values of the branch-parallel layouts")
+    parser.add_argument("--placement", default="index",
+                        help="index, or index,auto: each branch-parallel layout also placed by measured "
+                             "cost (docs/runner.md), e.g. with --set 'model.branch_layers=[\"history\", "
+                             "\"agents\", \"drivable\"]' --max-world 2")
     add_device_arguments(parser)
     parser.add_argument(
         "--only",

@@ -95,7 +95,7 @@ def model_for_data(cfg: RunConfig, train_set: Dataset | None) -> nn.Module:
         futures = D.dataset_futures(train_set)
         m = cfg.model
         lattice = greedy_epsilon_cover(futures, m.covernet_eps, m.covernet_max_candidates, cfg.train.seed)
-    return build_model(cfg.model, lattice)
+    return build_model(cfg.model, lattice, branch_executor=cfg.gpu.branch_executor)
 
 
 def make_engine(
@@ -151,7 +151,7 @@ def load_run_model(
     saved = {"state_history": False, **ckpt["arch"]}  # written before model.state_history existed
     check_arch(saved, dataclasses.asdict(cfg.model), path)
     lattice = ckpt["model"].get("lattice") if cfg.model.arch == "covernet" else None
-    model = build_model(cfg.model, lattice)
+    model = build_model(cfg.model, lattice, branch_executor=cfg.gpu.branch_executor)
     load_model_state(model, ckpt["model"], str(path))
     return model.to(device).eval(), cfg
 

@@ -85,13 +85,12 @@ def resolve_channels_last(gpu: GpuConfig) -> str:
 
 
 def prepare_model(model: nn.Module, gpu: GpuConfig, device: torch.device, compiled: bool = True) -> nn.Module:
-    """Apply ``gpu`` to ``model`` (already on ``device``) and return it: ParallelNet's branch executor, the
-    memory format and (``compiled``) ``torch.compile``. The module keeps its type and state_dict keys:
+    """Apply ``gpu`` to ``model`` (already on ``device``) and return it: the memory format and
+    (``compiled``) ``torch.compile`` (ParallelNet's branch executor is a constructor argument:
+    ``build_model(..., branch_executor=gpu.branch_executor)``). The module keeps its type and state_dict keys:
     ParallelNet's ``forward_with_hypotheses`` is compiled on the instance (what one process calls), any
     other model with ``nn.Module.compile``. The branch-parallel runner calls neither: it compiles each
     rank's stages itself (``compile_mode``), so its ranks pass ``compiled=False``."""
-    if isinstance(model, ParallelNet):
-        model.branch_executor = gpu.branch_executor
     if use_channels_last(gpu, device):
         model = model.to(memory_format=torch.channels_last)
     if gpu.compile and compiled:
