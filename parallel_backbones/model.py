@@ -62,8 +62,9 @@ class ParallelNet(nn.Module):
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be [B, N, 3, H, W], got {tuple(images.shape)}")
         if images.shape[1] != len(self.image_branches):
+            kind = " raster" if len(self.image_branches) < len(self.branches) else ""
             raise ValueError(f"images have {images.shape[1]} layers but the model has "
-                             f"{len(self.image_branches)} raster branches ({self.branch_layers}); build the "
+                             f"{len(self.image_branches)}{kind} branches ({self.branch_layers}); build the "
                              "dataset with the same branch names")
         dim = self.config.state_dim
         if state.shape != (images.shape[0], dim):
