@@ -119,8 +119,8 @@ class DistributedModel:
         return self._core
 
     def _by_cost(self, batch: Any | None) -> Placement:
-        """Rank 0 measures every branch and the fusion on (a column's share of) ``batch`` and chooses the
-        rows; every rank gets the same answer (a broadcast), or the same error."""
+        """Rank 0 measures every branch and the fusion on its column's ``batch`` and chooses the rows;
+        every rank gets the same answer (a broadcast), or the same error."""
         if batch is None:
             raise FanInError("placement='auto' measures the branches on a batch: call train_step or predict "
                              "first, or give distribute(..., example_batch=batch)")
@@ -128,8 +128,7 @@ class DistributedModel:
         box: list[Any] = [None]
         if self.rank == 0:
             try:
-                sample = split_rows(batch, g.dp, batch_rows(batch))[0] if g.dp > 1 else batch
-                costs, fusion = measure_costs(self.model, sample, self.loss_fn, self.device)
+                costs, fusion = measure_costs(self.model, batch, self.loss_fn, self.device)
                 box[0] = (costs, fusion, assign_rows(costs, fusion, g.branch_degree, g.dedicated_fusion))
             except Exception as e:  # noqa: BLE001 - every rank raises it, so no peer waits
                 box[0] = f"placement='auto' could not measure the branches: {type(e).__name__}: {e}"
