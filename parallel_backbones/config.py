@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from data.index import HISTORY_BRANCH, HISTORY_STEPS
 from data.raster import parse_layer_name
 from fusion.hypothesis_fusion import FUSION_DECODERS, FUSION_READOUTS
 
@@ -44,21 +45,53 @@ class ModelConfig:
     # most likely set members a readout other than top picks its K from (0 -> 8 K); ParallelNet: 0
     covernet_eps: float = 4.0  # metres; greedy epsilon cover of the training futures
     covernet_max_candidates: int = 6000  # training futures considered for the cover (random subset)
+    state_history: bool = False  # every head's state vector also holds the agent's past (2 s, 4 steps)
+
+    @property
+    def uses_history(self) -> bool:
+        """Whether the inputs hold the agent's past (a ``history`` branch or ``state_history``)."""
+        return self.state_history or HISTORY_BRANCH in self.branch_layers
+
+    @property
+    def state_dim(self) -> int:
+        """Width of the state vector the model takes: 3, or 3 + 4 x 4 with the agent's past."""
+        return 3 + 4 * HISTORY_STEPS if self.uses_history else 3
+
+    @property
+    def raster_layers(self) -> list[str]:
+        """The branch layers that are images (every one but ``history``)."""
+        return [n for n in self.branch_layers if n != HISTORY_BRANCH]
 
     def validate(self) -> None:
+        """Check every field; ``ValueError`` naming the field and the fix."""
+        self._check_arch()
+        self._check_sizes()
+        self._check_readout()
+        self._check_candidates()
+
+    def _check_arch(self) -> None:
         if self.arch not in ARCHS:
             raise ValueError(f"model.arch={self.arch!r} is not valid; choose one of {list(ARCHS)}")
         if not self.branch_layers:
             raise ValueError(
                 f"model.branch_layers is empty; give at least one layer name, e.g. {PAPER_BRANCHES}"
             )
-        _check_layer_names(self.branch_layers)
+        _check_layer_names(self.raster_layers)
+        if self.branch_layers.count(HISTORY_BRANCH) > 1 or (HISTORY_BRANCH in self.branch_layers
+                                                            and not self.raster_layers):
+            raise ValueError(f"model.branch_layers={self.branch_layers}: give 'history' at most once, "
+                             "beside at least one raster layer")
+        if self.arch != "parallelnet" and HISTORY_BRANCH in self.branch_layers:
+            raise ValueError(f"model.arch={self.arch!r} has no history branch; give it the past beside its "
+                             "state with model.state_history=true")
         if self.arch in ("mtp", "covernet") and len(self.branch_layers) != 1:
             raise ValueError(
                 f"model.arch={self.arch!r} takes exactly one image (the stacked full raster); "
                 f"got branch_layers={self.branch_layers}. Set e.g. "
                 'model.branch_layers=["drivable+lane+ped_crossing+walkway+agents"]'
             )
+
+    def _check_sizes(self) -> None:
         if not 1 <= self.num_modes <= MAX_SUBMISSION_MODES:
             raise ValueError(
                 f"model.num_modes={self.num_modes}: the nuScenes prediction challenge accepts "
@@ -81,6 +114,8 @@ class ModelConfig:
             raise ValueError(f"model.image_size={self.image_size} is too small for MobileNetV2 (>= 32 px)")
         if self.traj_scale <= 0:
             raise ValueError(f"model.traj_scale={self.traj_scale} must be > 0 (metres per output unit)")
+
+    def _check_readout(self) -> None:
         if self.head_init not in HEAD_INITS:
             raise ValueError(
                 f"model.head_init={self.head_init!r} is not valid; choose one of {list(HEAD_INITS)}"
@@ -97,6 +132,8 @@ class ModelConfig:
             raise ValueError(f"model.fusion_readout={self.fusion_readout!r} reads out ParallelNet's select "
                              f"decoder (or MTP's and CoverNet's modes) only; set model.fusion_decoder="
                              f"\"select\" or model.fusion_readout=\"top\"")
+
+    def _check_candidates(self) -> None:
         hypotheses = len(self.branch_layers) * self.num_branch_modes
         if (self.arch == "parallelnet" and self.fusion_decoder in ("refine", "select")
                 and hypotheses < self.num_modes):

@@ -9,6 +9,7 @@ CUDA events on a CUDA device).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -25,13 +26,11 @@ from torch import nn
 
 from data.atomic import atomic_write_json
 from launch.config import RunConfig, load_config
-from launch.training.build import model_for_data, resolve_device, seed_everything
+from launch.training.build import make_engine, model_for_data, resolve_device, seed_everything
 from launch.training.fit import make_optimizer
 from launch.training.gpu import (
     StepTimer,
     autocast_context,
-    autocast_factory,
-    compile_mode,
     prepare_device,
     prepare_model,
 )
@@ -48,6 +47,7 @@ class Layout:
     threads: int = 1  # intra-op threads a rank
     micro_batches: int = 1
     dp: int = 1
+    rows: tuple[tuple[int, ...], ...] | None = None  # branch rows placed by cost (None: by index)
 
     @property
     def label(self) -> str:
@@ -56,7 +56,8 @@ class Layout:
         if self.name == "ddp":
             return f"DDP x{self.world}"
         if self.name == "branch":
-            return f"branch-parallel x{self.world}, m={self.micro_batches}"
+            how = f", by cost {[list(r) for r in self.rows]}" if self.rows else ""
+            return f"branch-parallel x{self.world}, m={self.micro_batches}{how}"
         return f"hybrid {self.world // self.dp} branch ranks x dp {self.dp}, m={self.micro_batches}"
 
 
@@ -93,10 +94,10 @@ def make_config(preset: str, overrides: list[str], quick: bool, device: str = ""
 def synthetic_batch(cfg: Any, batch: int, seed: int = 0) -> dict[str, torch.Tensor]:
     """A fixed batch in the dataset layout: images uint8 [B, N, 3, H, W], state [B, 3], target [B, 12, 2]."""
     g = torch.Generator().manual_seed(seed)
-    n, s = len(cfg.model.branch_layers), cfg.raster.image_size
+    n, s = len(cfg.model.raster_layers), cfg.raster.image_size
     return {
         "images": torch.randint(0, 256, (batch, n, 3, s, s), generator=g, dtype=torch.uint8),
-        "state": torch.randn(batch, 3, generator=g),
+        "state": torch.randn(batch, cfg.model.state_dim, generator=g),
         "target": torch.cumsum(torch.randn(batch, 12, 2, generator=g), dim=1),
     }
 
@@ -235,19 +236,16 @@ def _local_step(spec: BenchSpec, model: nn.Module, loss_fn: ModelLoss, batch: di
 def _fan_in_step(spec: BenchSpec, model: nn.Module, loss_fn: ModelLoss, batch: dict[str, torch.Tensor],
                  device: torch.device) -> Callable[[], None]:
     """One training (or inference) step of this rank of the branch-parallel or hybrid layout."""
-    from parallel_backbones.placement import Placement
-    from parallel_backbones.runner import FanInEngine
-
-    cfg, lay = spec.cfg, spec.layout
     import torch.distributed as dist
 
+    from parallel_backbones.placement import Placement
+
+    cfg, lay = spec.cfg, spec.layout
     placement = Placement.from_world(len(model.branches), lay.world, dp=lay.dp)
+    if lay.rows is not None:  # placed by measured cost (bench train --placement index,auto)
+        placement = dataclasses.replace(placement, rows=lay.rows)
     mesh = placement.build_mesh("cuda" if dist.get_backend() == "nccl" else "cpu")
-    role = placement.role_from_mesh(mesh)
-    dp_group = mesh["dp"].get_group() if placement.dp > 1 else None
-    model = prepare_model(model.to(device), cfg.gpu, device, compiled=False)  # the runner compiles its stages
-    engine = FanInEngine(model, placement, role, loss_fn.fan_in, device, lay.micro_batches, dp_group=dp_group,
-                         autocast=autocast_factory(cfg.gpu, device), compile_mode=compile_mode(cfg.gpu))
+    engine = make_engine(cfg, model, device, placement, mesh, micro_batches=lay.micro_batches)
     opt = make_optimizer(engine.named_parameters(), cfg.optim)
     col = {k: engine.column_shard(v) for k, v in batch.items()}
 

@@ -38,12 +38,15 @@ from launch.benchmarks.harness import (
     BenchSpec,
     Layout,
     add_device_arguments,
+    device_of,
     machine,
     make_config,
     run_layouts,
     summarize,
+    synthetic_batch,
     write_json,
 )
+from launch.training.build import model_for_data, seed_everything
 from parallel_backbones.distributed import available_cores
 
 
@@ -119,6 +122,8 @@ def _rows(todo: list[Layout], all_times: list[list[list[float]]], batch: int, n:
         w_rows = lay.world // lay.dp
         held = math.ceil(n / w_rows) if lay.name in ("branch", "hybrid") else n
         bound = (n * stages["T_b"] + stages["T_f"]) / (held * stages["T_b"] + stages["T_f"])
+        if "costs" in stages and lay.name == "branch":  # unequal branches: the slowest row's load
+            bound = _cost_bound(lay, n, stages["costs"], stages["fusion"])
         rows.append({
             "load_avg_after": loads[len(rows)],
             "layout": lay.name,
@@ -131,8 +136,19 @@ def _rows(todo: list[Layout], all_times: list[list[list[float]]], batch: int, n:
             "speedup": s["samples_per_s"] / base,
             "efficiency": s["samples_per_s"] / (lay.world * lay.threads * base),
             "bound": bound if lay.name in ("branch", "hybrid") else float("nan"),
+            "placement": "cost" if lay.rows else "index",
+            "rows": [list(r) for r in lay.rows] if lay.rows else None,
         })
     return rows
+
+
+def _cost_bound(lay: Layout, n: int, costs: list[float], fusion: float) -> float:
+    """(sum of the branch costs + the fusion's) / the slowest row's load, for ``lay``'s rows."""
+    from parallel_backbones.cost_placement import row_loads
+    from parallel_backbones.placement import Placement
+
+    rows = lay.rows or Placement.index_rows(n, Placement.from_world(n, lay.world).branch_degree)
+    return (sum(costs) + fusion) / max(row_loads(rows, costs, fusion, False))
 
 
 def _scaling_table(rows: list[dict[str, Any]], batch: int) -> Any:
@@ -257,6 +273,7 @@ class _Sweep:
     cores: int
     gpus: int
     todo: list[Layout]
+    costs: tuple[list[float], float] | None = None  # measured per-branch and fusion seconds (--placement)
 
 
 def _sweep(args: Any) -> _Sweep:
@@ -279,7 +296,39 @@ def _sweep(args: Any) -> _Sweep:
         for lay in layouts(len(cfg.model.branch_layers), max_world, cores, micro, gpus)
         if batch >= lay.world and (not only or _family(lay) in only)
     ]
-    return _Sweep(cfg, batch, warmup, steps, repeats, cores, gpus, todo)
+    costs = None
+    if "auto" in {x.strip() for x in getattr(args, "placement", "index").split(",")}:
+        costs, todo = _with_cost_placement(cfg, batch, todo)
+    return _Sweep(cfg, batch, warmup, steps, repeats, cores, gpus, todo, costs)
+
+
+def _with_cost_placement(cfg: Any, batch: int, todo: list[Layout]
+                         ) -> tuple[tuple[list[float], float], list[Layout]]:
+    """Each branch's and the fusion's forward + backward on the benchmark batch (1 thread, measured once
+    here, as ``pb.distribute``'s rank 0 would), and every branch-parallel layout twice: by index and by
+    cost (``parallel_backbones.cost_placement``; docs/runner.md)."""
+    from parallel_backbones.cost_placement import assign_rows
+    from parallel_backbones.cost_placement import measure_costs as measure_branch_costs
+    from parallel_backbones.placement import Placement
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        seed_everything(cfg.train.seed)
+        model = model_for_data(cfg, None)
+        data = synthetic_batch(cfg, batch)
+        costs = measure_branch_costs(model, {"images": data["images"], "state": data["state"]}, None,
+                              device_of(cfg))
+    finally:
+        torch.set_num_threads(threads)
+    out: list[Layout] = []
+    for lay in todo:
+        out.append(lay)
+        if lay.name == "branch":
+            p = Placement.from_world(len(cfg.model.branch_layers), lay.world)
+            rows = tuple(assign_rows(costs[0], costs[1], p.branch_degree))
+            out.append(dataclasses.replace(lay, rows=rows))
+    return costs, out
 
 
 def run_train_benchmark(args: Any) -> dict[str, Any]:
@@ -298,6 +347,11 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
     )
     costs = measure_costs(cfg, batch, sw.warmup, max(2, sw.steps // 2))
     stages = stages_of(costs)
+    if sw.costs is not None:  # --placement auto: what the cost placement measured
+        stages.update(costs=sw.costs[0], fusion=sw.costs[1])
+        console.print("measured forward+backward per branch (ms): " + ", ".join(
+            f"{name} {1e3 * c:.1f}" for name, c in zip(cfg.model.branch_layers, sw.costs[0], strict=True))
+            + f"; fusion {1e3 * sw.costs[1]:.1f}")
     loads: list[float] = []
     before = None if args.quick else _measure_capacity(args, sw)  # --quick: once, after the layouts
     extra = {"trace": "", "trace_steps": args.trace_steps}
@@ -349,6 +403,10 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--max-world", type=int, default=0, help="largest W (0: the cores or GPUs available)")
     parser.add_argument("--micro-batches", default="1,2,4", help="m values of the branch-parallel layouts")
+    parser.add_argument("--placement", default="index",
+                        help="index, or index,auto: each branch-parallel layout also placed by measured "
+                             "cost (docs/runner.md), e.g. with --set 'model.branch_layers=[\"history\", "
+                             "\"agents\", \"drivable\"]' --max-world 2")
     add_device_arguments(parser)
     parser.add_argument("--trace", default="", metavar="DIR",
                         help="also record --trace-steps steps of every layout on every rank: DIR/<layout>/"

@@ -36,19 +36,14 @@ from launch.training import Preempted, TrainError, TrainResult
 from launch.training.build import (
     check_data,
     local_engine,
+    make_engine,
     model_for_data,
     resolve_device,
     run_datasets,
     seed_everything,
 )
 from launch.training.fit import fit, make_optimizer, read_resume_checkpoint
-from launch.training.gpu import (
-    autocast_factory,
-    compile_mode,
-    prepare_device,
-    prepare_model,
-    resolve_channels_last,
-)
+from launch.training.gpu import resolve_channels_last
 from launch.training.preemption import stop_signals
 from launch.training.resources import check_resources
 from parallel_backbones.checkpoint import read_checkpoint
@@ -63,7 +58,6 @@ from parallel_backbones.distributed import (
     shutdown_distributed,
 )
 from parallel_backbones.engine import Engine, ModelLoss
-from parallel_backbones.runner import FanInEngine
 
 # changing these on --resume changes which samples the remaining steps see (or what they look like), so
 # the resumed run would not be the run that was started: refused
@@ -191,14 +185,8 @@ def run_rank(
         layers = [cfg.model.branch_layers[i] for i in role.branches] or [cfg.model.branch_layers[0]]
         train_set, val_set = run_datasets(cfg, train_set, val_set, layers)
         seed_everything(cfg.train.seed)
-        prepare_device(cfg.gpu, env.device)
-        model = prepare_model(model_for_data(cfg, train_set).to(env.device), cfg.gpu, env.device,
-                              compiled=False)
-        dp_group = mesh["dp"].get_group() if placement.dp > 1 else None
-        loss = ModelLoss.of(model, cfg.loss).fan_in
-        engine = FanInEngine(model, placement, role, loss, env.device, d.micro_batches, dp_group=dp_group,
-                             autocast=autocast_factory(cfg.gpu, env.device),
-                             compile_mode=compile_mode(cfg.gpu))
+        model = model_for_data(cfg, train_set)
+        engine = make_engine(cfg, model, env.device, placement, mesh)
         say = logger.warning if env.rank == 0 and os.environ.get(SPAWNED_ENV) != "1" else None  # once
         checkpoint = read_resume_checkpoint(out, dataclasses.asdict(cfg.model), say) if resume else None
         launched = {**(launched or launch_record("torchrun", env.world_size)), "layout": placement.describe()}
