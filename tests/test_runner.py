@@ -43,7 +43,9 @@ from parallel_backbones.distributed import DistributedRunError, init_distributed
 from parallel_backbones.model import ParallelNet
 from parallel_backbones.placement import Placement, PlacementError
 from parallel_backbones.runner import FanInEngine
+from tests.fanin_reference import Reference, assert_losses_match, assert_updates_match, groups, plain_loop
 from tests.message_contract import contract_problems, message_count, recording
+from tests.rank_records import Recorded, built, compiled
 from tests.settings import MINI_VERSION, PG_TIMEOUT_S, TINY_TRAINING, run_command
 
 N_BRANCHES = 4
@@ -124,11 +126,13 @@ def make_model(n: int = N_BRANCHES) -> TinyNet:
     return TinyNet(n)
 
 
-def reference_params(n: int, chunks: int, steps: int = STEPS) -> dict[str, Tensor]:
-    """Single process; the global batch cut into ``chunks`` pieces the way dp x m cuts it."""
+def reference_params(n: int, chunks: int, steps: int = STEPS) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    """Single process; the global batch cut into ``chunks`` pieces the way dp x m cuts it. -> (parameters
+    after ``steps`` Adam steps, the gradients of the last step)."""
     torch.set_num_threads(1)
     model = make_model(n)
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    grads: dict[str, Tensor] = {}
     for step in range(steps):
         images, state, target = make_data(step, n=n)
         opt.zero_grad()
@@ -138,8 +142,17 @@ def reference_params(n: int, chunks: int, steps: int = STEPS) -> dict[str, Tenso
             hyps = [br(img[:, j], st) for j, br in enumerate(model.branches)]
             loss, _ = tiny_loss(model.fuse(hyps), hyps, tgt)
             (loss * img.shape[0] / BATCH).backward()
+        grads = {k: v.grad.detach().clone() for k, v in model.named_parameters()}
         opt.step()
-    return {k: v.detach().clone() for k, v in model.named_parameters()}
+    return {k: v.detach().clone() for k, v in model.named_parameters()}, grads
+
+
+def assert_gradients_match(got: dict[str, Tensor], want: dict[str, Tensor], label: str) -> None:
+    """Each parameter group's gradient (every branch, the fusion) within 1e-4 of its norm: Adam's update
+    hides a scaled gradient, the gradient does not."""
+    for group, names in groups(list(want)).items():
+        a, b = (torch.cat([x[k].flatten() for k in names]) for x in (got, want))
+        assert float((a - b).norm() / b.norm()) < 1e-4, f"{label}: the gradient of {group}"
 
 
 # (name, world size, branches, dp, dedicated fusion, micro-batches)
@@ -158,7 +171,7 @@ LAYOUTS = [
 def layouts_task(folder: Path) -> None:
     """Every layout of ``LAYOUTS`` with this job's world size: 3 Adam steps, each rank's parameters saved,
     every point-to-point message recorded for NCCL's contract."""
-    world, rank = dist.get_world_size(), dist.get_rank()
+    world = dist.get_world_size()
     for name, w, n, dp, dedicated, m in LAYOUTS:
         if w != world:
             continue
@@ -169,16 +182,23 @@ def layouts_task(folder: Path) -> None:
         role = placement.role_from_mesh(mesh)
         engine = FanInEngine(make_model(n), placement, role, tiny_loss, torch.device("cpu"), micro_batches=m,
                              dp_group=mesh["dp"].get_group() if placement.dp > 1 else None)
-        opt = torch.optim.Adam(engine.parameters(), lr=1e-2)
-        with recording(out / "messages"):  # every message checked against NCCL's contract
-            for step in range(STEPS):
-                images, state, target = make_data(step, n=n)
-                opt.zero_grad()
-                engine.train_step(engine.column_shard(images), engine.column_shard(state),
-                                  engine.column_shard(target), global_batch=BATCH)
-                opt.step()
-        torch.save({name: p.detach() for name, p in engine.named_parameters()}, out / f"rank{rank}.pt")
+        _train_stand_ins(engine, n, out)
         dist.barrier()
+
+
+def _train_stand_ins(engine: FanInEngine, n: int, out: Path) -> None:
+    """3 Adam steps, every message recorded; this rank's parameters and last gradients saved."""
+    opt = torch.optim.Adam(engine.parameters(), lr=1e-2)
+    with recording(out / "messages"):  # every message checked against NCCL's contract
+        for step in range(STEPS):
+            images, state, target = make_data(step, n=n)
+            opt.zero_grad()
+            engine.train_step(engine.column_shard(images), engine.column_shard(state),
+                              engine.column_shard(target), global_batch=BATCH)
+            grads = {name: p.grad.detach().clone() for name, p in engine.named_parameters()}
+            opt.step()
+    torch.save({"params": {name: p.detach() for name, p in engine.named_parameters()}, "grads": grads},
+               out / f"rank{dist.get_rank()}.pt")
 
 
 def inference_task(folder: Path) -> None:
@@ -194,36 +214,140 @@ def inference_task(folder: Path) -> None:
         torch.save({"traj": out[0], "logits": out[1]}, folder / "infer.pt")
 
 
-RANK_TASKS = {1: ("layouts_task",), 2: ("layouts_task",), 3: ("layouts_task", "inference_task"),
+class _HostStaging:
+    """``torch`` as ``parallel_backbones.wire`` sees it, with staging's CUDA-only calls done on the CPU:
+    ``torch.empty(..., pin_memory=True)`` allocates (and counts) an ordinary host buffer, and
+    ``torch.cuda.current_stream(device).synchronize()`` is counted. ``dist`` wraps the point-to-point
+    calls to count those whose tensor is one of the staging buffers."""
+
+    def __init__(self) -> None:
+        self.counts = {"pinned": 0, "synchronize": 0, "through_host": 0, "messages": 0}
+        self.buffers: set[int] = set()
+        self.cuda = type("cuda", (), {"current_stream": staticmethod(self._stream)})
+        self.dist = type("dist", (), {"isend": staticmethod(self._p2p("isend")),
+                                      "irecv": staticmethod(self._p2p("irecv")),
+                                      "all_reduce": staticmethod(dist.all_reduce)})
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(torch, name)
+
+    def empty(self, *shape: object, pin_memory: bool = False, **kw: object) -> Tensor:
+        t = torch.empty(*shape, **kw)
+        if pin_memory:
+            self.counts["pinned"] += 1
+            self.buffers.add(t.data_ptr())
+        return t
+
+    def _stream(self, device: torch.device) -> object:
+        counts = self.counts
+        return type("stream", (), {"synchronize": staticmethod(
+            lambda: counts.__setitem__("synchronize", counts["synchronize"] + 1))})
+
+    def _p2p(self, name: str) -> object:
+        def call(tensor: Tensor, *args: object, **kw: object) -> object:
+            self.counts["messages"] += 1
+            self.counts["through_host"] += tensor.data_ptr() in self.buffers
+            return getattr(dist, name)(tensor, *args, **kw)  # looked up now: the recording's wrapper
+        return call
+
+
+def staged_task(folder: Path) -> None:
+    """W = 2 with 2 micro-batches, messages staged as for ranks sharing a GPU (``Link(staged=True)``), its
+    CUDA-only calls done on the CPU (``_HostStaging``, patched into ``parallel_backbones.wire``)."""
+    import parallel_backbones.wire as wire
+
+    placement = Placement.from_world(4, 2)
+    role = placement.role_from_mesh(placement.build_mesh("cpu"))
+    engine = FanInEngine(make_model(4), placement, role, tiny_loss, torch.device("cpu"), micro_batches=2)
+    engine.link = wire.Link(torch.device("cpu"))  # a CPU link, then staged as on a CUDA device
+    engine.link.staged = True
+    staging = _HostStaging()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(wire, "torch", staging)
+        mp.setattr(wire, "dist", staging.dist)
+        _train_stand_ins(engine, 4, folder)
+    (folder / f"staging{dist.get_rank()}.json").write_text(json.dumps(staging.counts))
+
+
+RANK_TASKS = {1: ("layouts_task",), 2: ("layouts_task", "staged_task"), 3: ("layouts_task", "inference_task"),
               4: ("layouts_task",)}
 
 
+def test_staged_messages_train_what_one_process_trains(rank_job) -> None:  # noqa: ANN001
+    """The several-ranks-on-one-GPU path on real gloo ranks: every message goes through a staging buffer
+    (each receive into one, each send from one after a stream synchronisation), and training equals one
+    process (parameters, last gradients, the message contract)."""
+    folder = rank_job(2, "tests.test_runner:staged_task")
+    _assert_like_one_process(folder, 2, 4, 2, "W=2 m=2 staged")
+    for r in range(2):
+        counts = json.loads((folder / f"staging{r}.json").read_text())
+        log = json.loads((folder / "messages" / f"rank{r}.json").read_text())
+        sends = sum(m["op"] == "send" for m in log)
+        assert counts["through_host"] == counts["messages"] == counts["pinned"] == len(log) > 0, counts
+        assert counts["synchronize"] == sends > 0, (r, counts)
+
+
+def test_the_contract_check_flags_each_kind_of_breach(tmp_path: Path) -> None:
+    """``contract_problems`` itself: silent on a good log; a non-contiguous message, a missing receive,
+    a dtype or a shape that differs, a receive from a rank that sends nothing, each flagged."""
+    def msg(op: str, peer: int, shape: tuple[int, ...] = (2, 3), dtype: str = "torch.float32",
+            contiguous: bool = True) -> dict:
+        return {"op": op, "peer": peer, "dtype": dtype, "shape": list(shape), "contiguous": contiguous,
+                "device": "cpu"}
+
+    def problems(rank0: list[dict], rank1: list[dict]) -> list[str]:
+        folder = tmp_path / str(len(list(tmp_path.iterdir())))
+        folder.mkdir()
+        (folder / "rank0.json").write_text(json.dumps(rank0))
+        (folder / "rank1.jsonl").write_text("".join(json.dumps(m) + "\n" for m in rank1))
+        return contract_problems(folder)
+
+    good = [msg("send", 1), msg("recv", 1, (4,))], [msg("recv", 0), msg("send", 0, (4,))]
+    assert problems(*good) == [] and message_count(tmp_path / "0") == 4
+    assert "not contiguous" in " ".join(problems([msg("send", 1, contiguous=False)], [msg("recv", 0)]))
+    assert "which posts 0 receives" in " ".join(problems([msg("send", 1)], []))
+    assert "received into torch.bfloat16" in " ".join(problems([msg("send", 1)],
+                                                                [msg("recv", 0, dtype="torch.bfloat16")]))
+    assert "into torch.float32 [3, 2]" in " ".join(problems([msg("send", 1)], [msg("recv", 0, (3, 2))]))
+    assert "which sends it nothing" in " ".join(problems([], [msg("recv", 0)]))
+
+
 @pytest.mark.parametrize("layout", LAYOUTS, ids=[x[0] for x in LAYOUTS])
-def test_parameters_match_single_process(rank_job, layout: tuple) -> None:  # noqa: ANN001
+def test_parameters_and_gradients_match_single_process(rank_job, layout: tuple) -> None:  # noqa: ANN001
     name, world, n, dp, dedicated, m = layout
     folder = rank_job(world, "tests.test_runner:layouts_task") / name
     placement = Placement.from_world(n, world, dp=dp, dedicated_fusion=dedicated)
-    ref = reference_params(n, chunks=placement.dp * m)
+    _assert_like_one_process(folder, world, n, placement.dp * m, name)
+    assert (message_count(folder / "messages") > 0) == (placement.mesh_rows > 1)
+
+
+def _assert_like_one_process(folder: Path, world: int, n: int, chunks: int, label: str) -> None:
+    """The ranks' parameters (to 1e-5) and last gradients (each group to 1e-4 of its norm) equal one
+    process's; DDP replicas identical; every message kept NCCL's contract."""
+    ref, ref_grads = reference_params(n, chunks=chunks)
     seen: dict[str, Tensor] = {}
+    grads: dict[str, Tensor] = {}
     for r in range(world):
-        for key, value in torch.load(folder / f"rank{r}.pt", weights_only=True).items():
+        saved = torch.load(folder / f"rank{r}.pt", weights_only=True)
+        for key, value in saved["params"].items():
             if key in seen:  # a DDP replica: identical to the first copy
                 torch.testing.assert_close(value, seen[key], rtol=0, atol=0, msg=f"replicas differ: {key}")
             seen[key] = value
+        grads.update(saved["grads"])
     assert set(seen) == set(ref), "some parameters were placed on no rank"
     for key, value in ref.items():
         torch.testing.assert_close(seen[key], value, rtol=0, atol=1e-5, msg=f"parameter {key}")
+    assert_gradients_match(grads, ref_grads, label)
     assert contract_problems(folder / "messages") == []
-    assert (message_count(folder / "messages") > 0) == (placement.mesh_rows > 1)
-    # the steps really trained: parameters moved away from their initialisation
+    # the steps really trained: every parameter moved away from its initialisation
     init = dict(make_model(n).named_parameters())
-    assert any((ref[k] - init[k].detach()).abs().max() > 1e-3 for k in ref)
+    assert all((ref[k] - init[k].detach()).abs().max() > 1e-3 for k in ref)
 
 
 def test_micro_batched_differs_from_full_batch_with_batchnorm() -> None:
     """Guard for the test above: BatchNorm makes m=2 a different computation, so the reference must
     micro-batch the same way (otherwise the equality tests could not tell the two apart)."""
-    a, b = reference_params(4, 1, steps=1), reference_params(4, 2, steps=1)
+    a, b = reference_params(4, 1, steps=1)[0], reference_params(4, 2, steps=1)[0]
     assert max((a[k] - b[k]).abs().max().item() for k in a) > 1e-5
 
 
@@ -337,16 +461,19 @@ def test_survivors_of_a_dead_peer_exit_nonzero_within_the_timeout(tmp_path: Path
 
 
 # ============================================= the real ParallelNet through the trainer, on the mini world
-SGD_CLIPPED = ("optim.name=sgd", "optim.lr=0.01", "optim.momentum=0.9", "optim.grad_clip=0.5")
+# SGD (an update linear in the gradients: a lost or halved gradient shows) at a rate where every branch and
+# the fusion move by 0.1-3 % of their size in 4 steps; momentum, so a resume must restore the optimizer
+SGD = ("optim.name=sgd", "optim.lr=0.05", "optim.momentum=0.9", "optim.grad_clip=0")
+CLIPPED = ("optim.grad_clip=10",)  # below every step's gradient norm (checked): clipping acts at each step
 EPOCHS = 2  # 2 steps an epoch: 4 steps
 
 
 def run_config(world: Path, cache: Path | None, *extra: str, **placement: object) -> RunConfig:
     """The tiny preset on the mini world (from ``cache``, or rasterized on the fly without it), 2 epochs,
-    SGD with clipping (active at every step), ``extra`` and ``dist.*`` settings added."""
+    SGD with momentum, ``extra`` and ``dist.*`` settings added."""
     sets = [f"data.dataroot={json.dumps(str(world))}", f"data.version={MINI_VERSION}", *TINY_TRAINING,
             f"train.epochs={EPOCHS}", f"dist.timeout_s={PG_TIMEOUT_S}", "model.fusion_readout=top",
-            *SGD_CLIPPED, *extra, *(f"dist.{k}={v}" for k, v in placement.items())]
+            *SGD, *extra, *(f"dist.{k}={v}" for k, v in placement.items())]
     if cache is not None:
         sets.append(f"data.cache={json.dumps(str(cache))}")
     return load_config("tiny", sets)
@@ -357,36 +484,17 @@ class Runs(NamedTuple):
     cache: Path
     train_set: Dataset
     val_set: Dataset
-    one: Path  # one process, LocalEngine
-    m2: Path  # one rank of the runner cutting each batch into 2 micro-batches (what dp 2 or m = 2 equal)
-
-
-def _one_rank_run(cfg: RunConfig, out: Path, train_set: Dataset, val_set: Dataset) -> Path:
-    """``run_rank`` as the only rank of a job, in this process: the runner's engine at W = 1."""
-    from launch.training.trainer import run_rank
-    from parallel_backbones.distributed import free_port
-
-    with pytest.MonkeyPatch.context() as m:
-        for key, value in (("RANK", "0"), ("LOCAL_RANK", "0"), ("WORLD_SIZE", "1"), ("LOCAL_WORLD_SIZE", "1"),
-                           ("MASTER_ADDR", "127.0.0.1"), ("MASTER_PORT", str(free_port()))):
-            m.setenv(key, value)
-        run_rank(cfg, out, train_set, val_set)
-    torch.set_num_threads(1)
-    return out
 
 
 @pytest.fixture(scope="module")
-def runs(mini_world: Path, quick_cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Runs:
-    """The cache's tiny datasets and the one-process references every layout below is compared with."""
-    root = tmp_path_factory.mktemp("runner")
+def runs(mini_world: Path, quick_cache: Path) -> Runs:
+    """The cache's tiny datasets."""
     cfg = run_config(mini_world, quick_cache)
     train_set, val_set = run_datasets(cfg, None, None, cfg.model.branch_layers)
-    train(cfg, root / "one", train_set, val_set)
-    m2 = _one_rank_run(run_config(mini_world, quick_cache, micro_batches=2), root / "m2", train_set, val_set)
-    return Runs(mini_world, quick_cache, train_set, val_set, root / "one", m2)
+    return Runs(mini_world, quick_cache, train_set, val_set)
 
 
-def _params(run: Path) -> dict[str, Tensor]:
+def _state(run: Path) -> dict[str, Tensor]:
     return read_checkpoint(run / "last.pt")["model"]
 
 
@@ -396,27 +504,35 @@ def _losses(run: Path) -> list[tuple[str, int, float]]:
     return [(r["kind"], r["step"], r.get("loss", r.get("val_loss"))) for r in records]
 
 
-def _assert_trains_like(run: Path, reference: Path, names: set[str] | None = None, label: str = "") -> None:
-    """``run`` ends where ``reference`` ends (to 1e-5): every entry of the checkpoint (``names``: only
-    those) and, for the whole state, every training and validation loss, each step once."""
-    want, got = _params(reference), _params(run)
-    names = set(want) if names is None else names
-    assert names <= set(got), label
-    for name in sorted(names):
-        torch.testing.assert_close(got[name], want[name], rtol=0, atol=1e-5, msg=f"{name} ({label})")
-    if names == set(want):
-        losses, ref = _losses(run), _losses(reference)
-        assert [x[:2] for x in losses] == [x[:2] for x in ref], label
-        for a, b in zip(losses, ref, strict=True):
-            assert a[2] == pytest.approx(b[2], abs=1e-4), (label, a, b)
+def _assert_trains_like(run: Path, ref: Reference, label: str, buffers: bool = True,
+                        val: bool = True) -> None:
+    """``run`` changed every parameter group as the plain loop ``ref`` did, logged its losses (``val``:
+    the validation losses too) and, with ``buffers``, ends with its BatchNorm statistics."""
+    got = _state(run)
+    assert_updates_match(got, ref, label)
+    losses, want = _losses(run), ref
+    if not val:
+        losses, want = [x for x in losses if x[0] == "train"], ref._replace(
+            losses=[x for x in ref.losses if x[0] == "train"])
+    assert_losses_match(losses, want, label)
+    if buffers:
+        assert set(got) == set(ref.state), label
+        for name in sorted(set(ref.state) - set(ref.init)):
+            torch.testing.assert_close(got[name], ref.state[name], rtol=1e-4, atol=1e-5, msg=name)
 
 
-def test_gradient_clipping_is_active_at_every_step(runs: Runs, tmp_path: Path) -> None:
-    """Guard for the layouts below: without clipping the same run ends elsewhere, so clipping is compared."""
-    cfg = run_config(runs.world, runs.cache, "optim.grad_clip=0")
-    train(cfg, tmp_path / "unclipped", runs.train_set, runs.val_set)
-    ref, free = _params(runs.one), _params(tmp_path / "unclipped")
-    assert max((ref[k].float() - free[k].float()).abs().max().item() for k in ref) > 1e-3, "no clipping"
+def _assert_messages_kept_the_contract(folder: Path, ranks: int) -> None:
+    logs = sorted(p.name for p in (folder / "messages").glob("rank*.jsonl"))
+    assert logs == [f"rank{r}.jsonl" for r in range(ranks)], logs  # every rank exchanged messages
+    assert contract_problems(folder / "messages") == []
+
+
+def test_clipping_acts_at_every_step_of_the_clipped_comparison(runs: Runs) -> None:
+    """Guard for the dedicated-fusion comparison below: under ``CLIPPED`` each of the 4 steps' gradient
+    norm (before clipping) is above the limit, so the runner's clipping changes every step compared."""
+    cfg = run_config(runs.world, runs.cache, *CLIPPED)
+    ref = plain_loop(cfg, runs.train_set, runs.val_set)
+    assert len(ref.grad_norms) == 2 * EPOCHS and min(ref.grad_norms) > cfg.optim.grad_clip, ref.grad_norms
 
 
 class KillOnSecondLoad(Dataset):
@@ -451,7 +567,9 @@ def test_a_killed_rank_ends_the_job_and_a_restart_resumes_to_the_uninterrupted_r
 ) -> None:
     """W = 2 with 2 micro-batches: rank 1 is SIGKILLed as it loads step 4's batch (epoch 2, after the
     epoch-1 last.pt): the job fails naming it, the end-of-epoch-1 checkpoint survived, and ``--resume``
-    ends at one process's result that micro-batches the same way (whole state, each loss logged once)."""
+    (optimizer state included) ends where a plain loop that micro-batches the same way ends: every
+    parameter group's update, every loss logged once, BatchNorm statistics; the restart's messages keep
+    the contract."""
     cfg = run_config(runs.world, runs.cache, micro_batches=2)
     # a row of epoch 2's second batch (step 4): its exchange at step 3 proves rank 0 wrote last.pt
     row = epoch_batches(len(runs.train_set), cfg.train.batch_size, cfg.train.seed, 1)[1][0]
@@ -463,23 +581,36 @@ def test_a_killed_rank_ends_the_job_and_a_restart_resumes_to_the_uninterrupted_r
     assert time.monotonic() - t0 < 100 + PG_TIMEOUT_S, "the job outlived its ranks' timeout"
     assert (tmp_path / "killed").exists()
     assert read_checkpoint(out / "last.pt")["step"] == 2  # the end-of-epoch-1 checkpoint survived
-    result = train(cfg, out, data, runs.val_set, resume=True, nproc=2)
+    result = train(cfg, out, Recorded(data, tmp_path / "restart"), runs.val_set, resume=True, nproc=2)
     assert result.step == 4 and result.epoch == EPOCHS
-    _assert_trains_like(out, runs.m2, label="killed and resumed")
+    ref = plain_loop(cfg, runs.train_set, runs.val_set, micro_batches=2)
+    _assert_trains_like(out, ref, "killed, resumed")
     assert [s for k, s, _ in _losses(out) if k == "train"] == [1, 2, 3, 4], "each step logged once"
+    _assert_messages_kept_the_contract(tmp_path / "restart", 2)
 
 
 @pytest.mark.timeout(300)
-def test_a_dedicated_fusion_rank_trains_what_one_process_trains(runs: Runs, tmp_path: Path) -> None:
-    """``train(nproc=3)`` with the fusion and the loss on their own rank: the whole state (BatchNorm's
-    running statistics too), every training and validation loss; the run folder is the trainer's (one
-    writer) and its checkpoint loads into one process."""
-    cfg = run_config(runs.world, runs.cache, placement=json.dumps("dedicated_fusion"))
+def test_one_process_resumed_on_a_dedicated_fusion_rank_trains_what_one_process_trains(
+    runs: Runs, tmp_path: Path
+) -> None:
+    """Epoch 1 in one process, epoch 2 resumed (optimizer state included) by ``train(nproc=3)`` with the
+    fusion and the loss on their own rank, clipping at every step, ``gpu.compile`` on: every parameter
+    group's update, BatchNorm's statistics and every loss equal a plain loop's; each rank compiled its own
+    stages (``gpu.compile_mode`` reaching it); every message kept the contract; the checkpoint of the
+    resumed layout loads into one process."""
+    cfg = run_config(runs.world, runs.cache, *CLIPPED, "train.max_steps=2")
     out = tmp_path / "run"
-    result = train(cfg, out, runs.train_set, runs.val_set, nproc=3)
+    assert train(cfg, out, runs.train_set, runs.val_set).step == 2
+    cfg = run_config(runs.world, runs.cache, *CLIPPED, "gpu.compile=true", "gpu.compile_mode=max-autotune",
+                     placement=json.dumps("dedicated_fusion"))
+    result = train(cfg, out, Recorded(runs.train_set, tmp_path / "ranks"), runs.val_set, resume=True, nproc=3)
     assert result.step == 4 and result.epoch == EPOCHS
     assert all(math.isfinite(result.last_val[k]) for k in ("val_loss", "minADE_5", "minFDE_1"))
-    _assert_trains_like(out, runs.one, label="W=3, a dedicated fusion rank")
+    _assert_trains_like(out, plain_loop(cfg, runs.train_set, runs.val_set), "1 process, then W=3 dedicated")
+    assert compiled(tmp_path / "ranks") == {0: [("_FusionStage", "max-autotune")],  # the fusion rank
+                                            1: [("_BranchStage", "max-autotune")],
+                                            2: [("_BranchStage", "max-autotune")]}
+    _assert_messages_kept_the_contract(tmp_path / "ranks", 3)
     model, _ = load_run_model(out, "last")  # layout independent: one process loads it
     assert isinstance(model, ParallelNet)
 
@@ -489,16 +620,26 @@ def test_four_ranks_rasterizing_their_own_layers_train_what_one_process_trains(
     runs: Runs, tmp_path: Path
 ) -> None:
     """W = 4 as 2 branch rows x dp 2 on the mini world, each rank rasterizing only its own row's layers on
-    the fly: the parameters equal one process that cuts each batch in 2 (from the cache: the same pixels);
-    each dp replica keeps its own BatchNorm statistics, so the parameters are compared."""
+    the fly (recorded: the layers of every dataset each rank built): every parameter group's update and
+    every training loss equal a plain loop that cuts each batch in 2 (from the cache: the same pixels);
+    each dp replica keeps its own BatchNorm statistics, so those (and the validation they give) are not
+    compared; every message kept the contract."""
     cfg = run_config(runs.world, None, placement=json.dumps("dp=2"))
     assert not cfg.data.cache
     out = tmp_path / "run"
-    result = train(cfg, out, nproc=4)
+    result = train(cfg, out, None, Recorded(runs.val_set, tmp_path / "ranks"), nproc=4)
     assert result.step == 4 and result.epoch == EPOCHS
     assert all(math.isfinite(result.last_val[k]) for k in ("val_loss", "minADE_5", "MissRate_5"))
-    params = {name for name, _ in load_run_model(runs.one, "last")[0].named_parameters()}
-    _assert_trains_like(out, runs.m2, params, "W=4, 2 branch rows x dp 2")
+    ref = plain_loop(run_config(runs.world, runs.cache), runs.train_set, runs.val_set, dp=2)
+    _assert_trains_like(out, ref, "W=4, 2 branch rows x dp 2", buffers=False, val=False)
+    layers = cfg.model.branch_layers
+    placement = Placement.from_world(len(layers), 4, dp=2)
+    rows = {placement.rank_of(row, col): row for row in range(placement.mesh_rows) for col in range(2)}
+    own = {r: [layers[i] for i in placement.branches_of_row(row)] for r, row in rows.items()}
+    assert built(tmp_path / "ranks") == {r: [(cfg.data.train_split, own[r]), (cfg.data.val_split, own[r])]
+                                         for r in range(4)}
+    assert set(own[0]).isdisjoint(own[next(r for r, row in rows.items() if row == 1)])
+    _assert_messages_kept_the_contract(tmp_path / "ranks", 4)
 
 
 def test_a_layout_that_does_not_fit_is_refused_before_any_process_starts(runs: Runs, tmp_path: Path) -> None:
