@@ -95,12 +95,19 @@ def test_torchrun_restarts_a_killed_rank_and_resumes_to_the_uninterrupted_result
         "4",
         "--marker",
         str(marker),
+        "--record",
+        str(tmp_path / "record"),
         "--",
         *tiny_run_args(mini_world, quick_cache, None),
     ]
     proc = subprocess.run(cmd, env=_env(), cwd=tmp_path, capture_output=True, text=True, timeout=150)
     assert proc.returncode == 0, _tail(proc.stdout) + _tail(proc.stderr)
     assert marker.read_text().startswith("rank 1 killed at its training step 4"), "the kill never happened"
+    # the restart resumed: each rank of attempt 1 loaded last.pt and trained the 2 remaining steps only
+    # (a fresh start would train the same losses from step 1)
+    record = {p.name: p.read_text().split() for p in (tmp_path / "record").iterdir()}
+    assert record["attempt0.rank0"][:3] == ["step"] * 3 and record["attempt0.rank1"] == ["step"] * 3, record
+    assert record["attempt1.rank0"] == record["attempt1.rank1"] == ["load", "step", "step"], record
     folders = sorted((tmp_path / "runs").iterdir())
     assert len(folders) == 1 and folders[0].name.startswith(f"{TINY_PRESET}-"), folders
     out = folders[0]
