@@ -23,6 +23,7 @@ from parallel_backbones.executors import ExecutorError, run_branches
 from parallel_backbones.model import ParallelNet
 from parallel_backbones.placement import Placement
 from parallel_backbones.runner import FanInEngine
+from tests.fanin_reference import groups
 from tests.message_contract import contract_problems, message_count, recording
 
 TINY = ModelConfig(branch_layers=["drivable+lane", "agents"], num_modes=3, num_branch_modes=2, image_size=32,
@@ -215,40 +216,65 @@ def ddp_statistics_task(folder: Path) -> None:
 RANK_TASKS = {2: ("autocast_task", "ddp_statistics_task")}
 
 
-def test_runner_trains_under_autocast_like_one_process_with_float32_losses(rank_job) -> None:  # noqa: ANN001
-    folder = rank_job(2, "tests.test_gpu_logic:autocast_task")
+def _one_process(autocast: bool) -> tuple[list[float], dict[str, torch.Tensor]]:
+    """What ``autocast_task`` does, in one process (``LocalEngine``, bf16 or float32): the losses of its
+    ``STEPS`` steps and the gradients of the next."""
     torch.manual_seed(0)
     model = ParallelNet(TINY)
-    local = LocalEngine(model, ModelLoss(LOSS), torch.device("cpu"), _bf16)
-    ref_losses = []
+    local = LocalEngine(model, ModelLoss(LOSS), torch.device("cpu"),
+                        _bf16 if autocast else contextlib.nullcontext)
+    losses = []
     for step in range(STEPS):
-        images, state, target = _batch(step)
-        ref_losses.append(local.train_step(images, state, target)["loss"])
+        losses.append(local.train_step(*_batch(step))["loss"])
         model.zero_grad(set_to_none=True)
-    images, state, target = _batch(STEPS)
-    local.train_step(images, state, target)
-    torch.manual_seed(0)
-    fp32 = LocalEngine(ParallelNet(TINY), ModelLoss(LOSS), torch.device("cpu"))
-    fp32_loss = fp32.train_step(*_batch(0))["loss"]
+    local.train_step(*_batch(STEPS))
+    return losses, {n: p.grad.detach().clone() for n, p in model.named_parameters()}
+
+
+def _group_errors(got: dict[str, torch.Tensor], want: dict[str, torch.Tensor]) -> dict[str, float]:
+    """|got - want| / |want| of each parameter group's gradient (every branch, the fusion)."""
+    out = {}
+    for group, names in groups(list(want)).items():
+        a, b = (torch.cat([x[n].flatten() for n in names]) for x in (got, want))
+        out[group] = float((a - b).norm() / b.norm())
+    return out
+
+
+LOSS_RTOL = 5e-4  # bf16 runner vs bf16 process: 1.1e-4 measured; vs a float32 process 1.3e-3
+GRAD_RTOL = 0.05  # each group: 1.5e-2 - 2.0e-2 measured; a float32 group's gradient is 0.5 - 1.9 away
+
+
+def test_runner_trains_under_autocast_like_one_process_with_float32_losses(rank_job) -> None:  # noqa: ANN001
+    """The bf16 runner (2 ranks) against one bf16 process: every loss to ``LOSS_RTOL`` and the gradient of
+    each branch and of the fusion to ``GRAD_RTOL``, bounds a float32 process fails (so a rank outside
+    autocast fails them); the fusion and every branch ran in bf16, the loss in float32 on a float32 target
+    at every step; every message kept the contract."""
+    folder = rank_job(2, "tests.test_gpu_logic:autocast_task")
     ranks = [torch.load(folder / f"rank{r}.pt", weights_only=True) for r in range(2)]
+    ref_losses, ref_grads = _one_process(autocast=True)
+    fp32_losses, fp32_grads = _one_process(autocast=False)
     assert ranks[0]["losses"] == ranks[1]["losses"]  # every rank reports the global loss
-    # bf16 through the runner equals bf16 in one process (the runner's wire is float32, so the fusion's
-    # inputs are widened bf16 values: the same numbers up to bf16 rounding of the fusion's own ops)
-    assert ranks[0]["losses"] == pytest.approx(ref_losses, rel=2e-3)
-    assert abs(ranks[0]["losses"][0] - fp32_loss) > 1e-6  # it did train in bf16, not in float32
-    # the gradients too, as one vector (a BatchNorm bias before another BatchNorm has a gradient that is
-    # zero up to rounding, so no per-parameter relative bound holds for it in bf16); bf16 rounding alone
-    # gives about 2e-2 here (0.0206 measured), a wrong or missing gradient gives O(1)
+    assert len(ranks[0]["losses"]) == STEPS
+    for got, want, fp32 in zip(ranks[0]["losses"], ref_losses, fp32_losses, strict=True):
+        assert abs(got - want) < LOSS_RTOL * abs(want) < abs(fp32 - want), (got, want, fp32)
+    # (no per-parameter bound: a BatchNorm bias before another BatchNorm has a gradient that is zero up to
+    # rounding, so only each group's gradient as one vector has a relative bound in bf16)
     grads = {**ranks[0]["grads"], **ranks[1]["grads"]}
-    ref = dict(model.named_parameters())
-    assert sorted(grads) == sorted(ref)
-    got = torch.cat([grads[n].flatten() for n in sorted(grads)])
-    want = torch.cat([ref[n].grad.flatten() for n in sorted(grads)])
-    assert float((got - want).norm() / want.norm()) < 0.05
-    seen = ranks[0]["seen"]
-    assert "fusion torch.bfloat16" in seen and "branch torch.bfloat16" in ranks[1]["seen"]  # autocast ...
-    assert all(s == "total_loss torch.float32 torch.float32 torch.float32" for s in seen
-               if s.startswith("total_loss"))  # ... and the loss in float32, on a float32 target
+    assert sorted(grads) == sorted(ref_grads)
+    errors, fp32_errors = _group_errors(grads, ref_grads), _group_errors(fp32_grads, ref_grads)
+    assert set(errors) == {"branches.0", "branches.1", "fusion"}
+    assert all(e < GRAD_RTOL for e in errors.values()), errors
+    assert all(e > 4 * GRAD_RTOL for e in fp32_errors.values()), fp32_errors  # the bound can tell them apart
+    # the fusion (rank 0) and each rank's branch ran in bf16, at every step (3 a rank) ...
+    seen = [ranks[r]["seen"] for r in range(2)]
+    assert seen[0].count("fusion torch.bfloat16") == STEPS + 1 and "fusion torch.float32" not in seen[0]
+    for r in range(2):  # (the fusion rank's first branch forward is the layout probe: no grad, float32)
+        probe = ["branch torch.float32"] * (r == 0)
+        bf16 = ["branch torch.bfloat16"] * (STEPS + 1)
+        assert [x for x in seen[r] if x.startswith("branch")] == probe + bf16, seen[r]
+    # ... and the loss in float32 on a float32 target, at every step
+    losses = [s for s in seen[0] if s.startswith("total_loss")]
+    assert losses == ["total_loss torch.float32 torch.float32 torch.float32"] * (STEPS + 1), seen[0]
     assert message_count(folder / "messages") > 0
     assert contract_problems(folder / "messages") == []
 
