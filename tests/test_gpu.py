@@ -18,9 +18,11 @@ NCCL to gloo): a check of the tests themselves where no GPU is at hand.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -58,12 +60,55 @@ def _data(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     return images.to(DEVICE), torch.randn(B, 3, generator=g).to(DEVICE)
 
 
+@contextlib.contextmanager
+def _process_settings() -> Iterator[None]:
+    """Strict float32 (no TF32) inside, and the process-wide cuDNN settings as they were after it: the
+    trainer's ``prepare_device`` turns ``cudnn.benchmark`` on for the whole process, which would give every
+    later reference other kernels than the ranks it is compared with."""
+    b = torch.backends
+    old = b.cuda.matmul.allow_tf32, b.cudnn.allow_tf32, b.cudnn.benchmark, b.cudnn.deterministic
+    b.cuda.matmul.allow_tf32 = b.cudnn.allow_tf32 = False
+    try:
+        yield
+    finally:
+        b.cuda.matmul.allow_tf32, b.cudnn.allow_tf32, b.cudnn.benchmark, b.cudnn.deterministic = old
+
+
 @pytest.fixture(autouse=True)
-def _exact_fp32() -> object:
-    old = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+def _exact_fp32() -> Iterator[None]:
+    with _process_settings():
+        yield
+
+
+def test_each_test_restores_the_process_wide_cudnn_settings() -> None:
+    """Guard for the fixture above: what the trainer sets for the process in one test is undone after it."""
+    from launch.training.gpu import prepare_device
+
+    before = torch.backends.cudnn.benchmark
+    with _process_settings():
+        prepare_device(GpuConfig(cudnn_benchmark=not before), torch.device("cuda"))  # what train() does
+        assert not torch.backends.cuda.matmul.allow_tf32 and not torch.backends.cudnn.allow_tf32
+    assert torch.backends.cudnn.benchmark == before
+
+
+def _strict_fp32() -> None:
+    """No TF32 in a rank (a spawned process starts with torch's defaults), as in the test process."""
     torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
-    yield
-    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = old
+
+
+def _group_update_errors(got: dict[str, torch.Tensor], want: dict[str, torch.Tensor],
+                         init: dict[str, torch.Tensor]) -> dict[str, tuple[float, float]]:
+    """Each parameter group (every branch, the fusion): (|got update - want update| / |want update|,
+    |want update| / |init|), the updates ``x - init``; what training changed, not where it ended."""
+    out = {}
+    groups: dict[str, list[str]] = {}
+    for n in sorted(want):
+        groups.setdefault(".".join(n.split(".")[:2]) if n.startswith("branches.") else n.split(".")[0],
+                          []).append(n)
+    for group, names in groups.items():
+        a, b, c = (torch.cat([x[n].flatten().double().cpu() for n in names]) for x in (got, want, init))
+        out[group] = (float(((a - c) - (b - c)).norm() / (b - c).norm()), float((b - c).norm() / c.norm()))
+    return out
 
 
 @pytest.mark.timeout(120)
@@ -209,6 +254,7 @@ def _nccl_worker(out_dir: str) -> None:
 
     env = init_distributed(timeout_s=60.0, device=DEVICE.type)
     try:
+        _strict_fp32()  # the reference in the test process runs without TF32 (the fixture above)
         placement = Placement.from_world(len(LAYERS), env.world_size)
         role = placement.role_from_mesh(placement.build_mesh(DEVICE.type))
         torch.manual_seed(0)
@@ -251,7 +297,7 @@ def _shared_worker(out_dir: str, autocast: str) -> None:
 
     env = init_distributed(timeout_s=60.0, device=DEVICE.type, backend="gloo")
     try:
-        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+        _strict_fp32()
         placement = Placement.from_world(len(LAYERS), env.world_size)
         role = placement.role_from_mesh(placement.build_mesh("cpu"))
         torch.manual_seed(0)
@@ -259,7 +305,7 @@ def _shared_worker(out_dir: str, autocast: str) -> None:
         gpu = GpuConfig(autocast=autocast)
         engine = FanInEngine(model, placement, role, _loss().fan_in, env.device,
                              autocast=lambda: autocast_context(gpu, env.device))
-        opt = torch.optim.SGD(engine.parameters(), lr=1e-3)
+        opt = torch.optim.SGD(engine.parameters(), lr=SHARED_LR)
         losses = []
         with recording(Path(out_dir) / "messages"):
             for step in range(2):
@@ -285,21 +331,26 @@ def _loss():  # noqa: ANN202 - the engine's loss
     return ModelLoss(LossConfig(aux_weight=0.5))
 
 
-def _one_process(autocast: str) -> tuple[list[float], dict[str, torch.Tensor]]:
+SHARED_LR = 0.05  # two SGD steps move every branch and the fusion by well over the bounds below
+
+
+def _one_process(autocast: str) -> tuple[list[float], dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """What ``_shared_worker`` trains, in one process: (losses, parameters after, parameters before)."""
     from parallel_backbones.engine import LocalEngine
 
     torch.manual_seed(0)
     model = ParallelNet(_cfg(fusion_decoder="select")).to(DEVICE)
+    init = {n: p.detach().cpu().clone() for n, p in model.named_parameters()}
     gpu = GpuConfig(autocast=autocast)
     engine = LocalEngine(model, _loss(), DEVICE, lambda: autocast_context(gpu, DEVICE))
-    opt = torch.optim.SGD(model.parameters(), lr=1e-3)
+    opt = torch.optim.SGD(model.parameters(), lr=SHARED_LR)
     losses = []
     for step in range(2):
         images, state = _data(step)
         opt.zero_grad()
         losses.append(engine.train_step(images, state, _target(step))["loss"])
         opt.step()
-    return losses, {n: p.detach().cpu() for n, p in model.named_parameters()}
+    return losses, {n: p.detach().cpu() for n, p in model.named_parameters()}, init
 
 
 @pytest.mark.timeout(150)
@@ -312,14 +363,22 @@ def test_ranks_sharing_one_gpu_train_what_one_process_trains(
 
     launch(_shared_worker, ranks, (str(tmp_path), autocast), join_timeout_s=120)
     got = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(ranks)]
-    ref_losses, ref_params = _one_process(autocast)
+    ref_losses, ref_params, init = _one_process(autocast)
+    # the second loss is after a step: a run that did not train is far off. bf16: 1.6e-3 from one bf16
+    # process measured on the CPU dry run, 1.5e-2 from a float32 one
     tol = 1e-4 if autocast == "off" else 1e-2
     assert got[0]["losses"] == pytest.approx(ref_losses, rel=tol)
+    assert abs(ref_losses[1] - ref_losses[0]) > 5 * tol * abs(ref_losses[0]), ref_losses
     params = {n: v for g in got for n, v in g["params"].items()}
     assert sorted(params) == sorted(ref_params)
-    a = torch.cat([params[n].flatten() for n in sorted(params)])
-    b = torch.cat([ref_params[n].flatten() for n in sorted(params)])
-    assert float((a - b).norm() / b.norm()) < (1e-5 if autocast == "off" else 1e-3)
+    # what the two steps changed, each branch and the fusion, relative to the change. float32: 1e-3 (a
+    # group that did not move gives 1.0, a halved gradient 0.5). bf16 gradients of this random-init model
+    # are mostly rounding noise: the runner against one bf16 process measured 0.14-0.78 a group on the CPU
+    # dry run, a float32 process 1.16-1.28 (0.51 for the fusion), a group that did not move 1.0 exactly
+    errors = _group_update_errors(params, ref_params, init)
+    assert len(errors) == len(LAYERS) + 1
+    assert all(e < (1e-3 if autocast == "off" else 0.9) for e, _ in errors.values()), errors
+    assert all(size > 1e-3 for _, size in errors.values()), errors  # every group moved well past 1e-5
     assert message_count(tmp_path / "messages") > 0 and contract_problems(tmp_path / "messages") == []
 
 
@@ -330,7 +389,7 @@ def _nccl_step_worker(out_dir: str) -> None:
 
     env = init_distributed(timeout_s=60.0, device=DEVICE.type)  # one rank: NCCL on CUDA
     try:
-        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+        _strict_fp32()
         placement = Placement.from_world(len(LAYERS), 1)
         role = placement.role_from_mesh(placement.build_mesh(DEVICE.type))
         torch.manual_seed(0)
@@ -360,18 +419,32 @@ def test_one_rank_nccl_step_with_clipping_and_the_checkpoint_gather(tmp_path: Pa
     assert got["backend"] == ("nccl" if DEVICE.type == "cuda" else "gloo")
     torch.manual_seed(0)
     model = ParallelNet(_cfg(fusion_decoder="select")).to(DEVICE)
+    init = {n: p.detach().cpu().clone() for n, p in model.named_parameters()}
     engine = LocalEngine(model, _loss(), DEVICE)
     opt = torch.optim.SGD(model.parameters(), lr=1e-2, momentum=0.9)
     images, state = _data(0)
     loss = engine.train_step(images, state, _target(0))["loss"]
+    norm = float(torch.cat([p.grad.flatten() for p in model.parameters()]).norm())
+    assert norm > 0.05, norm  # the clipping below acts
     engine.clip_grad_norm(0.05)
     opt.step()
     assert got["loss"] == pytest.approx(loss, rel=1e-5)
     assert list(got["model"]) == list(model.state_dict())  # the single-process layout, in its order
-    for name, value in model.state_dict().items():
-        torch.testing.assert_close(got["model"][name], value.cpu(), rtol=1e-4, atol=1e-5, msg=name)
+    params = {n: p.detach().cpu() for n, p in model.named_parameters()}
+    # the step's update of each branch and of the fusion (what a run that never trained gets wrong by 1.0)
+    errors = _group_update_errors({n: got["model"][n] for n in params}, params, init)
+    assert len(errors) == len(LAYERS) + 1 and all(e < 1e-3 for e, _ in errors.values()), errors
+    for name, value in model.state_dict().items():  # and the buffers (BatchNorm's statistics)
+        if name not in params:
+            torch.testing.assert_close(got["model"][name], value.cpu(), rtol=1e-4, atol=1e-5, msg=name)
+    # the optimizer's state by value: each parameter's momentum buffer (the clipped gradient)
     ref = optimizer_state_by_name(opt, model.named_parameters())
-    assert sorted(got["optimizer"]["state"]) == sorted(ref["state"])
+    assert sorted(got["optimizer"]["state"]) == sorted(ref["state"]) == sorted(params)
+    zero = {n: torch.zeros_like(v) for n, v in params.items()}
+    buffers = [{n: s["state"][n]["momentum_buffer"].cpu() for n in params} for s in (got["optimizer"], ref)]
+    errors = _group_update_errors(buffers[0], buffers[1], zero)
+    assert all(e < 1e-3 for e, _ in errors.values()), errors
+    assert got["optimizer"]["param_groups"] == ref["param_groups"]
 
 
 @pytest.mark.timeout(200)
