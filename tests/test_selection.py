@@ -343,7 +343,8 @@ def test_the_branch_table_shares_the_reference_runs_and_gives_history_its_own_ca
 def test_study_costs_span_the_seeds_and_count_a_covernet_row_with_its_seeds_lattice(tmp_path: Path) -> None:
     """CoverNet's lattice (so its candidates and parameters) differs by seed: a row's cost cells give the
     range over its seeds, and a row whose results recorded no cost is counted from its config with the
-    lattice size another CoverNet result recorded for the same seed (not the first file a glob lists)."""
+    lattice size another CoverNet result recorded for the same seed (not the other seed's, not the first
+    file a glob lists): the uncosted row has seed 1 only, so seed 0's lattice would show."""
     from launch.experiments.study import study_plans, study_table
 
     res = tmp_path / "res"
@@ -351,13 +352,15 @@ def test_study_costs_span_the_seeds_and_count_a_covernet_row_with_its_seeds_latt
     for seed, size in ((0, 347), (1, 336)):
         cost = {"parameters": 650000 + size, "train_flops_per_sample": 8.6e7, "candidates": size,
                 "lattice_size": size}
-        for name, extra in ((f"covernet-c20-s{seed}", {"cost": cost}), (f"covernet-s{seed}", {})):
+        results = [(f"covernet-c20-s{seed}", {"cost": cost})] + ([(f"covernet-s{seed}", {})] if seed else [])
+        for name, extra in results:
             (res / "baselines" / f"{name}.json").write_text(json.dumps(
                 {"seed": seed, "metrics": {"MinADEK_5": 3.0}, "selected_on": "train_val", **extra}))
     plan = next(p for p, _ in study_plans("study") if p.name == "baselines")
     rows, md = study_table(plan, res)
     by_name = {r["row"]: r for r in rows}
     assert by_name["covernet-c20"]["cost"]["candidates"] == [336, 347]
-    assert by_name["covernet"]["cost"]["candidates"] == [336, 347]  # counted: `top` reads the lattice
-    line = next(ln for ln in md.splitlines() if ln.startswith("| CoverNet |"))
-    assert "| 336-347 |" in line and by_name["mtp"]["cost"] is None
+    assert by_name["covernet"]["cost"]["candidates"] == [336, 336]  # counted with seed 1's lattice
+    lines = {ln.split(" | ")[0]: ln for ln in md.splitlines() if ln.startswith("| CoverNet")}
+    assert "| 336 |" in lines["| CoverNet"] and "| 336-347 |" in lines["| CoverNet (20 candidates)"]
+    assert by_name["mtp"]["cost"] is None
