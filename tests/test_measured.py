@@ -192,16 +192,58 @@ def test_bench_without_a_benchmark_lists_them(capsys: pytest.CaptureFixture[str]
         assert name in err
 
 
+def _numbers(x: object) -> list[float]:
+    """Every number in ``x`` (a number, or lists and dicts of them, nested)."""
+    if isinstance(x, bool):
+        return []
+    if isinstance(x, int | float):
+        return [x]
+    if isinstance(x, dict):
+        return [v for item in x.values() for v in _numbers(item)]
+    if isinstance(x, list):
+        return [v for item in x for v in _numbers(item)]
+    return []
+
+
+# the raster fields that may be zero: a direct engine has no canvas; a loader without workers has none
+MAY_BE_ZERO = {"canvas_mb", "workers", "worker_peak_rss_mb", "worker_private_mb"}
+
+
+def _assert_every_figure_measured(fields: dict, label: str) -> None:
+    """Every number of ``fields`` finite and positive (those of ``MAY_BE_ZERO`` finite and >= 0)."""
+    for key, value in fields.items():
+        for x in _numbers(value):
+            ok = math.isfinite(x) and (x >= 0 if key in MAY_BE_ZERO else x > 0)
+            assert ok, f"{label}: {key} = {value}"
+
+
 @pytest.mark.timeout(300)
 def test_raster_benchmark_quick(tmp_path: Path, mini_world: Path) -> None:
+    """Every figure of ``raster.json`` (each geometry and engine, each loader row) is measured, finite and
+    positive, and the derived ones agree with what they derive from."""
     argv = ["bench", "raster", "--quick", "--out", str(tmp_path), "--dataroot", str(mini_world)]
     assert cli_main(argv) == 0
     result = json.loads((tmp_path / "raster.json").read_text())
-    for geometry in ("devkit", "paper"):
-        m = result["single_process"][geometry]
+    assert set(result["single_process"]) == {"devkit", "devkit/canvas", "paper", "paper/canvas"}
+    for geometry, m in result["single_process"].items():
         assert 1 <= m["devkit_samples_timed"] == m["devkit_samples"] - len(m["devkit_failures"])
-        assert _finite_positive(m["devkit_samples_per_cpu_s"]) and _finite_positive(m["speedup_cpu"])
-    assert result["loader"] and all(_finite_positive(r["steady_samples_per_s"]) for r in result["loader"])
+        _assert_every_figure_measured(m, geometry)
+        assert m["engine"] == ("canvas" if geometry.endswith("/canvas") else "direct")
+        assert (m["canvas_mb"] > 0) == (m["engine"] == "canvas")
+        assert m["speedup"] == pytest.approx(m["ours_samples_per_s"] / m["devkit_samples_per_s"], rel=1e-6)
+        assert m["speedup_cpu"] == pytest.approx(m["ours_samples_per_cpu_s"] / m["devkit_samples_per_cpu_s"],
+                                                 rel=1e-6)
+        assert m["ours_ms_per_sample"] == pytest.approx(1000 / m["ours_samples_per_s"], rel=1e-6)
+        assert m["devkit_ms_per_sample"] == pytest.approx(1000 / m["devkit_samples_per_s"], rel=1e-6)
+        assert len(m["devkit_cpu_s_per_repeat"]) == m["repeats"]
+        assert {k: len(v) for k, v in m["ours_cpu_s_per_repeat"].items()} == dict.fromkeys(
+            ("one", "new", "reuse"), m["repeats"])
+        assert m["ms_per_part"] and m["image_size"][0] == m["image_size"][1]
+    assert result["loader"]
+    for r in result["loader"]:
+        _assert_every_figure_measured(r, f"loader, {r['workers']} workers")
+        assert r["samples"] > 0 and r["steady_samples_per_s"] > 0
+        assert len(r["worker_peak_rss_mb"]) == len(r["worker_private_mb"]) == r["workers"]
 
 
 @pytest.mark.timeout(240)
