@@ -1,19 +1,18 @@
 """The branch-parallel fan-in step against a single process, with real gloo processes.
 
-Two levels:
-
 - the fan-in engine in every layout of the README's table (W = 1, 2, 3, 4, hybrid 2 x 2, dedicated fusion,
-  micro-batches, hybrid with micro-batches) and inference, on stand-in branches (``TinyBranch`` /
-  ``TinyFusion``: a convolution with BatchNorm and linear heads, the model's exact interface,
-  ``branch(images [B,3,H,W], state [B,3]) -> NamedTuple(trajectories [B,K_b,12,2], logits [B,K_b],
-  feature [B,D])``, ``model.fuse(list)``), 3 Adam steps against one process that cuts the batch the same
-  way; the ranks of each world size are one shared job (``tests/rank_jobs.py``). The stand-ins stay for
-  this claim: Adam turns rounding noise in the real MobileNetV2's BatchNorm biases into full-size steps
-  once DDP changes the reduction order, and the real model's dp = 2 x 2 micro-batches case is an open
-  issue (docs/distributed.md, Known limits);
+  micro-batches, hybrid with micro-batches), staged messages (ranks sharing a GPU; the CUDA-only calls done
+  on the CPU) and inference, on stand-in branches (``TinyBranch`` / ``TinyFusion``: a convolution with
+  BatchNorm and linear heads, the model's interface ``branch(images [B,3,H,W], state [B,3]) ->
+  NamedTuple(trajectories [B,K_b,12,2], logits [B,K_b], feature [B,D])``, ``model.fuse(list)``): 3 Adam
+  steps against one process that cuts the batch the same way, parameters and each group's last gradient
+  (Adam's update hides a scaled gradient); the ranks of each world size are one shared job
+  (``tests/rank_jobs.py``);
 - the real ParallelNet (the tiny preset) through the trainer on the mini world's raster cache: a rank
-  SIGKILLed mid-run and the restart, a dedicated fusion rank, 2 branch rows x dp 2 rasterizing on the fly,
-  each against one process cutting the batch the same way, with gradient clipping.
+  SIGKILLed mid-run and the restart, one process resumed on a dedicated fusion layout (clipped, compiled),
+  2 branch rows x dp 2 rasterizing on the fly, each against a plain loop over the model and its loss
+  (``tests/fanin_reference.py``, no engine) by every branch's and the fusion's update and every loss, the
+  ranks' messages, compile calls and datasets recorded (``tests/rank_records.py``).
 """
 
 from __future__ import annotations
