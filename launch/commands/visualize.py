@@ -5,6 +5,7 @@
     parallelnet visualize curves runs/quick runs/mtp --out report/curves.png
     parallelnet visualize map --dataroot worlds/small --version v1.0-trainval --out report/map.png
     parallelnet visualize all --run runs/quick --out report/figures
+    parallelnet visualize fan-in --world-size 4 --out docs/figures/fan-in.png
 
 ``predictions`` draws, like the paper's figure 7, a grid of samples: the drivable+lane raster in the
 agent frame (heading up), the agent, its ground-truth future and the predicted modes of the run's
@@ -56,6 +57,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default=None, help="only this split's scenes")
     p.add_argument("--map", default=None, help="map location (default: the one with most scenes)")
     p.add_argument("--out", type=Path, default=Path("report/map.png"))
+    p = sub.add_parser("fan-in", help="where the runner puts each branch and the fusion; what crosses ranks")
+    p.add_argument("--world-size", type=int, default=4, help="ranks (the runner's placement for them)")
+    p.add_argument("--layers", nargs="*", default=None, help="branch layers (default: the paper's four)")
+    p.add_argument("--out", type=Path, default=Path("docs/figures/fan-in.png"))
     p = sub.add_parser("all", help="every picture for one evaluated run into a folder")
     p.add_argument("--run", type=Path, required=True)
     p.add_argument("--split", default=None)
@@ -79,6 +84,11 @@ def _draw(args: argparse.Namespace) -> list:
         return [pictures.draw_layers(dataroot, version, args.out, args.split, args.index, layers, cfg)]
     if args.picture == "curves":
         return [save_figure(plot_training_curves({p.name: p for p in args.runs}), args.out)]
+    if args.picture == "fan-in":
+        from launch.evaluation.plot_fanin import plot_fan_in
+        from launch.evaluation.plots import PAPER_BRANCHES
+
+        return [save_figure(plot_fan_in(args.layers or PAPER_BRANCHES, args.world_size), args.out)]
     if args.picture == "map":
         return [pictures.draw_map(args.dataroot, args.version, args.out, args.split, args.map)]
     return pictures.draw_all(args.run, args.out, args.split)
@@ -90,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         paths = _draw(args)
-    except (VisualizeError, ValueError, FileNotFoundError) as err:
+    except (VisualizeError, ValueError, FileNotFoundError) as err:  # PlacementError is a ValueError
         return fail("visualize", err)
     for p in paths:
         stdout.print(f"wrote {p}")

@@ -31,6 +31,7 @@ from data.physics_baselines import BASELINES, physics_predictions
 from data.submission import to_global_predictions, validate_submission
 from launch import runs
 from launch.config import RunConfig
+from launch.console import stderr
 from launch.evaluation import EvaluationError
 from launch.training.build import build_dataset, load_run_model
 from launch.training.predict import ModelOutputs, predict_dataset
@@ -184,7 +185,7 @@ def _infer_rank(
         dp_group = mesh["dp"].get_group() if placement.dp > 1 else None
         engine = FanInEngine(model.to(env.device), placement, role, None, env.device, d.micro_batches,
                              dp_group=dp_group)
-        outputs = predict_dataset(engine, dataset, batch_size)
+        outputs = predict_dataset(engine, dataset, batch_size, progress=True)
         label = f"{env.device} x {env.world_size} ranks ({placement.describe()})"
         timing = time_inference(engine, dataset, batch_size=100, device_label=label)
         if outputs is not None:
@@ -335,6 +336,8 @@ def evaluate_run(
     predictions = to_global_predictions(outputs.trajectories, outputs.probabilities, outputs.instance_tokens,
                                         outputs.sample_tokens, outputs.translations, outputs.rotations)
     validate_submission(predictions, helper, expected_tokens=tokens)
+    if progress:
+        stderr.print(f"score {len(predictions)} predictions with the devkit (predict_2020_icra)")
     metrics = score(predictions, helper)
     measured = time_inference(engine, dataset, batch_size=100) if timing else None
     how = {"nproc": nproc, "batch_size": batch_size, "inference_s": infer_s,

@@ -24,19 +24,12 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 from torch import nn
 from torch.utils.data import Dataset
 
 from data.dataset import epoch_batches, make_loader
 from launch import runs
+from launch.console import StepProgress
 from launch.settings import OptimConfig
 from launch.training import TrainError, TrainResult
 from launch.training.predict import validate
@@ -116,20 +109,6 @@ class RunState:
         )
 
 
-def _progress_bar(console: Console, enabled: bool) -> Progress:
-    return Progress(
-        TextColumn("[bold]train"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[info]}"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        console=console,
-        disable=not enabled,
-        transient=False,
-    )
-
-
 class _Fit:
     """The state and the named steps of one ``fit`` (every process calls each step; the writer writes)."""
 
@@ -148,7 +127,8 @@ class _Fit:
         n_batches = len(epoch_batches(len(train_set), t.batch_size, t.seed, 0))
         self.schedule_steps = t.epochs * n_batches  # the learning-rate schedule's length; max_steps cuts it
         self.total_steps = min(self.schedule_steps, t.max_steps) if t.max_steps else self.schedule_steps
-        self.progress = _progress_bar(console, t.progress and engine.is_writer)
+        self.progress = StepProgress("train", console=console, enabled=t.progress and engine.is_writer,
+                                     per_step=t.batch_size)
         self.task: Any = None
         # a resumed run that already reached max_steps, or that train.patience stopped
         self.stopped = (bool(t.max_steps) and self.st.step >= t.max_steps) or self.st.stopped_early
@@ -253,7 +233,7 @@ class _Fit:
         self.window = (now, 0)
         self.log.write({"kind": "train", "step": st.step, "epoch": st.epoch, **terms, "lr": lr,
                         "samples_per_s": sps})
-        self.progress.update(self.task, info=f"loss {terms['loss']:.3f}  {sps:.1f} samples/s")
+        self.progress.update(self.task, info=f"loss {terms['loss']:.3f}")
 
     def validate(self, partial: bool) -> None:
         """Validate the current weights (collective); the writer records the values and selects."""

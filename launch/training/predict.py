@@ -20,30 +20,33 @@ from typing import Any
 
 import numpy as np
 import torch
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from torch import Tensor
 from torch.utils.data import Dataset
 
 from data.dataset import make_loader, ordered_batches
 from data.metrics import fusion_diagnostics, mode_spread, prediction_metrics, roughness
+from launch.console import StepProgress, progress_active
 from parallel_backbones.checkpoint import preserved_rng
 from parallel_backbones.engine import Engine, ModelLoss, ModelOutput
 
 
 def predict_batches(
-    engine: Engine, dataset: Dataset, batch_size: int, num_workers: int = 0
+    engine: Engine, dataset: Dataset, batch_size: int, num_workers: int = 0, progress: str = ""
 ) -> Iterator[tuple[list[int], ModelOutput, dict[str, Any]]]:
     """``dataset`` in order through ``engine.predict``: ``(rows, output, batch)`` for each batch this
     process produces a fused output for (``rows``: dataset indices of ``batch``'s items). Every process of
-    the job must iterate it to the end (the engine's messages pair up batch by batch)."""
+    the job must iterate it to the end (the engine's messages pair up batch by batch). ``progress``: a
+    label shows the writer's progress under it (``launch.console.StepProgress``)."""
     engine.eval()
     shards = [engine.shard(b) for b in ordered_batches(len(dataset), batch_size)]
     shards = [rows for rows in shards if rows]  # a column's share of a short last batch may be empty
-    with preserved_rng(), torch.no_grad():
+    bar = StepProgress(progress, len(shards), enabled=bool(progress) and engine.is_writer,
+                       per_step=batch_size)
+    with preserved_rng(), torch.no_grad(), bar:
         loader = make_loader(dataset, shards, num_workers, 0, pin_memory=engine.device.type == "cuda")
         for rows, batch in zip(shards, loader, strict=True):
             output = engine.predict(batch["images"], batch["state"])
+            bar.advance()
             if output is not None:
                 yield rows, output, batch
 
@@ -109,8 +112,10 @@ def validation_metrics(batches: list[ValidationBatch], n: int) -> dict[str, floa
 def validate(
     engine: Engine, dataset: Dataset, loss: ModelLoss, batch_size: int, num_workers: int = 0
 ) -> dict[str, float] | None:
-    """Validation over ``dataset`` (collective): the metrics on the writer, ``None`` elsewhere."""
-    batches = predict_batches(engine, dataset, batch_size, num_workers)
+    """Validation over ``dataset`` (collective): the metrics on the writer, ``None`` elsewhere. Shows its
+    progress inside a live one (the training's)."""
+    label = "validate" if progress_active() else ""
+    batches = predict_batches(engine, dataset, batch_size, num_workers, label)
     mine = [validation_step(out, batch["target"], loss) for _, out, batch in batches]
     parts = engine.gather(mine)
     if parts is None:
@@ -144,26 +149,15 @@ def predict_dataset(
     """Every item of a ``PredictionDataset`` through ``engine`` (collective): agent-frame trajectories,
     softmax probabilities, tokens and poses in dataset order on the writer, ``None`` elsewhere."""
     rows, trajs, logits, inst, samp, trans, rots = [], [], [], [], [], [], []
-    bar = Progress(
-        TextColumn("inference"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        console=Console(),
-        disable=not (progress and engine.is_writer),
-        transient=True,
-    )
-    with bar:
-        task = bar.add_task("infer", total=len(ordered_batches(len(dataset), batch_size)))
-        for r, out, batch in predict_batches(engine, dataset, batch_size, num_workers):
-            rows.extend(r)
-            trajs.append(out.trajectories.float().cpu().numpy())
-            logits.append(out.logits.float().cpu().numpy())
-            inst.extend(batch["instance_token"])
-            samp.extend(batch["sample_token"])
-            trans.append(np.asarray(batch["translation"], dtype=np.float64))
-            rots.append(np.asarray(batch["rotation"], dtype=np.float64))
-            bar.advance(task)
+    label = "predict" if progress else ""
+    for r, out, batch in predict_batches(engine, dataset, batch_size, num_workers, label):
+        rows.extend(r)
+        trajs.append(out.trajectories.float().cpu().numpy())
+        logits.append(out.logits.float().cpu().numpy())
+        inst.extend(batch["instance_token"])
+        samp.extend(batch["sample_token"])
+        trans.append(np.asarray(batch["translation"], dtype=np.float64))
+        rots.append(np.asarray(batch["rotation"], dtype=np.float64))
     mine = (rows, trajs, logits, inst, samp, trans, rots) if rows else None
     parts = engine.gather(mine)
     if parts is None:
