@@ -41,6 +41,18 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with each option's default said once: added only where the help text does not already
+    name one and the default says something (not ``None``, ``False`` or an empty list)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        quiet = action.default is None or action.default is False or action.default == []
+        if "default" in text.lower() or quiet or action.default == argparse.SUPPRESS:
+            return text
+        return super()._get_help_string(action) or text
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The command's parser: every subcommand in full, or with ``only`` just that one (the others are
     listed by name and help, their modules not imported)."""
@@ -59,7 +71,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
             name,
             help=help_text,
             description=(mod.__doc__ or help_text).strip().splitlines()[0],
-            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+            formatter_class=HelpFormatter,
         )
         mod.add_arguments(p)
         p.set_defaults(_module=mod)

@@ -448,6 +448,32 @@ def test_demo_stages_are_valid_commands(tmp_path):
     assert "not nuScenes results" in text and "Demo goal" in text
 
 
+def test_resumed_demo_keeps_stage_times_and_the_commands_that_made_the_runs(tmp_path, monkeypatch):
+    """A stage done by an earlier demo keeps the seconds and the command line it ran with (ParallelNet's
+    with its --nproc), and the report adds them up instead of saying the demo took this call's time."""
+    from launch.experiments import demo, demo_report
+
+    plan = demo.DemoPlan(world=tmp_path / "w", version="v1.0-trainval", preset="small", runs=tmp_path / "r",
+                         report=tmp_path / "rep", split="val", nproc=2)
+    real = demo.build_stages(plan)
+    pn_train = next(s for s in real if s.name == "train ParallelNet")
+    reproduce = "\n".join(demo_report._reproduce_lines(real))
+    assert "--nproc 2" in reproduce.split("- MTP")[0] and "evaluate --run" in reproduce
+    png = tmp_path / "fan.png"
+    argv = ["parallelnet", "visualize", "fan-in", "--world-size", "2", "--out", str(png)]
+    cheap = [demo.Stage("world", argv, png)]
+    monkeypatch.setattr(demo, "build_stages", lambda p: [demo.Stage(s.name, list(s.argv), s.done_when)
+                                                          for s in cheap])
+    first, _, failed = demo.run_stages(plan)
+    assert failed is None and first[0].status == "ok" and first[0].seconds > 0
+    again, this_call_s, _ = demo.run_stages(plan)
+    assert again[0].earlier and again[0].seconds == pytest.approx(first[0].seconds)
+    assert again[0].argv == cheap[0].argv and this_call_s < first[0].seconds
+    text = demo_report.write_report(plan, again, this_call_s).read_text()
+    assert "in an earlier `parallelnet demo`" in text and "Total wall time" not in text
+    assert pn_train.argv[pn_train.argv.index("--nproc") + 1] == "2"
+
+
 def test_demo_prediction_shape_is_frame_free_and_sees_collapse(tmp_path):
     """The demo's spread/roughness come from the global-frame submission: a rigid motion of the frame
     changes neither, collapsed modes read 0 spread and a zig-zag reads rougher than a straight line."""

@@ -96,16 +96,22 @@ def test_prediction_grid_png(cv_run, helper, tmp_path):
                  "--cols", "2", "--select", "turning", "--out", str(out)]) == 0
     _png(out)
     sub = json.loads((cv_run / "eval" / SPLIT / "submission.json").read_text())
-    idx = plots.select_samples(sub, helper, 4, "turning")
-    assert len(set(idx)) == 4
-    # the first half are the agents whose ground truth turns the most
-    angles = []
+    idx = plots.select_samples(sub, helper, 6, "turning")
+    assert len(set(idx)) == 6
+    # the first half: the sharpest left turn, the sharpest right turn of another scene, then the next
+    # left turn of a third scene (distinct situations, not one intersection three times)
+    angles, scenes = [], []
     for p in sub:
         ann = helper.get_sample_annotation(p["instance"], p["sample"])
         gt = helper.get_future_for_agent(p["instance"], p["sample"], 6, in_agent_frame=False)
         end = convert_global_coords_to_local(gt, ann["translation"], ann["rotation"])[-1]
-        angles.append(abs(np.arctan2(end[0], max(end[1], 1e-3))))
-    assert angles[idx[0]] == pytest.approx(max(angles))
+        angles.append(np.arctan2(end[0], max(end[1], 1e-3)))  # + to the right
+        scenes.append(helper.data.get("sample", p["sample"])["scene_token"])
+    assert angles[idx[0]] == pytest.approx(min(angles)) and angles[idx[0]] < 0
+    assert angles[idx[1]] > 0
+    assert len({scenes[i] for i in idx[:3]}) == min(3, len(set(scenes)))
+    if scenes[int(np.argmax(angles))] != scenes[idx[0]]:
+        assert angles[idx[1]] == pytest.approx(max(angles))
 
 
 def test_missing_evaluation_is_a_clear_error(tmp_path, capsys):
@@ -161,4 +167,7 @@ def test_fusion_png_draws_every_branch_beside_the_fused_modes(tiny_run, tmp_path
     _png(out)
     titles = [ax.get_title() for ax in grids[0].axes]
     assert len(titles) == 3 * 5  # 3 agents x (fused + 4 branches)
-    assert titles[0].startswith("fused  minADE2") and titles[1].startswith("drivable+lane  minADE2")
+    assert titles[0].startswith("fused") and titles[1].startswith("branch 1: drivable+lane")
+    assert all("minADE2" in t for t in titles)
+    legend = [t.get_text() for t in grids[0].legends[0].get_texts()]
+    assert any("ground truth" in t for t in legend) and any("opacity by probability" in t for t in legend)

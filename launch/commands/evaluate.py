@@ -110,7 +110,7 @@ def _print(result: Any, label: str) -> None:
             f"{t['batch_size']} ({t['device']}, {t['threads']} thread(s) a rank)"
         )
     stdout.print(f"wrote {result.out_dir}/{{submission,metrics,summary}}.json")
-    stdout.print(f"devkit check: {s['devkit_command']}")
+    stdout.print(f"devkit check: {s['devkit_command']}", soft_wrap=True)  # one line, to paste
 
 
 def run(args: argparse.Namespace) -> int:

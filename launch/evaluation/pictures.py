@@ -67,9 +67,11 @@ def draw_predictions(
     indices = select_samples(predictions, helper, n, select)
     metrics = summary.get("metrics", {})
     ade5 = metrics.get("MinADEK_5")
+    picked = {"spread": "spread over the split", "worst": "the worst predicted",
+              "turning": "half of them the most turning agents, from distinct scenes"}[select]
     title = (
-        f"{summary.get('arch', '')} ({Path(run_dir).name}) on {summary['split']}: top-{top_k} modes "
-        f"(opacity by probability)" + (f", split minADE5 {ade5:.2f} m" if ade5 is not None else "")
+        f"{summary.get('arch', '')} run {Path(run_dir).name}, {len(indices)} agents of {summary['split']} "
+        f"({picked})" + (f"; the split's minADE5 {ade5:.2f} m" if ade5 is not None else "")
     )
     fig = plot_prediction_grid(
         predictions, helper, rasterizer, geometry, indices, cols=cols, title=title, top_k=top_k
@@ -96,11 +98,12 @@ def draw_fusion(run_dir: Path, out: Path, split: str | None = None, n: int = 4, 
     with torch.no_grad():
         traj, logits, hyps = model.forward_with_hypotheses(batch["images"], batch["state"])
     geometry = geometry_of(cfg.raster.to_raster_config())
-    title = f"{Path(run_dir).name} on {split}: fused modes and each branch's own top-{top_k}"
+    title = (f"{Path(run_dir).name}: what the fusion keeps of each branch's hypotheses "
+             f"({len(rows)} agents spread over {split})")
     fig = plot_fusion_grid(
         batch["images"].numpy(), (traj.numpy(), logits.numpy()),
         [(h.trajectories.numpy(), h.logits.numpy()) for h in hyps], batch["target"].numpy(), geometry,
-        list(cfg.model.branch_layers), top_k, title,
+        list(cfg.model.branch_layers), top_k, title, row_labels=[f"agent {i} of {split}" for i in rows],
     )
     return save_figure(fig, out)
 

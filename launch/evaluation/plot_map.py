@@ -17,7 +17,8 @@ from launch.evaluation.plots import AGENT_COLOR, VisualizeError  # noqa: E402
 
 MAP_STYLES = (("drivable_area", "#d4d4d4", 1.0), ("ped_crossing", "#f4c542", 0.8),
               ("walkway", "#b7dfb3", 0.8))
-PEDESTRIAN_COLOR = "#2ca02c"
+PEDESTRIAN_COLOR = "#111111"  # black: no vehicle colour is near it
+VEHICLE_COLORS = tuple(plt.get_cmap("tab10")(i) for i in (0, 1, 3, 4, 5, 9))  # no greens, greys or pinks
 
 
 def plot_world_map(
@@ -28,7 +29,8 @@ def plot_world_map(
     max_tracks: int = 400,
 ) -> plt.Figure:
     """One map location: drivable area, lanes, ped crossings, walkways, and the annotated tracks of
-    vehicles (blue) and pedestrians (green) of its scenes (optionally only ``scene_names``).
+    vehicles (a colour each, ``VEHICLE_COLORS``) and pedestrians (black) of its scenes (optionally only
+    ``scene_names``).
 
     :raises VisualizeError: no scenes, or ``map_name`` has none."""
     from data.nuscenes_io import open_map
@@ -54,7 +56,7 @@ def plot_world_map(
     shown, n_veh, n_ped = _draw_tracks(ax, tracks, categories, max_tracks)
     ego = np.array([_ego_start(nusc, s) for s in scenes])
     ax.plot(ego[:, 0], ego[:, 1], "*", color=AGENT_COLOR, ms=8, label="scene start (ego)")
-    ax.plot([], [], "-", color=plt.get_cmap("tab10")(0),
+    ax.plot([], [], "-", color=VEHICLE_COLORS[0],
             label=f"vehicle tracks ({n_veh}, one colour each, arrow at end)")
     ax.plot([], [], "-", color=PEDESTRIAN_COLOR, label=f"pedestrian tracks ({n_ped})")
     ax.autoscale_view()
@@ -62,8 +64,11 @@ def plot_world_map(
     ax.set(
         xlabel="x (m, global)",
         ylabel="y (m, global)",
-        title=f"{map_name}: {len(scenes)} scenes, {len(tracks)} tracked agents (showing {shown})",
+        title=f"{map_name}, one of the {len(scenes_by_map)} map locations with scenes here: {len(scenes)} "
+        f"scenes, {len(tracks)} tracked agents ({shown} tracks drawn)",
     )
+    for layer, color, alpha in MAP_STYLES:
+        ax.fill([], [], fc=color, alpha=alpha, label=layer.replace("_", " "))
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     return fig
@@ -123,13 +128,12 @@ def _draw_tracks(
     if len(keys) > max_tracks:
         keys = sorted(rng.choice(keys, max_tracks, replace=False).tolist())
     n_veh = n_ped = 0
-    cmap = plt.get_cmap("tab10")
     for k in keys:
         pts = np.array(sorted(tracks[k], key=lambda t: t[2]))[:, :2]
         is_ped = categories[k].startswith("human")
         n_ped += is_ped
         n_veh += not is_ped
-        color = PEDESTRIAN_COLOR if is_ped else cmap(n_veh % 10 if n_veh % 10 != 2 else 0)
+        color = PEDESTRIAN_COLOR if is_ped else VEHICLE_COLORS[n_veh % len(VEHICLE_COLORS)]
         ax.plot(pts[:, 0], pts[:, 1], "-", lw=1.0 if is_ped else 1.3, alpha=0.8, color=color)
         if len(pts) >= 2 and not is_ped:  # direction of travel at the track's end
             ax.annotate(

@@ -88,6 +88,32 @@ def to_hwc(image: np.ndarray) -> np.ndarray:
     return np.transpose(image, (1, 2, 0)) if image.shape[0] == 3 and image.shape[-1] != 3 else image
 
 
+def raster_key() -> list[Any]:
+    """Legend handles for what the dimmed drivable+lane raster shows: the drivable area, off-road, and
+    the lane colours (the devkit's hue of a lane's heading relative to the agent's)."""
+    from matplotlib.patches import Patch
+
+    from data.raster.geometry import lane_colors
+
+    headings = ((0.0, "same heading"), (np.pi / 2, "heading left"), (-np.pi / 2, "heading right"),
+                (np.pi, "opposite"))
+    rgb = lane_colors(0.0, np.array([h for h, _ in headings])) / 255
+    dim = 0.55 * rgb + 0.45  # as drawn: under the white veil of the panels
+    handles = [Patch(fc="white", ec="#999999", label="drivable area"),
+               Patch(fc=(0.45, 0.45, 0.45), ec="#999999", label="off-road (no drivable area)")]
+    handles += [Patch(fc=tuple(c), label=f"lane, {name}") for c, (_, name) in zip(dim, headings, strict=True)]
+    return handles
+
+
+def scale_bar(ax: Any, geometry: RasterGeometry, metres: float = 10.0) -> None:
+    """A ``metres`` bar in the panel's lower left corner."""
+    h, _ = geometry.shape
+    length = metres / geometry.resolution
+    x0, y0 = 0.05 * geometry.shape[1], 0.94 * h
+    ax.plot([x0, x0 + length], [y0, y0], color="black", lw=2.5, solid_capstyle="butt")
+    ax.text(x0 + length / 2, y0 - 0.02 * h, f"{metres:g} m", ha="center", va="bottom", fontsize=7)
+
+
 def _agent_box(helper: Any, instance: str, sample: str) -> np.ndarray:
     """The agent's footprint corners in its own frame [4, 2] (x right, y ahead)."""
     ann = helper.get_sample_annotation(instance, sample)
@@ -95,14 +121,52 @@ def _agent_box(helper: Any, instance: str, sample: str) -> np.ndarray:
     return np.array([[-w / 2, -length / 2], [w / 2, -length / 2], [w / 2, length / 2], [-w / 2, length / 2]])
 
 
+def _turn_angles(predictions: Sequence[dict[str, Any]], helper: Any) -> np.ndarray:
+    """Signed angle (radians, + to the right) from the agent's heading to its ground truth's end point."""
+    from nuscenes.prediction.helper import convert_global_coords_to_local
+
+    out = np.zeros(len(predictions))
+    for i, p in enumerate(predictions):
+        gt = helper.get_future_for_agent(p["instance"], p["sample"], 6, in_agent_frame=False)
+        if len(gt):
+            ann = helper.get_sample_annotation(p["instance"], p["sample"])
+            local = convert_global_coords_to_local(gt, ann["translation"], ann["rotation"])
+            out[i] = math.atan2(local[-1, 0], max(local[-1, 1], 1e-3))
+    return out
+
+
+def _turning_ranking(predictions: Sequence[dict[str, Any]], helper: Any) -> list[int]:
+    """Entries by how much their agent turns, alternating left and right turns, each scene once first:
+    the turning panels show distinct situations, not one intersection four times."""
+    angles = _turn_angles(predictions, helper)
+    scene = [helper.data.get("sample", p["sample"])["scene_token"] for p in predictions]
+    left = [int(i) for i in np.argsort(angles, kind="stable") if angles[i] < 0]
+    right = [int(i) for i in np.argsort(-angles, kind="stable") if angles[i] > 0]
+    interleaved = [i for pair in zip(left, right, strict=False) for i in pair]
+    interleaved += left[len(right):] + right[len(left):]
+    first: list[int] = []
+    for i in interleaved:  # the first entry of each scene
+        if all(scene[j] != scene[i] for j in first):
+            first.append(i)
+    rest = set(first)
+    straight = [i for i in range(len(angles)) if angles[i] == 0]
+    return first + [i for i in interleaved if i not in rest] + straight
+
+
+def _worst_ranking(predictions: Sequence[dict[str, Any]], helper: Any) -> list[int]:
+    scores = np.empty(len(predictions))
+    for i, p in enumerate(predictions):
+        gt = helper.get_future_for_agent(p["instance"], p["sample"], 6, in_agent_frame=False)
+        scores[i] = np.min(np.linalg.norm(np.asarray(p["prediction"]) - gt[None], axis=-1).mean(-1))
+    return [int(i) for i in np.argsort(-scores, kind="stable")]
+
+
 def select_samples(
     predictions: Sequence[dict[str, Any]], helper: Any, n: int, how: str = "spread"
 ) -> list[int]:
     """Indices of ``n`` submission entries to draw: ``spread`` (evenly over the split), ``turning``
-    (half the panels the agents whose ground truth turns most, the rest spread), ``worst`` (largest
-    minADE over all modes); ``turning`` and ``worst`` show each agent once while there are enough."""
-    from nuscenes.prediction.helper import convert_global_coords_to_local
-
+    (half the panels agents that turn most, left and right in turn and each from another scene, the rest
+    spread), ``worst`` (largest minADE over all modes); each agent once while there are enough."""
     m = len(predictions)
     n = min(n, m)
     spread = [int(i) for i in np.linspace(0, m - 1, n).round()] if n > 0 else []
@@ -110,17 +174,7 @@ def select_samples(
         return spread
     if how not in ("turning", "worst"):
         raise VisualizeError(f"unknown selection {how!r}; choose spread, turning or worst")
-    scores = np.empty(m)
-    for i, p in enumerate(predictions):
-        gt = helper.get_future_for_agent(p["instance"], p["sample"], 6, in_agent_frame=False)
-        if how == "worst":
-            pred = np.asarray(p["prediction"])
-            scores[i] = np.min(np.linalg.norm(pred - gt[None], axis=-1).mean(-1))
-        else:
-            ann = helper.get_sample_annotation(p["instance"], p["sample"])
-            local = convert_global_coords_to_local(gt, ann["translation"], ann["rotation"])
-            scores[i] = abs(math.atan2(local[-1, 0], max(local[-1, 1], 1e-3))) if len(local) else 0.0
-    ranked = [int(i) for i in np.argsort(-scores, kind="stable")]
+    ranked = _worst_ranking(predictions, helper) if how == "worst" else _turning_ranking(predictions, helper)
     chosen: list[int] = []
     agents: set[str] = set()
     quota = n if how == "worst" else n // 2
@@ -160,9 +214,8 @@ def plot_prediction_grid(
         ax.axis("off")
     for ax, idx in zip(axes.ravel(), indices, strict=False):
         _prediction_panel(ax, predictions[idx], idx, helper, rasterizer, geometry, layer, top_k)
-    handles, labels = axes.ravel()[0].get_legend_handles_labels()
-    if handles:
-        fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=9, frameon=False)
+    handles, _ = axes.ravel()[0].get_legend_handles_labels()
+    fig.legend(handles=handles + raster_key(), loc="outside lower center", ncol=5, fontsize=8, frameon=False)
     if title:
         fig.suptitle(title, fontsize=11)
     return fig
@@ -208,7 +261,8 @@ def _prediction_panel(ax: Any, p: dict[str, Any], idx: int, helper: Any, rasteri
     h, w = image.shape[:2]
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
-    ax.set_title(f"#{idx}  minADE{len(order)} {min_ade:.2f} m  p1 {prob[order[0]]:.2f}", fontsize=8)
+    scale_bar(ax, geometry)
+    ax.set_title(f"#{idx}: minADE{len(order)} {min_ade:.2f} m, top mode p = {prob[order[0]]:.2f}", fontsize=8)
 
 
 def plot_layers(
@@ -243,41 +297,61 @@ def plot_fusion_grid(
     branch_names: Sequence[str],
     top_k: int = 5,
     title: str = "",
+    row_labels: Sequence[str] | None = None,
 ) -> plt.Figure:
     """One row a sample: the fused modes, then each branch's own hypotheses over that branch's input.
 
     images [S, N, 3, H, W] uint8 (the branch inputs); fused (trajectories [S, K, 12, 2], logits [S, K]);
     hypotheses: N of (trajectories [S, K_b, 12, 2], logits [S, K_b]); targets [S, 12, 2]; all in the agent
     frame. Each panel draws its ``top_k`` most probable trajectories (opacity by probability) and the
-    ground truth, and names its minADE over them."""
-    from matplotlib import patheffects
+    ground truth, and names its minADE over them; ``row_labels`` name the rows (which agent)."""
+    from matplotlib.lines import Line2D
 
-    outline = [patheffects.Stroke(linewidth=3.4, foreground="white"), patheffects.Normal()]
     s, n = images.shape[:2]
-    fig, axes = plt.subplots(s, n + 1, figsize=(2.9 * (n + 1), 3.1 * s), squeeze=False, layout="constrained")
+    fig, axes = plt.subplots(s, n + 1, figsize=(2.9 * (n + 1), 3.1 * s + 0.6), squeeze=False,
+                             layout="constrained")
     pairs = zip(branch_names, hypotheses, strict=True)
-    columns = [("fused", fused, 0), *((name, h, i) for i, (name, h) in enumerate(pairs))]
+    columns = [("fused (over branch 1's input)", fused, 0),
+               *((f"branch {i + 1}: {name}", h, i) for i, (name, h) in enumerate(pairs))]
     for row in range(s):
         for col, (name, (traj, logits), layer) in enumerate(columns):
             ax = axes[row, col]
-            ax.axis("off")
-            image = to_hwc(images[row, layer])
-            ax.imshow(image, interpolation="nearest")
-            ax.imshow(np.ones_like(image, dtype=np.float32), alpha=0.45)
-            z = logits[row] - logits[row].max()
-            prob = np.exp(z) / np.exp(z).sum()
-            order = np.argsort(-prob)[:top_k]
-            for m in order[::-1]:
-                px = geometry.to_pixels(np.vstack([[0.0, 0.0], traj[row, m]]))
-                alpha = 0.25 + 0.75 * prob[m] / prob[order[0]]
-                ax.plot(px[:, 0], px[:, 1], "-o", color=MODE_COLOR, alpha=alpha, lw=1.6, ms=2.0)
-            px = geometry.to_pixels(np.vstack([[0.0, 0.0], targets[row]]))
-            ax.plot(px[:, 0], px[:, 1], "-o", color=GT_COLOR, lw=1.8, ms=2.2, path_effects=outline)
-            ade = np.linalg.norm(traj[row, order] - targets[row][None], axis=-1).mean(-1).min()
-            h, w = image.shape[:2]
-            ax.set_xlim(0, w)
-            ax.set_ylim(h, 0)
-            ax.set_title(f"{name}  minADE{len(order)} {ade:.2f} m", fontsize=8)
+            _fusion_panel(ax, images[row, layer], traj[row], logits[row], targets[row], geometry, top_k, name)
+            if col == 0:
+                scale_bar(ax, geometry)
+                if row_labels is not None:
+                    ax.text(-0.04, 0.5, row_labels[row], rotation=90, ha="right", va="center", fontsize=9,
+                            transform=ax.transAxes)
+    handles = [Line2D([], [], color=MODE_COLOR, marker="o", ms=3,
+                      label=f"top-{top_k} modes / hypotheses (opacity by probability)"),
+               Line2D([], [], color=GT_COLOR, marker="o", ms=3, label="ground truth")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=9, frameon=False)
     if title:
         fig.suptitle(title, fontsize=11)
     return fig
+
+
+def _fusion_panel(ax: Any, image: np.ndarray, traj: np.ndarray, logits: np.ndarray, target: np.ndarray,
+                  geometry: RasterGeometry, top_k: int, name: str) -> None:
+    """One panel: ``traj`` [K, 12, 2] with ``logits`` [K] over ``image`` [3, H, W], and the ``target``."""
+    from matplotlib import patheffects
+
+    outline = [patheffects.Stroke(linewidth=3.4, foreground="white"), patheffects.Normal()]
+    ax.axis("off")
+    image = to_hwc(image)
+    ax.imshow(image, interpolation="nearest")
+    ax.imshow(np.ones_like(image, dtype=np.float32), alpha=0.45)
+    z = logits - logits.max()
+    prob = np.exp(z) / np.exp(z).sum()
+    order = np.argsort(-prob)[:top_k]
+    for m in order[::-1]:
+        px = geometry.to_pixels(np.vstack([[0.0, 0.0], traj[m]]))
+        alpha = 0.25 + 0.75 * prob[m] / prob[order[0]]
+        ax.plot(px[:, 0], px[:, 1], "-o", color=MODE_COLOR, alpha=alpha, lw=1.6, ms=2.0)
+    px = geometry.to_pixels(np.vstack([[0.0, 0.0], target]))
+    ax.plot(px[:, 0], px[:, 1], "-o", color=GT_COLOR, lw=1.8, ms=2.2, path_effects=outline)
+    ade = np.linalg.norm(traj[order] - target[None], axis=-1).mean(-1).min()
+    h, w = image.shape[:2]
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.set_title(f"{name}\nminADE{len(order)} {ade:.2f} m", fontsize=8)

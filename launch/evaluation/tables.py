@@ -170,11 +170,11 @@ def to_markdown(title: str, rows: list[Row], caption: str = "", context: str = "
 def to_rich(title: str, rows: list[Row]) -> Table:
     """The same table for the terminal."""
     best = _best(rows)
-    table = Table(title=title)
+    runs = "; ".join(f"{r.label}: {r.run}" for r in rows)  # below the table: a name never wraps in a cell
+    table = Table(title=title, caption=f"runs: {runs}", caption_justify="left")
     table.add_column("method", no_wrap=True)
     for h, _ in PAPER_COLUMNS:
         table.add_column(h, justify="right", no_wrap=True)
-    table.add_column("run", overflow="fold")
     for r in rows:
         cells = []
         for _, key in PAPER_COLUMNS:
@@ -184,7 +184,7 @@ def to_rich(title: str, rows: list[Row]) -> Table:
                 v = f"{r.metrics[key]:.3f}"
                 is_best = len(rows) > 1 and r.metrics[key] == best.get(key)
                 cells.append(f"[bold green]{v}[/]" if is_best else v)
-        table.add_row(r.label, *cells, Path(r.run).name)
+        table.add_row(r.label, *cells)
     return table
 
 

@@ -11,6 +11,7 @@ baseline, evaluate both and the devkit's physics baselines, draw the pictures, t
 
 from __future__ import annotations
 
+import json
 import os
 import shlex
 import shutil
@@ -22,6 +23,7 @@ from pathlib import Path
 
 from rich.table import Table
 
+from data.atomic import atomic_write_json
 from launch import runs
 from launch.console import stdout
 from launch.experiments.plans import FULL_RASTER
@@ -51,6 +53,7 @@ class Stage:
     done_when: Path | None = None
     seconds: float = 0.0
     status: str = "pending"
+    earlier: bool = False  # done by an earlier `parallelnet demo`: ``seconds`` is the time it took then
 
 
 @dataclass
@@ -146,9 +149,10 @@ def stage_table(stages: list[Stage]) -> Table:
     table.add_column("status")
     table.add_column("time", justify="right")
     for s in stages:
-        color = {"ok": "green", "skipped (done)": "cyan", "pending": "dim"}.get(s.status, "red")
+        color = {"ok": "green", "done earlier": "cyan", "pending": "dim"}.get(s.status, "red")
         table.add_row(s.name, f"[{color}]{s.status}[/]", f"{s.seconds:.0f} s" if s.seconds else "")
-    table.add_row("[bold]total[/]", "", f"[bold]{sum(s.seconds for s in stages):.0f} s[/]")
+    total = sum(s.seconds for s in stages)
+    table.add_row("[bold]total[/] (every stage's own time)", "", f"[bold]{total:.0f} s[/]")
     return table
 
 
@@ -185,19 +189,44 @@ def _blocked(stage: Stage, stages: list[Stage]) -> bool:
     )
 
 
+def stage_times_file(plan: DemoPlan) -> Path:
+    """``REPORT/stages.json``: each finished stage's wall seconds and command, kept across resumed demos."""
+    return plan.report / "stages.json"
+
+
+def _recorded(plan: DemoPlan) -> dict[str, dict]:
+    path = stage_times_file(plan)
+    try:
+        return json.loads(path.read_text()) if path.is_file() else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _record(plan: DemoPlan, stage: Stage, times: dict[str, dict]) -> None:
+    finished = time.strftime("%Y-%m-%d %H:%M")
+    times[stage.name] = {"seconds": stage.seconds, "argv": stage.argv, "finished": finished}
+    plan.report.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(stage_times_file(plan), times)
+
+
 def run_stages(plan: DemoPlan, fresh: bool = False) -> tuple[list[Stage], float, str | None]:
-    """Every stage not done yet (all with ``fresh``); -> the stages with their status, the wall seconds,
-    and the first stage that failed (``None``: none did)."""
+    """Every stage not done yet (all with ``fresh``); -> the stages with their status and wall seconds
+    (a stage done by an earlier demo keeps the seconds it took then, from ``stages.json``), the wall
+    seconds of this invocation, and the first stage that failed (``None``: none did)."""
     stages = build_stages(plan)
     if fresh:
         for path in (plan.runs, plan.report / "figures", plan.report / "tables"):
             shutil.rmtree(path, ignore_errors=True)
+        stage_times_file(plan).unlink(missing_ok=True)
         stages[0].argv.append("--force")
+    times = _recorded(plan)
     t_start = time.perf_counter()
     failed = None
     for stage in stages:
         if stage.done_when is not None and stage.done_when.exists() and not fresh:
-            stage.status = "skipped (done)"
+            stage.status, stage.earlier = "done earlier", True
+            stage.seconds = float(times.get(stage.name, {}).get("seconds", 0.0))
+            stage.argv = list(times.get(stage.name, {}).get("argv", stage.argv))  # the command that made it
             stdout.print(f"[cyan]{stage.name}: done already ({stage.done_when}); skipped[/]")
             continue
         if _blocked(stage, stages):  # a failed training leaves no model to evaluate; others still run
@@ -207,4 +236,6 @@ def run_stages(plan: DemoPlan, fresh: bool = False) -> tuple[list[Stage], float,
         if rc != 0:
             failed = failed or stage.name
             stdout.print(f"[bold red]{stage.name} failed (exit {rc}); log: {plan.report / 'logs'}[/]")
+        else:
+            _record(plan, stage, times)
     return stages, time.perf_counter() - t_start, failed
