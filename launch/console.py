@@ -72,7 +72,7 @@ class StepProgress:
                  enabled: bool = True, per_step: int = 0, completed: int = 0, every_s: float = 5.0,
                  transient: bool = False) -> None:
         self.label, self.total, self.per_step, self.every_s = label, int(total), int(per_step), every_s
-        self.console, self.enabled, self.transient = console or stderr, enabled, transient
+        self.console, self.enabled, self.transient = console, enabled, transient  # None: the parent's
         self.completed = self.start_completed = int(completed)
         self.info = ""
         self.t0 = self.t_line = time.perf_counter()
@@ -132,6 +132,8 @@ class StepProgress:
         if not self.enabled:
             return self
         self.parent = _live[-1] if _live else None
+        if self.console is None:
+            self.console = self.parent.console if self.parent is not None else stderr
         if self.parent is not None and self.parent.rich is not None:
             self.rich = self.parent.rich
         elif self.console.is_terminal:
@@ -146,7 +148,7 @@ class StepProgress:
             return
         _live.remove(self)
         if self.rich is None:
-            if exc_type is None and not self.transient:
+            if exc_type is None and not self.transient and self.console is not None:
                 self.console.print(self.line(), highlight=False, soft_wrap=True)
             return
         if self.parent is not None and self.parent.rich is self.rich:
@@ -165,7 +167,8 @@ class StepProgress:
             self.rich.update(self.task, completed=self.completed, total=self.total or None, **fields)
             return
         now = time.perf_counter()
-        if now - self.t_line >= self.every_s and self.completed != self.line_completed:
+        due = now - self.t_line >= self.every_s and self.completed != self.line_completed
+        if due and self.console is not None:
             self.t_line, self.line_completed = now, self.completed
             self.console.print(self.line(), highlight=False, soft_wrap=True)
 

@@ -509,3 +509,39 @@ def test_demo_prediction_shape_is_frame_free_and_sees_collapse(tmp_path):
         {"ParallelNet (quick)": a, "MTP (quick)": c_}, 550)
     assert "550 training steps" in text and "minADE5 2.000 vs 2.500 (0.80x)" in text
     assert "MissRateTop5 0.600 vs 0.800 (0.75x)" in text
+
+
+def test_progress_off_a_terminal_is_plain_lines_with_step_rate_and_eta():
+    """Off a terminal (a log, CI, a cluster job) training prints a plain line when one is due, validation
+    inside it its own lines on the same console, and an exception leaves the error as the last line."""
+    import io
+
+    from rich.console import Console
+
+    from launch import console
+
+    buf = io.StringIO()
+    log = Console(file=buf, width=60)  # a file: not a terminal, no live bar
+    assert not log.is_terminal
+    with console.StepProgress("train", console=log, per_step=32, every_s=0.0) as bar:
+        bar.add_task("train", total=4, completed=0, info="")
+        for step in range(1, 5):
+            bar.update(bar.task, completed=step, info=f"loss {1.0 / step:.3f}")
+        assert console.progress_active()
+        with console.StepProgress("validate", 2, per_step=8, every_s=3600.0) as val:
+            val.advance()
+            val.advance()
+    assert not console.progress_active()
+    lines = buf.getvalue().splitlines()
+    assert lines[0].startswith("train 1/4 (25%) | ") and "samples/s | loss 1.000 | elapsed" in lines[0]
+    assert all(len(line) > 60 for line in lines[:1])  # one line each, never wrapped at the width
+    assert [line.split(" |")[0] for line in lines] == [
+        "train 1/4 (25%)", "train 2/4 (50%)", "train 3/4 (75%)", "train 4/4 (100%)", "validate 2/2 (100%)",
+        "train 4/4 (100%)"]
+    assert "ETA 0:00" in lines[3]
+    buf.truncate(0)
+    buf.seek(0)
+    with pytest.raises(RuntimeError), console.StepProgress("evaluate", 3, console=log, every_s=3600.0) as bar:
+        bar.advance()
+        raise RuntimeError("boom")
+    assert buf.getvalue() == ""

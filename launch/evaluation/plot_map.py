@@ -64,8 +64,8 @@ def plot_world_map(
     ax.set(
         xlabel="x (m, global)",
         ylabel="y (m, global)",
-        title=f"{map_name}, one of the {len(scenes_by_map)} map locations with scenes here: {len(scenes)} "
-        f"scenes, {len(tracks)} tracked agents ({shown} tracks drawn)",
+        title=f"{map_name} (1 of the {len(scenes_by_map)} cities with scenes here): {len(scenes)} scenes, "
+        f"{len(tracks)} tracked agents ({shown} tracks drawn)",
     )
     for layer, color, alpha in MAP_STYLES:
         ax.fill([], [], fc=color, alpha=alpha, label=layer.replace("_", " "))

@@ -105,6 +105,17 @@ def raster_key() -> list[Any]:
     return handles
 
 
+def agents_key() -> list[Any]:
+    """Legend handles for the ``agents`` layer's boxes (the devkit's colours, dimmed as drawn)."""
+    from matplotlib.patches import Patch
+
+    def dim(rgb: tuple[int, int, int]) -> tuple[float, ...]:
+        return tuple(0.55 * c / 255 + 0.45 for c in rgb)
+
+    return [Patch(fc=dim((255, 0, 0)), label="agents layer: the predicted agent"),
+            Patch(fc=dim((255, 255, 0)), label="agents layer: other vehicles")]
+
+
 def scale_bar(ax: Any, geometry: RasterGeometry, metres: float = 10.0) -> None:
     """A ``metres`` bar in the panel's lower left corner."""
     h, _ = geometry.shape
@@ -325,7 +336,8 @@ def plot_fusion_grid(
     handles = [Line2D([], [], color=MODE_COLOR, marker="o", ms=3,
                       label=f"top-{top_k} modes / hypotheses (opacity by probability)"),
                Line2D([], [], color=GT_COLOR, marker="o", ms=3, label="ground truth")]
-    fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=9, frameon=False)
+    handles += raster_key() + agents_key()
+    fig.legend(handles=handles, loc="outside lower center", ncol=5, fontsize=8, frameon=False)
     if title:
         fig.suptitle(title, fontsize=11)
     return fig
