@@ -1,6 +1,6 @@
 """The end-to-end demo (``make demo``): world, training, evaluation, pictures, report.
 
-    parallelnet demo                      # everything, about 25 minutes on a 2-core CPU
+    parallelnet demo                      # everything, about 17 minutes on a 2-core CPU (far more if loaded)
     parallelnet demo --preset mini        # a few minutes: the mini world, fewer steps (a smoke run)
 
 Each stage is a ``parallelnet`` command in its own process (``launch.experiments.demo``); a stage whose
