@@ -318,3 +318,27 @@ def test_resume_drops_a_line_cut_short_and_says_what_changed(tiny_run: Path, tmp
     (folder / "metrics.jsonl").write_text('{"step": 1}\n{"step": 2, oops}\n{"step": 3}\n')
     with pytest.raises(ValueError, match=r"metrics.jsonl:2 is not a JSON record"):
         read_jsonl(folder / "metrics.jsonl")  # damage inside the log is not a cut write: named
+
+
+def test_help_says_each_default_once() -> None:
+    """``--help`` of every subcommand names an option's default once: not the help text's "default: X"
+    followed by argparse's "(default: X)", and no "(default: None)"."""
+    import argparse
+
+    from launch import cli
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    twice = []
+    for name, p in sub.choices.items():
+        for action in p._actions:
+            text = (cli.HelpFormatter(name)._get_help_string(action) or "").replace(
+                "%(default)s", str(action.default))
+            if text.lower().count("default") > 1 or "(default: None)" in text:
+                twice.append(f"{name} {'/'.join(action.option_strings)}: {text}")
+    assert twice == []
+    plain = argparse.ArgumentDefaultsHelpFormatter("x")._get_help_string
+    evaluate = sub.choices["evaluate"]
+    split = next(a for a in evaluate._actions if "--split" in a.option_strings)
+    # what the check catches without the formatter
+    assert plain(split).replace("%(default)s", str(split.default)).lower().count("default") == 2
