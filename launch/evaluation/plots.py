@@ -273,7 +273,8 @@ def _prediction_panel(ax: Any, p: dict[str, Any], idx: int, helper: Any, rasteri
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
     scale_bar(ax, geometry)
-    ax.set_title(f"#{idx}: minADE{len(order)} {min_ade:.2f} m, top mode p = {prob[order[0]]:.2f}", fontsize=8)
+    ax.set_title(f"agent {idx}: minADE{len(order)} {min_ade:.2f} m, top mode p = {prob[order[0]]:.2f}",
+                 fontsize=8)
 
 
 def plot_layers(
