@@ -545,3 +545,29 @@ def test_progress_off_a_terminal_is_plain_lines_with_step_rate_and_eta():
         bar.advance()
         raise RuntimeError("boom")
     assert buf.getvalue() == ""
+
+
+def test_compare_terminal_table_keeps_numbers_whole_and_run_folders_out_of_cells():
+    """At 80 columns every number stays on one line, a long label wraps at its spaces over at most three
+    lines, and the run folders (long paths) are printed under the table, one line each."""
+    import io
+
+    from rich.console import Console
+
+    from launch.evaluation.tables import PAPER_COLUMNS, Row, run_lines, to_rich
+
+    metrics = {key: 11.017 if "FDE" in key else 0.696 for _, key in PAPER_COLUMNS}
+    run = "runs/study/parallelnet-select-fusion-minade-readout-seed-2-of-a-long-study"
+    rows = [Row("ParallelNet (quick, select fusion, minade readout)", run, None, "parallelnet", metrics,
+                "val", []),
+            Row("MTP", "runs/mtp", None, "mtp", metrics, "val", [])]
+    buf = io.StringIO()
+    Console(file=buf, width=80).print(to_rich("Comparison", rows))
+    text = buf.getvalue()
+    assert text.count("11.017") == 2 and text.count("0.696") == 10
+    assert run not in text and "runs/study" not in text
+    lines = text.splitlines()
+    first = next(i for i, line in enumerate(lines) if "ParallelNet" in line)
+    mtp = next(i for i, line in enumerate(lines) if line.lstrip().startswith("MTP"))
+    assert "0.696" in lines[first] and mtp - first <= 3  # the label's lines: at most three
+    assert run_lines(rows)[0] == f"ParallelNet (quick, select fusion, minade readout): {run}"

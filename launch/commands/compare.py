@@ -113,7 +113,7 @@ def _rows(args: argparse.Namespace) -> tuple[str, str, str, list]:
 def run(args: argparse.Namespace) -> int:
     """Entry of ``parallelnet compare``: 0 when the table was written, 2 (or a failed stage's exit code)
     with a one-line error."""
-    from launch.evaluation.tables import TableError, check_rows, to_rich, write_tables
+    from launch.evaluation.tables import TableError, check_rows, run_lines, to_rich, write_tables
 
     if not args.runs and not args.plan:
         return fail("compare", "give evaluated run folders or --plan baselines|loss|layers|FILE.toml")
@@ -125,6 +125,8 @@ def run(args: argparse.Namespace) -> int:
     except TableError as err:
         return fail("compare", err, err.code)
     stdout.print(to_rich(title, rows))
+    for line in run_lines(rows):
+        stdout.print(line, soft_wrap=True, highlight=False)
     md, js = write_tables(args.out, name, title, rows, caption, context)
     stdout.print(f"wrote {md} and {js}")
     return 0

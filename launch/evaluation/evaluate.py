@@ -339,6 +339,8 @@ def evaluate_run(
     if progress:
         stderr.print(f"score {len(predictions)} predictions with the devkit (predict_2020_icra)")
     metrics = score(predictions, helper)
+    if progress and timing:
+        stderr.print("time the model's forward pass at batch 100")
     measured = time_inference(engine, dataset, batch_size=100) if timing else None
     how = {"nproc": nproc, "batch_size": batch_size, "inference_s": infer_s,
            "timing": asdict(measured) if measured is not None else None,

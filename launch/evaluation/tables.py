@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from rich import box
 from rich.table import Table
 
 from data.atomic import atomic_write_json, atomic_write_text
@@ -170,11 +171,12 @@ def to_markdown(title: str, rows: list[Row], caption: str = "", context: str = "
 def to_rich(title: str, rows: list[Row]) -> Table:
     """The same table for the terminal."""
     best = _best(rows)
-    runs = "; ".join(f"{r.label}: {r.run}" for r in rows)  # below the table: a name never wraps in a cell
-    table = Table(title=title, caption=f"runs: {runs}", caption_justify="left")
-    table.add_column("method", no_wrap=True)
-    for h, _ in PAPER_COLUMNS:
-        table.add_column(h, justify="right", no_wrap=True)
+    table = Table(title=title, box=box.SIMPLE_HEAD, collapse_padding=True, pad_edge=False)  # runs: run_lines
+    table.add_column("method", min_width=12)  # a long label wraps at its spaces
+    for h, _ in PAPER_COLUMNS:  # numbers never wrap; long headers break before "Top" / "Rate"
+        header = h.replace("MissRateTop", "MissRate\nTop").replace("offRoadRate", "offRoad\nRate")
+        width = max(7, *(len(part) for part in header.split("\n")))
+        table.add_column(header, justify="right", no_wrap=True, width=width)
     for r in rows:
         cells = []
         for _, key in PAPER_COLUMNS:
@@ -186,6 +188,11 @@ def to_rich(title: str, rows: list[Row]) -> Table:
                 cells.append(f"[bold green]{v}[/]" if is_best else v)
         table.add_row(r.label, *cells)
     return table
+
+
+def run_lines(rows: list[Row]) -> list[str]:
+    """``label: run folder`` a row, printed under the terminal table (a path never wraps inside a cell)."""
+    return [f"{r.label}: {r.run}" for r in rows]
 
 
 def write_tables(
