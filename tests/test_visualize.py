@@ -171,3 +171,22 @@ def test_fusion_png_draws_every_branch_beside_the_fused_modes(tiny_run, tmp_path
     assert all("minADE2" in t for t in titles)
     legend = [t.get_text() for t in grids[0].legends[0].get_texts()]
     assert any("ground truth" in t for t in legend) and any("opacity by probability" in t for t in legend)
+
+
+def test_fan_in_picture_is_the_runners_placement(tmp_path, capsys):
+    """The README's picture is drawn from the runner's own placement: one column a rank, the fusion on
+    the rank of branch row 0 of each dp column; a layout the runner refuses is refused here too."""
+    from launch.cli import main
+    from launch.evaluation.plot_fanin import plot_fan_in
+
+    fig = plot_fan_in(list(plots.PAPER_BRANCHES), 8)
+    texts = [t.get_text() for t in fig.axes[0].texts]
+    assert sum(t.startswith("rank ") for t in texts) == 8
+    assert sum("Set Transformer fusion" in t for t in texts) == 2  # dp = 2: one fusion per column
+    assert "fusion on ranks 0, 1" in fig.axes[0].get_title()
+    out = tmp_path / "fan.png"
+    assert main(["visualize", "fan-in", "--world-size", "4", "--out", str(out)]) == 0
+    _png(out)
+    assert main(["visualize", "fan-in", "--world-size", "6", "--out", str(tmp_path / "six.png")]) == 2
+    assert "cannot place 4 branches on 6 ranks" in capsys.readouterr().err
+    assert not (tmp_path / "six.png").exists()

@@ -72,7 +72,7 @@ def plot_fan_in(branch_layers: Sequence[str], world_size: int, k_b: int = 5, k: 
     ax.plot([], [], color="#2060a0", label=f"forward: each branch's {k_b} hypotheses + pooled feature")
     ax.plot([], [], color="#b03030", ls="--", label="backward: their gradients, after the fusion's backward")
     ax.legend(loc="lower center", bbox_to_anchor=(0.5, -0.08), ncol=2, fontsize=8, frameon=False)
+    fusion_ranks = ", ".join(str(int(x - 0.5)) for x, _ in fusion_at.values())
     ax.set_title(f"ParallelNet's fan-in: {len(branch_layers)} branches on {placement.world_size} ranks "
-                 f"({'fusion on rank 0' if not placement.dedicated_fusion else 'dedicated fusion rank'})",
-                 fontsize=10)
+                 f"(fusion on rank{'s' if placement.dp > 1 else ''} {fusion_ranks})", fontsize=10)
     return fig
