@@ -448,6 +448,32 @@ def test_demo_stages_are_valid_commands(tmp_path):
     assert "not nuScenes results" in text and "Demo goal" in text
 
 
+def test_resumed_demo_keeps_stage_times_and_the_commands_that_made_the_runs(tmp_path, monkeypatch):
+    """A stage done by an earlier demo keeps the seconds and the command line it ran with (ParallelNet's
+    with its --nproc), and the report adds them up instead of saying the demo took this call's time."""
+    from launch.experiments import demo, demo_report
+
+    plan = demo.DemoPlan(world=tmp_path / "w", version="v1.0-trainval", preset="small", runs=tmp_path / "r",
+                         report=tmp_path / "rep", split="val", nproc=2)
+    real = demo.build_stages(plan)
+    pn_train = next(s for s in real if s.name == "train ParallelNet")
+    reproduce = "\n".join(demo_report._reproduce_lines(real))
+    assert "--nproc 2" in reproduce.split("- MTP")[0] and "evaluate --run" in reproduce
+    png = tmp_path / "fan.png"
+    argv = ["parallelnet", "visualize", "fan-in", "--world-size", "2", "--out", str(png)]
+    cheap = [demo.Stage("world", argv, png)]
+    monkeypatch.setattr(demo, "build_stages", lambda p: [demo.Stage(s.name, list(s.argv), s.done_when)
+                                                          for s in cheap])
+    first, _, failed = demo.run_stages(plan)
+    assert failed is None and first[0].status == "ok" and first[0].seconds > 0
+    again, this_call_s, _ = demo.run_stages(plan)
+    assert again[0].earlier and again[0].seconds == pytest.approx(first[0].seconds)
+    assert again[0].argv == cheap[0].argv and this_call_s < first[0].seconds
+    text = demo_report.write_report(plan, again, this_call_s).read_text()
+    assert "in an earlier `parallelnet demo`" in text and "Total wall time" not in text
+    assert pn_train.argv[pn_train.argv.index("--nproc") + 1] == "2"
+
+
 def test_demo_prediction_shape_is_frame_free_and_sees_collapse(tmp_path):
     """The demo's spread/roughness come from the global-frame submission: a rigid motion of the frame
     changes neither, collapsed modes read 0 spread and a zig-zag reads rougher than a straight line."""
@@ -483,3 +509,65 @@ def test_demo_prediction_shape_is_frame_free_and_sees_collapse(tmp_path):
         {"ParallelNet (quick)": a, "MTP (quick)": c_}, 550)
     assert "550 training steps" in text and "minADE5 2.000 vs 2.500 (0.80x)" in text
     assert "MissRateTop5 0.600 vs 0.800 (0.75x)" in text
+
+
+def test_progress_off_a_terminal_is_plain_lines_with_step_rate_and_eta():
+    """Off a terminal (a log, CI, a cluster job) training prints a plain line when one is due, validation
+    inside it its own lines on the same console, and an exception leaves the error as the last line."""
+    import io
+
+    from rich.console import Console
+
+    from launch import console
+
+    buf = io.StringIO()
+    log = Console(file=buf, width=60)  # a file: not a terminal, no live bar
+    assert not log.is_terminal
+    with console.StepProgress("train", console=log, per_step=32, every_s=0.0) as bar:
+        bar.add_task("train", total=4, completed=0, info="")
+        for step in range(1, 5):
+            bar.update(bar.task, completed=step, info=f"loss {1.0 / step:.3f}")
+        assert console.progress_active()
+        with console.StepProgress("validate", 2, per_step=8, every_s=3600.0) as val:
+            val.advance()
+            val.advance()
+    assert not console.progress_active()
+    lines = buf.getvalue().splitlines()
+    assert lines[0].startswith("train 1/4 (25%) | ") and "samples/s | loss 1.000 | elapsed" in lines[0]
+    assert all(len(line) > 60 for line in lines[:1])  # one line each, never wrapped at the width
+    assert [line.split(" |")[0] for line in lines] == [
+        "train 1/4 (25%)", "train 2/4 (50%)", "train 3/4 (75%)", "train 4/4 (100%)", "validate 2/2 (100%)",
+        "train 4/4 (100%)"]
+    assert "ETA 0:00" in lines[3]
+    buf.truncate(0)
+    buf.seek(0)
+    with pytest.raises(RuntimeError), console.StepProgress("evaluate", 3, console=log, every_s=3600.0) as bar:
+        bar.advance()
+        raise RuntimeError("boom")
+    assert buf.getvalue() == ""
+
+
+def test_compare_terminal_table_keeps_numbers_whole_and_run_folders_out_of_cells():
+    """At 80 columns every number stays on one line, a long label wraps at its spaces over at most three
+    lines, and the run folders (long paths) are printed under the table, one line each."""
+    import io
+
+    from rich.console import Console
+
+    from launch.evaluation.tables import PAPER_COLUMNS, Row, run_lines, to_rich
+
+    metrics = {key: 11.017 if "FDE" in key else 0.696 for _, key in PAPER_COLUMNS}
+    run = "runs/study/parallelnet-select-fusion-minade-readout-seed-2-of-a-long-study"
+    rows = [Row("ParallelNet (quick, select fusion, minade readout)", run, None, "parallelnet", metrics,
+                "val", []),
+            Row("MTP", "runs/mtp", None, "mtp", metrics, "val", [])]
+    buf = io.StringIO()
+    Console(file=buf, width=80).print(to_rich("Comparison", rows))
+    text = buf.getvalue()
+    assert text.count("11.017") == 2 and text.count("0.696") == 10
+    assert run not in text and "runs/study" not in text
+    lines = text.splitlines()
+    first = next(i for i, line in enumerate(lines) if "ParallelNet" in line)
+    mtp = next(i for i, line in enumerate(lines) if line.lstrip().startswith("MTP"))
+    assert "0.696" in lines[first] and mtp - first <= 3  # the label's lines: at most three
+    assert run_lines(rows)[0] == f"ParallelNet (quick, select fusion, minade readout): {run}"
