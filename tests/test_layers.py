@@ -263,7 +263,7 @@ def test_the_walk_finds_the_real_edges() -> None:
     graph = import_graph(ROOT)
     assert sum(len(d) for d in graph.values()) > 200
     assert {"fusion.hypothesis_fusion", "parallel_backbones.branch"} <= graph["parallel_backbones.model"]
-    assert "torch.distributed" in imported_names(ROOT, ROOT / "parallel_backbones" / "runner.py")
+    assert "torch.distributed" in imported_names(ROOT, ROOT / "parallel_backbones" / "fanin.py")
 
 
 # ------------------------------------------------------------------------------------------ a broken house
