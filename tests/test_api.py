@@ -208,7 +208,7 @@ def test_model_without_branches_and_placements_that_do_not_fit_are_refused() -> 
     assert "\n" not in str(info.value)
     with pytest.raises(pb.PlacementError, match="cannot place 3 branches on 1 rank with dp=2. Layouts that"):
         pb.distribute(FanInToy(), loss_fn, placement="index", dp=2)
-    with pytest.raises(pb.PlacementError, match="placement 'fastest': give 'auto', 'index' or a list"):
+    with pytest.raises(pb.PlacementError, match="placement='fastest': give 'auto', 'index' or a list"):
         pb.distribute(FanInToy(), loss_fn, placement="fastest")
 
 

@@ -268,8 +268,8 @@ def test_runner_trains_under_autocast_like_one_process_with_float32_losses(rank_
     # the fusion (rank 0) and each rank's branch ran in bf16, at every step (3 a rank) ...
     seen = [ranks[r]["seen"] for r in range(2)]
     assert seen[0].count("fusion torch.bfloat16") == STEPS + 1 and "fusion torch.float32" not in seen[0]
-    for r in range(2):  # (the fusion rank's first branch forward is the layout probe: no grad, float32)
-        probe = ["branch torch.float32"] * (r == 0)
+    for r in range(2):  # (each rank's first branch forward is the layout probe: no grad, float32)
+        probe = ["branch torch.float32"]
         bf16 = ["branch torch.bfloat16"] * (STEPS + 1)
         assert [x for x in seen[r] if x.startswith("branch")] == probe + bf16, seen[r]
     # ... and the loss in float32 on a float32 target, at every step

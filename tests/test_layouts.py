@@ -61,7 +61,10 @@ def test_resume_at_max_steps_trains_no_further_step_under_nproc_2(
     assert read_checkpoint(run / "last.pt")["step"] == TINY_RUN_STEPS
     steps = [r["step"] for r in _records(run, "train")]
     assert steps == list(range(1, TINY_RUN_STEPS + 1)), "a step past max_steps was trained"
-    assert (run / "metrics.jsonl").read_text() == before
+    after = (run / "metrics.jsonl").read_text()
+    assert after.startswith(before), "a record of the run was changed"
+    added = [json.loads(line) for line in after[len(before):].splitlines()]
+    assert [(r["kind"], r["step"]) for r in added] == [("launch", TINY_RUN_STEPS)], added  # this start only
 
 
 @pytest.mark.timeout(300)

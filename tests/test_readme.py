@@ -9,6 +9,7 @@ import io
 import re
 import shlex
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -20,10 +21,11 @@ ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
 MAX_LINES = 200
 # a command a reader can paste: what the README shows in a ``bash`` block or in an inline code span
-COMMAND_START = ("parallelnet ", "torchrun ", "python launch/", "make ", "bash launch/", ".venv/bin/python ")
+COMMAND_START = ("parallelnet ", "torchrun ", "python launch/", "python examples/", "make ", "bash launch/",
+                 ".venv/bin/python ")
 ENTRY_SCRIPTS = {"launch/train.py": "train", "launch/bench.py": "bench"}
 # pages the README links that issue #34 adds (the public fan-in API); drop a name once its page is in
-PENDING_PAGES = {"docs/runner.md"}
+PENDING_PAGES: set[str] = set()
 
 
 def _text() -> str:
@@ -78,6 +80,16 @@ def _torchrun_script_args(argv: list[str]) -> tuple[str, list[str]]:
     return script, tail
 
 
+def _check_example(line: str, script: str, args: list[str]) -> None:
+    """An example script exists under ``examples/`` and its ``--help`` names every flag ``args`` gives."""
+    assert script.startswith("examples/") and (ROOT / script).is_file(), f"`{line}`: no example {script}"
+    flags = [a.split("=", 1)[0] for a in args if a.startswith("--")]
+    if flags:
+        help_text = subprocess.run([sys.executable, str(ROOT / script), "--help"], capture_output=True,
+                                   text=True, timeout=60, check=True).stdout
+        assert all(f in help_text for f in flags), f"`{line}`: {script} --help lacks one of {flags}"
+
+
 def check_command(line: str) -> None:
     """The command parses as the project's parsers read it (and a ``--config``/``--set`` pair loads);
     ``AssertionError`` naming what does not."""
@@ -96,8 +108,12 @@ def check_command(line: str) -> None:
         return
     if head == "torchrun":
         script, rest = _torchrun_script_args(argv[1:])
+        if script not in ENTRY_SCRIPTS and script.endswith(".py"):
+            return _check_example(line, script, rest)
         argv = [ENTRY_SCRIPTS.get(script, "") or rest.pop(0), *rest]
     elif head == "python":
+        if argv[1] not in ENTRY_SCRIPTS:
+            return _check_example(line, argv[1], argv[2:])
         argv = [ENTRY_SCRIPTS[argv[1]], *argv[2:]]
     else:
         assert head == "parallelnet", f"`{line}`: not a command the README may show"

@@ -213,6 +213,16 @@ def inference_task(folder: Path) -> None:
         torch.save({"traj": out[0], "logits": out[1]}, folder / "infer.pt")
 
 
+class _CountedP2P:
+    """``torch.distributed`` with ``isend`` / ``irecv`` replaced; every other name is the real one."""
+
+    def __init__(self, isend: object, irecv: object) -> None:
+        self.isend, self.irecv = isend, irecv
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(dist, name)
+
+
 class _HostStaging:
     """``torch`` as ``parallel_backbones.wire`` sees it, with staging's CUDA-only calls done on the CPU:
     ``torch.empty(..., pin_memory=True)`` allocates (and counts) an ordinary host buffer, and
@@ -223,9 +233,7 @@ class _HostStaging:
         self.counts = {"pinned": 0, "synchronize": 0, "through_host": 0, "messages": 0}
         self.buffers: set[int] = set()
         self.cuda = type("cuda", (), {"current_stream": staticmethod(self._stream)})
-        self.dist = type("dist", (), {"isend": staticmethod(self._p2p("isend")),
-                                      "irecv": staticmethod(self._p2p("irecv")),
-                                      "all_reduce": staticmethod(dist.all_reduce)})
+        self.dist = _CountedP2P(self._p2p("isend"), self._p2p("irecv"))
 
     def __getattr__(self, name: str) -> object:
         return getattr(torch, name)
@@ -258,8 +266,8 @@ def staged_task(folder: Path) -> None:
     placement = Placement.from_world(4, 2)
     role = placement.role_from_mesh(placement.build_mesh("cpu"))
     engine = FanInEngine(make_model(4), placement, role, tiny_loss, torch.device("cpu"), micro_batches=2)
-    engine.link = wire.Link(torch.device("cpu"))  # a CPU link, then staged as on a CUDA device
-    engine.link.staged = True
+    engine.core.link = wire.Link(torch.device("cpu"))  # a CPU link, then staged as on a CUDA device
+    engine.core.link.staged = True
     staging = _HostStaging()
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(wire, "torch", staging)
@@ -498,8 +506,9 @@ def _state(run: Path) -> dict[str, Tensor]:
 
 
 def _losses(run: Path) -> list[tuple[str, int, float]]:
-    """(kind, step, training or validation loss) of each record of a run's metrics.jsonl."""
-    records = read_jsonl(run / "metrics.jsonl")
+    """(kind, step, training or validation loss) of each train and val record of a run's metrics.jsonl
+    (``launch`` and ``stop`` records left out)."""
+    records = [r for r in read_jsonl(run / "metrics.jsonl") if r["kind"] in ("train", "val")]
     return [(r["kind"], r["step"], r.get("loss", r.get("val_loss"))) for r in records]
 
 
