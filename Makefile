@@ -18,7 +18,7 @@ demo: setup
 	$(BIN)/parallelnet demo
 
 test: setup
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=30
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder --durations=30
 
 lint: setup
 	$(BIN)/ruff check .

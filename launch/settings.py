@@ -76,7 +76,7 @@ class TrainConfig:
     threads: int = 0  # torch intra-op threads; 0 = torch default
     progress: bool = True
     tensorboard: bool = True  # TensorBoard event files beside metrics.jsonl (`tensorboard --logdir runs`)
-    trace_steps: str = ""  # i37: e.g. "3,4" or "3-5": a per-rank timeline of these steps in RUN/trace/
+    trace_steps: str = ""  # e.g. "3", "3,4" or "3-5": a per-rank timeline of these steps in RUN/trace/
 
     def validate(self) -> None:
         if self.batch_size < 1 or self.epochs < 0 or self.max_steps < 0:

@@ -102,6 +102,8 @@ def test_trace_steps_parse_and_refuse() -> None:
     assert parse_trace_steps("3,4") == [3, 4]
     assert parse_trace_steps("2-4, 7") == [2, 3, 4, 7]
     assert parse_trace_steps("") == []
+    from launch.config import load_config  # one step as a bare number on the command line: --set ...=3
+    assert parse_trace_steps(load_config("quick", ["train.trace_steps=3"]).train.trace_steps) == [3]
     for bad in ("x", "0", "3-a"):
         with pytest.raises(ValueError, match="train.trace_steps"):
             parse_trace_steps(bad)

@@ -152,7 +152,7 @@ class _Fit:
         self.stopped = (bool(t.max_steps) and self.st.step >= t.max_steps) or self.st.stopped_early
         self.skipped_warned = False
         self.window = (time.perf_counter(), 0)  # (start, samples) of the throughput window
-        self.trace = RunTrace.of(t.trace_steps, engine, out / "trace")  # i37: train.trace_steps
+        self.trace = RunTrace.of(t.trace_steps, engine, out / "trace")
 
     # -------------------------------------------------------------------------------------- the loop
     def run(self) -> None:
@@ -178,7 +178,7 @@ class _Fit:
         kept = self.batches_to_train(batches)
         loader = make_loader(self.train_set, [rows for _, rows in kept], self.cfg.data.num_workers,
                              t.seed * 7919 + st.epoch, pin_memory=self.engine.device.type == "cuda")
-        for (bi, _), batch in zip(kept, self.trace.batches(loader), strict=True):  # i37: data waits traced
+        for (bi, _), batch in zip(kept, self.trace.batches(loader), strict=True):  # data waits traced
             self.train_step(batch, bi, len(batches[bi]))
             if t.max_steps and st.step >= t.max_steps and bi + 1 < len(batches):
                 self.validate(partial=True)
@@ -265,7 +265,7 @@ class _Fit:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.optimizer.zero_grad(set_to_none=True)
-        self.trace.start(st.step + 1)  # i37: the timeline of train.trace_steps (a no-op on other steps)
+        self.trace.start(st.step + 1)  # the timeline of train.trace_steps (a no-op on other steps)
         terms = self.engine.train_step(batch["images"], batch["state"], batch["target"],
                                        global_batch=global_batch)
         if not math.isfinite(terms["loss"]):
