@@ -1,23 +1,28 @@
-"""Bad input to the commands a user runs: each case is a real ``python -m launch.cli ...`` subprocess that
-must exit with code 2, print exactly one line on stderr (the problem and its fix) and nothing on stdout,
-and leave no output behind: the ``--out`` it names is not created, and a run folder it was pointed at is
-byte for byte as it was.
+"""Bad input to the commands a user runs: each case is a process of its own running ``python -m
+launch.cli ...`` that must exit with code 2, print exactly one line on stderr (the problem and its fix)
+and nothing on stdout, and leave no output behind: the ``--out`` it names is not created, and a run
+folder it was pointed at is byte for byte as it was.
 
 The only other stderr lines allowed are a spawned rank's start line (``HH:MM:SS rank r/n [...] INFO ...``,
 ``parallel_backbones.distributed.setup_rank_logging``) in the case whose error a rank raises; under
 torchrun, torchrun's own failure report follows the error, which must appear once, not once per rank.
 
 The cases run concurrently (two at a time, one torch thread each) in one module fixture, on copies of the
-session's tiny run (tests/conftest.py) or on it unchanged; each test checks one case's result.
+session's tiny run (tests/conftest.py) or on it unchanged; each test checks one case's result. The
+``launch.cli`` cases are forked from one interpreter that imported the CLI once (tests/cli_forker.py:
+the same ``main``, exit status and output files, without the start-up of torch in each); the torchrun
+case is a subprocess.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -32,6 +37,7 @@ from tests.settings import TINY_PRESET, TINY_RUN_SEED, TINY_RUN_STEPS, TINY_TRAI
 REPO = Path(__file__).resolve().parent.parent
 RANK_START_LINE = re.compile(r"^\d\d:\d\d:\d\d rank \d+/\d+ \[[^\]]*\] INFO ")
 CASE_TIMEOUT_S = 300
+FORKED_TIMEOUT_S = 600  # every forked case, two at a time
 
 
 @dataclass
@@ -193,13 +199,37 @@ def results(
     cases = _cases(tmp, mini_world, quick_cache, tiny_run)
     cwd = tmp / "cwd"  # a command that wrongly wrote runs/... would write here
     cwd.mkdir()
-    # the slowest (ranks) first, so that two at a time finish together
-    order = sorted(cases, key=lambda k: "rank" not in k and not cases[k].torchrun)
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        futures = {k: pool.submit(_run, cases[k], cwd) for k in order}
-        out = {k: f.result() for k, f in futures.items()}
+    before = {k: {str(f): _snapshot(f) for f in c.unchanged} for k, c in cases.items()}
+    with ThreadPoolExecutor(max_workers=1) as pool:  # the torchrun cases beside the forked commands
+        torchrun = {k: pool.submit(_run, c, cwd) for k, c in cases.items() if c.torchrun}
+        out = _run_forked({k: c for k, c in cases.items() if not c.torchrun}, tmp / "logs", cwd, before)
+        out.update({k: f.result() for k, f in torchrun.items()})
     assert not any(cwd.iterdir()), f"a command wrote into its working folder: {list(cwd.iterdir())}"
     return cases, out
+
+
+def _run_forked(cases: dict[str, Case], logs: Path, cwd: Path, before: dict[str, dict]) -> dict[str, Result]:
+    """Every case as ``python -m launch.cli ARGV`` would run it, forked from one interpreter that imported
+    the CLI once (tests/cli_forker.py), two at a time; -> each case's result (``before``: its snapshots)."""
+    logs.mkdir()
+    files = ("stdout", "stderr", "rc")
+    jobs = [{"argv": c.argv, "cwd": str(cwd), **{f: str(logs / f"{i}.{f}") for f in files}}
+            for i, c in enumerate(cases.values())]
+    (logs / "jobs.json").write_text(json.dumps(jobs))
+    proc = subprocess.Popen([sys.executable, "-m", "tests.cli_forker", str(logs / "jobs.json")], cwd=cwd,
+                            env=_env(), start_new_session=True)
+    try:
+        assert proc.wait(timeout=FORKED_TIMEOUT_S) == 0, "the forker failed"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # a hung command: none of its processes is left
+    out = {}
+    for (k, c), job in zip(cases.items(), jobs, strict=True):
+        rc = Path(job["rc"])
+        assert rc.exists(), f"{k}: the command did not finish"
+        out[k] = Result(int(rc.read_text()), Path(job["stdout"]).read_text(), Path(job["stderr"]).read_text(),
+                        before[k], {str(f): _snapshot(f) for f in c.unchanged})
+    return out
 
 
 CASE_IDS = [

@@ -118,3 +118,36 @@ def test_on_gpus_the_gradient_all_reduce_hides_behind_the_backward_but_its_last_
     exposed = max(full - backward, hidden.all_reduce(25 * 2**20, [0, 1]))
     assert step_s(LayoutPlan(0, 2), heavy, hidden, 8) == pytest.approx(0.046 + exposed)
     assert link_of([], cpu=False, cores=2).overlap and not link_of([], cpu=True, cores=2).overlap
+
+
+def test_a_call_is_the_least_squares_line_through_every_measured_size() -> None:
+    line = Affine.fit_points([(32, 0.1 + 32 * 0.003), (16, 0.1 + 16 * 0.003), (8, 0.1 + 8 * 0.003)])
+    assert (line.a, line.k) == (pytest.approx(0.1), pytest.approx(0.003))
+    assert Affine.fit_points([(4, 0.02)]) == Affine(0.0, 0.005)  # one size: per sample
+    falling = Affine.fit_points([(32, 0.05), (16, 0.06)])  # noise that makes a call cheaper at B than B/2
+    assert falling.k == 0.0 and falling.a == pytest.approx(0.055)
+    through_origin = Affine.fit_points([(32, 0.32), (16, 0.08)])  # a negative intercept: k alone
+    assert through_origin == Affine(0.0, pytest.approx((32 * 0.32 + 16 * 0.08) / (32**2 + 16**2)))
+    # B/4 in the costs: three points, the same fit; without it (older train.json) the two
+    costs = {"batch": 32, "half_batch": 16, "quarter_batch": 8, "optimizer_s": 0.01,
+             "branches": [{"fwd_bwd_s": {"B": 0.196, "B/2": 0.148, "B/4": 0.124}, "fwd_s": 0.05, "params": 10,
+                           "width": 3}],
+             "fusion": {"fwd_bwd_s": {"B": 0.02, "B/2": 0.01}, "params": 1}}
+    fitted = Costs.of(costs)
+    assert fitted.branches[0].a == pytest.approx(0.1) and fitted.branches[0].k == pytest.approx(0.003)
+    assert (fitted.fusion.a, fitted.fusion.k) == (pytest.approx(0.0, abs=1e-12), pytest.approx(0.02 / 32))
+
+
+def test_the_cpu_link_is_the_measured_gloo_all_reduce() -> None:
+    from launch.benchmarks.plan import measured_link
+
+    bw, lat = 0.5e9, 100e-6  # 2 ranks: A(n) = 2 lat + n / bw
+    capacity = {"1": {"capacity": 1.0},
+                "2": {"capacity": 1.9, "allreduce": {"bytes": [8_000_000, 1_000_000],
+                                                     "ms": [1e3 * (2 * lat + n / bw) for n in (8e6, 1e6)]}}}
+    assert measured_link(capacity) == (pytest.approx(bw), pytest.approx(lat))
+    link = link_of([], cpu=True, cores=2, capacity=capacity)
+    assert link.names == ("measured", "ethernet") and link.all_reduce(8e6, [0, 1]) == pytest.approx(0.0162)
+    assert link_of(["link.intra=loopback"], cpu=True, cores=2, capacity=capacity).names[0] == "loopback"
+    assert link_of([], cpu=False, cores=2, capacity=capacity).names[0] == "nvlink"
+    assert measured_link({"1": {"capacity": 1.0}}) is None
