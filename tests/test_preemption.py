@@ -71,6 +71,14 @@ def _group_alive(pgid: int) -> list[str]:
     return alive
 
 
+def _gone_within(pgid: int, seconds: float) -> list[str]:
+    """The processes of ``pgid`` still running ``seconds`` from now (polled, so usually at once)."""
+    deadline = time.monotonic() + seconds
+    while _group_alive(pgid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return _group_alive(pgid)
+
+
 def _snapshot(run: Path) -> dict[str, tuple[int, int]]:
     return {f.name: (f.stat().st_mtime_ns, f.stat().st_size) for f in run.iterdir()}
 
@@ -125,7 +133,9 @@ def _stopped_by_sigterm(proc: subprocess.Popen[str], run: Path) -> tuple[float, 
     stderr = _finish(proc, STOP_GRACE_S + 30)
     took = time.monotonic() - t0
     after = _snapshot(run)
-    assert not _group_alive(proc.pid), "a process of the job outlived it"
+    # the ranks exited before the launcher returned (it reports their statuses); its multiprocessing
+    # helpers (the forkserver, the resource tracker) exit when the launcher's pipes to them close
+    assert _gone_within(proc.pid, 5.0) == [], "a process of the job outlived it"
     last = read_checkpoint(run / "last.pt")
     assert (run / "last.pt").stat().st_mtime > t_signal, "no last.pt written after the signal"
     assert AT <= last["step"] < STEPS and last["sampler"]["batch"] > 0, "stopped mid-epoch"
@@ -181,10 +191,7 @@ def killed(mini_world: Path, quick_cache: Path, tmp_path_factory: pytest.TempPat
     _wait_for_step(proc, run, 5)
     os.kill(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=30)
-    deadline = time.monotonic() + 10
-    while _group_alive(proc.pid) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    alive = _group_alive(proc.pid)
+    alive = _gone_within(proc.pid, 10.0)
     before = _snapshot(run)
     time.sleep(2.0)
     changed = _snapshot(run) != before
