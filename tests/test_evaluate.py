@@ -106,6 +106,9 @@ def test_atomic_write_leaves_no_partial_file(tmp_path):
         atomic.atomic_write_json(target, {"a": object()})  # not serializable: fails mid-write
     assert json.loads(target.read_text()) == {"a": 1}
     assert [p.name for p in tmp_path.iterdir()] == ["x.json"]
+    plain = tmp_path / "plain"
+    plain.write_text("")
+    assert target.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777  # the umask's mode, not 0600
 
 
 # --------------------------------------------------------------------------------------------------
