@@ -141,13 +141,31 @@ def test_a_call_is_the_least_squares_line_through_every_measured_size() -> None:
 def test_the_cpu_link_is_the_measured_gloo_all_reduce() -> None:
     from launch.benchmarks.plan import measured_link
 
-    bw, lat = 0.5e9, 100e-6  # 2 ranks: A(n) = 2 lat + n / bw
+    bw, lat = 0.5e9, 100e-6  # 2 ranks: A(n) = 2 lat + n / bw; after compute 4x slower and 10 ms later
+    ms = {"idle": [1e3 * (2 * lat + n / bw) for n in (8e6, 1e6)],
+          "after_compute": [1e3 * (0.01 + 4 * n / bw) for n in (8e6, 1e6)]}
     capacity = {"1": {"capacity": 1.0},
-                "2": {"capacity": 1.9, "allreduce": {"bytes": [8_000_000, 1_000_000],
-                                                     "ms": [1e3 * (2 * lat + n / bw) for n in (8e6, 1e6)]}}}
+                "2": {"capacity": 1.9, "allreduce": {"bytes": [8_000_000, 1_000_000], **ms}}}
     assert measured_link(capacity) == (pytest.approx(bw), pytest.approx(lat))
+    assert measured_link(capacity, "after_compute") == (pytest.approx(bw / 4), pytest.approx(0.005))
     link = link_of([], cpu=True, cores=2, capacity=capacity)
     assert link.names == ("measured", "ethernet") and link.all_reduce(8e6, [0, 1]) == pytest.approx(0.0162)
+    assert link.gradient_sync(8e6, [0, 1], 1.0) == pytest.approx(0.074)  # the sync after compute
+    assert link.message(1e6, 0, 1) == pytest.approx(lat + 1e6 / bw)  # messages: the idle transport
+    ddp = 0.046 + link.gradient_sync(4 * FLAT.params, [0, 1], 0.0)
+    assert step_s(LayoutPlan(0, 2), FLAT, link, 8) == pytest.approx(ddp)
     assert link_of(["link.intra=loopback"], cpu=True, cores=2, capacity=capacity).names[0] == "loopback"
     assert link_of([], cpu=False, cores=2, capacity=capacity).names[0] == "nvlink"
     assert measured_link({"1": {"capacity": 1.0}}) is None
+
+
+def test_a_capacity_above_w_is_drift_not_a_speed_up() -> None:
+    from launch.benchmarks.plan import slowdown_of, validate
+
+    result = {"batch": 8, "capacity": {"1": {"capacity": 1.0}, "2": {"capacity": 2.2}},
+              "rows": [{"layout": "branch", "label": "b", "world": 2, "threads": 1, "micro_batches": 1,
+                        "samples_per_s": 100.0}]}
+    slow = slowdown_of(result, cpu=True)
+    assert slow(1) == 1.0 and slow(2) == 1.0 and slow(4) == 2.0  # clamped at W, flat beyond the top
+    (row,) = validate(result, FLAT, FREE, slow)
+    assert row["predicted_samples_per_s"] == pytest.approx(8 / step_s(LayoutPlan(2, 1, 1), FLAT, FREE, 8))

@@ -133,6 +133,10 @@ def test_plan_command_predicts_every_w_and_validates_the_measured_rows(bench_tra
     train = json.loads((bench / "train.json").read_text())
     assert set(train["capacity"]) == {"1", "2"} and train["capacity"]["1"]["capacity"] == pytest.approx(1.0)
     assert len(train["costs"]["branches"]) == 4 and train["costs"]["param_bytes"] > 0
+    assert set(train["costs"]["branches"][0]["fwd_bwd_s"]) == {"B", "B/2", "B/4"}  # batch 4: 4, 2, 1
+    ar = train["capacity"]["2"]["allreduce"]  # the CPU link: gloo all-reduces of the gradient bytes
+    assert ar["bytes"][0] == train["costs"]["param_bytes"]
+    assert len(ar["idle"]) == len(ar["after_compute"]) == 2
     out = tmp_path / "plan"
     assert main(["bench", "plan", "--gpus", "8", "--from", str(bench / "train.json"), "--out", str(out),
                  "--set", "link.intra=pcie"]) == 0
@@ -144,4 +148,7 @@ def test_plan_command_predicts_every_w_and_validates_the_measured_rows(bench_tra
     assert {v["label"] for v in plan["validation"]} == {"single process, 1 thread", "branch-parallel x2, m=1"}
     assert all(v["measured_samples_per_s"] > 0 for v in plan["validation"])
     assert (out / "plan.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(["bench", "plan", "--gpus", "2", "--from", str(bench / "train.json"), "--out", str(out)]) == 0
+    link = json.loads((out / "plan.json").read_text())["link"]
+    assert link["intra"] == "measured" and link["sync_gbps"] is not None  # no link.intra: the measured one
     assert main(["bench", "plan", "--from", str(tmp_path / "missing.json"), "--out", str(out)]) == 1

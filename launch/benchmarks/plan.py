@@ -7,7 +7,9 @@ Inputs: ``train.json`` of ``bench train`` (its ``costs``: each branch's and the 
 backward at B and B/2, the optimizer step, parameter and message sizes; its ``capacity`` on a CPU;
 its measured rows, which the plan predicts too: ``validation``). Without ``--from`` the costs are
 measured now (``--preset``, 1 thread) and nothing is validated. The link model defaults to NVLink
-within a node of 8 GPUs and InfiniBand across nodes for GPU costs, TCP loopback for CPU costs;
+within a node of 8 GPUs and InfiniBand across nodes for GPU costs; for CPU costs the link that
+train.json's ``capacity`` measured (gloo all-reduces idle and right after compute, ``measured_link``),
+TCP loopback where it has none;
 ``--set link.intra=pcie|nvlink|loopback|ethernet|infiniband``, ``link.inter=...``,
 ``link.gpus_per_node=N``, ``link.intra_gbps=..``, ``link.intra_latency_us=..`` (and ``inter_``) override.
 Writes ``DIR/plan.json`` (``rows``, ``best``, ``validation``, the inputs) and ``DIR/plan.png``; prints
@@ -16,6 +18,7 @@ the layout it would run at each W and why. The model: docs/distributed.md, "Plan
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -33,8 +36,11 @@ from launch.benchmarks.plan_model import (
 TOLERANCE = 0.20  # the model is validated within this relative error on every measured layout
 
 
-def link_of(sets: list[str], cpu: bool, cores: int) -> LinkModel:
-    """The link model: the defaults for CPU or GPU costs, then ``link.KEY=VALUE`` overrides.
+def link_of(sets: list[str], cpu: bool, cores: int, capacity: dict[str, Any] | None = None) -> LinkModel:
+    """The link model: the defaults for CPU or GPU costs, then ``link.KEY=VALUE`` overrides. On a CPU
+    whose ``capacity`` (train.json's) timed a gloo all-reduce, the link within the node is that
+    measurement's (``measured_link``): the idle all-reduce's for messages, the one after compute for the
+    gradient sync (``LinkModel.sync``), unless a ``link.intra*`` setting names another.
 
     :raises ValueError: a setting outside ``link.*`` or a value that is not a number / link name."""
     named = {"intra": "loopback" if cpu else "nvlink", "inter": "ethernet" if cpu else "infiniband"}
@@ -53,12 +59,35 @@ def link_of(sets: list[str], cpu: bool, cores: int) -> LinkModel:
                 numbers[key] = float(value)
             except ValueError:
                 raise ValueError(f"--set {item!r}: {value!r} is not a number") from None
-    return LinkModel.named(named["intra"], named["inter"], per_node, not cpu, **numbers)
+    link = LinkModel.named(named["intra"], named["inter"], per_node, not cpu, **numbers)
+    idle, busy = (measured_link(capacity, key) for key in ("idle", "after_compute"))
+    if not cpu or idle is None or any(item.startswith("link.intra") for item in sets):
+        return link
+    return dataclasses.replace(link, intra_bw=idle[0], intra_lat=idle[1], names=("measured", link.names[1]),
+                               sync=busy)
 
 
-def _slowdown(result: dict[str, Any], cpu: bool) -> Any:
-    """``W -> W / capacity(W)`` from the run's capacity (CPU), clamped at the largest W measured."""
-    cap = {int(w): c["capacity"] for w, c in (result.get("capacity") or {}).items()}
+def measured_link(capacity: dict[str, Any] | None, key: str = "idle") -> tuple[float, float] | None:
+    """``(bandwidth bytes/s, latency s)`` from the ``key`` all-reduce times (``idle`` or
+    ``after_compute``, ``launch.benchmarks.capacity``) of the largest ``W`` that has them, solving the
+    ring formula ``A_d(n) = 2 (d - 1) lat + 2 (d - 1) n / (d bw)`` through its two sizes (a negative
+    intercept: latency 0; no growth with the size: infinite bandwidth); ``None``: none measured."""
+    timed = [(int(w), c["allreduce"]) for w, c in (capacity or {}).items() if key in c.get("allreduce", {})]
+    if not timed:
+        return None
+    d, ar = max(timed, key=lambda x: x[0])
+    (n1, n2), (t1, t2) = ar["bytes"][:2], [ms / 1000 for ms in ar[key][:2]]
+    slope = (t1 - t2) / (n1 - n2) if n1 != n2 else 0.0
+    bw = 2 * (d - 1) / (d * slope) if slope > 0 else float("inf")
+    lat = max(t1 - slope * n1, 0.0) / (2 * (d - 1))
+    return bw, lat
+
+
+def slowdown_of(result: dict[str, Any], cpu: bool) -> Any:
+    """``W -> W / min(capacity(W), W)`` from the run's capacity (CPU), clamped at the largest W measured;
+    a capacity above ``W`` (W single-thread processes faster than W times one: the machine drifted
+    between the measurements of ``t(1)`` and ``t(W)``) counts as ``W``, never a speed-up of the costs."""
+    cap = {int(w): min(c["capacity"], int(w)) for w, c in (result.get("capacity") or {}).items()}
     if not cpu or not cap:
         return lambda w: 1.0
     top = max(cap)
@@ -232,12 +261,13 @@ def run_plan_command(args: Any) -> dict[str, Any]:
     try:
         result = _inputs(args)
         cpu = str(result["costs"]["device"]).startswith("cpu")
-        link = link_of(list(args.set or []), cpu, int(result.get("machine", {}).get("cores", 1)))
+        link = link_of(list(args.set or []), cpu, int(result.get("machine", {}).get("cores", 1)),
+                       result.get("capacity"))
     except ValueError as e:
         raise BenchmarkError(str(e)) from None
     costs, batch = Costs.of(result["costs"]), int(args.batch or result["batch"])
     micro = tuple(int(m) for m in args.micro_batches.split(","))
-    slow = _slowdown(result, cpu and not args.independent_ranks)
+    slow = slowdown_of(result, cpu and not args.independent_ranks)
     rows, best = predict(costs, link, batch, args.gpus, micro, slow)
     validation = validate(result, costs, link, slow) if batch == result["batch"] else []
     doc = {"benchmark": "plan", "machine": machine(), "inputs_machine": result.get("machine"),

@@ -5,11 +5,12 @@ link model (docs/distributed.md, "Planning a layout"). Pure functions of their i
     link = LinkModel.named("nvlink", "infiniband", gpus_per_node=8)
     step_s(LayoutPlan(rows=2, dp=4, micro=2), costs, link, batch=256, slowdown=1.0)
 
-A call of ``B`` samples costs ``a + k B`` (fitted through the measurements at ``B`` and ``B/2``); a
-message of ``n`` bytes costs ``latency + n / bandwidth``; a ring all-reduce over ``d`` ranks
-``2 (d - 1) (latency + n / (d bandwidth))``. ``slowdown`` (``W / capacity(W)`` on a CPU, 1 on GPUs)
-stretches every computation. The fan-in step is simulated micro-batch by micro-batch in the runner's
-order (``parallel_backbones.runner``).
+A call of ``B`` samples costs ``a + k B`` (the least-squares line through the measurements at ``B``,
+``B/2`` and ``B/4``); a message of ``n`` bytes costs ``latency + n / bandwidth``; a ring all-reduce over
+``d`` ranks ``2 (d - 1) (latency + n / (d bandwidth))``; a gradient sync the same at ``LinkModel.sync``
+where one was measured (a CPU's all-reduce right after compute). ``slowdown`` (``W / capacity(W)`` on a
+CPU, 1 on GPUs) stretches every computation. The fan-in step is simulated micro-batch by micro-batch in
+the runner's order (``parallel_backbones.runner``).
 """
 
 from __future__ import annotations
@@ -39,11 +40,23 @@ class Affine:
 
     @classmethod
     def fit(cls, full: float, half: float, batch: int, half_batch: int) -> Affine:
-        if batch == half_batch:
-            return cls(0.0, full / batch)
-        k = max((full - half) / (batch - half_batch), 0.0)
-        a = max(full - k * batch, 0.0)
-        return cls(a, (full - a) / batch)
+        """Through the measurements at ``batch`` and ``half_batch`` (``fit_points`` of the two)."""
+        return cls.fit_points([(batch, full), (half_batch, half)])
+
+    @classmethod
+    def fit_points(cls, points: list[tuple[float, float]]) -> Affine:
+        """The least-squares line through ``(samples, seconds)`` points with ``a, k >= 0`` (a negative
+        intercept is dropped and ``k`` refitted through the origin); one distinct size: ``a = 0``."""
+        sizes = {b for b, _ in points}
+        if len(sizes) < 2:
+            return cls(0.0, sum(t / b for b, t in points) / len(points))
+        mb = sum(b for b, _ in points) / len(points)
+        mt = sum(t for _, t in points) / len(points)
+        k = max(sum((b - mb) * (t - mt) for b, t in points) / sum((b - mb) ** 2 for b, _ in points), 0.0)
+        a = mt - k * mb
+        if a < 0:
+            return cls(0.0, sum(b * t for b, t in points) / sum(b * b for b, _ in points))
+        return cls(a, k)
 
     def __call__(self, b: float) -> float:
         return self.a + self.k * b if b > 0 else 0.0
@@ -64,8 +77,10 @@ class Costs:
 
     @classmethod
     def of(cls, c: dict[str, Any]) -> Costs:
-        """From ``train.json``'s ``costs``."""
-        fit = lambda d: Affine.fit(d["B"], d["B/2"], c["batch"], c["half_batch"])  # noqa: E731
+        """From ``train.json``'s ``costs``: each call's line fitted through every measured size (``B``,
+        ``B/2`` and, where measured, ``B/4``)."""
+        sizes = {"B": c["batch"], "B/2": c["half_batch"], "B/4": c.get("quarter_batch", 0)}
+        fit = lambda d: Affine.fit_points([(sizes[k], t) for k, t in d.items() if sizes.get(k)])  # noqa: E731
         return cls(tuple(fit(b["fwd_bwd_s"]) for b in c["branches"]),
                    tuple(min(max(b["fwd_s"] / b["fwd_bwd_s"]["B"], 0.05), 0.95) for b in c["branches"]),
                    fit(c["fusion"]["fwd_bwd_s"]), tuple(b["params"] for b in c["branches"]),
@@ -91,6 +106,7 @@ class LinkModel:
     gpus_per_node: int = 8
     names: tuple[str, str] = ("", "")
     overlap: bool = False  # gradient all-reduces overlap the backward (NCCL on GPUs; not gloo on busy CPUs)
+    sync: tuple[float, float] | None = None  # (bw, lat) of a gradient sync within a node, if measured apart
 
     @classmethod
     def named(cls, intra: str, inter: str, gpus_per_node: int = 8, overlap: bool = False,
@@ -117,11 +133,17 @@ class LinkModel:
         return {"intra": self.names[0], "inter": self.names[1], "intra_gbps": self.intra_bw / 1e9,
                 "intra_latency_us": self.intra_lat * 1e6, "inter_gbps": self.inter_bw / 1e9,
                 "inter_latency_us": self.inter_lat * 1e6, "gpus_per_node": self.gpus_per_node,
-                "overlap": self.overlap}
+                "overlap": self.overlap,
+                "sync_gbps": self.sync[0] / 1e9 if self.sync else None,
+                "sync_latency_us": self.sync[1] * 1e6 if self.sync else None}
 
     def gradient_sync(self, nbytes: float, ranks: list[int], backward_s: float) -> float:
         """The exposed part of a DDP gradient all-reduce of ``nbytes``: all of it, or with ``overlap`` what
-        the backward (``backward_s``) does not hide, at least the last bucket's."""
+        the backward (``backward_s``) does not hide, at least the last bucket's. Within a node with
+        ``sync`` measured (a CPU's all-reduce right after compute) the ring runs at that link."""
+        if self.sync is not None and len({r // self.gpus_per_node for r in ranks}) <= 1:
+            d, (bw, lat) = len(ranks), self.sync
+            return 2 * (d - 1) * (lat + nbytes / (d * bw)) if d > 1 else 0.0
         full = self.all_reduce(nbytes, ranks)
         if not self.overlap:
             return full

@@ -10,7 +10,8 @@ or the single process at 1 thread and at all cores). After ``--warmup`` steps, e
 ``--repeats`` x ``--steps`` is timed on rank 0; samples/s is the global batch over the median step
 time of a repeat, reported as the median over repeats with the min..max spread.
 
-Also measured in this process (1 thread, ``launch.benchmarks.costs``): each branch's forward+backward
+Also measured in this process (1 thread, ``launch.benchmarks.costs``, before and after the layouts and
+averaged, as the capacity; ``--quick``: once): each branch's forward+backward
 (``T_b`` their mean) on the global batch and the fusion + loss's (``T_f``), the inputs of ``bench plan``
 and of the ideal bound of the fan-in for ``W`` ranks,
 ``(N T_b + T_f) / (ceil(N / W) T_b + T_f)`` (for ``W = N`` the issue's ``(N T_b + T_f) / (T_b + T_f)``).
@@ -32,7 +33,7 @@ from typing import Any
 import torch
 
 from data.atomic import atomic_path
-from launch.benchmarks.costs import measure_costs, stages_of
+from launch.benchmarks.costs import mean_costs, measure_costs, stages_of
 from launch.benchmarks.executors import executor_comparison, print_executor_table
 from launch.benchmarks.harness import (
     BenchSpec,
@@ -200,13 +201,19 @@ def _measure_capacity(args: Any, sw: _Sweep) -> dict[int, dict[str, Any]] | None
 def _capacity(before: dict[int, dict[str, Any]] | None, after: dict[int, dict[str, Any]] | None,
               rows: list[dict[str, Any]], console: Any) -> dict[str, Any] | None:
     """The capacity measured before (``None``: not measured) and after the layouts (their mean: the load
-    may drift while they run), added to each row as ``capacity``, ``of_capacity`` (speed-up / capacity)
+    may drift while they run; the gloo all-reduce times alike), added to each row as ``capacity``,
+    ``of_capacity`` (speed-up / capacity)
     and ``of_bound``."""
     if after is None:
         return None
     before = before or after
     cap = {w: {"capacity": (before[w]["capacity"] + after[w]["capacity"]) / 2, "before": before[w],
                "after": after[w]} for w in after}
+    for w, c in cap.items():  # the gloo all-reduce times (W > 1): their mean too
+        if "allreduce" in after[w] and "allreduce" in before[w]:
+            b, a = before[w]["allreduce"], after[w]["allreduce"]
+            c["allreduce"] = {"bytes": a["bytes"], **{
+                k: [(x + y) / 2 for x, y in zip(b[k], a[k], strict=True)] for k in ("idle", "after_compute")}}
     for r in rows:
         c = cap[r["world"] * r["threads"]]["capacity"]
         r["capacity"] = c
@@ -331,6 +338,15 @@ def _with_cost_placement(cfg: Any, batch: int, todo: list[Layout]
     return costs, out
 
 
+def _stages(costs: dict[str, Any], sw: _Sweep) -> dict[str, Any]:
+    """``T_b`` and ``T_f`` of the measured costs, and under ``--placement auto`` the cost placement's
+    own per-branch and fusion seconds (the bound of a layout placed by cost)."""
+    stages: dict[str, Any] = dict(stages_of(costs))
+    if sw.costs is not None:
+        stages.update(costs=sw.costs[0], fusion=sw.costs[1])
+    return stages
+
+
 def run_train_benchmark(args: Any) -> dict[str, Any]:
     """``bench train``: runs the sweep, prints the table, writes JSON and PNG to ``args.out``."""
     from rich.console import Console
@@ -340,15 +356,12 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
     cfg, batch, n = sw.cfg, sw.batch, len(sw.cfg.model.branch_layers)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    console.print(
-        f"[bold]train benchmark[/]: {n} branches, {cfg.raster.image_size} px, width "
-        f"{cfg.model.width_mult}, global batch {batch}; {sw.warmup} warm-up + {sw.repeats} x {sw.steps} "
-        f"timed steps; {sw.cores} core(s){f', {sw.gpus} GPU(s)' if sw.gpus else ''}"
-    )
-    costs = measure_costs(cfg, batch, sw.warmup, max(2, sw.steps // 2))
-    stages = stages_of(costs)
+    console.print(f"[bold]train benchmark[/]: {n} branches, {cfg.raster.image_size} px, width "
+                  f"{cfg.model.width_mult}, global batch {batch}; {sw.warmup} warm-up + {sw.repeats} x "
+                  f"{sw.steps} timed steps; {sw.cores} core(s){f', {sw.gpus} GPU(s)' if sw.gpus else ''}")
+    started = machine()  # the date and load average when the benchmark started (efficiency.md's)
+    costs = measure_costs(cfg, batch, sw.warmup, max(2, sw.steps))  # rounds of every call (costs.py)
     if sw.costs is not None:  # --placement auto: what the cost placement measured
-        stages.update(costs=sw.costs[0], fusion=sw.costs[1])
         console.print("measured forward+backward per branch (ms): " + ", ".join(
             f"{name} {1e3 * c:.1f}" for name, c in zip(cfg.model.branch_layers, sw.costs[0], strict=True))
             + f"; fusion {1e3 * sw.costs[1]:.1f}")
@@ -364,8 +377,12 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
             console.print(f"  {msg}  (load average {loads[-1]:.1f})"),
         ),
     )
+    after = _measure_capacity(args, sw)
+    if not args.quick:  # costs, capacity, layouts, capacity, costs: the machine drifts (costs.mean_costs)
+        costs = mean_costs(costs, measure_costs(cfg, batch, sw.warmup, max(2, sw.steps)))
+    stages = _stages(costs, sw)
     rows = _rows(sw.todo, all_times, batch, n, stages, loads)
-    capacity = _capacity(before, _measure_capacity(args, sw), rows, console)
+    capacity = _capacity(before, after, rows, console)
     console.print(_scaling_table(rows, batch))
     bound_n = (n * stages["T_b"] + stages["T_f"]) / (stages["T_b"] + stages["T_f"])
     console.print(
@@ -373,7 +390,8 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
         f"T_f = {1000 * stages['T_f']:.1f} ms (fusion + loss); bound at W = N = {n}: {bound_n:.2f}x"
     )
     result = {
-        "benchmark": "train", "machine": machine(), "config": cfg.to_dict(), "batch": batch,
+        "benchmark": "train", "machine": {**started, "load_avg_end": os.getloadavg()[0]},
+        "config": cfg.to_dict(), "batch": batch,
         "warmup": sw.warmup, "steps": sw.steps, "repeats": sw.repeats, "stages": stages,
         "bound_at_N": bound_n, "costs": costs,
         "rows": rows, "capacity": capacity, "executors": None, "gpu_settings": dataclasses.asdict(cfg.gpu),
