@@ -152,3 +152,14 @@ def test_the_trainer_runs_the_history_branch_on_a_rank_of_its_own(mini_world: Pa
     assert result is not None and np.isfinite(result.best_value)
     state = read_checkpoint(tmp_path / "run" / "last.pt")["model"]
     assert any(k.startswith("branches.1.encoder.") for k in state)
+
+
+def test_the_benchmarks_cost_a_history_branch_by_its_own_input() -> None:
+    """``launch.benchmarks.costs`` calls each branch with the model's ``branch_inputs`` (the history branch
+    has no image plane): it measures every branch, and the vector branch costs far less than a CNN."""
+    from launch.benchmarks.costs import measure_costs
+
+    cfg = load_config("tiny", ['model.branch_layers=["history", "agents", "drivable"]'])
+    costs = measure_costs(cfg, 4, 1, 3)
+    history, agents, drivable = (b["fwd_bwd_s"]["B"] for b in costs["branches"])
+    assert len(costs["branches"]) == 3 and 0 < history < min(agents, drivable)

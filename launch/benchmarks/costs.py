@@ -54,6 +54,17 @@ def _interleaved(calls: dict[tuple[Any, ...], Callable[[], None]], warmup: int, 
     return {key: statistics.median(t) for key, t in times.items()}
 
 
+def _branch_input(model: Any, data: dict[str, torch.Tensor], i: int, b: int | None = None) -> tuple[Any, ...]:
+    """Branch ``i``'s ``(image, state)`` on the first ``b`` samples (all: ``None``): the model's own
+    ``branch_inputs`` where it has one (ParallelNet's ``history`` branch takes no image), else plane ``i``."""
+    if hasattr(model, "branch_inputs"):
+        image, state = model.branch_inputs(data)[i]
+    else:
+        image, state = data["images"][:, i], data["state"]
+    cut = slice(None) if b is None else slice(0, b)
+    return (None if image is None else image[cut]), state[cut]
+
+
 def _branch_calls(model: Any, data: dict[str, torch.Tensor], sizes: dict[str, int],
                   amp: Callable[[], Any]) -> dict[tuple[Any, ...], Callable[[], None]]:
     """``(i, size key)``: branch ``i``'s forward + backward on that many samples; ``(i, "fwd")``: its
@@ -63,13 +74,13 @@ def _branch_calls(model: Any, data: dict[str, torch.Tensor], sizes: dict[str, in
         for key, b in sizes.items():
             def step(b: int = b, i: int = i, branch: Any = branch) -> None:
                 with amp():
-                    res = branch(data["images"][:b, i], data["state"][:b])
+                    res = branch(*_branch_input(model, data, i, b))
                 torch.autograd.backward(list(res), [torch.ones_like(f) for f in res])
             calls[(i, key)] = step
 
         def forward(i: int = i, branch: Any = branch) -> None:
             with torch.no_grad(), amp():
-                branch(data["images"][:, i], data["state"])
+                branch(*_branch_input(model, data, i))
         calls[(i, "fwd")] = forward
     return calls
 
@@ -78,7 +89,7 @@ def _fusion_calls(model: Any, loss_fn: Any, data: dict[str, torch.Tensor], sizes
                   amp: Callable[[], Any]) -> dict[tuple[Any, ...], Callable[[], None]]:
     """``("fusion", size key)``: the fusion + loss forward + backward on that many samples."""
     with torch.no_grad():
-        hyps = [b(data["images"][:, i], data["state"]) for i, b in enumerate(model.branches)]
+        hyps = [b(*_branch_input(model, data, i)) for i, b in enumerate(model.branches)]
 
     def step(b: int) -> None:
         leaves = [type(h)(*[f[:b].detach().requires_grad_() for f in h]) for h in hyps]
@@ -97,7 +108,7 @@ def _branch_records(model: Any, data: dict[str, torch.Tensor], sizes: dict[str, 
     out = []
     for i, branch in enumerate(model.branches):
         with torch.no_grad():
-            width = Layout.of(branch(data["images"][:1, i], data["state"][:1])).width
+            width = Layout.of(branch(*_branch_input(model, data, i, 1))).width
         out.append({"fwd_bwd_s": {key: med[(i, key)] for key in sizes}, "fwd_s": med[(i, "fwd")],
                     "params": sum(p.numel() for p in branch.parameters() if p.requires_grad),
                     "width": width})
