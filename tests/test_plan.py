@@ -96,14 +96,14 @@ def test_the_goal_verdict_reads_capacity_and_the_rivals_of_the_same_run() -> Non
     assert goal(rows).startswith("goal NOT met")
     assert goal([r for r in rows if r["layout"] != "branch"]).startswith("goal not measured")
     train = {"machine": {"date": "d", "processor": "cpu", "cores": 2, "torch": "t", "load_avg": 0.1},
-             "batch": 32, "rows": rows}
+             "batch": 32, "repeats": 6, "steps": 4, "rows": rows}
     plan = {"validation": [{"label": "DDP x2", "predicted_samples_per_s": 16.0,
                             "measured_samples_per_s": 15.0, "relative_error": 1 / 15}]}
     best = {"best": [{"world_size": w, "layout": "x", "predicted_samples_per_s": 10.0 * w, "why": "y"}
                      for w in range(1, 65)]}
     text = efficiency_markdown(train, plan, best)
     assert "| branch-parallel x2, m=1 | 2 | 17.0 (17.0..17.0) | 1.70x | 1.80x | 0.85 | 1.90 | 0.89 |" in text
-    assert "| DDP x2 | 16.0 | 15.0 | +7% |" in text
+    assert "| DDP x2 | 16.0 | 15.0 | +7% |" in text and "6 interleaved rounds of 4 steps" in text
     assert [line.split("|")[1].strip() for line in text.splitlines() if line.startswith("| ") and
             line.endswith("| y |")] == ["1", "4", "8", "16", "64"]
 

@@ -132,6 +132,8 @@ def test_plan_command_predicts_every_w_and_validates_the_measured_rows(bench_tra
     bench = bench_trace
     train = json.loads((bench / "train.json").read_text())
     assert set(train["capacity"]) == {"1", "2"} and train["capacity"]["1"]["capacity"] == pytest.approx(1.0)
+    assert len(train["capacity"]["2"]["rounds"]) == train["repeats"]  # timed in the layouts' rounds
+    assert train["costs"]["rounds"]["timed"] >= train["repeats"]
     assert len(train["costs"]["branches"]) == 4 and train["costs"]["param_bytes"] > 0
     assert set(train["costs"]["branches"][0]["fwd_bwd_s"]) == {"B", "B/2", "B/4"}  # batch 4: 4, 2, 1
     ar = train["capacity"]["2"]["allreduce"]  # the CPU link: gloo all-reduces of the gradient bytes

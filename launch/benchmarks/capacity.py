@@ -1,16 +1,18 @@
 """What the machine allows: ``W`` independent single-thread processes doing the same branch work at once.
 
-    cap = machine_capacity(cfg, batch, worlds=[1, 2], warmup=2, steps=6)
-    cap[2]["capacity"]      # W * t(1) / t(W): 2.0 on two free cores, less where vCPUs share a core
+    rec = capacity_record(t1, per_rank)   # the rounds' step times alone and of each of W ranks at once
+    rec["capacity"]                       # W * t(1) / t(W): 2.0 on two free cores, less where vCPUs share
 
 Each process (one thread) times one branch's forward + backward on the global batch (the work of a
-branch rank) with no communication; the processes start their timed steps together (one barrier) and
-``t(W)`` is the median over processes of their median step. On a VM two vCPUs may be hyper-threads of
+branch rank, ``branch_step``) with no communication; the ``W`` processes start their timed steps
+together (one barrier) and ``t(W)`` is the median over processes of their median step; ``t(1)`` is one
+process alone. ``launch.benchmarks.rounds`` times both in every round, between the layouts' steps, so
+that ``t(1)``, ``t(W)`` and the layouts see the same machine. On a VM two vCPUs may be hyper-threads of
 one core, or the host may be busy: ``capacity`` is the speed-up any layout of ``W`` single-thread ranks
 could reach at most on this machine now, which the train benchmark reports each layout against.
 
 For ``W > 1`` the same processes then time a gloo all-reduce over all of them (one float32 tensor) of the
-model's gradient bytes and of an eighth of them, two ways (``cap[W]["allreduce"]``): ``idle``, each
+model's gradient bytes and of an eighth of them, two ways (``allreduce_work``): ``idle``, each
 call after a barrier, the transport alone; ``after_compute``, the branch step followed by the all-reduce
 less the step alone, the sync as DDP meets it (the slower rank's wait, the cores just busy): on the
 2-core VM 10 MB took 6.6 ms idle and 40-55 ms after compute (2026-12-25). ``bench plan`` turns each pair
@@ -20,10 +22,7 @@ gradient sync of a CPU step, instead of a named loopback figure.
 
 from __future__ import annotations
 
-import json
 import statistics
-import tempfile
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -32,12 +31,12 @@ from launch.benchmarks.harness import device_of, synthetic_batch, time_steps
 from launch.training.gpu import StepTimer
 
 
-def _branch_step(cfg: Any, batch: int) -> tuple[Any, int, torch.device]:
-    """One branch's forward + backward on ``batch`` samples at 1 thread (a callable), the bytes of the
-    whole model's trainable parameters (the gradients a DDP step all-reduces) and the device."""
+def branch_step(cfg: Any, batch: int) -> tuple[Any, int, torch.device]:
+    """One branch's forward + backward on ``batch`` samples (a callable; the caller sets the thread count:
+    1), the bytes of the whole model's trainable parameters (the gradients a DDP step all-reduces) and the
+    device."""
     from launch.training.build import model_for_data, seed_everything
 
-    torch.set_num_threads(1)
     seed_everything(cfg.train.seed)
     dev = device_of(cfg)
     model = model_for_data(cfg, None).to(dev)
@@ -58,7 +57,7 @@ def allreduce_sizes(param_bytes: int) -> list[int]:
     return [param_bytes, max(4, param_bytes // 8)]
 
 
-def _allreduce_work(step: Any, base_s: float, nbytes: list[int], warmup: int,
+def allreduce_work(step: Any, base_s: float, nbytes: list[int], warmup: int,
                     steps: int) -> dict[str, list[float]]:
     """Seconds of a gloo all-reduce of each of ``nbytes`` (float32) over every rank, two ways:
     ``idle_s``, each call after a barrier with nothing else running (the transport); ``after_compute_s``,
@@ -83,55 +82,28 @@ def _allreduce_work(step: Any, base_s: float, nbytes: list[int], warmup: int,
     return {"idle_s": idle, "after_compute_s": busy}
 
 
-def _capacity_rank(cfg: Any, batch: int, warmup: int, steps: int, result: str) -> None:
-    import torch.distributed as dist
+def capacity_record(t1: list[float], per_rank: list[list[float]]) -> dict[str, Any]:
+    """The capacity of ``W = len(per_rank)`` from the rounds: ``t1[r]``, round ``r``'s median step of one
+    process alone; ``per_rank[k][r]``, rank ``k``'s of round ``r`` with all ``W`` running at once. A
+    round's capacity is ``W t1[r] / t(W)[r]`` (``t(W)``: the median over the ranks), the record's the
+    median over rounds. -> ``{"capacity", "rounds", "step_ms", "per_process_ms"}`` (ms: medians over
+    rounds).
 
-    from parallel_backbones.distributed import init_distributed, shutdown_distributed
-
-    init_distributed(cfg.dist.timeout_s, device="cpu", cores=_world_size(), backend="gloo")
-    try:
-        step, param_bytes, dev = _branch_step(cfg, batch)
-        times = time_steps(step, warmup, steps, 1, dev, dist.barrier)[0]
-        sizes = allreduce_sizes(param_bytes)
-        reduce = (_allreduce_work(step, statistics.median(times), sizes, warmup, steps)
-                  if dist.get_world_size() > 1 else {})
-        parts: list[Any] = [None] * dist.get_world_size()
-        dist.all_gather_object(parts, {"times": times, "bytes": sizes, **reduce})
-        if dist.get_rank() == 0:
-            Path(result).write_text(json.dumps(parts))
-    finally:
-        shutdown_distributed()
+    :raises ValueError: rounds missing on a rank."""
+    w, n = len(per_rank), len(t1)
+    if n == 0 or any(len(p) != n for p in per_rank):
+        raise ValueError(f"capacity_record: {n} rounds alone but {[len(p) for p in per_rank]} on the ranks")
+    tw = [statistics.median(p[r] for p in per_rank) for r in range(n)]
+    rounds = [w * a / b for a, b in zip(t1, tw, strict=True)]
+    return {"capacity": statistics.median(rounds), "rounds": rounds,
+            "step_ms": 1000 * statistics.median(tw),
+            "per_process_ms": [1000 * statistics.median(p) for p in per_rank]}
 
 
-def _world_size() -> int:
-    """The cores the capacity ranks share: one each (``WORLD_SIZE`` of the launched job)."""
-    import os
-
-    return int(os.environ.get("WORLD_SIZE", "1"))
-
-
-def machine_capacity(cfg: Any, batch: int, worlds: list[int], warmup: int,
-                     steps: int) -> dict[int, dict[str, Any]]:
-    """``{W: {"step_ms", "per_process_ms", "capacity", "allreduce"}}`` for each ``W`` (``W = 1`` is always
-    run: the reference); ``capacity = W * t(1) / t(W)``; ``allreduce`` (``W > 1``): ``{"bytes": [..],
-    "idle": [ms..], "after_compute": [ms..]}``, the median over ranks of each rank's all-reduce time of
-    each size (``_allreduce_work``)."""
-    from parallel_backbones.distributed import launch
-
-    out: dict[int, dict[str, Any]] = {}
-    for w in sorted({1, *worlds}):
-        with tempfile.TemporaryDirectory(prefix="parallelnet-capacity-") as tmp:
-            path = str(Path(tmp) / "times.json")
-            launch(_capacity_rank, w, (cfg, batch, warmup, steps, path), cores=w)
-            parts = json.loads(Path(path).read_text())
-        per = [statistics.median(p["times"]) for p in parts]
-        out[w] = {"step_ms": 1000 * statistics.median(per), "per_process_ms": [1000 * t for t in per]}
-        if w > 1:
-            sizes = parts[0]["bytes"]
-            out[w]["allreduce"] = {"bytes": sizes, **{
-                key: [1000 * statistics.median(p[f"{key}_s"][i] for p in parts) for i in range(len(sizes))]
-                for key in ("idle", "after_compute")}}
-    t1 = out[1]["step_ms"]
-    for w, rec in out.items():
-        rec["capacity"] = w * t1 / rec["step_ms"]
-    return out
+def allreduce_record(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """``{"bytes": [..], "idle": [ms..], "after_compute": [ms..]}``: the median over the ranks' ``parts``
+    (each ``{"bytes", "idle_s", "after_compute_s"}`` of ``allreduce_work`` + its sizes) of each size."""
+    sizes = parts[0]["bytes"]
+    return {"bytes": sizes, **{
+        key: [1000 * statistics.median(p[f"{key}_s"][i] for p in parts) for i in range(len(sizes))]
+        for key in ("idle", "after_compute")}}

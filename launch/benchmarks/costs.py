@@ -9,11 +9,11 @@ Each branch is timed on its own plane of the synthetic batch (branches may diffe
 ``history`` branch), at the global batch ``B``, at ``B/2`` and at ``B/4`` (the micro-batches of m = 1, 2,
 4) so that the model can fit a cost ``a + k b`` a call through all three (a fixed part: launches and
 Python, what makes small batches slow). Every call (each branch at each size, its forward alone, the
-fusion at each size) is timed in rounds, one call each a round, after ``warmup`` untimed rounds of all
-of them, and each keeps the median of its ``steps`` rounds: timed one after the other, with its own
-warm-up, the first branch measured 112 ms and the same branch 93 ms moments later in the same process
-(2026-12-25), so whichever call came first carried the process's warm-up. ``width`` is the floats a
-sample that one branch's output puts on the wire (``parallel_backbones.wire.Layout``).
+fusion at each size, the optimizer step) is timed in passes, one call each a pass, after ``warmup``
+untimed passes of all of them, and each keeps the median of its timed passes (``CostCalls``): the
+machine's drift lands on every call alike instead of on whichever is timed first. ``bench train`` runs
+the passes inside its rounds, between the layouts' steps (``launch.benchmarks.rounds``). ``width`` is
+the floats a sample that one branch's output puts on the wire (``parallel_backbones.wire.Layout``).
 """
 
 from __future__ import annotations
@@ -36,22 +36,6 @@ def _sizes(full: int) -> dict[str, int]:
         if b not in out.values():
             out[key] = b
     return out
-
-
-def _interleaved(calls: dict[tuple[Any, ...], Callable[[], None]], warmup: int, steps: int,
-                 dev: torch.device) -> dict[tuple[Any, ...], float]:
-    """The median seconds of every call, timed in ``steps`` rounds of one call each, after ``warmup``
-    untimed rounds of all of them: the machine's drift (frequency, caches, the allocator's first
-    batches, a neighbour's load) lands on every call alike instead of on whichever is timed first."""
-    timer = StepTimer(dev)
-    for _ in range(warmup):
-        for fn in calls.values():
-            fn()
-    times: dict[tuple[Any, ...], list[float]] = {key: [] for key in calls}
-    for _ in range(steps):
-        for key, fn in calls.items():
-            times[key].append(timer.time(fn))
-    return {key: statistics.median(t) for key, t in times.items()}
 
 
 def _branch_input(model: Any, data: dict[str, torch.Tensor], i: int, b: int | None = None) -> tuple[Any, ...]:
@@ -115,47 +99,73 @@ def _branch_records(model: Any, data: dict[str, torch.Tensor], sizes: dict[str, 
     return out
 
 
-def _optimizer_cost(model: Any, cfg: Any, warmup: int, steps: int, dev: torch.device) -> float:
-    from launch.training.fit import make_optimizer
+class CostCalls:
+    """Every call ``measure_costs`` times, built once (a fresh model, the RNG reseeded); ``timed_pass``
+    times each call once, ``record`` gives the medians so far. The caller sets the thread count (1 on
+    CPU): ``launch.benchmarks.rounds`` interleaves the passes with the layouts' steps."""
 
-    opt = make_optimizer(model.named_parameters(), cfg.optim)
-    for p in model.parameters():
-        p.grad = torch.zeros_like(p)
-    try:
-        return _interleaved({("opt",): opt.step}, warmup, steps, dev)[("opt",)]
-    finally:
-        model.zero_grad(set_to_none=True)
+    def __init__(self, cfg: Any, batch: int) -> None:
+        from launch.training.build import model_for_data, seed_everything
+        from launch.training.fit import make_optimizer
+        from launch.training.gpu import autocast_factory, prepare_model
+        from parallel_backbones.engine import ModelLoss
+
+        seed_everything(cfg.train.seed)
+        self.cfg, self.batch, self.dev = cfg, batch, device_of(cfg)
+        self.model = prepare_model(model_for_data(cfg, None).to(self.dev), cfg.gpu, self.dev, compiled=False)
+        self.data = {k: v.to(self.dev) for k, v in synthetic_batch(cfg, batch).items()}
+        self.sizes, amp = _sizes(batch), autocast_factory(cfg.gpu, self.dev)
+        loss_fn = ModelLoss.of(self.model, cfg.loss)
+        for p in self.model.parameters():  # every parameter has a gradient: the optimizer steps them all
+            p.grad = torch.zeros_like(p)
+        opt = make_optimizer(self.model.named_parameters(), cfg.optim)
+        self.calls = {**_branch_calls(self.model, self.data, self.sizes, amp),
+                      **_fusion_calls(self.model, loss_fn, self.data, self.sizes, amp), ("opt",): opt.step}
+        self.timer = StepTimer(self.dev)
+        self.times: dict[tuple[Any, ...], list[float]] = {key: [] for key in self.calls}
+
+    def untimed_pass(self) -> None:
+        for fn in self.calls.values():
+            fn()
+
+    def timed_pass(self) -> None:
+        for key, fn in self.calls.items():
+            self.times[key].append(self.timer.time(fn))
+
+    def record(self) -> dict[str, Any]:
+        """-> the ``measure_costs`` dict: each call's median over the timed passes.
+
+        :raises ValueError: no pass was timed."""
+        if not self.times[("opt",)]:
+            raise ValueError("CostCalls.record: no timed pass yet (call timed_pass first)")
+        med = {key: statistics.median(t) for key, t in self.times.items()}
+        sizes, model = self.sizes, self.model
+        return {
+            "batch": self.batch, "half_batch": sizes.get("B/2", 1), "quarter_batch": sizes.get("B/4", 0),
+            "device": str(self.dev), "autocast": self.cfg.gpu.autocast,
+            "rounds": {"timed": len(self.times[("opt",)])},
+            "branches": _branch_records(model, self.data, sizes, med),
+            "fusion": {"fwd_bwd_s": {key: med[("fusion", key)] for key in sizes},
+                       "params": sum(p.numel() for p in model.fusion.parameters() if p.requires_grad)},
+            "optimizer_s": med[("opt",)],
+            "param_bytes": 4 * sum(p.numel() for p in model.parameters() if p.requires_grad),
+        }
 
 
 def measure_costs(cfg: Any, batch: int, warmup: int, steps: int) -> dict[str, Any]:
     """Per-branch and fusion forward + backward times, the optimizer step and the sizes, at 1 thread
     (the CPU) or on the GPU, under the ``[gpu]`` settings the layouts run with (memory format, bf16
-    autocast); the RNG is reseeded, the model thrown away. -> a JSON-able dict."""
-    from launch.training.build import model_for_data, seed_everything
-    from launch.training.gpu import autocast_factory, prepare_model
-    from parallel_backbones.engine import ModelLoss
-
+    autocast), in ``steps`` passes after ``warmup`` (``CostCalls``); the model thrown away. -> a JSON-able
+    dict."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        seed_everything(cfg.train.seed)
-        dev = device_of(cfg)
-        model = prepare_model(model_for_data(cfg, None).to(dev), cfg.gpu, dev, compiled=False)
-        data = {k: v.to(dev) for k, v in synthetic_batch(cfg, batch).items()}
-        half, amp = _sizes(batch).get("B/2", 1), autocast_factory(cfg.gpu, dev)
-        loss_fn = ModelLoss.of(model, cfg.loss)
-        sizes = _sizes(batch)
-        calls = {**_branch_calls(model, data, sizes, amp), **_fusion_calls(model, loss_fn, data, sizes, amp)}
-        med = _interleaved(calls, warmup, steps, dev)
-        return {
-            "batch": batch, "half_batch": half, "quarter_batch": sizes.get("B/4", 0), "device": str(dev),
-            "autocast": cfg.gpu.autocast, "rounds": {"warmup": warmup, "timed": steps},
-            "branches": _branch_records(model, data, sizes, med),
-            "fusion": {"fwd_bwd_s": {key: med[("fusion", key)] for key in sizes},
-                       "params": sum(p.numel() for p in model.fusion.parameters() if p.requires_grad)},
-            "optimizer_s": _optimizer_cost(model, cfg, warmup, steps, dev),
-            "param_bytes": 4 * sum(p.numel() for p in model.parameters() if p.requires_grad),
-        }
+        calls = CostCalls(cfg, batch)
+        for _ in range(warmup):
+            calls.untimed_pass()
+        for _ in range(max(1, steps)):
+            calls.timed_pass()
+        return calls.record()
     finally:
         torch.set_num_threads(threads)
 
@@ -164,17 +174,3 @@ def stages_of(costs: dict[str, Any]) -> dict[str, float]:
     """``T_b`` (the mean branch's forward + backward at the global batch) and ``T_f`` (fusion + loss)."""
     tb = statistics.mean(b["fwd_bwd_s"]["B"] for b in costs["branches"])
     return {"T_b": tb, "T_f": costs["fusion"]["fwd_bwd_s"]["B"]}
-
-
-def mean_costs(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
-    """The mean of two ``measure_costs`` of the same model (before and after the layouts, as the
-    capacity: on the 2-core VM one branch's step read 124 ms before the layouts and 99 ms after,
-    2026-12-25), with both kept as ``before`` and ``after``: every time averaged, the sizes as they are."""
-    def mean(a: Any, b: Any) -> Any:
-        if isinstance(a, dict):
-            return {k: mean(a[k], b[k]) for k in a}
-        if isinstance(a, list):
-            return [mean(x, y) for x, y in zip(a, b, strict=True)]
-        return (a + b) / 2 if isinstance(a, float) else a
-
-    return {**mean(before, after), "before": before, "after": after}

@@ -6,7 +6,8 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-from launch.benchmarks.harness import BenchSpec, Layout, device_of, run_layouts, summarize
+from launch.benchmarks.harness import BenchSpec, Layout, device_of, summarize
+from launch.benchmarks.rounds import run_layouts
 
 EXECUTOR_CHOICES = ("sequential", "streams", "batched")
 

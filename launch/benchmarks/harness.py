@@ -1,20 +1,17 @@
-"""The benchmarks' harness: layouts, the benchmarked config and batch, timed steps of every layout in
-fresh processes (one process group a world size), summaries, the machine record.
+"""The benchmarks' harness: layouts, the benchmarked config and batch, one layout's step built on a rank,
+step timing, traces, summaries, the machine record (``launch.benchmarks.rounds`` runs them).
 
 Every layout trains (or infers) the same model at the same **global** batch on the same synthetic batch
-(random uint8 rasters: data loading and rasterization are excluded, see ``bench raster``). After
-``warmup`` steps every step of ``repeats`` x ``steps`` is timed on rank 0 (``launch.training.gpu.StepTimer``:
-CUDA events on a CUDA device).
+(random uint8 rasters: data loading and rasterization are excluded, see ``bench raster``). Steps are
+timed on rank 0 (``launch.training.gpu.StepTimer``: CUDA events on a CUDA device).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import platform
 import statistics
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -34,7 +31,7 @@ from launch.training.gpu import (
     prepare_device,
     prepare_model,
 )
-from parallel_backbones.distributed import available_cores, launch
+from parallel_backbones.distributed import available_cores
 from parallel_backbones.engine import ModelLoss, ModelOutput, model_output
 
 
@@ -69,8 +66,8 @@ class BenchSpec:
     layout: Layout
     batch: int
     warmup: int
-    steps: int
-    repeats: int
+    steps: int  # timed steps a round
+    repeats: int  # rounds (launch.benchmarks.rounds: every layout in turn)
     train: bool = True
     result: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -147,7 +144,7 @@ def trace_steps(spec: BenchSpec, model: nn.Module, step: Callable[[], None], dev
     return tracer.write(Path(spec.extra["trace"]))
 
 
-def _trace_or_note(spec: BenchSpec, model: nn.Module, step: Callable[[], None], device: torch.device,
+def trace_or_note(spec: BenchSpec, model: nn.Module, step: Callable[[], None], device: torch.device,
                    barrier: Callable[[], None] | None) -> None:
     """:func:`trace_steps`; a tracing failure costs only the trace (its reason in ``trace-error.txt``),
     never the timings already measured."""
@@ -170,32 +167,19 @@ class _WithHypotheses(nn.Module):
         return self.model.forward_with_hypotheses(images, state)
 
 
-def _run_spec(spec: BenchSpec, device: torch.device, distributed: bool) -> list[list[float]]:
-    """Build ``spec.layout`` in this process (one rank of it) and time its steps."""
-    import torch.distributed as dist
-
+def build_step(spec: BenchSpec, device: torch.device) -> tuple[Callable[[], None], nn.Module]:
+    """``spec.layout`` built in this process (one rank of it where it has several; the caller sets the
+    thread count): -> one step of it (training or inference) and the model it runs."""
     cfg, lay = spec.cfg, spec.layout
     data = synthetic_batch(cfg, spec.batch)
-    threads = torch.get_num_threads()
-    if device.type == "cpu":
-        torch.set_num_threads(lay.threads)
     prepare_device(cfg.gpu, device)
-    try:
-        seed_everything(cfg.train.seed)
-        model = model_for_data(cfg, None)
-        loss_fn = ModelLoss.of(model, cfg.loss)
-        barrier = dist.barrier if distributed else None
-        if lay.name in ("single", "ddp"):
-            batch = {k: v.to(device) for k, v in data.items()}
-            step_fn = _local_step(spec, model, loss_fn, batch, device)
-        else:
-            step_fn = _fan_in_step(spec, model, loss_fn, data, device)
-        times = time_steps(step_fn, spec.warmup, spec.steps, spec.repeats, device, barrier)
-        if spec.extra.get("trace"):
-            _trace_or_note(spec, model, step_fn, device, barrier)
-        return times
-    finally:
-        torch.set_num_threads(threads)
+    seed_everything(cfg.train.seed)
+    model = model_for_data(cfg, None)
+    loss_fn = ModelLoss.of(model, cfg.loss)
+    if lay.name in ("single", "ddp"):
+        batch = {k: v.to(device) for k, v in data.items()}
+        return _local_step(spec, model, loss_fn, batch, device), model
+    return _fan_in_step(spec, model, loss_fn, data, device), model
 
 
 def _local_step(spec: BenchSpec, model: nn.Module, loss_fn: ModelLoss, batch: dict[str, torch.Tensor],
@@ -263,55 +247,8 @@ def _fan_in_step(spec: BenchSpec, model: nn.Module, loss_fn: ModelLoss, batch: d
     return fan_in_step if spec.train else fan_in_infer
 
 
-def _bench_group(specs: list[BenchSpec], result: str) -> None:
-    """Body of every rank of a group of layouts of the same world size (one process group)."""
-    import torch.distributed as dist
-
-    from parallel_backbones.distributed import init_distributed, shutdown_distributed
-
-    cfg = specs[0].cfg
-    lay = specs[0].layout
-    env = init_distributed(cfg.dist.timeout_s, device=cfg.train.device, cores=lay.world * lay.threads,
-                           backend=cfg.dist.backend)
-    try:
-        times = [_run_spec(spec, env.device, True) for spec in specs]
-        if dist.get_rank() == 0:
-            Path(result).write_text(json.dumps({"times": times}))
-    finally:
-        shutdown_distributed()
-
-
-def run_layouts(
-    specs: list[BenchSpec], report: Callable[[str], None] | None = None
-) -> list[list[list[float]]]:
-    """Time each layout; single-process ones here, those of one world size in one group of processes."""
-    results: dict[int, list[list[float]]] = {}
-    by_world: dict[int, list[int]] = {}
-    for i, spec in enumerate(specs):
-        if spec.layout.name == "single":
-            results[i] = _run_spec(spec, resolve_device(spec.cfg.train.device), False)
-            if report is not None:
-                report(f"{spec.layout.label}: median step {1000 * _median_step(results[i]):.0f} ms")
-        else:
-            by_world.setdefault(spec.layout.world, []).append(i)
-    for world, idx in by_world.items():
-        with tempfile.TemporaryDirectory(prefix="parallelnet-bench-") as tmp:
-            path = str(Path(tmp) / "result.json")
-            group = [specs[i] for i in idx]
-            launch(_bench_group, world, (group, path), cores=world * group[0].layout.threads)
-            for i, t in zip(idx, json.loads(Path(path).read_text())["times"], strict=True):
-                results[i] = t
-                if report is not None:
-                    report(f"{specs[i].layout.label}: median step {1000 * _median_step(t):.0f} ms")
-    return [results[i] for i in range(len(specs))]
-
-
-def _median_step(times: list[list[float]]) -> float:
-    return statistics.median(statistics.median(t) for t in times)
-
-
 def summarize(times: list[list[float]], batch: int) -> dict[str, float]:
-    """samples/s from the median step of each repeat: median, min and max over repeats."""
+    """samples/s from the median step of each round (a repeat): median, min and max over rounds."""
     per_repeat = [batch / statistics.median(t) for t in times]
     return {
         "samples_per_s": statistics.median(per_repeat),

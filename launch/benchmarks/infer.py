@@ -6,7 +6,8 @@
 Layouts: ParallelNet in one process (1 thread and all cores, or the GPU), branch-parallel over ``W``
 processes (1 thread a rank), and the devkit's MTP (``nuscenes.prediction.models.mtp.MTP`` with the
 same MobileNetV2 width, through ``parallel_backbones.baselines.MTPAdapter``) on one stacked image.
-Latency a scene = median batch time / batch, after warm-up; median over repeats with the spread.
+Latency a scene = median batch time / batch, after warm-up; median over rounds (every layout in turn,
+``launch.benchmarks.rounds``) with the spread.
 Same synthetic batch for all, so rasterization is excluded.
 Then ParallelNet in one process with each branch executor (sequential / streams / batched, docs/gpu.md)
 on ``--device`` (cpu | cuda); the ``[gpu]`` settings (bf16 autocast, channels_last, compile) apply.
@@ -28,10 +29,10 @@ from launch.benchmarks.harness import (
     add_device_arguments,
     machine,
     make_config,
-    run_layouts,
     summarize,
     write_json,
 )
+from launch.benchmarks.rounds import run_layouts
 from parallel_backbones.distributed import available_cores
 
 

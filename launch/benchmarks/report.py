@@ -57,7 +57,9 @@ def efficiency_markdown(train: dict[str, Any], plan: dict[str, Any], gpu_plan: d
     """The tables of ``efficiency.md`` (what the README quotes)."""
     m = train["machine"]
     lines = [f"Measured {m['date']} on {m['processor']} ({m['cores']} cores), torch {m['torch']}, load "
-             f"average {m['load_avg']:.1f} at the start; global batch {train['batch']}.", "",
+             f"average {m['load_avg']:.1f} at the start; global batch {train['batch']}; every layout, the "
+             f"capacity and the costs timed in {train['repeats']} interleaved rounds of {train['steps']} "
+             "steps (launch/benchmarks/rounds.py).", "",
              "| layout | cores | samples/s (min..max) | vs 1 thread | capacity | of capacity | fan-in bound "
              "| of bound |", "|---|---|---|---|---|---|---|---|"]
     for r in train["rows"]:

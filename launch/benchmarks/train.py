@@ -5,16 +5,18 @@
 
 Every layout trains the same model (``--preset`` + ``--set`` overrides) at the same **global** batch on
 the same synthetic batch (random uint8 rasters: data loading and rasterization are excluded, they are
-benchmarked by ``bench raster``). Each layout runs in fresh processes (1 intra-op thread a rank on CPU,
-or the single process at 1 thread and at all cores). After ``--warmup`` steps, every step of
-``--repeats`` x ``--steps`` is timed on rank 0; samples/s is the global batch over the median step
-time of a repeat, reported as the median over repeats with the min..max spread.
+benchmarked by ``bench raster``), at 1 intra-op thread a rank on CPU (the single process at 1 thread and
+at all cores). Every layout is built once; after ``--warmup`` steps, ``--repeats`` rounds each time
+``--steps`` steps of every layout in turn (``launch.benchmarks.rounds``: A B C, then C B A, so the
+machine's drift lands on every layout alike); samples/s is the global batch over the median step time of
+a round, reported as the median over rounds with the min..max spread.
 
-Also measured in this process (1 thread, ``launch.benchmarks.costs``, before and after the layouts and
-averaged, as the capacity; ``--quick``: once): each branch's forward+backward
-(``T_b`` their mean) on the global batch and the fusion + loss's (``T_f``), the inputs of ``bench plan``
-and of the ideal bound of the fan-in for ``W`` ranks,
-``(N T_b + T_f) / (ceil(N / W) T_b + T_f)`` (for ``W = N`` the issue's ``(N T_b + T_f) / (T_b + T_f)``).
+Timed in the same rounds, between the layouts' steps: the machine's capacity (``W`` single-thread
+processes doing one branch's work at once against one alone, ``launch.benchmarks.capacity``) and, at 1
+thread, each branch's forward+backward (``T_b`` their mean) on the global batch and the fusion + loss's
+(``T_f``) (``launch.benchmarks.costs``), the inputs of ``bench plan`` and of the ideal bound of the
+fan-in for ``W`` ranks, ``(N T_b + T_f) / (ceil(N / W) T_b + T_f)`` (for ``W = N`` the issue's
+``(N T_b + T_f) / (T_b + T_f)``).
 
 Last, the branch-executor comparison (``executor_comparison``: sequential / streams / batched in one
 process on ``--device``). On CUDA every step is timed with CUDA events and the ``[gpu]`` settings apply
@@ -33,7 +35,7 @@ from typing import Any
 import torch
 
 from data.atomic import atomic_path
-from launch.benchmarks.costs import mean_costs, measure_costs, stages_of
+from launch.benchmarks.costs import stages_of
 from launch.benchmarks.executors import executor_comparison, print_executor_table
 from launch.benchmarks.harness import (
     BenchSpec,
@@ -42,11 +44,11 @@ from launch.benchmarks.harness import (
     device_of,
     machine,
     make_config,
-    run_layouts,
     summarize,
     synthetic_batch,
     write_json,
 )
+from launch.benchmarks.rounds import Rounds, run_rounds
 from launch.training.build import model_for_data, seed_everything
 from parallel_backbones.distributed import available_cores
 
@@ -188,41 +190,28 @@ def slug(lay: Layout) -> str:
     return f"{lay.name}-x{lay.world}{dp}-m{lay.micro_batches}"
 
 
-def _measure_capacity(args: Any, sw: _Sweep) -> dict[int, dict[str, Any]] | None:
-    """The machine's capacity at every core count of the sweep (``launch.benchmarks.capacity``)."""
+def _capacity_worlds(args: Any, sw: _Sweep) -> tuple[int, ...]:
+    """The core counts of the sweep the capacity is measured at (none on GPUs or with --skip-capacity)."""
     if args.skip_capacity or sw.gpus:
+        return ()
+    return tuple(sorted({lay.world * lay.threads for lay in sw.todo}))
+
+
+def _capacity(cap: dict[int, dict[str, Any]], rows: list[dict[str, Any]],
+              console: Any) -> dict[str, Any] | None:
+    """The capacity measured in the layouts' rounds (empty: not measured), added to each row as
+    ``capacity``, ``of_capacity`` (speed-up / capacity) and ``of_bound``."""
+    if not cap:
         return None
-    from launch.benchmarks.capacity import machine_capacity
-
-    worlds = sorted({lay.world * lay.threads for lay in sw.todo})
-    return machine_capacity(sw.cfg, sw.batch, worlds, sw.warmup, max(sw.steps, 3))
-
-
-def _capacity(before: dict[int, dict[str, Any]] | None, after: dict[int, dict[str, Any]] | None,
-              rows: list[dict[str, Any]], console: Any) -> dict[str, Any] | None:
-    """The capacity measured before (``None``: not measured) and after the layouts (their mean: the load
-    may drift while they run; the gloo all-reduce times alike), added to each row as ``capacity``,
-    ``of_capacity`` (speed-up / capacity)
-    and ``of_bound``."""
-    if after is None:
-        return None
-    before = before or after
-    cap = {w: {"capacity": (before[w]["capacity"] + after[w]["capacity"]) / 2, "before": before[w],
-               "after": after[w]} for w in after}
-    for w, c in cap.items():  # the gloo all-reduce times (W > 1): their mean too
-        if "allreduce" in after[w] and "allreduce" in before[w]:
-            b, a = before[w]["allreduce"], after[w]["allreduce"]
-            c["allreduce"] = {"bytes": a["bytes"], **{
-                k: [(x + y) / 2 for x, y in zip(b[k], a[k], strict=True)] for k in ("idle", "after_compute")}}
     for r in rows:
         c = cap[r["world"] * r["threads"]]["capacity"]
         r["capacity"] = c
         r["of_capacity"] = r["speedup"] / c
         r["of_bound"] = r["speedup"] / r["bound"] if not math.isnan(r["bound"]) else float("nan")
-    said = ", ".join(f"W={w}: {c['before']['capacity']:.2f}x / {c['after']['capacity']:.2f}x"
-                     for w, c in sorted(cap.items()))
-    console.print(f"machine capacity (W single-thread processes, one branch fwd+bwd each; before / after the "
-                  f"layouts): {said}")
+    said = ", ".join(f"W={w}: {c['capacity']:.2f}x ({min(c['rounds']):.2f}..{max(c['rounds']):.2f})"
+                     for w, c in sorted(cap.items()) if w > 1)
+    console.print(f"machine capacity (W single-thread processes, one branch fwd+bwd each, in the layouts' "
+                  f"rounds; median and spread over rounds): {said or 'W=1 only'}")
     return {str(w): c for w, c in cap.items()}
 
 
@@ -358,31 +347,30 @@ def run_train_benchmark(args: Any) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     console.print(f"[bold]train benchmark[/]: {n} branches, {cfg.raster.image_size} px, width "
                   f"{cfg.model.width_mult}, global batch {batch}; {sw.warmup} warm-up + {sw.repeats} x "
-                  f"{sw.steps} timed steps; {sw.cores} core(s){f', {sw.gpus} GPU(s)' if sw.gpus else ''}")
+                  f"{sw.steps} timed steps of every layout in turn; {sw.cores} core(s)"
+                  f"{f', {sw.gpus} GPU(s)' if sw.gpus else ''}")
     started = machine()  # the date and load average when the benchmark started (efficiency.md's)
-    costs = measure_costs(cfg, batch, sw.warmup, max(2, sw.steps))  # rounds of every call (costs.py)
     if sw.costs is not None:  # --placement auto: what the cost placement measured
         console.print("measured forward+backward per branch (ms): " + ", ".join(
             f"{name} {1e3 * c:.1f}" for name, c in zip(cfg.model.branch_layers, sw.costs[0], strict=True))
             + f"; fusion {1e3 * sw.costs[1]:.1f}")
     loads: list[float] = []
-    before = None if args.quick else _measure_capacity(args, sw)  # --quick: once, after the layouts
     extra = {"trace": "", "trace_steps": args.trace_steps}
-    all_times = run_layouts(
+    worlds = _capacity_worlds(args, sw)
+    res = run_rounds(Rounds(
         [BenchSpec(cfg, lay, batch, sw.warmup, sw.steps, sw.repeats,
                    extra={**extra, "trace": str(Path(args.trace) / slug(lay)) if args.trace else ""})
-         for lay in sw.todo],
+         for lay in sw.todo], capacity=worlds, costs=True, allreduce=bool(worlds)),
         lambda msg: (
             loads.append(os.getloadavg()[0]),
             console.print(f"  {msg}  (load average {loads[-1]:.1f})"),
         ),
     )
-    after = _measure_capacity(args, sw)
-    if not args.quick:  # costs, capacity, layouts, capacity, costs: the machine drifts (costs.mean_costs)
-        costs = mean_costs(costs, measure_costs(cfg, batch, sw.warmup, max(2, sw.steps)))
+    all_times, costs = res.times, res.costs
+    assert costs is not None  # asked for
     stages = _stages(costs, sw)
     rows = _rows(sw.todo, all_times, batch, n, stages, loads)
-    capacity = _capacity(before, after, rows, console)
+    capacity = _capacity(res.capacity, rows, console)
     console.print(_scaling_table(rows, batch))
     bound_n = (n * stages["T_b"] + stages["T_f"]) / (stages["T_b"] + stages["T_f"])
     console.print(
@@ -417,8 +405,10 @@ def add_arguments(parser: Any) -> None:
         "--batch", type=int, default=0, help="global batch (0: the config's train.batch_size)"
     )
     parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--steps", type=int, default=10, help="timed steps a repeat")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=6, help="timed steps of each layout a round")
+    parser.add_argument("--repeats", type=int, default=6,
+                        help="rounds, every layout in turn (A B C, then C B A: an even count cancels a "
+                             "linear drift)")
     parser.add_argument("--max-world", type=int, default=0, help="largest W (0: the cores or GPUs available)")
     parser.add_argument("--micro-batches", default="1,2,4", help="m values of the branch-parallel layouts")
     parser.add_argument("--placement", default="index",
