@@ -9,7 +9,8 @@ timed a little at a time, round after round, so that the machine's drift lands o
 Every item is built and warmed up once (``warmup`` steps), then each of ``repeats`` rounds times
 ``steps`` steps of every item, after one untimed step (the caches the other items used), in the order
 A B C in even rounds and C B A in odd ones (a drift linear in time lands on every item alike over two
-rounds). The costs time ``ceil(steps / 2)`` passes of all their calls a round.
+rounds). The costs time ``ceil(steps / 2)`` passes of all their calls a round, with no untimed pass
+(within a pass every call follows another call anyway).
 
 Where items run: the layouts of ``W > 1`` ranks in one process group a world size
 (``parallel_backbones.distributed.launch``); the single-process layouts, the capacity's lone process and
